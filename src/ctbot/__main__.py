@@ -1,0 +1,5 @@
+import sys
+
+from ctbot.cli import main
+
+sys.exit(main())

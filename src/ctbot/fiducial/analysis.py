@@ -1,0 +1,170 @@
+"""Geometric checks of a fiducial design: parallel rods, collinear spots, symmetry.
+
+These are the properties that make single-slice registration well posed (paper
+§2.4): no two rods parallel, no three spots collinear in the slices the design is
+meant to be cut by, and no rigid motion or reflection that maps the rod set onto
+itself (a symmetric design makes poses ambiguous).
+
+Examples
+--------
+>>> from ctbot.fiducial.design import builtin_design
+>>> d = builtin_design("ctbot-cube")
+>>> parallel_pairs(d)
+[]
+>>> symmetries(d)
+[]
+>>> min_collinearity_mm(d) > 1.0
+True
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+from ctbot.fiducial.design import Design
+
+__all__ = [
+    "parallel_pairs",
+    "coplanar_triples",
+    "axial_crossings",
+    "min_collinearity_mm",
+    "symmetries",
+]
+
+
+def parallel_pairs(design: Design, angle_tol_deg: float = 3.0) -> list[tuple[str, str, float]]:
+    """Pairs of rods whose directions differ by less than ``angle_tol_deg`` (either sense).
+
+    Returns ``(id_a, id_b, angle_deg)`` for each such pair.
+    """
+    y = design.directions
+    out = []
+    for i, j in itertools.combinations(range(len(y)), 2):
+        ang = np.degrees(np.arccos(min(1.0, abs(float(y[i] @ y[j])))))
+        if ang < angle_tol_deg:
+            out.append((design.rods[i].id, design.rods[j].id, float(ang)))
+    return out
+
+
+def coplanar_triples(design: Design, tol_mm: float = 0.5) -> list[tuple[str, str, str]]:
+    """Triples of rods that lie (within ``tol_mm``) in one plane.
+
+    Three coplanar rods always give three collinear spots, whatever the slice.
+    """
+    P = np.stack([design.starts, design.ends], axis=1)  # (M, 2, 3)
+    out = []
+    for i, j, k in itertools.combinations(range(len(P)), 3):
+        pts = np.concatenate([P[i], P[j], P[k]])
+        c = pts - pts.mean(axis=0)
+        s = np.linalg.svd(c, compute_uv=False)
+        # smallest singular value ~ sqrt(sum of squared distances to best plane)
+        if s[-1] / np.sqrt(len(pts)) < tol_mm:
+            out.append((design.rods[i].id, design.rods[j].id, design.rods[k].id))
+    return out
+
+
+def axial_crossings(design: Design, heights) -> tuple[np.ndarray, np.ndarray]:
+    """Spots made by slices perpendicular to the design's z axis at given heights.
+
+    Parameters
+    ----------
+    heights : array_like, shape (H,)
+        z of the slice plane in the ``fid`` frame, mm.
+
+    Returns
+    -------
+    xy : ndarray, shape (H, M, 2)
+        Spot positions (fid x, y), NaN where the rod does not reach that height.
+    inside : ndarray of bool, shape (H, M)
+    """
+    h = np.atleast_1d(np.asarray(heights, float))
+    p0, p1 = design.starts, design.ends
+    dz = p1[:, 2] - p0[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (h[:, None] - p0[None, :, 2]) / dz[None, :]
+    inside = np.isfinite(s) & (s >= 0) & (s <= 1)
+    xy = p0[None, :, :2] + s[..., None] * (p1 - p0)[None, :, :2]
+    xy[~inside] = np.nan
+    return xy, inside
+
+
+def min_collinearity_mm(design: Design, lo_frac: float = 0.1, hi_frac: float = 0.9, n: int = 81) -> float:
+    """Smallest distance of any spot from the line through two others, over axial slices.
+
+    Slices are perpendicular to the design's z axis, at heights from ``lo_frac`` to
+    ``hi_frac`` of the body's z extent. Larger is better: 0 means three collinear spots.
+    """
+    lo, size = design.body_box()
+    heights = lo[2] + size[2] * np.linspace(lo_frac, hi_frac, n)
+    xy, inside = axial_crossings(design, heights)
+    best = np.inf
+    for h in range(len(heights)):
+        pts = xy[h][inside[h]]
+        for i, j, k in itertools.permutations(range(len(pts)), 3):
+            if j < i:
+                continue
+            a, b, c = pts[i], pts[j], pts[k]
+            ab = b - a
+            nab = np.linalg.norm(ab)
+            if nab < 1e-9:
+                return 0.0
+            dist = abs(ab[0] * (c - a)[1] - ab[1] * (c - a)[0]) / nab
+            best = min(best, dist)
+    return float(best)
+
+
+def symmetries(design: Design, tol_mm: float = 0.05) -> list[list[tuple[str, str, bool]]]:
+    """Non-trivial isometries (rotations or reflections) mapping the rod set onto itself.
+
+    Two configurations of points are related by an isometry iff their distance
+    matrices agree, so we search rod permutations (each rod possibly flipped end for
+    end) that preserve every distance between rod end points, with backtracking.
+
+    Returns
+    -------
+    list of mappings, each a list of ``(rod_id, image_rod_id, flipped)``; empty when
+    the design has no symmetry.
+    """
+    m = len(design.rods)
+    ends = np.stack([design.starts, design.ends], axis=1)  # (M, 2, 3)
+    D = np.linalg.norm(ends[:, None, :, None, :] - ends[None, :, None, :, :], axis=-1)  # (M, M, 2, 2)
+    found: list[list[tuple[int, int, bool]]] = []
+
+    def endpoints(rod: int, flip: bool) -> tuple[int, int]:
+        return (1, 0) if flip else (0, 1)
+
+    def consistent(assign: list[tuple[int, bool]], i: int, j: int, fj: bool) -> bool:
+        ej = endpoints(j, fj)
+        # the rod itself: length preserved
+        if abs(D[i, i, 0, 1] - D[j, j, ej[0], ej[1]]) > tol_mm:
+            return False
+        for k, (l, fl) in enumerate(assign):
+            el = endpoints(l, fl)
+            for a in (0, 1):
+                for b in (0, 1):
+                    if abs(D[k, i, a, b] - D[l, j, el[a], ej[b]]) > tol_mm:
+                        return False
+        return True
+
+    def search(assign: list[tuple[int, bool]], used: set[int]) -> None:
+        i = len(assign)
+        if i == m:
+            if any(j != k or f for k, (j, f) in enumerate(assign)):
+                found.append([(k, j, f) for k, (j, f) in enumerate(assign)])
+            return
+        for j in range(m):
+            if j in used:
+                continue
+            for fj in (False, True):
+                if consistent(assign, i, j, fj):
+                    assign.append((j, fj))
+                    used.add(j)
+                    search(assign, used)
+                    used.discard(j)
+                    assign.pop()
+
+    search([], set())
+    ids = design.ids
+    return [[(ids[k], ids[j], f) for k, j, f in perm] for perm in found]

@@ -1,0 +1,363 @@
+"""Fiducial designs: rods as bounded segments and as Plücker lines.
+
+A design is a set of straight metal rods fixed in a plastic body. Each rod is a
+segment from ``start`` to ``end`` (mm, ``fid`` frame) with a diameter. As a line,
+rod *i* has the Plücker coordinates (paper Eq. 7)
+
+    y_i = (end - start) / |end - start|       (unit direction)
+    w_i = y_i x p                              (moment, for any point p on the line)
+
+so that ``w_i . p = 0`` and ``|w_i|`` is the distance from the ``fid`` origin to the
+line. The file format is fixed by ``shared/CONVENTIONS.md``::
+
+    {"name": "ctbot-cube",
+     "rods": [{"id": "a", "start": [0, 0, 0], "end": [0, 30, 40], "diameter": 1.0}, ...],
+     "base_T_fid": [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}
+
+Examples
+--------
+>>> d = builtin_design("ctbot-cube")
+>>> d.name, len(d.rods)
+('ctbot-cube', 6)
+>>> import numpy as np
+>>> bool(np.allclose(np.einsum("ij,ij->i", d.moments, d.starts), 0.0))
+True
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ctbot.errors import DesignError
+
+__all__ = [
+    "Rod",
+    "Design",
+    "load_design",
+    "builtin_design",
+    "builtin_names",
+    "design_from_dict",
+    "plucker",
+]
+
+_MIN_ROD_LENGTH_MM = 1.0
+_DUPLICATE_TOL_MM = 1e-3
+
+
+def plucker(start, end) -> tuple[np.ndarray, np.ndarray]:
+    """Plücker coordinates of the line through ``start`` and ``end``.
+
+    Parameters
+    ----------
+    start, end : array_like, shape (3,) or (N, 3)
+        Points on the line, mm.
+
+    Returns
+    -------
+    y : ndarray, shape like ``start``
+        Unit direction, from ``start`` towards ``end``.
+    w : ndarray, shape like ``start``
+        Moment ``y x start`` (mm).
+
+    Examples
+    --------
+    >>> y, w = plucker([1.0, 0, 0], [1.0, 0, 2])
+    >>> y.tolist(), w.tolist()
+    ([0.0, 0.0, 1.0], [0.0, -1.0, 0.0])
+    """
+    p = np.asarray(start, float)
+    q = np.asarray(end, float)
+    d = q - p
+    n = np.linalg.norm(d, axis=-1, keepdims=True)
+    y = d / n
+    return y, np.cross(y, p)
+
+
+@dataclass(frozen=True)
+class Rod:
+    """One rod: a bounded segment in the ``fid`` frame (mm)."""
+
+    id: str
+    start: np.ndarray
+    end: np.ndarray
+    diameter: float = 1.0
+
+    @property
+    def length(self) -> float:
+        return float(np.linalg.norm(self.end - self.start))
+
+    @property
+    def direction(self) -> np.ndarray:
+        return (self.end - self.start) / self.length
+
+    @property
+    def moment(self) -> np.ndarray:
+        return np.cross(self.direction, self.start)
+
+
+@dataclass(frozen=True)
+class Design:
+    """A fiducial design: rods (bounded segments) plus its mounting on the robot.
+
+    Array properties stack the rods in order, shape (M, 3), ``fid`` frame, mm.
+    """
+
+    name: str
+    rods: tuple[Rod, ...]
+    base_T_fid: np.ndarray = field(default_factory=lambda: np.eye(4))
+    body_size: np.ndarray | None = None  # optional (3,) mm extent of the plastic body
+    body_origin: np.ndarray | None = None  # optional (3,) mm corner of the body
+
+    @property
+    def ids(self) -> list[str]:
+        return [r.id for r in self.rods]
+
+    @property
+    def starts(self) -> np.ndarray:
+        return np.array([r.start for r in self.rods])
+
+    @property
+    def ends(self) -> np.ndarray:
+        return np.array([r.end for r in self.rods])
+
+    @property
+    def directions(self) -> np.ndarray:
+        return plucker(self.starts, self.ends)[0]
+
+    @property
+    def moments(self) -> np.ndarray:
+        return plucker(self.starts, self.ends)[1]
+
+    @property
+    def lengths(self) -> np.ndarray:
+        return np.linalg.norm(self.ends - self.starts, axis=1)
+
+    @property
+    def diameters(self) -> np.ndarray:
+        return np.array([r.diameter for r in self.rods])
+
+    def body_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """Corner and size (mm, ``fid``) of the plastic body; the rods' bounding box if unset."""
+        if self.body_size is not None:
+            origin = self.body_origin if self.body_origin is not None else np.zeros(3)
+            return np.asarray(origin, float), np.asarray(self.body_size, float)
+        pts = np.vstack([self.starts, self.ends])
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        return lo, hi - lo
+
+    def centre(self) -> np.ndarray:
+        """Centre of the body box, mm, ``fid`` frame."""
+        lo, size = self.body_box()
+        return lo + size / 2
+
+    def to_dict(self) -> dict[str, Any]:
+        """The design as the JSON object of CONVENTIONS.md."""
+        out: dict[str, Any] = {
+            "name": self.name,
+            "rods": [
+                {"id": r.id, "start": r.start.tolist(), "end": r.end.tolist(), "diameter": r.diameter}
+                for r in self.rods
+            ],
+            "base_T_fid": np.asarray(self.base_T_fid).tolist(),
+        }
+        if self.body_size is not None:
+            out["body"] = {
+                "origin": (self.body_origin if self.body_origin is not None else np.zeros(3)).tolist(),
+                "size": np.asarray(self.body_size).tolist(),
+            }
+        return out
+
+    def intersect_plane(self, fid_T_slice) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Where the rods cross the slice plane z = 0 (paper Eq. 10).
+
+        Parameters
+        ----------
+        fid_T_slice : array_like, shape (4, 4)
+            Pose of the slice frame in the ``fid`` frame.
+
+        Returns
+        -------
+        xy_slice : ndarray, shape (M, 2)
+            Crossing points in slice coordinates (mm); NaN for rods parallel to the plane.
+        inside : ndarray of bool, shape (M,)
+            True where the crossing lies within the rod's extent (0 <= lambda <= length),
+            i.e. where the rod makes a spot.
+        lam : ndarray, shape (M,)
+            Distance along each rod from its start to the crossing, mm.
+        """
+        T = _as_transform(fid_T_slice, "fid_T_slice")
+        slice_T_fid = invert_transform(T)
+        R, t = slice_T_fid[:3, :3], slice_T_fid[:3, 3]
+        p = self.starts @ R.T + t  # rod starts in slice frame
+        d = self.directions @ R.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lam = -p[:, 2] / d[:, 2]
+        xy = p[:, :2] + lam[:, None] * d[:, :2]
+        inside = np.isfinite(lam) & (lam >= 0) & (lam <= self.lengths)
+        return xy, inside, lam
+
+
+def invert_transform(T) -> np.ndarray:
+    """Inverse of a rigid 4x4 transform."""
+    T = np.asarray(T, float)
+    R, t = T[:3, :3], T[:3, 3]
+    out = np.eye(4)
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ t
+    return out
+
+
+def _as_transform(T, name: str) -> np.ndarray:
+    T = np.asarray(T, float)
+    if T.shape != (4, 4):
+        raise DesignError(f"`{name}` must have shape (4, 4), got {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise DesignError(f"`{name}` contains NaN or infinite values")
+    R = T[:3, :3]
+    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9):
+        raise DesignError(f"`{name}` last row must be [0, 0, 0, 1], got {T[3].tolist()}")
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        raise DesignError(f"`{name}` rotation part is not a proper rotation (orthonormal, det +1)")
+    return T
+
+
+def _vec3(value: Any, where: str) -> np.ndarray:
+    try:
+        v = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise DesignError(f"{where} must be 3 numbers [x, y, z] in mm, got {value!r}") from None
+    if v.shape != (3,):
+        raise DesignError(f"{where} must be 3 numbers [x, y, z] in mm, got {value!r}")
+    if not np.all(np.isfinite(v)):
+        raise DesignError(f"{where} contains NaN or infinite values: {value!r}")
+    return v
+
+
+def design_from_dict(data: Any, source: str = "design") -> Design:
+    """Validate a design JSON object and build a :class:`Design`.
+
+    Raises
+    ------
+    DesignError
+        Naming the problem: missing keys, fewer than 4 rods, zero-length, duplicate
+        or non-finite rods, duplicate ids, bad ``base_T_fid``.
+    """
+    if not isinstance(data, dict):
+        raise DesignError(f"{source}: a design must be a JSON object, got {type(data).__name__}")
+    if "rods" not in data:
+        raise DesignError(f"{source}: missing key 'rods'")
+    rods_in = data["rods"]
+    if not isinstance(rods_in, list):
+        raise DesignError(f"{source}: 'rods' must be a list, got {type(rods_in).__name__}")
+    if len(rods_in) < 4:
+        raise DesignError(f"{source}: a design needs at least 4 rods, got {len(rods_in)}")
+    name = data.get("name", Path(source).stem if source != "design" else "design")
+    if not isinstance(name, str) or not name:
+        raise DesignError(f"{source}: 'name' must be a non-empty string, got {name!r}")
+    rods: list[Rod] = []
+    for i, r in enumerate(rods_in):
+        where = f"{source}: rod {i}"
+        if not isinstance(r, dict):
+            raise DesignError(f"{where} must be an object with 'start' and 'end'")
+        for key in ("start", "end"):
+            if key not in r:
+                raise DesignError(f"{where}: missing key '{key}'")
+        rid = r.get("id", str(i))
+        if not isinstance(rid, (str, int)) or isinstance(rid, bool):
+            raise DesignError(f"{where}: 'id' must be a string, got {rid!r}")
+        rid = str(rid)
+        where = f"{source}: rod '{rid}'"
+        start = _vec3(r["start"], f"{where} 'start'")
+        end = _vec3(r["end"], f"{where} 'end'")
+        diameter = r.get("diameter", 1.0)
+        if isinstance(diameter, bool) or not isinstance(diameter, (int, float)) or not math.isfinite(diameter) or diameter <= 0:
+            raise DesignError(f"{where}: 'diameter' must be a positive number of mm, got {diameter!r}")
+        length = float(np.linalg.norm(end - start))
+        if length < _MIN_ROD_LENGTH_MM:
+            raise DesignError(
+                f"{where} has length {length:.3g} mm: start and end must be at least "
+                f"{_MIN_ROD_LENGTH_MM} mm apart"
+            )
+        rods.append(Rod(rid, start, end, float(diameter)))
+    ids = [r.id for r in rods]
+    dup_ids = sorted({i for i in ids if ids.count(i) > 1})
+    if dup_ids:
+        raise DesignError(f"{source}: rod ids must be unique, repeated: {', '.join(dup_ids)}")
+    for i in range(len(rods)):
+        for j in range(i + 1, len(rods)):
+            a, b = rods[i], rods[j]
+            same = np.allclose(a.start, b.start, atol=_DUPLICATE_TOL_MM) and np.allclose(a.end, b.end, atol=_DUPLICATE_TOL_MM)
+            flipped = np.allclose(a.start, b.end, atol=_DUPLICATE_TOL_MM) and np.allclose(a.end, b.start, atol=_DUPLICATE_TOL_MM)
+            if same or flipped:
+                raise DesignError(f"{source}: rods '{a.id}' and '{b.id}' are duplicates (same segment)")
+    base = data.get("base_T_fid", np.eye(4).tolist())
+    try:
+        base_T_fid = _as_transform(base, "base_T_fid")
+    except DesignError as e:
+        raise DesignError(f"{source}: {e}") from None
+    except (TypeError, ValueError):
+        raise DesignError(f"{source}: 'base_T_fid' must be a 4x4 matrix of numbers") from None
+    body_size = body_origin = None
+    if "body" in data:
+        body = data["body"]
+        if not isinstance(body, dict) or "size" not in body:
+            raise DesignError(f"{source}: 'body' must be an object with 'size' [x, y, z] mm")
+        body_size = _vec3(body["size"], f"{source}: body 'size'")
+        if np.any(body_size <= 0):
+            raise DesignError(f"{source}: body 'size' must be positive, got {body_size.tolist()}")
+        body_origin = _vec3(body.get("origin", [0, 0, 0]), f"{source}: body 'origin'")
+    return Design(name, tuple(rods), base_T_fid, body_size, body_origin)
+
+
+def builtin_names() -> list[str]:
+    """Names of the designs shipped with ctbot."""
+    root = resources.files("ctbot.fiducial") / "builtin"
+    return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".json"))
+
+
+def builtin_design(name: str = "ctbot-cube") -> Design:
+    """A design shipped with ctbot, by name (default ``ctbot-cube``)."""
+    if name not in builtin_names():
+        raise DesignError(f"no built-in design {name!r}; built-in designs: {', '.join(builtin_names())}")
+    text = (resources.files("ctbot.fiducial") / "builtin" / f"{name}.json").read_text()
+    return design_from_dict(json.loads(text), source=f"built-in design {name}")
+
+
+def load_design(source: str | Path | Design | None = None) -> Design:
+    """Load a design from a JSON file path, a built-in name, or pass a Design through.
+
+    ``None`` gives the built-in ``ctbot-cube``.
+
+    Raises
+    ------
+    DesignError
+        The file is missing, not JSON, or not a valid design.
+    """
+    if source is None:
+        return builtin_design()
+    if isinstance(source, Design):
+        return source
+    s = str(source)
+    path = Path(s)
+    if not path.exists():
+        if s in builtin_names():
+            return builtin_design(s)
+        raise DesignError(
+            f"design file not found: {s} (built-in designs: {', '.join(builtin_names())})"
+        )
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise DesignError(f"{s}: cannot read design file: {e}") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise DesignError(f"{s}: not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
+    return design_from_dict(data, source=s)
