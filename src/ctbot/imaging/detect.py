@@ -1,0 +1,542 @@
+"""Sub-pixel detection of the rods' cross-sections ("spots") in one slice.
+
+Pipeline (paper §3.1, made sub-pixel and robust):
+
+1. **Threshold**: +2000 HU by default for CT; for images that are not in HU an
+   explicit value or a percentile is required.
+2. **Connected components** (8-connected) of the pixels above threshold, computed on
+   the sparse set of bright pixels only (a 512 × 512 slice has a few hundred), which
+   is several times faster than labelling the whole image.
+3. **Shape gate** from the design and the slice: a rod of diameter *d* cut by a slab
+   of thickness *T* at up to ``max_tilt_deg`` from the slice normal makes an
+   elliptical spot no wider than *d* and no longer than ``d/cos θ + T tan θ``, both
+   plus the scanner blur. Components that are too large, too long or too fat are not
+   rod cuts; too small ones (a pixel or two of noise or a partial cut of a different
+   object) neither. A component too large for one spot is first tried as two or more
+   touching spots by raising the threshold until it splits.
+4. **Sub-pixel centre**: the centroid of the intensity above a *local clip level*
+   ``t = background + max(k·noise, f·(peak − background))`` in a window centred on the
+   spot, iterated once so the window is centred. Clipping the weights at a level
+   (rather than subtracting the background) removes the noise floor that biases plain
+   background-subtracted centroids towards the window centre, and for a spot that is
+   point-symmetric about its centre — any cut of a straight cylinder, even after 12-bit
+   clipping of its top — the centroid of ``max(I − t, 0)`` is the centre for any t.
+   ``method="binary"`` (centroid of the thresholded pixels, the paper's) and
+   ``method="fit"`` (an elliptical Gaussian fit ignoring clipped pixels) are kept for
+   comparison; ``benchmarks/bench_detect.py`` measures all three.
+
+Each spot carries an estimate of its centroid's standard deviation (``sigma_px``),
+propagated from the local noise through the centroid formula; registration uses it
+to weigh residuals and set tolerances.
+
+Examples
+--------
+>>> import numpy as np
+>>> from ctbot.imaging.slice import CTSlice
+>>> yy, xx = np.mgrid[0:64, 0:64]
+>>> img = 40 + 3000 * np.exp(-((yy - 20.3) ** 2 + (xx - 40.6) ** 2) / (2 * 1.2 ** 2))
+>>> spots = detect_spots(CTSlice(img.astype(np.float32), pixel_spacing=(0.5, 0.5)))
+>>> len(spots), np.round(spots.rc_img[0], 2).tolist()
+(1, [20.3, 40.6])
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from ctbot.errors import InputError
+from ctbot.imaging.slice import CTSlice
+
+__all__ = ["Spots", "DetectionParams", "detect_spots", "resolve_threshold", "DEFAULT_HU_THRESHOLD"]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_HU_THRESHOLD = 2000.0
+_NEIGHBOURS_8 = ((0, 1), (1, -1), (1, 0), (1, 1))  # forward half of the 8-neighbourhood
+
+
+@dataclass(frozen=True)
+class DetectionParams:
+    """Tunable parameters of :func:`detect_spots` (defaults documented in the README).
+
+    Attributes
+    ----------
+    max_tilt_deg : float
+        Largest angle between a rod and the slice normal that the shape gate accepts.
+    blur_mm : float
+        Allowance for the scanner's point-spread function on each side of a spot.
+    min_area_frac : float
+        Smallest component kept, as a fraction of the rod's cross-section area.
+    clip_sigma : float
+        k: the weight clip level is at least k noise standard deviations above background.
+    clip_frac : float
+        f: ... and at least this fraction of the way from background to peak.
+    max_bright_frac : float
+        Refuse a threshold that selects more than this fraction of the image.
+    """
+
+    max_tilt_deg: float = 60.0
+    blur_mm: float = 0.75
+    min_area_frac: float = 0.15
+    clip_sigma: float = 4.0
+    clip_frac: float = 0.10
+    max_bright_frac: float = 0.10
+    margin_px: int = 2
+
+
+@dataclass(frozen=True)
+class Spots:
+    """Detected spots of one slice.
+
+    Attributes
+    ----------
+    rc_img : ndarray, shape (N, 2)
+        Sub-pixel centres (row, col), ``img`` frame.
+    sigma_px : ndarray, shape (N,)
+        Estimated standard deviation of each centre, px (the larger of row and col).
+    area_px : ndarray, shape (N,)
+        Number of pixels above threshold.
+    peak : ndarray, shape (N,)
+        Highest pixel value.
+    length_mm, width_mm : ndarray, shape (N,)
+        Extent of the spot along its major and minor axes, mm.
+    threshold : float
+        The threshold used.
+    rejected_rc : ndarray, shape (K, 2)
+        Centres of components rejected by the shape gate.
+    rejected_reason : list of str, length K
+    """
+
+    rc_img: np.ndarray
+    sigma_px: np.ndarray
+    area_px: np.ndarray
+    peak: np.ndarray
+    length_mm: np.ndarray
+    width_mm: np.ndarray
+    threshold: float
+    rejected_rc: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    rejected_reason: list[str] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.rc_img)
+
+    def xy_slice(self, slc: CTSlice) -> np.ndarray:
+        """Centres in slice coordinates (x, y), mm. Shape (N, 2)."""
+        return slc.rc_to_slice(self.rc_img)
+
+    def sigma_mm(self, slc: CTSlice) -> np.ndarray:
+        """Centroid standard deviation in mm (using the larger pixel spacing). Shape (N,)."""
+        return self.sigma_px * max(slc.pixel_spacing)
+
+
+def resolve_threshold(slc: CTSlice, threshold: float | None = None, percentile: float | None = None) -> float:
+    """The spot threshold for a slice: explicit value, percentile, or +2000 HU for CT.
+
+    Raises
+    ------
+    InputError
+        For an image not in HU (MR, ...) with neither ``threshold`` nor ``percentile``.
+    """
+    if threshold is not None and percentile is not None:
+        raise InputError("give either a threshold or a percentile, not both")
+    if threshold is not None:
+        t = float(threshold)
+        if not math.isfinite(t):
+            raise InputError(f"threshold must be a finite number, got {threshold!r}")
+        return t
+    if percentile is not None:
+        p = float(percentile)
+        if not 0 < p < 100:
+            raise InputError(f"percentile must be between 0 and 100 (exclusive), got {percentile!r}")
+        return float(np.percentile(slc.pixels, p))
+    if not slc.is_hu:
+        raise InputError(
+            f"this image is {slc.modality or 'not CT'}, not CT in Hounsfield units: "
+            "give an explicit threshold (a pixel value) or a percentile for the rod spots"
+        )
+    return DEFAULT_HU_THRESHOLD
+
+
+def _components(idx: np.ndarray, width: int) -> tuple[np.ndarray, int]:
+    """8-connected components of sparse pixel indices (sorted, flat, row-major)."""
+    n = len(idx)
+    if n == 0:
+        return np.zeros(0, np.int64), 0
+    rows, cols = np.divmod(idx, width)
+    src_list, dst_list = [], []
+    for dr, dc in _NEIGHBOURS_8:
+        target = idx + dr * width + dc
+        pos = np.searchsorted(idx, target)
+        pos_c = np.minimum(pos, n - 1)
+        ok = (idx[pos_c] == target) & (cols + dc >= 0) & (cols + dc < width)
+        src_list.append(np.flatnonzero(ok))
+        dst_list.append(pos_c[ok])
+    src = np.concatenate(src_list)
+    dst = np.concatenate(dst_list)
+    graph = coo_matrix((np.ones(len(src), np.int8), (src, dst)), shape=(n, n))
+    ncomp, lab = connected_components(graph, directed=False)
+    return lab, int(ncomp)
+
+
+@dataclass
+class _Comp:
+    """Moments of components, in mm about each centroid, vectorised over components."""
+
+    n: np.ndarray
+    r: np.ndarray
+    c: np.ndarray
+    peak: np.ndarray
+    length_mm: np.ndarray
+    width_mm: np.ndarray
+
+
+def _moments(rows, cols, vals, lab, ncomp, sp_r, sp_c) -> _Comp:
+    n = np.bincount(lab, minlength=ncomp).astype(float)
+    r = np.bincount(lab, rows, ncomp) / n
+    c = np.bincount(lab, cols, ncomp) / n
+    dr = (rows - r[lab]) * sp_r
+    dc = (cols - c[lab]) * sp_c
+    srr = np.bincount(lab, dr * dr, ncomp) / n + sp_r**2 / 12
+    scc = np.bincount(lab, dc * dc, ncomp) / n + sp_c**2 / 12
+    src = np.bincount(lab, dr * dc, ncomp) / n
+    tr = srr + scc
+    det = srr * scc - src**2
+    disc = np.sqrt(np.maximum(tr**2 / 4 - det, 0))
+    l1 = tr / 2 + disc
+    l2 = np.maximum(tr / 2 - disc, 0)
+    peak = np.full(ncomp, -np.inf)
+    np.maximum.at(peak, lab, vals)
+    # uniform ellipse: variance along an axis = (full length)^2 / 16
+    return _Comp(n, r, c, peak, 4 * np.sqrt(l1), 4 * np.sqrt(l2))
+
+
+def _gates(slc: CTSlice, design, params: DetectionParams) -> dict[str, float]:
+    if design is not None:
+        diam = np.asarray(design.diameters, float)
+        d_max, d_min = float(diam.max()), float(diam.min())
+    else:
+        d_max = d_min = 1.0
+    thick = slc.slice_thickness if math.isfinite(slc.slice_thickness) and slc.slice_thickness > 0 else 1.0
+    th = math.radians(params.max_tilt_deg)
+    blur = params.blur_mm
+    length_max = d_max / math.cos(th) + thick * math.tan(th) + 2 * blur
+    width_max = d_max + 2 * blur
+    pix_area = slc.pixel_spacing[0] * slc.pixel_spacing[1]
+    area_max = math.pi / 4 * length_max * width_max / pix_area * 1.3
+    rod_area_px = math.pi / 4 * d_min**2 / pix_area
+    # a blurred rod covering >= 2 px never makes a lone bright pixel: that is noise
+    area_min = max(2.0 if rod_area_px >= 2 else 1.0, params.min_area_frac * rod_area_px)
+    # a component of a pixel or two cannot be measured as longer than ~2 px
+    length_max = max(length_max, 2.5 * max(slc.pixel_spacing))
+    width_max = max(width_max, 2.0 * max(slc.pixel_spacing))
+    return dict(length_max=length_max, width_max=width_max, area_max=area_max, area_min=area_min)
+
+
+def _shape_reason(comp: _Comp, i: int, g: dict[str, float]) -> str | None:
+    if comp.n[i] < g["area_min"]:
+        return f"too small ({int(comp.n[i])} px) for a rod cut"
+    if comp.length_mm[i] > g["length_max"] and comp.width_mm[i] <= g["width_max"]:
+        return f"too long ({comp.length_mm[i]:.1f} mm) for a rod cut"
+    if comp.n[i] > g["area_max"]:
+        return f"too large ({int(comp.n[i])} px) for a rod cut"
+    if comp.length_mm[i] > g["length_max"]:
+        return f"too long ({comp.length_mm[i]:.1f} mm) for a rod cut"
+    if comp.width_mm[i] > g["width_max"]:
+        return f"too wide ({comp.width_mm[i]:.1f} mm) for a rod cut"
+    return None
+
+
+def _try_split(pix: np.ndarray, rows, cols, vals, g, sp, depth: int = 0) -> list[np.ndarray] | None:
+    """Split one oversized component into touching spots by raising the threshold.
+
+    Returns a list of boolean masks over the component's pixels (one per spot),
+    grown back to the original threshold by nearest-seed assignment, or None.
+    """
+    if depth > 3 or len(vals) < 4:
+        return None
+    width = pix.shape[1]
+    idx = rows * width + cols
+    order = np.argsort(idx)
+    levels = np.quantile(vals, [0.3, 0.5, 0.7, 0.85])
+    for level in levels:
+        keep = vals > level
+        if keep.sum() < 2:
+            continue
+        sub = order[keep[order]]
+        lab, k = _components(idx[sub], width)
+        if k < 2:
+            continue
+        sizes = np.bincount(lab)
+        big = np.flatnonzero(sizes >= max(1, 0.1 * sizes.max()))
+        if len(big) < 2:
+            continue
+        seeds_r = np.array([rows[sub][lab == b].mean() for b in big]) * sp[0]
+        seeds_c = np.array([cols[sub][lab == b].mean() for b in big]) * sp[1]
+        d2 = (rows[:, None] * sp[0] - seeds_r) ** 2 + (cols[:, None] * sp[1] - seeds_c) ** 2
+        owner = np.argmin(d2, axis=1)
+        parts = [owner == j for j in range(len(big))]
+        out = []
+        for m in parts:
+            comp = _moments(rows[m], cols[m], vals[m], np.zeros(m.sum(), int), 1, *sp)
+            if _shape_reason(comp, 0, g) is None:
+                out.append(m)
+            else:
+                again = _try_split(pix, rows[m], cols[m], vals[m], g, sp, depth + 1)
+                if again is None:
+                    return None
+                for a in again:
+                    mm = np.zeros_like(m)
+                    mm[np.flatnonzero(m)[a]] = True
+                    out.append(mm)
+        return out
+    return None
+
+
+def _weighted_centroids(pix, rc0, half, owner_img, own_label, params, clip_value):
+    """Clip-level weighted centroids in windows of half-size ``half`` around rc0 (K, 2)."""
+    H, W = pix.shape
+    k = len(rc0)
+    size = 2 * half + 1
+    d = np.arange(-half, half + 1)
+    centre = np.rint(rc0).astype(int)
+    est = rc0.astype(float).copy()
+    sig = np.full(k, np.nan)
+    for _ in range(2):
+        rr = np.clip(centre[:, 0, None, None] + d[None, :, None], 0, H - 1)
+        cc = np.clip(centre[:, 1, None, None] + d[None, None, :], 0, W - 1)
+        patch = pix[rr, cc].astype(np.float64)  # (K, size, size)
+        ring = np.concatenate(
+            [patch[:, 0, :], patch[:, -1, :], patch[:, 1:-1, 0], patch[:, 1:-1, -1]], axis=1
+        )
+        bg = np.median(ring, axis=1)
+        noise = 1.4826 * np.median(np.abs(ring - bg[:, None]), axis=1)
+        noise = np.maximum(noise, 1e-6)
+        peak = patch.max(axis=(1, 2))
+        t = bg + np.maximum(params.clip_sigma * noise, params.clip_frac * (peak - bg))
+        w = np.clip(patch - t[:, None, None], 0, None)
+        if owner_img is not None:
+            other = owner_img[rr, cc]
+            w[(other != 0) & (other != own_label[:, None, None])] = 0
+        tot = w.sum(axis=(1, 2))
+        tot_safe = np.where(tot > 0, tot, 1.0)
+        gr = centre[:, 0, None, None] + d[None, :, None]
+        gc = centre[:, 1, None, None] + d[None, None, :]
+        er = (w * gr).sum(axis=(1, 2)) / tot_safe
+        ec = (w * gc).sum(axis=(1, 2)) / tot_safe
+        ok = tot > 0
+        est[ok, 0], est[ok, 1] = er[ok], ec[ok]
+        support = w > 0
+        var_r = noise**2 * (support * (gr - er[:, None, None]) ** 2).sum(axis=(1, 2)) / tot_safe**2
+        var_c = noise**2 * (support * (gc - ec[:, None, None]) ** 2).sum(axis=(1, 2)) / tot_safe**2
+        # clipped pixels carry no noise information about position but do not add noise either
+        if clip_value is not None:
+            pass
+        sig = np.sqrt(np.maximum(var_r, var_c))
+        new_centre = np.rint(est).astype(int)
+        if np.array_equal(new_centre, centre):
+            break
+        centre = new_centre
+    return est, sig
+
+
+def _refine_crowded(pix, rc, sigma, half, params) -> None:
+    """Re-centre spots whose window holds another spot, splitting pixels by the bisector.
+
+    Pixels nearer another spot's centre than this one's get no weight: this cuts this
+    spot's own tail on that side and keeps part of the neighbour's tail, two biases of
+    opposite sign that largely cancel. Iterated a few times as the centres move. The
+    centroid uncertainty of such spots is doubled: they are less reliable.
+    """
+    dist = np.linalg.norm(rc[:, None] - rc[None], axis=-1)
+    np.fill_diagonal(dist, np.inf)
+    reach = (half[:, None] + half[None, :]) * 1.0
+    crowded = np.flatnonzero((dist < reach).any(axis=1))
+    if len(crowded) == 0:
+        return
+    H, W = pix.shape
+    for _ in range(4):
+        new = rc.copy()
+        for i in crowded:
+            h = int(half[i])
+            d = np.arange(-h, h + 1)
+            r0, c0 = np.rint(rc[i]).astype(int)
+            gr = r0 + d[:, None] + 0 * d[None, :]
+            gc = c0 + d[None, :] + 0 * d[:, None]
+            patch = pix[np.clip(gr, 0, H - 1), np.clip(gc, 0, W - 1)].astype(float)
+            ring = np.concatenate([patch[0], patch[-1], patch[1:-1, 0], patch[1:-1, -1]])
+            bg = np.median(ring)
+            noise = max(1.4826 * np.median(np.abs(ring - bg)), 1e-6)
+            t = bg + max(params.clip_sigma * noise, params.clip_frac * (patch.max() - bg))
+            w = np.clip(patch - t, 0, None)
+            own = (gr - rc[i, 0]) ** 2 + (gc - rc[i, 1]) ** 2
+            for j in np.flatnonzero(dist[i] < reach[i]):
+                w[(gr - rc[j, 0]) ** 2 + (gc - rc[j, 1]) ** 2 < own] = 0
+            tot = w.sum()
+            if tot > 0:
+                new[i] = [(w * gr).sum() / tot, (w * gc).sum() / tot]
+        done = np.allclose(new, rc, atol=1e-4)
+        rc[:] = new
+        if done:
+            break
+    sigma[crowded] *= 2
+
+
+def _gauss_fit(pix, rc0, half, clip_value):
+    """Elliptical Gaussian + background least-squares fit per spot (comparison method)."""
+    from scipy.optimize import least_squares
+
+    H, W = pix.shape
+    out = np.array(rc0, float)
+    sig = np.full(len(rc0), np.nan)
+    d = np.arange(-half, half + 1)
+    for i, (r0, c0) in enumerate(np.rint(rc0).astype(int)):
+        rr = np.clip(r0 + d[:, None], 0, H - 1) + 0 * d[None, :]
+        cc = np.clip(c0 + d[None, :], 0, W - 1) + 0 * d[:, None]
+        z = pix[rr, cc].astype(float).ravel()
+        gr, gc = rr.ravel().astype(float), cc.ravel().astype(float)
+        use = z < clip_value - 0.5 if clip_value is not None else np.ones_like(z, bool)
+        bg0 = np.median(np.concatenate([z[:size_edge(half)], z[-size_edge(half):]]))
+
+        def resid(p):
+            a, r, c, s1, s2, rho, b = p
+            dr, dc = gr - r, gc - c
+            q = (dr / s1) ** 2 + (dc / s2) ** 2 - 2 * rho * dr * dc / (s1 * s2)
+            return (b + a * np.exp(-q / (2 * (1 - rho**2))) - z)[use]
+
+        p0 = [max(z.max() - bg0, 1.0), out[i, 0], out[i, 1], 1.0, 1.0, 0.0, bg0]
+        try:
+            res = least_squares(
+                resid, p0,
+                bounds=([0, r0 - half, c0 - half, 0.2, 0.2, -0.95, -np.inf],
+                        [np.inf, r0 + half, c0 + half, half, half, 0.95, np.inf]),
+            )
+            out[i] = res.x[1:3]
+        except ValueError:
+            pass
+    return out, sig
+
+
+def size_edge(half: int) -> int:
+    return 2 * half + 1
+
+
+def detect_spots(
+    slc: CTSlice,
+    design=None,
+    *,
+    threshold: float | None = None,
+    percentile: float | None = None,
+    method: str = "weighted",
+    params: DetectionParams | None = None,
+) -> Spots:
+    """Find the rods' cross-sections in a slice, with sub-pixel centres.
+
+    Parameters
+    ----------
+    slc : CTSlice
+    design : Design, optional
+        Gives the rod diameters for the shape gate (1 mm when omitted).
+    threshold : float, optional
+        Pixel value above which a pixel may belong to a rod (default +2000 HU for CT).
+    percentile : float, optional
+        Instead of ``threshold``: the image percentile to use (non-HU images).
+    method : {"weighted", "binary", "fit"}
+        Sub-pixel estimator (see module docstring); "weighted" is the default and best.
+    params : DetectionParams, optional
+
+    Returns
+    -------
+    Spots
+        Sorted by row then column.
+
+    Raises
+    ------
+    InputError
+        No threshold for a non-HU image, an unknown method, or a threshold that selects
+        an implausible share of the image.
+    """
+    if not isinstance(slc, CTSlice):
+        raise InputError(f"`slc` must be a CTSlice, got {type(slc).__name__}")
+    if method not in ("weighted", "binary", "fit"):
+        raise InputError(f"`method` must be 'weighted', 'binary' or 'fit', got {method!r}")
+    params = params or DetectionParams()
+    thr = resolve_threshold(slc, threshold, percentile)
+    pix = slc.pixels
+    H, W = pix.shape
+    idx = np.flatnonzero(pix > thr)
+    if len(idx) > params.max_bright_frac * H * W:
+        raise InputError(
+            f"threshold {thr:g} selects {100 * len(idx) / (H * W):.1f}% of the image, far more than "
+            "rod spots can cover: the threshold is too low for this image"
+        )
+    sp = slc.pixel_spacing
+    g = _gates(slc, design, params)
+    rows, cols = np.divmod(idx, W)
+    vals = pix.ravel()[idx]
+    lab, ncomp = _components(idx, W)
+    comp = _moments(rows, cols, vals, lab, ncomp, *sp)
+
+    groups: list[np.ndarray] = []  # indices into idx, one array per accepted spot
+    rej_rc, rej_reason = [], []
+    order = np.argsort(lab, kind="stable")
+    bounds = np.searchsorted(lab[order], np.arange(ncomp + 1))
+    for i in range(ncomp):
+        members = order[bounds[i] : bounds[i + 1]]
+        reason = _shape_reason(comp, i, g)
+        if reason is None:
+            groups.append(members)
+            continue
+        if comp.n[i] > g["area_min"] and ("large" in reason or "long" in reason or "wide" in reason):
+            parts = _try_split(pix, rows[members], cols[members], vals[members], g, sp)
+            if parts is not None:
+                groups.extend(members[m] for m in parts)
+                continue
+        rej_rc.append((comp.r[i], comp.c[i]))
+        rej_reason.append(reason)
+
+    k = len(groups)
+    if k == 0:
+        return Spots(
+            np.zeros((0, 2)), np.zeros(0), np.zeros(0, int), np.zeros(0), np.zeros(0), np.zeros(0), thr,
+            np.array(rej_rc, float).reshape(-1, 2), rej_reason,
+        )
+    glab = np.concatenate([np.full(len(m), j) for j, m in enumerate(groups)])
+    gidx = np.concatenate(groups)
+    gc = _moments(rows[gidx], cols[gidx], vals[gidx], glab, k, *sp)
+    rc_bin = np.stack([gc.r, gc.c], axis=1)
+    sigma = np.full(k, np.nan)
+    if method == "binary":
+        rc = rc_bin
+        sigma = np.full(k, 1 / math.sqrt(12)) / np.sqrt(gc.n)
+    else:
+        ext_px = np.maximum(gc.length_mm / min(sp), 1.0)
+        half = np.ceil(ext_px / 2).astype(int) + params.margin_px
+        clip_value = 3071.0 if slc.is_hu else None
+        rc = np.empty((k, 2))
+        sigma = np.empty(k)
+        owner = None
+        if k > 1:
+            owner = np.zeros(H * W, np.int32)
+            owner[idx[gidx]] = glab + 1
+            owner = owner.reshape(H, W)
+        for h in np.unique(half):
+            sel = np.flatnonzero(half == h)
+            if method == "weighted":
+                rc[sel], sigma[sel] = _weighted_centroids(
+                    pix, rc_bin[sel], int(h), owner, sel + 1, params, clip_value
+                )
+            else:
+                rc[sel], sigma[sel] = _gauss_fit(pix, rc_bin[sel], int(h), clip_value)
+        if method == "weighted" and k > 1:
+            _refine_crowded(pix, rc, sigma, half, params)
+    srt = np.lexsort((rc[:, 1], rc[:, 0]))
+    return Spots(
+        rc[srt], sigma[srt], gc.n[srt].astype(int), gc.peak[srt], gc.length_mm[srt], gc.width_mm[srt], thr,
+        np.array(rej_rc, float).reshape(-1, 2), rej_reason,
+    )
