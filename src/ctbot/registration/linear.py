@@ -1,0 +1,377 @@
+"""The paper's linear pose solvers from rod/spot correspondences (Eqs. 11-18).
+
+A spot at slice coordinates ``(x, y, 0)`` (mm; anisotropic pixels are already
+scaled, so the paper's ``S_I`` is the identity here) lies on rod *i* with Plücker
+coordinates ``(y_i, w_i)`` (``fid`` frame) when
+
+    w_i = [y_i]x (x r1 + y r2 + t)                              (paper Eq. 11)
+
+where ``fid_T_slice = [[r1 r2 r1×r2 t], [0 0 0 1]]``. That is linear in the nine
+unknowns ``(r1, r2, t)``. ``[y_i]x`` has rank 2, so we use the two equivalent rows
+``e_k . (x r1 + y r2 + t) = e_k . o_i`` (``e_1, e_2`` orthonormal and orthogonal to
+``y_i``, ``o_i`` any point of the rod): the same equations without the redundant row.
+
+Numerics: spots are centred on their mean and both the slice and the fid
+coordinates are divided by one length scale, so the nine unknowns are all of order 1
+and singular values compare across columns (without it ``t`` columns, in hundreds of
+mm, would dominate the conditioning test).
+
+**4-point minimal solver** (:func:`solve_minimal`, paper §2.4). The 8 × 9 system
+has a one-parameter family of solutions ``x(γ) = x0 + γ v`` (SVD: ``x0`` the
+minimum-norm solution, ``v`` the null vector). The paper fixes γ with *one* of the
+three quadratic constraints (Eq. 18) and picks one of its two roots. That is
+fragile: near-degenerate data make that particular quadratic flat or its roots
+complex, and the root test ``|x_i| <= 1`` does not separate them in general. We
+instead choose γ to satisfy **all three constraints jointly in least squares**:
+``f(γ) = (|r1|²-1)² + (|r2|²-1)² + 2 (r1·r2)²`` is a quartic whose stationary
+points are the real roots of a cubic; the global minimiser is taken. On exact data
+``f = 0`` at the true γ (the common root of all three quadratics), so the choice is
+exact; with noise it is the best compromise rather than an arbitrary root of one
+equation. Then ``R = [r1 r2 r1×r2]`` is projected on the nearest rotation (SVD,
+det +1) and ``t`` re-solved by least squares with ``R`` fixed.
+
+**N-point solver** (:func:`solve_linear`, paper §2.5): least squares for the 9
+unknowns, nearest rotation, ``t`` re-solved.
+
+**Degeneracy.** Parallel rods, three coplanar rods or collinear spots drop the
+rank. We test the singular values of the normalised system: the 8th (minimal) or
+9th (N points) singular value over the largest must exceed ``cond_tol`` (default
+1e-6 relative: far below any usable sample, far above round-off), and the null vector
+must move the rotation (else γ is unobservable). Failing samples raise
+:class:`~ctbot.errors.DegenerateError`.
+
+Examples
+--------
+>>> import numpy as np
+>>> from ctbot.fiducial import builtin_design
+>>> from ctbot.registration.linear import solve_linear
+>>> d = builtin_design()
+>>> fid_T_slice = np.eye(4); fid_T_slice[:3, 3] = [-20.0, -20.0, 18.0]
+>>> xy, inside, _ = d.intersect_plane(fid_T_slice)
+>>> T = solve_linear(xy, d.starts, d.directions)
+>>> bool(np.allclose(T, fid_T_slice, atol=1e-9))
+True
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ctbot.errors import DegenerateError, InputError
+
+__all__ = [
+    "solve_minimal",
+    "solve_linear",
+    "solve_minimal_batch",
+    "nearest_rotation",
+    "perpendicular_basis",
+    "DEFAULT_COND_TOL",
+]
+
+DEFAULT_COND_TOL = 1e-6
+# a second root of the constraint quartic is a solution too when its violation is this small
+# (normalised units; noise of 0.1 mm on a 20 mm spread gives violations ~1e-4)
+_SECOND_ROOT_TOL = 1e-3
+
+
+def nearest_rotation(M) -> np.ndarray:
+    """Nearest proper rotation (Frobenius norm) to ``M``, shape (..., 3, 3), by SVD."""
+    M = np.asarray(M, float)
+    U, _, Vt = np.linalg.svd(M)
+    d = np.sign(np.linalg.det(U @ Vt))
+    d = np.where(d == 0, 1.0, d)
+    U = U.copy()
+    U[..., :, 2] *= d[..., None]
+    return U @ Vt
+
+
+def perpendicular_basis(y) -> np.ndarray:
+    """Two orthonormal vectors orthogonal to each unit direction ``y`` (M, 3) -> (M, 2, 3)."""
+    y = np.asarray(y, float).reshape(-1, 3)
+    # pick the coordinate axis least aligned with y
+    k = np.argmin(np.abs(y), axis=1)
+    a = np.zeros_like(y)
+    a[np.arange(len(y)), k] = 1.0
+    e1 = np.cross(y, a)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(y, e1)
+    return np.stack([e1, e2], axis=1)
+
+
+def _check_inputs(xy, points, dirs, min_n: int):
+    xy = np.asarray(xy, float)
+    points = np.asarray(points, float)
+    dirs = np.asarray(dirs, float)
+    if xy.ndim != 2 or xy.shape[1] != 2:
+        raise InputError(f"`xy_slice` must have shape (N, 2), got {xy.shape}")
+    n = len(xy)
+    if points.shape != (n, 3):
+        raise InputError(f"`rod_points` must have shape ({n}, 3) to match `xy_slice`, got {points.shape}")
+    if dirs.shape != (n, 3):
+        raise InputError(f"`rod_dirs` must have shape ({n}, 3) to match `xy_slice`, got {dirs.shape}")
+    if n < min_n:
+        raise InputError(f"need at least {min_n} correspondences, got {n}")
+    for name, a in (("xy_slice", xy), ("rod_points", points), ("rod_dirs", dirs)):
+        if not np.all(np.isfinite(a)):
+            raise InputError(f"`{name}` contains NaN or infinite values")
+    nd = np.linalg.norm(dirs, axis=1)
+    if np.any(nd < 1e-12):
+        raise InputError("`rod_dirs` contains a zero vector")
+    return xy, points, dirs / nd[:, None]
+
+
+def _system(xy, points, dirs):
+    """Normalised 2N x 9 system and the normalisation (c_xy, o_fid, s)."""
+    c = xy.mean(axis=0)
+    o = points.mean(axis=0)
+    s = max(np.sqrt(np.mean(np.sum((xy - c) ** 2, axis=1))), 1e-9)
+    u = (xy - c) / s
+    p = (points - o) / s
+    E = perpendicular_basis(dirs)  # (N, 2, 3)
+    A = np.concatenate([u[:, 0, None, None] * E, u[:, 1, None, None] * E, E], axis=2).reshape(-1, 9)
+    b = np.einsum("nkj,nj->nk", E, p).reshape(-1)
+    return A, b, c, o, s
+
+
+def _denormalise(R, tn, c, o, s) -> np.ndarray:
+    """fid_T_slice from rotation and normalised translation.
+
+    Normalised model: (p - o)/s = u r1 + v r2 + tn with u = (x - c)/s, so
+    p = x r1 + y r2 + (o + s tn - c_x r1 - c_y r2).
+    """
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = o + s * tn - c[0] * R[:, 0] - c[1] * R[:, 1]
+    return T
+
+
+def _solve_t(A, b, R):
+    """Least-squares normalised translation with the rotation fixed."""
+    r12 = np.concatenate([R[:, 0], R[:, 1]])
+    rhs = b - A[:, :6] @ r12
+    return np.linalg.lstsq(A[:, 6:], rhs, rcond=None)[0]
+
+
+def _best_gamma(x0, v):
+    """γ minimising the squared violation of all three orthonormality constraints.
+
+    Works on the last axis; x0, v shape (..., 9). Returns the two best local
+    minima γ (..., 2) and f(γ) (..., 2), best first (f = inf when there is no
+    distinct second minimum). Some samples (e.g. two rods parallel, as in Z-frames)
+    have two exact solutions, mirror tilts of the slice: both have f = 0.
+    """
+    a1, a2 = x0[..., 0:3], x0[..., 3:6]
+    b1, b2 = v[..., 0:3], v[..., 3:6]
+    dot = lambda p, q: np.sum(p * q, axis=-1)  # noqa: E731
+    # three quadratics q(γ) = α γ² + β γ + κ
+    q1 = np.stack([dot(b1, b1), 2 * dot(a1, b1), dot(a1, a1) - 1], axis=-1)
+    q2 = np.stack([dot(b2, b2), 2 * dot(a2, b2), dot(a2, a2) - 1], axis=-1)
+    q3 = np.stack([dot(b1, b2), dot(a1, b2) + dot(a2, b1), dot(a1, a2)], axis=-1)
+    w = np.array([1.0, 1.0, 2.0])
+    Q = np.stack([q1, q2, q3], axis=-2)  # (..., 3, 3): [constraint, coeff]
+    # f = sum_k w_k q_k² : quartic coefficients (highest first)
+    al, be, ka = Q[..., 0], Q[..., 1], Q[..., 2]
+    c4 = np.sum(w * al * al, -1)
+    c3 = np.sum(w * 2 * al * be, -1)
+    c2 = np.sum(w * (be * be + 2 * al * ka), -1)
+    c1 = np.sum(w * 2 * be * ka, -1)
+    c0 = np.sum(w * ka * ka, -1)
+    # f' = 4 c4 γ³ + 3 c3 γ² + 2 c2 γ + c1: roots via companion matrix
+    lead = 4 * c4
+    safe = np.where(np.abs(lead) > 1e-300, lead, 1.0)
+    p2, p1, p0 = 3 * c3 / safe, 2 * c2 / safe, c1 / safe
+    comp = np.zeros(x0.shape[:-1] + (3, 3))
+    comp[..., 0, 0] = -p2
+    comp[..., 0, 1] = -p1
+    comp[..., 0, 2] = -p0
+    comp[..., 1, 0] = 1.0
+    comp[..., 2, 1] = 1.0
+    roots = np.linalg.eigvals(comp)
+    g = roots.real  # complex pairs: the real part is a harmless extra candidate
+    # polish every stationary point: Newton on f' (eigenvalue roots are good to ~1e-8)
+    C = [c[..., None] for c in (c4, c3, c2, c1, c0)]
+    for _ in range(3):
+        d1 = ((4 * C[0] * g + 3 * C[1]) * g + 2 * C[2]) * g + C[3]
+        d2 = (12 * C[0] * g + 6 * C[1]) * g + 2 * C[2]
+        g = np.where(d2 > 0, g - d1 / np.where(d2 > 0, d2, 1.0), g)
+    f = (((C[0] * g + C[1]) * g + C[2]) * g + C[3]) * g + C[4]
+    order = np.argsort(f, axis=-1)
+    g = np.take_along_axis(g, order, -1)[..., :2]
+    f = np.take_along_axis(f, order, -1)[..., :2]
+    # the second candidate must be a distinct minimum (not a duplicate root of the first)
+    dup = np.abs(g[..., 1] - g[..., 0]) < 1e-6 * (1 + np.abs(g[..., 0]))
+    f = f.copy()
+    f[..., 1] = np.where(dup, np.inf, f[..., 1])
+    return g, f
+
+
+def solve_minimal(
+    xy_slice, rod_points, rod_dirs, *, cond_tol: float = DEFAULT_COND_TOL, all_solutions: bool = False
+):
+    """Pose from exactly 4 spot/rod correspondences (paper §2.4, robust γ).
+
+    Parameters
+    ----------
+    xy_slice : array_like, shape (4, 2)
+        Spot centres in slice coordinates, mm.
+    rod_points : array_like, shape (4, 3)
+        A point of each matched rod (e.g. its start), ``fid`` frame, mm.
+    rod_dirs : array_like, shape (4, 3)
+        Direction of each matched rod, ``fid`` frame.
+    cond_tol : float
+        Relative threshold on the 8th singular value of the normalised system.
+    all_solutions : bool
+        Return every γ that satisfies the constraints (list of 4x4, best first).
+        Some samples have two exact solutions (mirror tilts: typically when two of
+        the four rods are parallel); four spots cannot tell them apart, a fifth can.
+
+    Returns
+    -------
+    fid_T_slice : ndarray, shape (4, 4), or a list of them with ``all_solutions``
+
+    Raises
+    ------
+    DegenerateError
+        Parallel rods, coplanar rods or collinear spots: the sample cannot fix a pose.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from ctbot.fiducial import builtin_design
+    >>> d = builtin_design()
+    >>> T = np.eye(4); T[:3, 3] = [-30.0, -10.0, 20.0]
+    >>> xy, _, _ = d.intersect_plane(T)
+    >>> bool(np.allclose(solve_minimal(xy[:4], d.starts[:4], d.directions[:4]), T, atol=1e-9))
+    True
+    """
+    xy, P, Y = _check_inputs(xy_slice, rod_points, rod_dirs, 4)
+    if len(xy) != 4:
+        raise InputError(f"the minimal solver takes exactly 4 correspondences, got {len(xy)}")
+    A, b, c, o, s = _system(xy, P, Y)
+    U, sv, Vt = np.linalg.svd(A)  # A: 8 x 9
+    if sv[7] < cond_tol * sv[0]:
+        raise DegenerateError(
+            f"degenerate sample: the 4 correspondences do not fix a pose (singular values "
+            f"ratio {sv[7] / sv[0]:.2e} < {cond_tol:g}; parallel or coplanar rods, or collinear spots)"
+        )
+    x0 = Vt[:8].T @ ((U.T @ b)[:8] / sv[:8])
+    v = Vt[8]
+    if np.linalg.norm(v[:6]) < 1e-6:
+        raise DegenerateError("degenerate sample: the rotation is not observable from these 4 correspondences")
+    gammas, fs = _best_gamma(x0, v)
+    out = []
+    for k, (gamma, f) in enumerate(zip(gammas, fs)):
+        if k > 0 and not f < _SECOND_ROOT_TOL:
+            break
+        x = x0 + gamma * v
+        R = nearest_rotation(np.column_stack([x[0:3], x[3:6], np.cross(x[0:3], x[3:6])]))
+        tn = _solve_t(A, b, R)
+        out.append(_denormalise(R, tn, c, o, s))
+    return out if all_solutions else out[0]
+
+
+def solve_linear(xy_slice, rod_points, rod_dirs, *, cond_tol: float = DEFAULT_COND_TOL) -> np.ndarray:
+    """Pose from N >= 5 correspondences by linear least squares (paper §2.5).
+
+    With exactly 4 correspondences this falls back on :func:`solve_minimal`.
+    Parameters and return as :func:`solve_minimal`; shapes (N, 2), (N, 3), (N, 3).
+
+    Raises
+    ------
+    DegenerateError
+        The normalised system's smallest singular value is below ``cond_tol`` relative.
+    """
+    xy, P, Y = _check_inputs(xy_slice, rod_points, rod_dirs, 4)
+    if len(xy) == 4:
+        return solve_minimal(xy, P, Y, cond_tol=cond_tol)
+    A, b, c, o, s = _system(xy, P, Y)
+    U, sv, Vt = np.linalg.svd(A, full_matrices=False)
+    if sv[8] < cond_tol * sv[0]:
+        raise DegenerateError(
+            f"degenerate correspondences: the {len(xy)} spots do not fix a pose (singular values "
+            f"ratio {sv[8] / sv[0]:.2e} < {cond_tol:g}; parallel or coplanar rods, or collinear spots)"
+        )
+    x = Vt.T @ ((U.T @ b) / sv)
+    R = nearest_rotation(np.column_stack([x[0:3], x[3:6], np.cross(x[0:3], x[3:6])]))
+    tn = _solve_t(A, b, R)
+    return _denormalise(R, tn, c, o, s)
+
+
+def solve_minimal_batch(xy, rod_points, rod_dirs, *, cond_tol: float = 1e-4):
+    """Many 4-point problems at once, for hypothesis generation (no Python loop).
+
+    Same model as :func:`solve_minimal`, but instead of one SVD per sample (~20 µs)
+    it uses one batched 8 × 8 solve: with ``G = A Aᵀ + ε I``,
+    ``x0 = Aᵀ G⁻¹ b`` and the null-space projector ``P = I − Aᵀ G⁻¹ A``, whose
+    largest column is the null vector. The regulariser ``ε = cond_tol² · tr(G) / 8``
+    doubles as the conditioning test: ``tr(P) − 1 = Σ ε / (σ_i² + ε)`` over the
+    row space, which exceeds 1/2 exactly when some singular value falls below about
+    ``cond_tol`` of the RMS one; those samples are flagged degenerate.
+
+    Parameters
+    ----------
+    xy : array_like, shape (K, 4, 2)
+        Spot centres, slice mm.
+    rod_points, rod_dirs : array_like, shape (K, 4, 3)
+        A point and the unit direction of each matched rod, ``fid`` mm.
+
+    Returns
+    -------
+    fid_T_slice : ndarray, shape (2K, 4, 4)
+        Two candidates per sample, sample k at rows 2k (best) and 2k+1 (the second
+        root of the constraints, see :func:`solve_minimal`).
+    ok : ndarray of bool, shape (2K,)
+        False for degenerate samples and for second roots that are not solutions.
+    """
+    xy = np.asarray(xy, float)
+    P = np.asarray(rod_points, float)
+    Y = np.asarray(rod_dirs, float)
+    K = len(xy)
+    if xy.shape != (K, 4, 2) or P.shape != (K, 4, 3) or Y.shape != (K, 4, 3):
+        raise InputError(
+            f"batch shapes must be (K, 4, 2), (K, 4, 3), (K, 4, 3); got {xy.shape}, {P.shape}, {Y.shape}"
+        )
+    if K == 0:
+        return np.zeros((0, 4, 4)), np.zeros(0, bool)
+    c = xy.mean(axis=1)  # (K, 2)
+    o = P.mean(axis=1)
+    s = np.sqrt(np.mean(np.sum((xy - c[:, None]) ** 2, axis=2), axis=1))
+    s = np.maximum(s, 1e-9)
+    u = (xy - c[:, None]) / s[:, None, None]
+    p = (P - o[:, None]) / s[:, None, None]
+    E = perpendicular_basis(Y.reshape(-1, 3)).reshape(K, 4, 2, 3)
+    A = np.concatenate([u[..., 0, None, None] * E, u[..., 1, None, None] * E, E], axis=3).reshape(K, 8, 9)
+    b = np.einsum("kntj,knj->knt", E, p).reshape(K, 8)
+    G = A @ A.transpose(0, 2, 1)
+    eps = cond_tol**2 * np.trace(G, axis1=1, axis2=2) / 8
+    G = G + eps[:, None, None] * np.eye(8)
+    rhs = np.concatenate([A, b[:, :, None]], axis=2)  # (K, 8, 10)
+    Z = np.linalg.solve(G, rhs)
+    x0 = np.einsum("kij,ki->kj", A, Z[:, :, 9])
+    Pn = np.eye(9) - A.transpose(0, 2, 1) @ Z[:, :, :9]
+    tr = np.trace(Pn, axis1=1, axis2=2)
+    kcol = np.argmax(np.einsum("kii->ki", Pn), axis=1)
+    v = Pn[np.arange(K), :, kcol]
+    v = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
+    ok = (tr < 1.5) & (np.linalg.norm(v[:, :6], axis=1) > 1e-6)
+    gammas, fs = _best_gamma(x0, v)  # (K, 2)
+    # two candidates per sample: the second only where it satisfies the constraints too
+    ok = np.stack([ok, ok & (fs[:, 1] < _SECOND_ROOT_TOL)], axis=1).reshape(-1)
+    x = (x0[:, None, :] + gammas[:, :, None] * v[:, None, :]).reshape(-1, 9)
+    A = np.repeat(A, 2, axis=0)
+    b = np.repeat(b, 2, axis=0)
+    c, o, s = np.repeat(c, 2, axis=0), np.repeat(o, 2, axis=0), np.repeat(s, 2, axis=0)
+    K = 2 * K
+    r1, r2 = x[:, 0:3], x[:, 3:6]
+    R = nearest_rotation(np.stack([r1, r2, np.cross(r1, r2)], axis=2))
+    # t with R fixed: normal equations on the last 3 columns
+    At = A[:, :, 6:]
+    rhs_t = b - np.einsum("kij,kj->ki", A[:, :, :6], np.concatenate([R[:, :, 0], R[:, :, 1]], axis=1))
+    AtA = At.transpose(0, 2, 1) @ At + 1e-12 * np.eye(3)
+    tn = np.linalg.solve(AtA, np.einsum("kij,ki->kj", At, rhs_t)[:, :, None])[:, :, 0]
+    T = np.zeros((K, 4, 4))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = o + s[:, None] * tn - c[:, 0, None] * R[:, :, 0] - c[:, 1, None] * R[:, :, 1]
+    T[:, 3, 3] = 1.0
+    ok &= np.all(np.isfinite(T.reshape(K, -1)), axis=1)
+    return T, ok

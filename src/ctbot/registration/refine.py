@@ -1,0 +1,400 @@
+"""The statistically best pose: Gauss-Newton/LM over SE(3), covariance, TRE, CRB.
+
+Model. The pose is ``slice_T_fid = (R, t)``. Rod *i* (start ``s_i``, unit
+direction ``y_i``, length ``L_i``; ``fid`` frame) maps to the slice frame as
+``p = R s_i + t``, ``d = R y_i`` and crosses the plane z = 0 at
+
+    λ_i = -p_z / d_z,        q_i = p + λ_i d          (paper Eq. 10)
+
+so the predicted spot is ``q_i[:2]`` (slice mm) and the rod really makes a spot
+only when ``0 <= λ_i <= L_i``. Refinement minimises the whitened in-plane residuals
+``(q_i[:2] - xy_i) / σ_i`` (per-axis σ in mm, so anisotropic pixels are weighed
+right) plus a hinge penalty that pushes any matched crossing back inside its rod
+(the extent constraint; zero inside ``[-m, L_i + m]`` with ``m`` the rod radius).
+
+Perturbation: ``slice_T_fid <- [Exp(ω) R, Exp(ω) t + v]`` with ``ξ = (ω, v)``
+(rad, mm), a left perturbation in the slice frame. At the crossing point ``q`` the
+Jacobian is, with ``J_q = [-[q]×, I]`` (3 × 6),
+
+    ∂λ/∂ξ = -J_q[2] / d_z,     ∂q/∂ξ = J_q + d ∂λ/∂ξ,
+
+which the tests check against finite differences.
+
+Covariance of ξ: ``(Jᵀ J)⁻¹`` of the whitened Jacobian at the optimum (the
+Cramér–Rao bound when evaluated at the true pose with the true noise,
+:func:`crb`). For a point ``x`` (fid) mapped to ``p = R x + t``,
+``Σ_p = J_p Σ_ξ J_pᵀ`` and the predicted target registration error is
+``sqrt(trace Σ_p)`` (RMS 3-D error, mm; frame-independent).
+
+Examples
+--------
+>>> import numpy as np
+>>> from ctbot.fiducial import builtin_design
+>>> from ctbot.fiducial.design import invert_transform
+>>> d = builtin_design()
+>>> fid_T_slice = np.eye(4); fid_T_slice[:3, 3] = [-20.0, -20.0, 18.0]
+>>> slice_T_fid = invert_transform(fid_T_slice)
+>>> xy, lam, inside = predict_spots(d, slice_T_fid)
+>>> r = refine_pose(d, xy + 0.01, np.full((6, 2), 0.05), np.arange(6), slice_T_fid)
+>>> bool(r.converged), round(float(r.rms_mm), 3)
+(True, 0.0)
+>>> # RMS error 82 mm above an axial slice for 0.05 mm centroid noise (tilt dominates)
+>>> round(float(predicted_tre(r.cov, r.slice_T_fid, [[15.0, 15.0, 100.0]])[0]), 1)
+1.8
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from ctbot.errors import InputError, RegistrationError
+
+__all__ = [
+    "predict_spots",
+    "residuals_and_jacobian",
+    "refine_pose",
+    "Refinement",
+    "predicted_tre",
+    "point_covariance",
+    "crb",
+    "se3_exp_update",
+    "adjoint",
+]
+
+log = logging.getLogger(__name__)
+
+_MIN_DZ = 1e-6  # |d_z| below this: the rod lies in the slice plane
+
+
+def _skew(v):
+    v = np.asarray(v, float)
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1] = -v[..., 2]
+    out[..., 0, 2] = v[..., 1]
+    out[..., 1, 0] = v[..., 2]
+    out[..., 1, 2] = -v[..., 0]
+    out[..., 2, 0] = -v[..., 1]
+    out[..., 2, 1] = v[..., 0]
+    return out
+
+
+def _exp_so3(w):
+    th = float(np.linalg.norm(w))
+    K = _skew(w)
+    if th < 1e-12:
+        return np.eye(3) + K
+    return np.eye(3) + np.sin(th) / th * K + (1 - np.cos(th)) / th**2 * (K @ K)
+
+
+def se3_exp_update(T, xi) -> np.ndarray:
+    """Apply the left perturbation ``ξ = (ω, v)`` to ``T`` (4x4): ``[Exp(ω) R, Exp(ω) t + v]``."""
+    T = np.asarray(T, float)
+    xi = np.asarray(xi, float)
+    Rw = _exp_so3(xi[:3])
+    out = np.eye(4)
+    out[:3, :3] = Rw @ T[:3, :3]
+    out[:3, 3] = Rw @ T[:3, 3] + xi[3:]
+    return out
+
+
+def adjoint(T) -> np.ndarray:
+    """6x6 adjoint of ``T`` for ``ξ = (ω, v)``: maps a left perturbation in T's source frame to its target frame."""
+    T = np.asarray(T, float)
+    R, t = T[:3, :3], T[:3, 3]
+    Ad = np.zeros((6, 6))
+    Ad[:3, :3] = R
+    Ad[3:, 3:] = R
+    Ad[3:, :3] = _skew(t) @ R
+    return Ad
+
+
+def _rod_arrays(design):
+    return design.starts, design.directions, design.lengths
+
+
+def predict_spots(design, slice_T_fid, rods=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where the rods cross the slice plane, for a pose ``slice_T_fid`` (4x4).
+
+    Parameters
+    ----------
+    design : Design
+    slice_T_fid : array_like, shape (4, 4), or (K, 4, 4) for many poses at once
+    rods : array_like of int, optional
+        Rod indices (default all).
+
+    Returns
+    -------
+    xy_slice : ndarray, shape (..., M, 2)
+        Crossing points, slice mm (NaN for a rod parallel to the plane).
+    lam : ndarray, shape (..., M)
+        Distance from the rod's start to the crossing, mm.
+    inside : ndarray of bool, shape (..., M)
+        The crossing lies on the rod segment (the rod makes a spot).
+    """
+    T = np.asarray(slice_T_fid, float)
+    S, Y, L = _rod_arrays(design)
+    if rods is not None:
+        rods = np.asarray(rods, int)
+        S, Y, L = S[rods], Y[rods], L[rods]
+    R, t = T[..., :3, :3], T[..., :3, 3]
+    p = np.einsum("...ij,mj->...mi", R, S) + t[..., None, :]
+    d = np.einsum("...ij,mj->...mi", R, Y)
+    dz = d[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = np.where(np.abs(dz) > _MIN_DZ, -p[..., 2] / np.where(np.abs(dz) > _MIN_DZ, dz, 1.0), np.nan)
+    xy = p[..., :2] + lam[..., None] * d[..., :2]
+    inside = np.isfinite(lam) & (lam >= 0) & (lam <= L)
+    return xy, lam, inside
+
+
+def residuals_and_jacobian(design, slice_T_fid, rods, xy_obs):
+    """In-plane residuals (predicted - observed, mm) and their Jacobian w.r.t. ξ.
+
+    Parameters
+    ----------
+    rods : (K,) int rod indices; xy_obs : (K, 2) slice mm.
+
+    Returns
+    -------
+    r : (K, 2) mm;  J : (K, 2, 6);  lam : (K,) mm;  Jlam : (K, 6)
+    """
+    T = np.asarray(slice_T_fid, float)
+    S, Y, _ = _rod_arrays(design)
+    S, Y = S[rods], Y[rods]
+    R, t = T[:3, :3], T[:3, 3]
+    p = S @ R.T + t
+    d = Y @ R.T
+    dz = d[:, 2]
+    if np.any(np.abs(dz) < _MIN_DZ):
+        bad = [design.rods[i].id for i in np.asarray(rods)[np.abs(dz) < _MIN_DZ]]
+        raise RegistrationError(f"rod(s) {', '.join(bad)} lie in the slice plane at this pose: no crossing")
+    lam = -p[:, 2] / dz
+    q = p + lam[:, None] * d
+    Jq = np.concatenate([-_skew(q), np.broadcast_to(np.eye(3), (len(q), 3, 3))], axis=2)  # (K,3,6)
+    Jlam = -Jq[:, 2, :] / dz[:, None]
+    J = Jq + d[:, :, None] * Jlam[:, None, :]
+    return q[:, :2] - xy_obs, J[:, :2, :], lam, Jlam
+
+
+@dataclass
+class Refinement:
+    """Result of :func:`refine_pose`.
+
+    Attributes
+    ----------
+    slice_T_fid : (4, 4) refined pose.
+    cov : (6, 6) covariance of the left perturbation ξ = (ω rad, v mm), slice frame.
+    residuals_mm : (K, 2) predicted - observed, slice mm.
+    whitened : (K, 2) residuals / σ.
+    chi2 : float, sum of squared whitened residuals.
+    dof : int, 2K - 6.
+    rms_mm : float, RMS of the in-plane residual distances, mm.
+    lam : (K,) crossing distance along each matched rod, mm.
+    extents_ok : bool, every matched crossing within its rod (± margin).
+    converged : bool; n_iter : int.
+    """
+
+    slice_T_fid: np.ndarray
+    cov: np.ndarray
+    residuals_mm: np.ndarray
+    whitened: np.ndarray
+    chi2: float
+    dof: int
+    rms_mm: float
+    lam: np.ndarray
+    extents_ok: bool
+    converged: bool
+    n_iter: int
+
+    @property
+    def fid_T_slice(self) -> np.ndarray:
+        from ctbot.fiducial.design import invert_transform
+
+        return invert_transform(self.slice_T_fid)
+
+
+def refine_pose(
+    design,
+    xy_obs,
+    sigma_xy,
+    rods,
+    slice_T_fid0,
+    *,
+    max_iter: int = 30,
+    extent_margin_mm: float | None = None,
+    scale_cov_by_residual: bool = True,
+) -> Refinement:
+    """Levenberg-Marquardt refinement of ``slice_T_fid`` on matched spots.
+
+    Parameters
+    ----------
+    design : Design
+    xy_obs : array_like, shape (K, 2)
+        Observed spot centres, slice mm.
+    sigma_xy : array_like, shape (K, 2) or (K,) or scalar
+        Centroid standard deviation along slice x and y, mm.
+    rods : array_like of int, shape (K,)
+        The rod matched to each spot (distinct).
+    slice_T_fid0 : array_like, shape (4, 4)
+        Starting pose (e.g. from the linear solver).
+    extent_margin_mm : float, optional
+        How far beyond its ends a crossing may lie (default: the rod's radius).
+    scale_cov_by_residual : bool
+        Multiply the covariance by ``max(1, chi2/dof)`` so that a detector that
+        underestimates its noise does not make the pose look better than it is.
+
+    Raises
+    ------
+    InputError
+        Shapes or values wrong, fewer than 3 correspondences, repeated rods.
+    """
+    xy = np.asarray(xy_obs, float)
+    if xy.ndim != 2 or xy.shape[1] != 2:
+        raise InputError(f"`xy_obs` must have shape (K, 2), got {xy.shape}")
+    K = len(xy)
+    rods = np.asarray(rods, int).reshape(-1)
+    if rods.shape != (K,):
+        raise InputError(f"`rods` must have shape ({K},), got {rods.shape}")
+    if K < 3:
+        raise InputError(f"refinement needs at least 3 matched spots, got {K}")
+    if len(set(rods.tolist())) != K:
+        raise InputError("`rods` must be distinct: one spot per rod")
+    if np.any(rods < 0) or np.any(rods >= len(design.rods)):
+        raise InputError(f"`rods` must index the design's {len(design.rods)} rods, got {rods.tolist()}")
+    sig = np.broadcast_to(np.asarray(sigma_xy, float).reshape(-1, 1) if np.ndim(sigma_xy) == 1 else np.asarray(sigma_xy, float), (K, 2)).astype(float)
+    if not np.all(np.isfinite(xy)) or not np.all(np.isfinite(sig)) or np.any(sig <= 0):
+        raise InputError("`xy_obs` must be finite and `sigma_xy` finite and positive")
+    T = np.asarray(slice_T_fid0, float).copy()
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise InputError(f"`slice_T_fid0` must be a finite (4, 4) transform, got shape {T.shape}")
+    L = design.lengths[rods]
+    margin = design.diameters[rods] / 2 if extent_margin_mm is None else np.full(K, float(extent_margin_mm))
+    sig_lam = float(np.min(sig)) / 100  # stiffness of the extent penalty (hinge, 100x the spot weight)
+
+    def cost_terms(T):
+        r, J, lam, Jlam = residuals_and_jacobian(design, T, rods, xy)
+        w = (r / sig).reshape(-1)
+        Jw = (J / sig[:, :, None]).reshape(-1, 6)
+        over = lam - (L + margin)
+        under = -margin - lam
+        h = np.where(over > 0, over, np.where(under > 0, -under, 0.0)) / sig_lam
+        Jh = np.where((over > 0) | (under > 0), 1.0, 0.0)[:, None] * Jlam / sig_lam
+        return w, Jw, h, Jh, r, lam
+
+    w, Jw, h, Jh, r, lam = cost_terms(T)
+    cost = w @ w + h @ h
+    mu = 1e-3
+    converged = False
+    it = 0
+    for it in range(1, max_iter + 1):
+        Jt = np.vstack([Jw, Jh])
+        e = np.concatenate([w, h])
+        H = Jt.T @ Jt
+        g = Jt.T @ e
+        # scale-invariant damping (Marquardt): mu * diag(H)
+        D = np.diag(np.maximum(np.diag(H), 1e-12))
+        improved = False
+        for _ in range(10):
+            try:
+                step = -np.linalg.solve(H + mu * D, g)
+            except np.linalg.LinAlgError:
+                mu *= 10
+                continue
+            Tn = se3_exp_update(T, step)
+            try:
+                wn, Jwn, hn, Jhn, rn, lamn = cost_terms(Tn)
+            except RegistrationError:
+                mu *= 10
+                continue
+            cn = wn @ wn + hn @ hn
+            if cn <= cost:
+                T, w, Jw, h, Jh, r, lam = Tn, wn, Jwn, hn, Jhn, rn, lamn
+                rel = (cost - cn) / max(cost, 1e-300)
+                cost = cn
+                mu = max(mu / 10, 1e-12)
+                improved = True
+                break
+            mu *= 10
+        small_step = improved and (np.linalg.norm(step[:3]) < 1e-10 and np.linalg.norm(step[3:]) < 1e-8)
+        if not improved or small_step or (improved and rel < 1e-12):
+            converged = True
+            break
+    H = Jw.T @ Jw
+    try:
+        cov = np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        cov = np.full((6, 6), np.inf)
+    dof = 2 * K - 6
+    chi2 = float(w @ w)
+    if scale_cov_by_residual and dof > 0:
+        cov = cov * max(1.0, chi2 / dof)
+    extents_ok = bool(np.all((lam >= -margin - 1e-9) & (lam <= L + margin + 1e-9)))
+    dist = np.linalg.norm(r, axis=1)
+    return Refinement(
+        slice_T_fid=T,
+        cov=cov,
+        residuals_mm=r,
+        whitened=(r / sig),
+        chi2=chi2,
+        dof=dof,
+        rms_mm=float(np.sqrt(np.mean(dist**2))),
+        lam=lam,
+        extents_ok=extents_ok,
+        converged=converged,
+        n_iter=it,
+    )
+
+
+def point_covariance(cov, slice_T_fid, points_fid) -> np.ndarray:
+    """3x3 covariance (slice frame, mm²) of fid points mapped by the estimated pose.
+
+    Parameters
+    ----------
+    cov : (6, 6) covariance of ξ (slice frame).
+    slice_T_fid : (4, 4).
+    points_fid : (P, 3) mm, ``fid`` frame.
+
+    Returns
+    -------
+    ndarray, shape (P, 3, 3)
+    """
+    pts = np.asarray(points_fid, float).reshape(-1, 3)
+    T = np.asarray(slice_T_fid, float)
+    p = pts @ T[:3, :3].T + T[:3, 3]
+    Jp = np.concatenate([-_skew(p), np.broadcast_to(np.eye(3), (len(p), 3, 3))], axis=2)
+    return Jp @ np.asarray(cov, float) @ Jp.transpose(0, 2, 1)
+
+
+def predicted_tre(cov, slice_T_fid, points_fid) -> np.ndarray:
+    """Predicted RMS target registration error (mm) at fid points, shape (P,).
+
+    ``sqrt(trace Σ_p)``: the root-mean-square 3-D distance between where the point
+    truly is and where the estimated pose puts it.
+    """
+    C = point_covariance(cov, slice_T_fid, points_fid)
+    return np.sqrt(np.maximum(np.trace(C, axis1=1, axis2=2), 0.0))
+
+
+def crb(design, slice_T_fid, sigma_xy, *, rods=None) -> np.ndarray:
+    """Cramér–Rao bound on the covariance of ξ for a design, a true pose and a noise.
+
+    Every rod that crosses the slice (or the given ``rods``) contributes a spot at
+    its true crossing with centroid noise ``sigma_xy`` (mm; scalar or (2,) for
+    slice x and y). Returns the 6x6 inverse Fisher information (slice frame);
+    ``inf`` entries when fewer than 3 rods cross or the pose is unobservable.
+    """
+    xy, _, inside = predict_spots(design, slice_T_fid)
+    idx = np.flatnonzero(inside) if rods is None else np.asarray(rods, int)
+    if len(idx) < 3:
+        return np.full((6, 6), np.inf)
+    _, J, _, _ = residuals_and_jacobian(design, slice_T_fid, idx, xy[idx])
+    sig = np.broadcast_to(np.asarray(sigma_xy, float), (2,))
+    Jw = (J / sig[None, :, None]).reshape(-1, 6)
+    F = Jw.T @ Jw
+    s = np.linalg.svd(F, compute_uv=False)
+    if s[-1] < 1e-12 * s[0]:
+        return np.full((6, 6), np.inf)
+    return np.linalg.inv(F)
