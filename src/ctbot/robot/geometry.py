@@ -1,0 +1,280 @@
+"""Robot geometry file: every dimension and limit of the 5-DOF positioner and needle driver.
+
+The mechanism (see ``docs/robot.md``) is two stacked planar five-bar stages in planes
+``z = const`` of the ``base`` frame, each placing one point of the needle guide, plus a
+telescopic guide extension along the needle line. A real robot's numbers are set by
+writing another JSON file of the same shape; no code changes.
+
+File format (lengths mm, angles degrees)::
+
+    {"name": "ctbot-5dof",
+     "stages": [{"name": "lower", "z_mm": -40, "origin_mm": [0, 0], "yaw_deg": 0,
+                 "pivot_half_spacing_mm": 25, "pivot_offset_mm": 70,
+                 "proximal_mm": 50, "distal_mm": 65,
+                 "joint_min_deg": [60, -20], "joint_max_deg": [200, 120]},
+                {"name": "upper", "z_mm": -80, ...}],
+     "extension_mm": [20, 60],
+     "max_tilt_deg": 40, "min_inverse_condition": 0.15, "guide_exit_z_mm": -5,
+     "needle_driver": {"depth_mm": [0, 150], "spin_deg": [-720, 720],
+                       "depth_velocity_mm_s": 10, "depth_acceleration_mm_s2": 50,
+                       "spin_velocity_deg_s": 180, "spin_acceleration_deg_s2": 720},
+     "joint_velocity_limits": [40, 40, 40, 40, 20],       # deg/s x4, mm/s
+     "joint_acceleration_limits": [200, 200, 200, 200, 100],
+     "home": {"entry_mm": [0, 0, -5], "direction": [0, 0, 1]}}
+
+The first stage listed is the *lower* one (nearer the patient, larger ``z``): the guide is
+fixed to its joint; the guide slides through the joint of the *upper* stage.
+
+Examples
+--------
+>>> g = builtin_geometry()
+>>> g.name, [s.name for s in g.stages]
+('ctbot-5dof', ['lower', 'upper'])
+>>> round(float(g.stages[0].z), 1), round(float(g.stages[1].z), 1)
+(-40.0, -80.0)
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ctbot.errors import InputError
+
+__all__ = ["FiveBarStage", "NeedleDriver", "RobotGeometry", "load_geometry", "builtin_geometry", "geometry_from_dict"]
+
+BUILTIN_NAME = "ctbot-5dof"
+
+
+@dataclass(frozen=True)
+class FiveBarStage:
+    """One planar five-bar stage in the plane ``z = z`` of the base frame.
+
+    In the stage's own 2-D frame (origin ``origin`` in base x/y, rotated by ``yaw`` about
+    base z) the two actuated pivots are at ``(-a, -c)`` and ``(+a, -c)``; each carries a
+    proximal link of length ``l1`` at angle ``theta_i`` from the stage x axis; the two
+    distal links (length ``l2``) meet at the stage's guide joint ``P``.
+    """
+
+    name: str
+    z: float  #: plane height in base z, mm
+    origin: np.ndarray  #: (2,) stage centre in base x, y, mm
+    yaw: float  #: rad, stage x axis from base x about base z
+    a: float  #: half spacing of the pivots, mm
+    c: float  #: distance from the stage centre to the pivot line, mm
+    l1: float  #: proximal link length, mm
+    l2: float  #: distal link length, mm
+    joint_min: np.ndarray  #: (2,) rad
+    joint_max: np.ndarray  #: (2,) rad
+
+    @property
+    def pivots(self) -> np.ndarray:
+        """Pivot positions in the stage frame, shape (2, 2), mm."""
+        return np.array([[-self.a, -self.c], [self.a, -self.c]])
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """``base_R_stage`` (2x2) in the x/y plane."""
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        return np.array([[c, -s], [s, c]])
+
+
+@dataclass(frozen=True)
+class NeedleDriver:
+    """Needle driver unit on the guide: insertion depth and spin about the needle axis."""
+
+    depth_range: np.ndarray  #: (2,) mm, 0 = needle tip at the guide exit
+    spin_range: np.ndarray  #: (2,) rad
+    depth_velocity: float  #: mm/s
+    depth_acceleration: float  #: mm/s^2
+    spin_velocity: float  #: rad/s
+    spin_acceleration: float  #: rad/s^2
+
+
+@dataclass(frozen=True)
+class RobotGeometry:
+    """All dimensions and limits of the positioner (5 joints) and the needle driver.
+
+    Joint vector ``q`` of the positioner, shape (5,): ``[theta_lower_1, theta_lower_2,
+    theta_upper_1, theta_upper_2, extension]`` (rad x 4, mm).
+    """
+
+    name: str
+    stages: tuple[FiveBarStage, FiveBarStage]  #: (lower, upper)
+    extension_range: np.ndarray  #: (2,) mm, from the lower joint to the guide exit
+    max_tilt: float  #: rad, cone of the passive spherical joints about base z
+    min_inverse_condition: float  #: below this a stage is "too close to a singularity"
+    guide_exit_z: float  #: mm, base-z plane the guide exit is placed in for a target
+    needle: NeedleDriver
+    velocity_limits: np.ndarray  #: (5,) rad/s x4, mm/s
+    acceleration_limits: np.ndarray  #: (5,) rad/s^2 x4, mm/s^2
+    home_entry: np.ndarray  #: (3,) base, mm
+    home_direction: np.ndarray  #: (3,) base, unit
+    source: str = BUILTIN_NAME
+
+    @property
+    def lower(self) -> FiveBarStage:
+        return self.stages[0]
+
+    @property
+    def upper(self) -> FiveBarStage:
+        return self.stages[1]
+
+    @property
+    def joint_min(self) -> np.ndarray:
+        """Lower limits of the 5 positioner joints (rad x4, mm)."""
+        return np.r_[self.lower.joint_min, self.upper.joint_min, self.extension_range[0]]
+
+    @property
+    def joint_max(self) -> np.ndarray:
+        """Upper limits of the 5 positioner joints (rad x4, mm)."""
+        return np.r_[self.lower.joint_max, self.upper.joint_max, self.extension_range[1]]
+
+
+def _num(d: dict, key: str, where: str, *, positive: bool = False) -> float:
+    if key not in d:
+        raise InputError(f"{where}: missing key '{key}'")
+    try:
+        v = float(d[key])
+    except (TypeError, ValueError):
+        raise InputError(f"{where}: '{key}' must be a number, got {d[key]!r}") from None
+    if not math.isfinite(v):
+        raise InputError(f"{where}: '{key}' must be finite, got {v}")
+    if positive and v <= 0:
+        raise InputError(f"{where}: '{key}' must be > 0, got {v}")
+    return v
+
+
+def _vec(d: dict, key: str, n: int, where: str) -> np.ndarray:
+    if key not in d:
+        raise InputError(f"{where}: missing key '{key}'")
+    try:
+        v = np.asarray(d[key], float)
+    except (TypeError, ValueError):
+        raise InputError(f"{where}: '{key}' must be a list of {n} numbers, got {d[key]!r}") from None
+    if v.shape != (n,) or not np.all(np.isfinite(v)):
+        raise InputError(f"{where}: '{key}' must be a list of {n} finite numbers, got {d[key]!r}")
+    return v
+
+
+def _range(d: dict, key: str, where: str) -> np.ndarray:
+    v = _vec(d, key, 2, where)
+    if not v[0] < v[1]:
+        raise InputError(f"{where}: '{key}' must be [min, max] with min < max, got {v.tolist()}")
+    return v
+
+
+def _stage(d: Any, where: str) -> FiveBarStage:
+    if not isinstance(d, dict):
+        raise InputError(f"{where}: must be an object, got {type(d).__name__}")
+    name = str(d.get("name", where))
+    a = _num(d, "pivot_half_spacing_mm", where, positive=True)
+    c = _num(d, "pivot_offset_mm", where)
+    l1 = _num(d, "proximal_mm", where, positive=True)
+    l2 = _num(d, "distal_mm", where, positive=True)
+    jmin = np.radians(_vec(d, "joint_min_deg", 2, where))
+    jmax = np.radians(_vec(d, "joint_max_deg", 2, where))
+    if np.any(jmin >= jmax) or np.any(jmax - jmin > 2 * math.pi):
+        raise InputError(f"{where}: joint limits must satisfy min < max <= min + 360 deg, got "
+                         f"min {np.degrees(jmin).tolist()} max {np.degrees(jmax).tolist()}")
+    return FiveBarStage(name, _num(d, "z_mm", where), _vec(d, "origin_mm", 2, where),
+                        math.radians(_num(d, "yaw_deg", where)), a, c, l1, l2, jmin, jmax)
+
+
+def geometry_from_dict(data: Any, source: str = "geometry") -> RobotGeometry:
+    """Build and validate a :class:`RobotGeometry` from a parsed geometry file.
+
+    Raises
+    ------
+    InputError
+        Missing or non-numeric keys, inverted ranges, stages not stacked (the lower stage
+        must have the larger base z), non-unit home direction...
+    """
+    if not isinstance(data, dict):
+        raise InputError(f"{source}: a robot geometry must be a JSON object, got {type(data).__name__}")
+    st = data.get("stages")
+    if not isinstance(st, list) or len(st) != 2:
+        raise InputError(f"{source}: 'stages' must be a list of 2 five-bar stages (lower, upper), got {st!r:.80}")
+    lower, upper = _stage(st[0], f"{source}: stages[0]"), _stage(st[1], f"{source}: stages[1]")
+    if not lower.z > upper.z:
+        raise InputError(f"{source}: stages[0] ('lower', nearer the patient) must have a larger base z than "
+                         f"stages[1]; got z = {lower.z} and {upper.z} mm")
+    nd = data.get("needle_driver")
+    if not isinstance(nd, dict):
+        raise InputError(f"{source}: missing object 'needle_driver'")
+    w = f"{source}: needle_driver"
+    needle = NeedleDriver(
+        _range(nd, "depth_mm", w), np.radians(_range(nd, "spin_deg", w)),
+        _num(nd, "depth_velocity_mm_s", w, positive=True), _num(nd, "depth_acceleration_mm_s2", w, positive=True),
+        math.radians(_num(nd, "spin_velocity_deg_s", w, positive=True)),
+        math.radians(_num(nd, "spin_acceleration_deg_s2", w, positive=True)),
+    )
+    ext = _range(data, "extension_mm", source)
+    if ext[0] <= 0:
+        raise InputError(f"{source}: 'extension_mm' must be positive, got {ext.tolist()}")
+    tilt = math.radians(_num(data, "max_tilt_deg", source, positive=True))
+    if tilt >= math.pi / 2:
+        raise InputError(f"{source}: 'max_tilt_deg' must be < 90, got {math.degrees(tilt)}")
+    kmin = _num(data, "min_inverse_condition", source)
+    if not 0 <= kmin < 1:
+        raise InputError(f"{source}: 'min_inverse_condition' must be in [0, 1), got {kmin}")
+    conv = np.r_[np.radians(np.ones(4)), 1.0]
+    vel = _vec(data, "joint_velocity_limits", 5, source)
+    acc = _vec(data, "joint_acceleration_limits", 5, source)
+    if np.any(vel <= 0) or np.any(acc <= 0):
+        raise InputError(f"{source}: joint velocity and acceleration limits must be > 0, got {vel.tolist()} and {acc.tolist()}")
+    home = data.get("home")
+    if not isinstance(home, dict):
+        raise InputError(f"{source}: missing object 'home' with 'entry_mm' and 'direction'")
+    he = _vec(home, "entry_mm", 3, f"{source}: home")
+    hd = _vec(home, "direction", 3, f"{source}: home")
+    if abs(np.linalg.norm(hd) - 1) > 1e-6:
+        raise InputError(f"{source}: home 'direction' must be a unit vector, got norm {np.linalg.norm(hd):.6f}")
+    return RobotGeometry(
+        str(data.get("name", source)), (lower, upper), ext, tilt, kmin, _num(data, "guide_exit_z_mm", source),
+        needle, vel * conv, acc * conv, he, hd, source,
+    )
+
+
+def load_geometry(source: str | Path | RobotGeometry | None = None) -> RobotGeometry:
+    """Load a robot geometry: a JSON file path, the built-in name, or an existing geometry.
+
+    ``None`` gives the built-in ``ctbot-5dof`` reference robot.
+
+    Raises
+    ------
+    InputError
+        Unreadable file, bad JSON, or invalid content (see :func:`geometry_from_dict`).
+    """
+    if isinstance(source, RobotGeometry):
+        return source
+    if source is None or str(source) == BUILTIN_NAME:
+        return builtin_geometry()
+    path = Path(source)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as e:
+        raise InputError(f"cannot read robot geometry {path}: {e.strerror or e}") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise InputError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
+    return geometry_from_dict(data, str(path))
+
+
+_BUILTIN: RobotGeometry | None = None
+
+
+def builtin_geometry() -> RobotGeometry:
+    """The reference robot shipped with ctbot (``src/ctbot/robot/ctbot-5dof.json``)."""
+    global _BUILTIN
+    if _BUILTIN is None:
+        text = resources.files("ctbot.robot").joinpath(f"{BUILTIN_NAME}.json").read_text(encoding="utf-8")
+        _BUILTIN = geometry_from_dict(json.loads(text), BUILTIN_NAME)
+    return _BUILTIN
