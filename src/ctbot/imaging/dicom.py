@@ -393,8 +393,9 @@ def _transfer_syntax(ds: Dataset) -> puid.UID:
         return puid.UID(str(ts))
     implicit, little = getattr(ds, "original_encoding", (None, None))
     if implicit is None:
-        implicit = getattr(ds, "is_implicit_VR", True)
-        little = getattr(ds, "is_little_endian", True)
+        # Built in memory: its pixel bytes are native; byte order is the machine's
+        # convention pydicom assumes for new datasets (little endian).
+        return puid.ExplicitVRLittleEndian
     if implicit:
         return puid.ImplicitVRLittleEndian
     return puid.ExplicitVRLittleEndian if little else puid.ExplicitVRBigEndian
@@ -434,7 +435,12 @@ def _decode(ds: Dataset, name: str) -> np.ndarray:
         view = decoder.is_native and int(ds.get("BitsStored", bits) or bits) == bits
         arr, _ = decoder.as_array(ds, view_only=view)
     except Exception as e:  # decoders raise ValueError / RuntimeError / KeyError...
-        raise DicomError(f"{name}: cannot decode the {ts.name} pixel data: {e}") from e
+        note = ""
+        if any("pylibjpeg-libjpeg" in m for m in decoder.missing_dependencies):
+            note = " (pylibjpeg-libjpeg, which could decode more JPEG variants, is GPL-3 and deliberately not used)"
+        msg = " ".join(str(e).split())
+        raise DicomError(f"{name}: cannot decode the {ts.name} pixel data with the installed "
+                         f"decoders{note}: {msg}") from e
     if arr.ndim == 2:
         arr = arr[None]
     if arr.shape != (frames, rows, cols):
