@@ -586,3 +586,28 @@ def test_enhanced_ct_frame_count_mismatch():
     ds.NumberOfFrames = 4
     with pytest.raises(DicomError, match="PerFrameFunctionalGroupsSequence has 3 items, expected one per frame"):
         read_slices(ds)
+
+
+def test_jpeg_lossless_process14_ct(tmp_path):
+    """JPEG Lossless (common for CT in archives): only GDCM decodes it among our decoders."""
+    gdcm = pytest.importorskip("gdcm")
+    src, out = tf("CT_small.dcm"), os.fspath(tmp_path / "ct_jpeg_lossless.dcm")
+    reader = gdcm.ImageReader()
+    reader.SetFileName(src)
+    assert reader.Read()
+    change = gdcm.ImageChangeTransferSyntax()
+    change.SetTransferSyntax(gdcm.TransferSyntax(gdcm.TransferSyntax.JPEGLosslessProcess14_1))
+    change.SetInput(reader.GetImage())
+    assert change.Change()
+    writer = gdcm.ImageWriter()
+    writer.SetFileName(out)
+    writer.SetFile(reader.GetFile())
+    writer.SetImage(change.GetOutput())
+    assert writer.Write()
+    assert pydicom.dcmread(out).file_meta.TransferSyntaxUID == puid.JPEGLosslessSV1
+    s = read_slice(out)  # lossless: accepted without allow_lossy
+    np.testing.assert_array_equal(s.pixels, read_slice(src).pixels)
+    # GDCM's writer adds Rescale Type 'US' (unspecified), which per the CT Image module
+    # means "not HU": the HU rule must follow the file, not the modality alone.
+    rtype = pydicom.dcmread(out).get("RescaleType")
+    assert s.is_hu == (rtype in (None, "", "HU"))
