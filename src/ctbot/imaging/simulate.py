@@ -385,7 +385,7 @@ def simulate_slice(design: Design | str | None = None, patient_T_fid=None, *, se
                    streak_hu: float = 25.0, n_blobs: int = 0, n_needles: int = 0, n_regions: int = 0,
                    clutter_radius_mm: float | None = None, min_gap_mm: float = 3.0,
                    missing_rods: Iterable[str] = (), needle: Needle | dict | None = None,
-                   supersample: int = 8, quantize: bool = True,
+                   supersample: int = 7, quantize: bool = True,
                    pose_kwargs: dict | None = None) -> tuple[CTSlice, SliceTruth]:
     """Render one CT slice of a fiducial, with its ground truth.
 
@@ -476,7 +476,7 @@ def simulate_series(design: Design | str | None = None, patient_T_fid=None, *, n
                     streaks: bool = True, streak_hu: float = 25.0, n_blobs: int = 0, n_needles: int = 0,
                     n_regions: int = 0, clutter_radius_mm: float | None = None, min_gap_mm: float = 3.0,
                     missing_rods: Iterable[str] = (), needle: Needle | dict | None = None,
-                    supersample: int = 8, quantize: bool = True,
+                    supersample: int = 7, quantize: bool = True,
                     pose_kwargs: dict | None = None) -> list[tuple[CTSlice, SliceTruth]]:
     """Render a series (a volume) of consecutive slices of one 3-D scene.
 
@@ -513,7 +513,8 @@ def simulate_series(design: Design | str | None = None, patient_T_fid=None, *, n
              plastic_hu=_check_finite(plastic_hu, "plastic_hu"), streak_hu=_check_nonneg(streak_hu, "streak_hu"),
              min_gap_mm=_check_nonneg(min_gap_mm, "min_gap_mm"))
     counts = {k: _check_int(v, k, 0, 1000) for k, v in (("n_blobs", n_blobs), ("n_needles", n_needles), ("n_regions", n_regions))}
-    ss = _check_int(supersample, "supersample", 1, 32)
+    ss = _check_int(supersample, "supersample", 1, 31)
+    ss += 1 - ss % 2  # odd, so that pixel centres lie on the fine grid
     if clutter_radius_mm is not None:
         _check_positive(clutter_radius_mm, "clutter_radius_mm")
     missing = [str(m) for m in missing_rods] if not isinstance(missing_rods, str) else [missing_rods]
@@ -786,37 +787,48 @@ def _place_clutter(design, T_fid, geom0, normal_extent, counts, clutter_radius, 
 def _render(scene: _Scene, geom: _Geom, p: dict, ss: int, streaks: bool, quantize: bool, gen) -> np.ndarray:
     rows, cols = geom.shape
     sr, sc = geom.spacing
+    sig = p["blur_mm"] / (2 * math.sqrt(2 * math.log(2)))
+    sig_px = (sig / sr, sig / sc)
+    # 1. the large, smooth things, box-integrated at pixel resolution
     img = np.full((rows, cols), AIR_HU, np.float64)
     if scene.body is not None:
         _paint_body(img, scene.body, geom)
     if scene.block is not None:
         _paint(img, scene.block, geom, max(2, ss // 3), 4)
-    metal_cuts = []  # (row, col, strength) for streaks
-    for c in scene.clutter:
-        for prim in c.prims:
-            _paint(img, prim, geom, ss if prim.metal or _size(prim) < 3 else max(2, ss // 3), None)
-            if prim.metal:
-                metal_cuts.extend(_metal_cuts(prim, geom, p["rod_hu"]))
-    for _, cyl in scene.rods:
-        _paint(img, cyl, geom, ss, None)
-        metal_cuts.extend(_metal_cuts(cyl, geom, p["rod_hu"]))
+    fine, metal_cuts = [], []  # small objects for the fine path; (x, y, strength) for streaks
+    prims = [pr for c in scene.clutter for pr in c.prims] + [cyl for _, cyl in scene.rods]
     if scene.needle is not None:
-        _paint(img, scene.needle, geom, ss, None)
-        metal_cuts.extend(_metal_cuts(scene.needle, geom, p["rod_hu"]))
+        prims.append(scene.needle)
+    for prim in prims:
+        if prim.metal or _size(prim) < 6.0:
+            fine.append(prim)
+        else:
+            _paint(img, prim, geom, max(2, ss // 3), None)
+        if prim.metal:
+            metal_cuts.extend(_metal_cuts(prim, geom, p["rod_hu"]))
+    # 2. the small ones (rods, needles, blobs): fine grid, blurred before sampling
+    adds = []
+    for prim in fine:
+        res = _fine_contribution(prim, geom, ss, img, sig_px)
+        if res is False:  # too big for the fine grid (a long in-plane needle)
+            _paint(img, prim, geom, ss, None)
+        elif res is not None:
+            adds.append(res)
     if p["blur_mm"] > 0:
-        sig = p["blur_mm"] / (2 * math.sqrt(2 * math.log(2)))
-        img = ndimage.gaussian_filter(img, (sig / sr, sig / sc), mode="nearest", truncate=4.0)
+        img = ndimage.gaussian_filter(img, sig_px, mode="nearest", truncate=4.0)
+    for r0, c0, v in adds:
+        img[r0:r0 + v.shape[0], c0:c0 + v.shape[1]] += v
     if streaks and p["streak_hu"] > 0 and metal_cuts:
         _add_streaks(img, metal_cuts, geom, p["streak_hu"], np.random.default_rng([scene.streak_seed, *_plane_key(geom)]))
     if p["noise_hu"] > 0:
         noise = gen.standard_normal((rows, cols))
         if p["noise_corr_mm"] > 0:
-            sig = p["noise_corr_mm"] / (2 * math.sqrt(2 * math.log(2)))
-            sig_px = (sig / sr, sig / sc)
-            noise = ndimage.gaussian_filter(noise, sig_px, mode="wrap")
-            delta = np.zeros((int(8 * sig_px[0]) * 2 + 3, int(8 * sig_px[1]) * 2 + 3))
+            sn = p["noise_corr_mm"] / (2 * math.sqrt(2 * math.log(2)))
+            sn_px = (sn / sr, sn / sc)
+            noise = ndimage.gaussian_filter(noise, sn_px, mode="wrap")
+            delta = np.zeros((int(8 * sn_px[0]) * 2 + 3, int(8 * sn_px[1]) * 2 + 3))
             delta[delta.shape[0] // 2, delta.shape[1] // 2] = 1.0
-            noise /= math.sqrt(float(np.sum(ndimage.gaussian_filter(delta, sig_px, mode="constant") ** 2)))
+            noise /= math.sqrt(float(np.sum(ndimage.gaussian_filter(delta, sn_px, mode="constant") ** 2)))
         img += p["noise_hu"] * noise
     np.clip(img, HU_MIN, HU_MAX, out=img)
     if quantize:
@@ -881,8 +893,14 @@ def _paint(img: np.ndarray, prim, geom: _Geom, ss: int, nd: int | None) -> None:
     view += frac * (prim.hu - view)
 
 
-def _fraction(prim, geom: _Geom, ss: int, nd: int | None):
-    """Fraction of each pixel x slab occupied by ``prim``: (r0, c0, frac (h, w)) or None."""
+def _shape(prim, geom: _Geom, ss: int, nd: int | None):
+    """Where and what ``prim`` is in this slab: (ext_lo, ext_hi, inside, seg2d, nd) or None.
+
+    ``ext_lo``/``ext_hi``: its in-plane bounding box (slice x, y mm) within the slab;
+    ``inside(x, y, z)``: indicator on slice-frame points (broadcasting); ``seg2d``: for
+    cylinders, (a, b, limit) — points farther than ``limit`` from the 2-D segment a-b are
+    outside; ``nd``: depth samples across the slab.
+    """
     T = geom.T
     sr, sc = geom.spacing
     rows, cols = geom.shape
@@ -974,6 +992,21 @@ def _fraction(prim, geom: _Geom, ss: int, nd: int | None):
         seg2d = None
     else:  # pragma: no cover
         raise TypeError(prim)
+    return ext_lo, ext_hi, inside, seg2d, nd
+
+
+def _fraction(prim, geom: _Geom, ss: int, nd: int | None):
+    """Fraction of each pixel x slab occupied by ``prim``: (r0, c0, frac (h, w)) or None.
+
+    Box integration over the pixel (``ss`` x ``ss`` sub-samples) and the slab (``nd``).
+    """
+    sh = _shape(prim, geom, ss, nd)
+    if sh is None:
+        return None
+    ext_lo, ext_hi, inside, seg2d, nd = sh
+    sr, sc = geom.spacing
+    rows, cols = geom.shape
+    T = geom.T
     c_lo = max(0, int(math.floor(ext_lo[0] / sc - 0.5)))
     c_hi = min(cols - 1, int(math.ceil(ext_hi[0] / sc + 0.5)))
     r_lo = max(0, int(math.floor(ext_lo[1] / sr - 0.5)))
@@ -1008,6 +1041,65 @@ def _fraction(prim, geom: _Geom, ss: int, nd: int | None):
     if not frac.any():
         return None
     return r_lo, c_lo, frac
+
+
+def _fine_contribution(prim, geom: _Geom, ss: int, I0: np.ndarray, sig_px: tuple[float, float]):
+    """Blurred contribution of a small object, rendered on a grid ``ss`` times finer.
+
+    The object's occupancy (integrated over the slab) is computed on the fine grid, turned
+    into a contribution ``f * (hu - background)``, integrated over the pixel aperture
+    (box of one pixel), blurred by the Gaussian PSF and *then* sampled at the pixel
+    centres. Sampling after the blur keeps the centroid of a symmetric spot on its true
+    centre (box integration at pixel resolution shifts it by up to ~0.05 px).
+
+    Returns (r0, c0, values (h, w)), None when the object misses the slab, or ``False``
+    when it is too large for the fine grid (the caller falls back to box integration).
+    """
+    sh = _shape(prim, geom, ss, None)
+    if sh is None:
+        return None
+    ext_lo, ext_hi, inside, seg2d, nd = sh
+    sr, sc = geom.spacing
+    rows, cols = geom.shape
+    m = int(math.ceil(4.0 * max(sig_px) + 1.0))
+    c_lo = max(0, int(math.floor(ext_lo[0] / sc)) - m)
+    c_hi = min(cols - 1, int(math.ceil(ext_hi[0] / sc)) + m)
+    r_lo = max(0, int(math.floor(ext_lo[1] / sr)) - m)
+    r_hi = min(rows - 1, int(math.ceil(ext_hi[1] / sr)) + m)
+    if c_lo > c_hi or r_lo > r_hi:
+        return None
+    h, w = r_hi - r_lo + 1, c_hi - c_lo + 1
+    H, W = h * ss, w * ss
+    if H * W * nd > 2 * _MAX_POINTS_PER_CHUNK:
+        return False
+    half = (ss - 1) / 2
+    ys_f = (r_lo + (np.arange(H) - half) / ss) * sr
+    xs_f = (c_lo + (np.arange(W) - half) / ss) * sc
+    Y, X = np.meshgrid(ys_f, xs_f, indexing="ij")
+    xs, ys = X.ravel(), Y.ravel()
+    idx = np.arange(H * W)
+    if seg2d is not None:
+        pa, pb, lim = seg2d
+        keep = _dist_points_segment_2d(xs, ys, pa, pb) <= lim
+        idx, xs, ys = idx[keep], xs[keep], ys[keep]
+    if idx.size == 0:
+        return None
+    f = np.zeros(H * W)
+    zs = ((np.arange(nd) + 0.5) / nd - 0.5) * geom.T
+    chunk = max(1, _MAX_POINTS_PER_CHUNK // nd)
+    for s0 in range(0, idx.size, chunk):
+        sl = slice(s0, s0 + chunk)
+        f[idx[sl]] = inside(xs[sl, None], ys[sl, None], zs[None, :]).mean(axis=1)
+    if not f.any():
+        return None
+    bg = np.repeat(np.repeat(I0[r_lo:r_hi + 1, c_lo:c_hi + 1], ss, axis=0), ss, axis=1)
+    contrib = f.reshape(H, W) * (prim.hu - bg)
+    if ss > 1:
+        contrib = ndimage.uniform_filter(contrib, size=ss, mode="constant")
+    if max(sig_px) > 0:
+        contrib = ndimage.gaussian_filter(contrib, (sig_px[0] * ss, sig_px[1] * ss), mode="constant", truncate=4.0)
+    k0 = int(half)
+    return r_lo, c_lo, contrib[k0::ss, k0::ss]
 
 
 def _metal_cuts(cyl: _Cyl, geom: _Geom, rod_hu: float) -> list[tuple[float, float, float]]:
@@ -1091,7 +1183,8 @@ def _rod_status(design: Design, T_fid, geom: _Geom):
         if uz < 1e-9:
             out.append((xy[i], lam[i], "not cut"))
             continue
-        reach = half / uz  # half-length of the axis inside the slab
+        # the cylinder (not only its axis) must lie in the slab: its rim reaches r·tanθ further
+        reach = half / uz + rod.diameter / 2 * math.sqrt(max(0.0, 1 - uz * uz)) / uz
         lo, hi = lam[i] - reach, lam[i] + reach
         if inside[i]:
             status = "full" if lo >= 0 and hi <= L else "partial"
