@@ -70,7 +70,7 @@ def plucker(start, end) -> tuple[np.ndarray, np.ndarray]:
     --------
     >>> y, w = plucker([1.0, 0, 0], [1.0, 0, 2])
     >>> y.tolist(), w.tolist()
-    ([0.0, 0.0, 1.0], [0.0, -1.0, 0.0])
+    ([0.0, 0.0, 1.0], [0.0, 1.0, 0.0])
     """
     p = np.asarray(start, float)
     q = np.asarray(end, float)
