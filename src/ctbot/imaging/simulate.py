@@ -446,7 +446,7 @@ def simulate_slice(design: Design | str | None = None, patient_T_fid=None, *, se
     >>> [o["kind"] for o in truth.outliers]
     ['blob', 'blob']
     """
-    gen = _rng(seed)
+    _rng(seed)  # validated here, used by simulate_series
     if patient_T_slice is not None and (slice_z is not None or gantry_tilt_deg is not None):
         raise InputError("give either `patient_T_slice` or `slice_z`/`gantry_tilt_deg`, not both")
     rows, cols = _check_shape(shape)
@@ -456,7 +456,7 @@ def simulate_slice(design: Design | str | None = None, patient_T_fid=None, *, se
                            gantry_tilt_deg=0.0 if gantry_tilt_deg is None else gantry_tilt_deg)
     else:
         P = _check_rigid(patient_T_slice, "patient_T_slice")
-    out = simulate_series(design, patient_T_fid, n_slices=1, spacing_mm=1.0, seed=gen, shape=(rows, cols),
+    out = simulate_series(design, patient_T_fid, n_slices=1, spacing_mm=1.0, seed=seed, shape=(rows, cols),
                           pixel_spacing=spacing, slice_thickness=slice_thickness, patient_T_slice=P,
                           noise_hu=noise_hu, noise_corr_mm=noise_corr_mm, blur_mm=blur_mm, rod_hu=rod_hu,
                           plastic_hu=plastic_hu, body=body, fiducial_body=fiducial_body, streaks=streaks,
@@ -1102,8 +1102,8 @@ def _fine_contribution(prim, geom: _Geom, ss: int, I0: np.ndarray, sig_px: tuple
     return r_lo, c_lo, contrib[k0::ss, k0::ss]
 
 
-def _metal_cuts(cyl: _Cyl, geom: _Geom, rod_hu: float) -> list[tuple[float, float, float]]:
-    """Where a metal cylinder crosses the slab: [(x_mm, y_mm, strength)] for streaks."""
+def _metal_cuts(cyl: _Cyl, geom: _Geom, rod_hu: float) -> list[tuple[float, float, float, bool]]:
+    """Where a metal cylinder crosses the slab, for streaks: [(x_mm, y_mm, strength, across)]."""
     a, b = geom.to_slice(cyl.p0), geom.to_slice(cyl.p1)
     d = b - a
     L = float(np.linalg.norm(d))
@@ -1114,13 +1114,13 @@ def _metal_cuts(cyl: _Cyl, geom: _Geom, rod_hu: float) -> list[tuple[float, floa
         t = -a[2] / u[2]
         if -half / abs(u[2]) <= t <= L + half / abs(u[2]):
             q = a + np.clip(t, 0, L) * u
-            return [(float(q[0]), float(q[1]), strength)]
+            return [(float(q[0]), float(q[1]), strength, True)]
         return []
-    # (nearly) in the slab: a row of cuts along the visible part
+    # (nearly) in the slab: a row of weak cuts along the visible part
     ts = np.linspace(0, L, max(2, int(L / 5.0) + 1))
     pts = a[None, :] + ts[:, None] * u[None, :]
     vis = np.abs(pts[:, 2]) <= half + cyl.radius
-    return [(float(q[0]), float(q[1]), strength / max(1, vis.sum())) for q in pts[vis]]
+    return [(float(q[0]), float(q[1]), strength / max(1, vis.sum()), False) for q in pts[vis]]
 
 
 def _add_streaks(img, cuts, geom: _Geom, amp: float, srng) -> None:
@@ -1128,7 +1128,7 @@ def _add_streaks(img, cuts, geom: _Geom, amp: float, srng) -> None:
     rows, cols = geom.shape
     sr, sc = geom.spacing
     reach = 45.0  # mm
-    for x0, y0, s in cuts:
+    for x0, y0, s, _ in cuts:
         c_lo, c_hi = max(0, int((x0 - reach) / sc)), min(cols, int((x0 + reach) / sc) + 1)
         r_lo, r_hi = max(0, int((y0 - reach) / sr)), min(rows, int((y0 + reach) / sr) + 1)
         if c_lo >= c_hi or r_lo >= r_hi:
@@ -1146,10 +1146,11 @@ def _add_streaks(img, cuts, geom: _Geom, amp: float, srng) -> None:
             dperp = X * math.sin(th) - Y * math.cos(th)
             acc += a_k * np.exp(-0.5 * (dperp / w) ** 2)
         img[r_lo:r_hi, c_lo:c_hi] += acc * taper
-    # beam hardening: a dark band along the line between two metal cuts
-    for i in range(len(cuts)):
-        for j in range(i + 1, len(cuts)):
-            (xa, ya, sa), (xb, yb, sb) = cuts[i], cuts[j]
+    # beam hardening: a dark band along the line between two metal objects crossing the slab
+    across = [c for c in cuts if c[3]]
+    for i in range(len(across)):
+        for j in range(i + 1, len(across)):
+            (xa, ya, sa, _), (xb, yb, sb, _) = across[i], across[j]
             L = math.hypot(xb - xa, yb - ya)
             if L < 2.0 or L > 80.0:
                 continue
