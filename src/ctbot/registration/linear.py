@@ -85,6 +85,28 @@ def nearest_rotation(M) -> np.ndarray:
     return U @ Vt
 
 
+def _orthonormal_pairs(r1, r2):
+    """Rotations [q1 q2 q1×q2] with (q1, q2) the nearest orthonormal pair to (r1, r2), batched.
+
+    Polar factor of the 3 × 2 matrix M = [r1 r2]: M (MᵀM)^(-1/2), in closed form for
+    the 2 × 2 Gram matrix (cheaper than a batched 3 × 3 SVD).
+    """
+    a = np.sum(r1 * r1, -1)
+    b = np.sum(r1 * r2, -1)
+    c = np.sum(r2 * r2, -1)
+    # inverse square root of [[a, b], [b, c]]: sqrt(G) = (G + sqrt(det) I) / sqrt(tr + 2 sqrt(det))
+    det = np.maximum(a * c - b * b, 1e-300)
+    sd = np.sqrt(det)
+    st = np.sqrt(a + c + 2 * sd)
+    # sqrt(G) = [[a + sd, b], [b, c + sd]] / st ; its inverse:
+    m11, m12, m22 = (a + sd) / st, b / st, (c + sd) / st
+    idet = 1.0 / (m11 * m22 - m12 * m12)
+    i11, i12, i22 = m22 * idet, -m12 * idet, m11 * idet
+    q1 = r1 * i11[..., None] + r2 * i12[..., None]
+    q2 = r1 * i12[..., None] + r2 * i22[..., None]
+    return np.stack([q1, q2, np.cross(q1, q2)], axis=-1)
+
+
 def perpendicular_basis(y) -> np.ndarray:
     """Two orthonormal vectors orthogonal to each unit direction ``y`` (M, 3) -> (M, 2, 3)."""
     y = np.asarray(y, float).reshape(-1, 3)
@@ -362,8 +384,7 @@ def solve_minimal_batch(xy, rod_points, rod_dirs, *, cond_tol: float = 1e-4):
     b = np.repeat(b, 2, axis=0)
     c, o, s = np.repeat(c, 2, axis=0), np.repeat(o, 2, axis=0), np.repeat(s, 2, axis=0)
     K = 2 * K
-    r1, r2 = x[:, 0:3], x[:, 3:6]
-    R = nearest_rotation(np.stack([r1, r2, np.cross(r1, r2)], axis=2))
+    R = _orthonormal_pairs(x[:, 0:3], x[:, 3:6])
     # t with R fixed: normal equations on the last 3 columns
     At = A[:, :, 6:]
     rhs_t = b - np.einsum("kij,kj->ki", A[:, :, :6], np.concatenate([R[:, :, 0], R[:, :, 1]], axis=1))

@@ -1,0 +1,425 @@
+"""Register one slice: spots → matched rods → refined pose → quality gate → result.
+
+Three entry points, from the most to the least processed input:
+
+- :func:`register_spots` — spot centres (row, col) in px with the pixel spacing
+  and the slice's ``patient_T_slice`` (e.g. from a SPOTS.json, :func:`load_spots_json`).
+- :func:`register_slice` — a :class:`~ctbot.imaging.slice.CTSlice`: detects the
+  spots, then as above.
+- :func:`register` — a DICOM (or NRRD) file path, a CTSlice, or spots: the one
+  function most callers need.
+
+Centroid noise ``sigma_px``: the detector's per-spot estimate when there is one,
+else ``DEFAULT_SIGMA_PX`` (0.15 px, typical of sub-pixel centroids of 1 mm rods
+in CT); floored at ``SIGMA_FLOOR_PX`` (0.02 px: no detector is better than that on
+real data; the covariance is further scaled up when the residuals say the noise
+is larger). It sets the match tolerances
+(see :mod:`ctbot.registration.match`), the residual weights and the covariance.
+
+Examples
+--------
+>>> import numpy as np
+>>> from ctbot.fiducial import builtin_design
+>>> d = builtin_design()
+>>> fid_T_slice = np.eye(4); fid_T_slice[:3, 3] = [-90.0, -80.0, 20.0]
+>>> xy, _, _ = d.intersect_plane(fid_T_slice)
+>>> rc = np.vstack([xy, [[30.0, 40.0]]])[:, ::-1] / 0.5      # 0.5 mm pixels, one outlier
+>>> res = register_spots(rc, (0.5, 0.5), d, sigma_px=0.05)
+>>> res.status, res.n_rods, len(res.unmatched_rc)
+('ok', 6, 1)
+>>> bool(np.allclose(res.patient_T_fid, np.linalg.inv(fid_T_slice), atol=1e-6))
+True
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from ctbot.errors import InputError
+from ctbot.fiducial.design import Design, invert_transform, load_design
+from ctbot.registration.match import match_spots
+from ctbot.registration.refine import adjoint, predict_spots, predicted_tre
+from ctbot.registration.result import AMBIGUOUS, FAILED, OK, QualityGate, RegistrationResult
+
+__all__ = [
+    "register",
+    "register_spots",
+    "register_slice",
+    "make_prior",
+    "load_spots_json",
+    "DEFAULT_SIGMA_PX",
+    "SIGMA_FLOOR_PX",
+    "AMBIGUITY_DELTA_CHI2",
+]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_SIGMA_PX = 0.15
+SIGMA_FLOOR_PX = 0.02
+AMBIGUITY_DELTA_CHI2 = 25.0  # a rival within this chi² of the best is "equally good" (5σ evidence otherwise)
+
+
+def make_prior(
+    patient_T_slice=None,
+    *,
+    z_axis_patient=None,
+    z_angle_deg: float = 90.0,
+    approx_patient_T_fid=None,
+    tol_mm: float = 20.0,
+    tol_deg: float = 20.0,
+) -> Callable[[np.ndarray], bool] | None:
+    """A prior on the pose, as a predicate on ``slice_T_fid`` for the matcher.
+
+    Parameters
+    ----------
+    patient_T_slice : (4, 4), the slice's geometry (identity when omitted).
+    z_axis_patient : (3,), optional
+        Expected direction of the fiducial's +z axis in the patient frame; poses whose
+        +z is more than ``z_angle_deg`` away are rejected. ``"normal"`` means the slice
+        normal (e.g. "the frame's +z points along the slice normal within 90°").
+    approx_patient_T_fid : (4, 4), optional
+        An approximate pose: the fiducial's centre must lie within ``tol_mm`` and its
+        rotation within ``tol_deg`` of it.
+
+    Returns
+    -------
+    callable or None (no prior given)
+    """
+    P = np.eye(4) if patient_T_slice is None else np.asarray(patient_T_slice, float)
+    if P.shape != (4, 4):
+        raise InputError(f"`patient_T_slice` must have shape (4, 4), got {P.shape}")
+    tests = []
+    if z_axis_patient is not None:
+        if isinstance(z_axis_patient, str):
+            if z_axis_patient != "normal":
+                raise InputError(f"`z_axis_patient` must be 3 numbers or 'normal', got {z_axis_patient!r}")
+            z = P[:3, 2].copy()
+        else:
+            z = np.asarray(z_axis_patient, float).reshape(-1)
+            if z.shape != (3,) or not np.all(np.isfinite(z)) or np.linalg.norm(z) < 1e-9:
+                raise InputError(f"`z_axis_patient` must be a non-zero 3-vector, got {z_axis_patient!r}")
+        z = z / np.linalg.norm(z)
+        if not 0 < z_angle_deg <= 180:
+            raise InputError(f"`z_angle_deg` must be in (0, 180], got {z_angle_deg}")
+        cos_max = np.cos(np.radians(z_angle_deg))
+
+        def z_test(S):
+            zf = (P[:3, :3] @ S[:3, :3])[:, 2]
+            return float(zf @ z) > cos_max
+
+        tests.append(z_test)
+    if approx_patient_T_fid is not None:
+        A = np.asarray(approx_patient_T_fid, float)
+        if A.shape != (4, 4) or not np.all(np.isfinite(A)):
+            raise InputError(f"`approx_patient_T_fid` must be a finite (4, 4) matrix, got shape {A.shape}")
+        if tol_mm <= 0 or tol_deg <= 0:
+            raise InputError(f"prior tolerances must be positive, got {tol_mm} mm, {tol_deg} deg")
+
+        def pose_test(S):
+            T = P @ S
+            dR = A[:3, :3].T @ T[:3, :3]
+            ang = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+            return ang <= tol_deg and np.linalg.norm(T[:3, 3] - A[:3, 3]) <= tol_mm
+
+        tests.append(pose_test)
+    if not tests:
+        return None
+    return lambda S: all(t(S) for t in tests)
+
+
+def _as_rc(rc_img) -> np.ndarray:
+    rc = np.asarray(rc_img, float)
+    if rc.ndim == 1 and rc.size == 0:
+        rc = rc.reshape(0, 2)
+    if rc.ndim != 2 or rc.shape[1] != 2:
+        raise InputError(f"`rc_img` must have shape (N, 2) (row, col), got {rc.shape}")
+    if not np.all(np.isfinite(rc)):
+        raise InputError("`rc_img` contains NaN or infinite values")
+    return rc
+
+
+def register_spots(
+    rc_img,
+    pixel_spacing,
+    design: Design | str | None = None,
+    *,
+    patient_T_slice=None,
+    sigma_px=None,
+    gate: QualityGate | None = None,
+    prior: Callable | None = None,
+    prior_z: Any = None,
+    prior_z_angle_deg: float = 90.0,
+    approx_patient_T_fid=None,
+    prior_tol_mm: float = 20.0,
+    prior_tol_deg: float = 20.0,
+    gate_sigma: float = 4.0,
+    ambiguity_delta_chi2: float = AMBIGUITY_DELTA_CHI2,
+    input_name: str = "",
+    timing_ms: dict | None = None,
+) -> RegistrationResult:
+    """Register from spot centres.
+
+    Parameters
+    ----------
+    rc_img : array_like, shape (N, 2)
+        Spot centres (row, col), px, ``img`` frame.
+    pixel_spacing : (row_mm, col_mm)
+    design : Design, path, built-in name or None (``ctbot-cube``)
+    patient_T_slice : (4, 4), optional (identity: results in the slice frame)
+    sigma_px : float or array_like (N,), optional
+        Centroid standard deviation per spot, px (default ``DEFAULT_SIGMA_PX``).
+    gate : QualityGate, optional
+    prior : callable, optional
+        A predicate on ``slice_T_fid`` (see :func:`make_prior`); or give
+        ``prior_z`` (3-vector or ``"normal"``) / ``approx_patient_T_fid`` directly.
+    gate_sigma : float
+        Mahalanobis gate for a spot to explain a rod.
+    ambiguity_delta_chi2 : float
+        A rival with as many rods and a chi² within this of the best makes the result
+        ``ambiguous``.
+
+    Returns
+    -------
+    RegistrationResult
+        Never raises for a registration that does not succeed: the status says it.
+
+    Raises
+    ------
+    InputError, DesignError
+        Malformed arguments.
+    """
+    t0 = time.perf_counter()
+    design = load_design(design)
+    gate = gate or QualityGate()
+    rc = _as_rc(rc_img)
+    sp = np.asarray(pixel_spacing, float).reshape(-1)
+    if sp.shape != (2,) or not np.all(np.isfinite(sp)) or np.any(sp <= 0):
+        raise InputError(f"`pixel_spacing` must be 2 positive numbers [row mm, col mm], got {sp.tolist()}")
+    P = np.eye(4) if patient_T_slice is None else np.asarray(patient_T_slice, float)
+    if P.shape != (4, 4) or not np.all(np.isfinite(P)):
+        raise InputError(f"`patient_T_slice` must be a finite (4, 4) matrix, got shape {P.shape}")
+    n = len(rc)
+    if sigma_px is None:
+        sig_px = np.full(n, DEFAULT_SIGMA_PX)
+    else:
+        sig_px = np.broadcast_to(np.asarray(sigma_px, float).reshape(-1) if np.ndim(sigma_px) else float(sigma_px), (n,)).astype(float)
+        if not np.all(np.isfinite(sig_px)) or np.any(sig_px < 0):
+            raise InputError("`sigma_px` must be finite and non-negative")
+    sig_px = np.maximum(sig_px, SIGMA_FLOOR_PX)
+    spacing_xy = np.array([sp[1], sp[0]])
+    xy = rc[:, ::-1] * spacing_xy
+    sig_xy = sig_px[:, None] * spacing_xy[None, :]
+    if prior is None:
+        prior = make_prior(P, z_axis_patient=prior_z, z_angle_deg=prior_z_angle_deg,
+                           approx_patient_T_fid=approx_patient_T_fid, tol_mm=prior_tol_mm, tol_deg=prior_tol_deg)
+    m_rods = len(design.rods)
+    need = gate.rods_needed(m_rods)
+    timing = dict(timing_ms or {})
+    res = RegistrationResult(FAILED, input=input_name, unmatched_rc=rc, design_name=design.name, gate=gate,
+                             sigma_px=float(np.median(sig_px)) if n else float("nan"))
+
+    t1 = time.perf_counter()
+    outcome = match_spots(design, xy, sig_xy, min_rods=4, gate_sigma=gate_sigma, prior=prior)
+    t2 = time.perf_counter()
+    # refinement is interleaved with the search: its share is timed there and split off
+    timing["refine"] = outcome.refine_s * 1e3
+    timing["match"] = (t2 - t1) * 1e3 - timing["refine"]
+    res.stats = {"hypotheses": outcome.n_hypotheses, "refined": outcome.n_refined, "stages": outcome.stages,
+                 "rejected_by_prior": outcome.rejected_by_prior}
+
+    def finish(r):
+        timing["total"] = timing.get("read", 0.0) + timing.get("detect", 0.0) + (time.perf_counter() - t0) * 1e3
+        r.timing_ms = {k: timing.get(k, 0.0) for k in ("read", "detect", "match", "refine", "total")}
+        return r
+
+    best = outcome.best
+    if best is None:
+        if outcome.rejected_by_prior:
+            res.reason = (f"Fiducial poses were found but none agrees with the prior given "
+                          f"({outcome.rejected_by_prior} rejected); check the prior.")
+        elif n < 4:
+            res.reason = (f"Only {n} bright spot(s) found in the slice; at least 4 rod cross-sections of the "
+                          f"fiducial are needed. Is the fiducial in this slice?")
+        else:
+            res.reason = (f"The {n} bright spots found do not match the fiducial '{design.name}' "
+                          f"(no 4 of its {m_rods} rods fit): the fiducial may not be in this slice, or the "
+                          f"design file is not the one mounted.")
+        return finish(res)
+
+    # the chosen interpretation, described
+    _describe(res, design, best, rc, xy, sp, P, gate)
+    rivals = [h for h in outcome.hypotheses[1:]
+              if h.n_rods == best.n_rods and h.chi2 <= best.chi2 + ambiguity_delta_chi2
+              and h.refinement.rms_mm <= gate.max_rms_mm]
+    if rivals:
+        res.status = AMBIGUOUS
+        res.candidates = [P @ h.slice_T_fid for h in [best] + rivals]
+        res.reason = (f"{len(rivals) + 1} different fiducial poses fit the spots equally well ({best.n_rods} rods "
+                      f"each): the design looks symmetric from this slice. Give a prior (expected direction of "
+                      f"the fiducial's z axis, or an approximate pose) to choose.")
+        res.patient_T_fid = None
+        return finish(res)
+    # quality gate
+    if best.n_rods < need:
+        res.reason = (f"Only {best.n_rods} of the fiducial's {m_rods} rods were found in the slice; at least "
+                      f"{need} are required for a reliable pose. Rescan through the middle of the fiducial.")
+    elif res.rms_mm > gate.max_rms_mm or res.rms_px > gate.max_rms_px:
+        res.reason = (f"The rods' spots do not sit where the fitted fiducial puts them (RMS misfit "
+                      f"{res.rms_mm:.2f} mm = {res.rms_px:.2f} px, limit {gate.max_rms_mm} mm / "
+                      f"{gate.max_rms_px} px): a bent rod, patient motion or a wrong design file.")
+    elif not np.isfinite(res.predicted_tre_mm) or res.predicted_tre_mm > gate.max_tre_mm:
+        res.reason = (f"The pose is too uncertain: a target {gate.tre_distance_mm:.0f} mm from the fiducial "
+                      f"could be off by {res.predicted_tre_mm:.2f} mm (limit {gate.max_tre_mm} mm). The slice "
+                      f"cuts the fiducial too obliquely or too near its end; rescan through its middle.")
+    else:
+        res.status = OK
+    if res.status != OK:
+        res.patient_T_fid = None
+    return finish(res)
+
+
+def _describe(res, design, hyp, rc, xy, sp, P, gate) -> None:
+    ref = hyp.refinement
+    S = ref.slice_T_fid
+    rods, spots = hyp.rods, hyp.spots
+    res.n_rods = hyp.n_rods
+    _, _, inside = predict_spots(design, S)
+    res.rods_expected = int(np.sum(inside))
+    res.fid_T_slice = invert_transform(S)
+    res.patient_T_fid = P @ S
+    r = ref.residuals_mm
+    res.rms_mm = ref.rms_mm
+    r_px = r / np.array([sp[1], sp[0]])
+    res.rms_px = float(np.sqrt(np.mean(np.sum(r_px**2, axis=1))))
+    order = np.argsort(rods)
+    res.matches = [
+        {"rod": design.rods[rods[i]].id, "row": float(rc[spots[i], 0]), "col": float(rc[spots[i], 1]),
+         "residual_mm": float(np.linalg.norm(r[i]))}
+        for i in order
+    ]
+    unmatched = np.setdiff1d(np.arange(len(rc)), spots)
+    res.unmatched_rc = rc[unmatched]
+    Ad = adjoint(P)
+    res.pose_cov_patient = Ad @ ref.cov @ Ad.T
+    c = design.centre()
+    pts = c + gate.tre_distance_mm * np.vstack([np.eye(3), -np.eye(3)])
+    res.predicted_tre_mm = float(np.max(predicted_tre(ref.cov, S, pts)))
+
+
+def load_spots_json(path) -> dict:
+    """Read a SPOTS.json (CONVENTIONS.md) into ``register_spots`` arguments.
+
+    Returns
+    -------
+    dict with ``rc_img`` (N, 2), ``pixel_spacing``, ``patient_T_slice`` (4, 4) and
+    ``sigma_px`` (N,) or None (when the spots carry ``"sigma_px"``).
+
+    Raises
+    ------
+    InputError
+        The file is missing, not JSON, or not the format (naming the field).
+    """
+    from ctbot.imaging.slice import patient_T_slice_from_dicom
+
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError(f"{p}: spots file not found") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"{p}: cannot read spots file: {e}") from None
+    except json.JSONDecodeError as e:
+        raise InputError(f"{p}: not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
+    if not isinstance(data, dict):
+        raise InputError(f"{p}: a spots file must be a JSON object, got {type(data).__name__}")
+    for key in ("pixel_spacing", "spots"):
+        if key not in data:
+            raise InputError(f"{p}: missing key '{key}'")
+    try:
+        sp = np.asarray(data["pixel_spacing"], float).reshape(-1)
+    except (TypeError, ValueError):
+        sp = np.zeros(0)
+    if sp.shape != (2,) or not np.all(np.isfinite(sp)) or np.any(sp <= 0):
+        raise InputError(f"{p}: 'pixel_spacing' must be 2 positive numbers [row mm, col mm], got {data['pixel_spacing']!r}")
+    spots = data["spots"]
+    if not isinstance(spots, list):
+        raise InputError(f"{p}: 'spots' must be a list of {{\"col\": .., \"row\": ..}}, got {type(spots).__name__}")
+    rc, sig = [], []
+    for i, s in enumerate(spots):
+        if not isinstance(s, dict) or "col" not in s or "row" not in s:
+            raise InputError(f"{p}: spot {i} must be an object with 'col' and 'row', got {s!r}")
+        try:
+            r, c = float(s["row"]), float(s["col"])
+        except (TypeError, ValueError):
+            raise InputError(f"{p}: spot {i}: 'row' and 'col' must be numbers, got {s!r}") from None
+        if not (np.isfinite(r) and np.isfinite(c)):
+            raise InputError(f"{p}: spot {i}: 'row' and 'col' must be finite, got {s!r}")
+        rc.append((r, c))
+        sig.append(s.get("sigma_px"))
+    try:
+        ipp = data.get("image_position", [0, 0, 0])
+        iop = data.get("image_orientation", [1, 0, 0, 0, 1, 0])
+        P = patient_T_slice_from_dicom(ipp, iop)
+    except (TypeError, ValueError) as e:
+        raise InputError(f"{p}: {e}") from None
+    sigma = None
+    if all(v is not None for v in sig) and sig:
+        try:
+            sigma = np.asarray(sig, float)
+        except (TypeError, ValueError):
+            raise InputError(f"{p}: 'sigma_px' of the spots must be numbers") from None
+    return {"rc_img": np.asarray(rc, float).reshape(-1, 2), "pixel_spacing": (float(sp[0]), float(sp[1])),
+            "patient_T_slice": P, "sigma_px": sigma}
+
+
+def register_slice(slc, design: Design | str | None = None, *, threshold: float | None = None,
+                   percentile: float | None = None, timing_ms: dict | None = None, **kwargs) -> RegistrationResult:
+    """Detect the spots of a CTSlice and register (keyword arguments as :func:`register_spots`)."""
+    from ctbot.imaging.detect import detect_spots
+    from ctbot.imaging.slice import CTSlice
+
+    if not isinstance(slc, CTSlice):
+        raise InputError(f"`slc` must be a CTSlice, got {type(slc).__name__}")
+    design = load_design(design)
+    timing = dict(timing_ms or {})
+    t0 = time.perf_counter()
+    spots = detect_spots(slc, design, threshold=threshold, percentile=percentile)
+    timing["detect"] = (time.perf_counter() - t0) * 1e3
+    kwargs.setdefault("input_name", slc.source)
+    return register_spots(spots.rc_img, slc.pixel_spacing, design, patient_T_slice=slc.patient_T_slice,
+                          sigma_px=spots.sigma_px, timing_ms=timing, **kwargs)
+
+
+def register(source, design: Design | str | None = None, **kwargs) -> RegistrationResult | list[RegistrationResult]:
+    """Register a DICOM file (path), a CTSlice, or a SPOTS.json path (``*.json``).
+
+    A DICOM file with several frames gives a list of results, one per frame.
+    Keyword arguments as :func:`register_spots` / :func:`register_slice`.
+    """
+    from ctbot.imaging.slice import CTSlice
+
+    if isinstance(source, CTSlice):
+        return register_slice(source, design, **kwargs)
+    path = Path(source)
+    if path.suffix.lower() == ".json":
+        args = load_spots_json(path)
+        if kwargs.get("sigma_px") is None:
+            kwargs["sigma_px"] = args["sigma_px"]
+        kwargs.pop("threshold", None)
+        kwargs.pop("percentile", None)
+        return register_spots(args["rc_img"], args["pixel_spacing"], design, patient_T_slice=args["patient_T_slice"],
+                              input_name=str(path), **{k: v for k, v in kwargs.items()})
+    from ctbot.imaging.dicom import read_slices
+
+    t0 = time.perf_counter()
+    slices = read_slices(path)
+    read_ms = (time.perf_counter() - t0) * 1e3
+    out = [register_slice(s, design, timing_ms={"read": read_ms / len(slices)}, input_name=str(path), **kwargs)
+           for s in slices]
+    return out[0] if len(out) == 1 else out
