@@ -7,7 +7,8 @@ Tolerances (stated once, used below):
   clipped at 3071 HU: RMS 0.02 px (clipping after sampling is not band-limited; this
   residual is physical, a real scanner has it too).
 - Spot integral vs the rod's cross-section area / cos(tilt): 1 %.
-- Principal axis of an oblique spot vs the rod's projected direction: 4 degrees.
+- Principal axis of an oblique spot vs the rod's projected direction: 4 degrees; its second
+  moments vs those of an oblique cylinder cut by the slab, blurred: 5 %.
 """
 
 from __future__ import annotations
@@ -123,7 +124,14 @@ def test_oblique_rods_make_elongated_spots_along_the_rod():
         proj /= np.linalg.norm(proj)
         angle = math.degrees(math.acos(min(1.0, abs(float(major @ proj)))))
         assert angle < 4.0, (s["rod"], tilt, angle)
-        assert evals[1] > 1.5 * evals[0]
+        # second moments, mm²: the cut ellipse (semi-axes r, r/cos t) swept by T tan t over
+        # the slab, plus the PSF (FWHM 0.7 mm) and the pixel aperture (0.5 mm box)
+        th = math.radians(tilt)
+        extra = (0.7 / 2.3548) ** 2 + 0.5**2 / 12
+        major_mm2 = (0.5 / math.cos(th)) ** 2 / 4 + (3.0 * math.tan(th)) ** 2 / 12 + extra
+        minor_mm2 = 0.5**2 / 4 + extra
+        assert evals[1] * 0.25 == pytest.approx(major_mm2, rel=0.05)
+        assert evals[0] * 0.25 == pytest.approx(minor_mm2, rel=0.05)
         checked += 1
     assert checked >= 2
 
