@@ -31,7 +31,7 @@ def test_oblique_anisotropic_geometry_to_patient(synth):
     fid_T_slice = synth.random_fid_T_slice(d, rng, max_tilt_deg=25, height_frac=(0.4, 0.6))
     assert d.intersect_plane(fid_T_slice)[1].all()
     spacing = (0.4, 0.7)  # rows 0.4 mm apart, columns 0.7 mm
-    rc = _rc(d, fid_T_slice, spacing[::-1], rng, sigma_px=0.02, extra=[[10.0, 12.0]])
+    rc = _rc(d, fid_T_slice, spacing, rng, sigma_px=0.02, extra=[[10.0, 12.0]])
     res = register_spots(rc, spacing, d, patient_T_slice=P, sigma_px=0.02)
     assert res.status == "ok", res.reason
     truth = P @ invert_transform(fid_T_slice)
@@ -98,9 +98,13 @@ def test_gate_min_rods_and_reasons():
     res = register_spots(rc, (0.5, 0.5), d, sigma_px=0.05)
     assert res.status == "failed" and "Only 4 of the fiducial's 6 rods" in res.reason
     assert res.to_dict()["patient_T_fid"] is None
-    res4 = register_spots(rc, (0.5, 0.5), d, sigma_px=0.05, gate=QualityGate(min_rods=4, max_tre_mm=50))
-    assert res4.status == "ok"
-    tight = register_spots(rc, (0.5, 0.5), d, sigma_px=0.05, gate=QualityGate(min_rods=4, max_tre_mm=1e-3))
+    rc5 = xy[:5, ::-1] / 0.5 + rng.normal(0, 0.02, (5, 2))
+    res5 = register_spots(rc5, (0.5, 0.5), d, sigma_px=0.02)
+    assert res5.status == "ok" and res5.n_rods == 5
+    # the same spots with a noisier detector: the predicted error at 80 mm exceeds the gate
+    loose = register_spots(rc5, (0.5, 0.5), d, sigma_px=0.1)
+    assert loose.status == "failed" and "too uncertain" in loose.reason
+    tight = register_spots(rc5, (0.5, 0.5), d, sigma_px=0.02, gate=QualityGate(max_tre_mm=1e-3))
     assert tight.status == "failed" and "too uncertain" in tight.reason
     none = register_spots(rc[:2], (0.5, 0.5), d)
     assert none.status == "failed" and "Only 2 bright spot" in none.reason
