@@ -1,0 +1,162 @@
+"""Point-and-click relative displacement (CT-Bot paper §4.3).
+
+The radiologist clicks the needle tip's current pixel and the target pixel, in the same
+slice or in two slices of a series. The clicks map to patient points through each
+slice's geometry (``CTSlice.rc_to_patient``), their difference to the base frame through
+the registration's *rotation* only::
+
+    Δ_base = base_R_fid · fid_R_patient · (p_target - p_tip)
+
+so the registration's translation error and the robot's constant calibration error
+cancel (paper §5). The predicted uncertainty of ``Δ_base`` (3x3, mm², base frame) has
+three parts: the registration rotation ``[Δ]× C_ωω [Δ]×ᵀ`` (rotated to base), the two
+clicks (``click_sigma_px`` per pixel axis, through each slice's pixel spacing and
+orientation) and the robot's relative repeatability (``RobotAccuracy.relative_sigma_mm``).
+
+Examples
+--------
+>>> import numpy as np
+>>> from ctbot.imaging.slice import CTSlice
+>>> s = CTSlice(np.zeros((512, 512), np.float32), pixel_spacing=(0.5, 0.5))
+>>> cov = np.diag([1e-6] * 3 + [0.01] * 3)
+>>> m = point_and_click(s, [200.0, 100.0], s, [206.0, 150.0], np.eye(4), cov, base_T_fid=np.eye(4))
+>>> m.delta_base.round(3).tolist()
+[25.0, 3.0, 0.0]
+>>> round(m.bound_mm, 2) < 1.0
+True
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ctbot.errors import InputError
+from ctbot.fiducial.design import invert_transform
+from ctbot.planning.trajectory import check_rigid
+from ctbot.planning.uncertainty import RobotAccuracy, check_pose_cov, radial_quantile, registration_displacement_cov
+
+__all__ = ["Displacement", "point_and_click", "relative_displacement"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Displacement:
+    """A relative Cartesian move for the robot, with its predicted uncertainty.
+
+    Attributes
+    ----------
+    tip_patient, target_patient : ndarray (3,)
+        The clicked points, mm, patient (LPS).
+    delta_patient, delta_base : ndarray (3,)
+        Target minus tip, mm, in patient and in base.
+    cov_base : ndarray (3, 3)
+        Covariance of ``delta_base``, mm² (registration + clicks + robot).
+    sigma_base_mm : ndarray (3,)
+        Per-axis 1σ, mm, base frame.
+    rms_mm, bound_mm : float
+        RMS error and the radius containing it with probability ``prob``.
+    prob : float
+    """
+
+    tip_patient: np.ndarray
+    target_patient: np.ndarray
+    delta_patient: np.ndarray
+    delta_base: np.ndarray
+    cov_base: np.ndarray
+    sigma_base_mm: np.ndarray
+    rms_mm: float
+    bound_mm: float
+    prob: float
+
+    def to_dict(self) -> dict:
+        v = lambda a: [round(float(x), 4) for x in a]  # noqa: E731
+        return {"tip_patient": v(self.tip_patient), "target_patient": v(self.target_patient),
+                "delta_patient_mm": v(self.delta_patient), "delta_base_mm": v(self.delta_base),
+                "distance_mm": round(float(np.linalg.norm(self.delta_base)), 4),
+                "sigma_base_mm": v(self.sigma_base_mm), "rms_mm": round(self.rms_mm, 4),
+                "bound_mm": round(self.bound_mm, 4), "bound_probability": self.prob,
+                "cov_base_mm2": [[round(float(x), 6) for x in row] for row in self.cov_base]}
+
+
+def relative_displacement(tip_patient, target_patient, patient_T_fid, pose_cov, *, base_T_fid,
+                          cov_tip_patient=None, cov_target_patient=None, accuracy: RobotAccuracy | None = None,
+                          prob: float = 0.95) -> Displacement:
+    """Displacement (base frame) taking a point at ``tip_patient`` to ``target_patient``.
+
+    Parameters
+    ----------
+    tip_patient, target_patient : array_like, shape (3,)
+        mm, patient frame.
+    patient_T_fid : array_like, shape (4, 4)
+    pose_cov : array_like, shape (6, 6)
+        Left perturbation (ω rad, v mm) of ``patient_T_fid``, patient frame.
+    base_T_fid : array_like, shape (4, 4)
+    cov_tip_patient, cov_target_patient : array_like, shape (3, 3), optional
+        Uncertainty of each picked point (mm², patient); default 0.
+    accuracy : RobotAccuracy, optional
+    prob : float
+    """
+    a = _p3(tip_patient, "tip_patient")
+    b = _p3(target_patient, "target_patient")
+    P_F = check_rigid(patient_T_fid, "patient_T_fid")
+    B_F = check_rigid(base_T_fid, "base_T_fid")
+    C = check_pose_cov(pose_cov)
+    acc = RobotAccuracy() if accuracy is None else accuracy
+    R_bp = (B_F @ invert_transform(P_F))[:3, :3]
+    d_p = b - a
+    d_b = R_bp @ d_p
+    cov_p = registration_displacement_cov(C, d_p)
+    for name, M in (("cov_tip_patient", cov_tip_patient), ("cov_target_patient", cov_target_patient)):
+        if M is not None:
+            M = np.asarray(M, float)
+            if M.shape != (3, 3) or not np.all(np.isfinite(M)):
+                raise InputError(f"`{name}` must be a finite (3, 3) matrix, got shape {M.shape}")
+            cov_p = cov_p + M
+    cov_b = R_bp @ cov_p @ R_bp.T + acc.relative_sigma_mm**2 * np.eye(3)
+    return Displacement(a, b, d_p, d_b, cov_b, np.sqrt(np.diag(cov_b)), math.sqrt(float(np.trace(cov_b))),
+                        radial_quantile(cov_b, prob), prob)
+
+
+def point_and_click(tip_slice, tip_rc, target_slice, target_rc, patient_T_fid, pose_cov, *, base_T_fid,
+                    click_sigma_px: float = 0.5, accuracy: RobotAccuracy | None = None,
+                    prob: float = 0.95) -> Displacement:
+    """The paper's point-and-click move: tip pixel and target pixel → base displacement.
+
+    Parameters
+    ----------
+    tip_slice, target_slice : CTSlice
+        The slices clicked on (the same object, or two slices of a series).
+    tip_rc, target_rc : array_like, shape (2,)
+        Clicked pixels, (row, col).
+    patient_T_fid, pose_cov, base_T_fid : see :func:`relative_displacement`.
+    click_sigma_px : float
+        1σ of a click per pixel axis (the operator's share, paper §5).
+    """
+    if not (isinstance(click_sigma_px, (int, float)) and math.isfinite(click_sigma_px) and click_sigma_px >= 0):
+        raise InputError(f"`click_sigma_px` must be a finite number >= 0, got {click_sigma_px!r}")
+    covs, pts = [], []
+    for name, slc, rc in (("tip_rc", tip_slice, tip_rc), ("target_rc", target_slice, target_rc)):
+        r = np.asarray(rc, float)
+        if r.shape != (2,) or not np.all(np.isfinite(r)):
+            raise InputError(f"`{name}` must be 2 finite numbers (row, col), got {np.asarray(rc).tolist()!r}")
+        rows, cols = slc.shape
+        if not (-0.5 <= r[0] <= rows - 0.5 and -0.5 <= r[1] <= cols - 0.5):
+            raise InputError(f"`{name}` {r.tolist()} lies outside the {rows}x{cols} image")
+        pts.append(slc.rc_to_patient(r[None])[0])
+        T = slc.patient_T_slice
+        J = np.column_stack([T[:3, 1] * slc.pixel_spacing[0], T[:3, 0] * slc.pixel_spacing[1]])  # d p / d (r, c)
+        covs.append(click_sigma_px**2 * J @ J.T)
+    return relative_displacement(pts[0], pts[1], patient_T_fid, pose_cov, base_T_fid=base_T_fid,
+                                 cov_tip_patient=covs[0], cov_target_patient=covs[1], accuracy=accuracy, prob=prob)
+
+
+def _p3(v, name):
+    a = np.asarray(v, float)
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise InputError(f"`{name}` must be 3 finite numbers (mm, patient), got {np.asarray(v).tolist()!r}")
+    return a
