@@ -392,8 +392,9 @@ def register_slice(slc, design: Design | str | None = None, *, threshold: float 
     spots = detect_spots(slc, design, threshold=threshold, percentile=percentile)
     timing["detect"] = (time.perf_counter() - t0) * 1e3
     kwargs.setdefault("input_name", slc.source)
+    sigma = kwargs.pop("sigma_px", None)  # an explicit value overrides the detector's estimate
     return register_spots(spots.rc_img, slc.pixel_spacing, design, patient_T_slice=slc.patient_T_slice,
-                          sigma_px=spots.sigma_px, timing_ms=timing, **kwargs)
+                          sigma_px=spots.sigma_px if sigma is None else sigma, timing_ms=timing, **kwargs)
 
 
 def register(source, design: Design | str | None = None, **kwargs) -> RegistrationResult | list[RegistrationResult]:

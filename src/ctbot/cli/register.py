@@ -1,0 +1,195 @@
+"""``ctbot register``: the fiducial's pose from single slices (CONVENTIONS.md).
+
+::
+
+    ctbot register IMAGE [IMAGE ...] [--fiducial DESIGN.json] [--json] [options]
+    ctbot register --spots SPOTS.json [SPOTS.json ...] [--fiducial DESIGN.json] [--json]
+
+Each input (a DICOM file — every frame of a multi-frame file —, an NRRD volume —
+every slice along its third axis, or those of ``--slice-index`` —, or a SPOTS.json)
+is registered on its own, in order. ``--json`` prints one JSON object per input on
+stdout (JSON Lines); without it a one-line summary per input. Logs go to stderr.
+
+Exit status: 0 when every input is ``ok``; 1 when any is ``failed`` or ``ambiguous``
+(an unreadable image is a ``failed`` input); 2 for a usage error or an unreadable
+design file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+from ctbot.errors import CtbotError, InputError
+
+log = logging.getLogger(__name__)
+
+_HELP = "compute the fiducial's pose from single CT slices (or spot files)"
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "register", help=_HELP, description=_HELP + ". Prints one result per input (JSON Lines with --json).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("images", nargs="*", metavar="IMAGE", help="DICOM file(s) (or .nrrd volumes)")
+    p.add_argument("--spots", nargs="+", default=[], metavar="SPOTS.json", help="spot file(s) instead of images")
+    p.add_argument("--fiducial", metavar="DESIGN", default=None,
+                   help="design JSON file or built-in name (default: built-in ctbot-cube)")
+    p.add_argument("--json", action="store_true", help="one JSON object per input on stdout (JSON Lines)")
+    g = p.add_argument_group("detection")
+    g.add_argument("--threshold", type=float, default=None,
+                   help="spot threshold (pixel value); default +2000 HU for CT, required for MR/non-HU images")
+    g.add_argument("--percentile", type=float, default=None, help="threshold at this image percentile instead")
+    g.add_argument("--slice-index", type=int, nargs="+", default=None, metavar="K",
+                   help="for NRRD volumes: register only these slices (0-based, third axis)")
+    g = p.add_argument_group("quality gate")
+    g.add_argument("--min-rods", type=int, default=None,
+                   help="rods that must be matched (default 5 for designs with >= 6 rods, else 4)")
+    g.add_argument("--max-rms-mm", type=float, default=0.5, help="largest RMS residual, mm")
+    g.add_argument("--max-rms-px", type=float, default=1.5, help="largest RMS residual, px")
+    g.add_argument("--max-tre-mm", type=float, default=1.5,
+                   help="largest predicted RMS error of a target --tre-distance-mm from the fiducial")
+    g.add_argument("--tre-distance-mm", type=float, default=80.0, help="distance of the reference target, mm")
+    g.add_argument("--sigma-px", type=float, default=None,
+                   help="centroid noise, px (default: the detector's estimate; 0.15 for spot files without it)")
+    g.add_argument("--gate-sigma", type=float, default=4.0, help="match gate, in standard deviations")
+    g = p.add_argument_group("prior (to resolve symmetric designs)")
+    g.add_argument("--prior-z", nargs="+", default=None, metavar="V",
+                   help="expected direction of the fiducial's +z axis in the patient frame: X Y Z, or 'normal' "
+                        "(the slice normal)")
+    g.add_argument("--prior-z-angle", type=float, default=90.0, help="largest angle from --prior-z, degrees")
+    g.add_argument("--prior-pose", metavar="POSE.json", default=None,
+                   help="approximate patient_T_fid (a 4x4 list, or an object with key 'patient_T_fid')")
+    g.add_argument("--prior-tol-mm", type=float, default=20.0, help="tolerance on the --prior-pose position, mm")
+    g.add_argument("--prior-tol-deg", type=float, default=20.0, help="tolerance on the --prior-pose rotation, deg")
+    p.set_defaults(func=run)
+
+
+def _prior_z(values):
+    if values is None:
+        return None
+    if len(values) == 1 and values[0].lower() == "normal":
+        return "normal"
+    try:
+        v = [float(x) for x in values]
+    except ValueError:
+        v = []
+    if len(v) != 3:
+        raise InputError(f"--prior-z takes 3 numbers X Y Z or the word 'normal', got {' '.join(values)}")
+    return v
+
+
+def _load_pose(path: str):
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError(f"pose file not found: {path}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: cannot read pose file: {e}") from None
+    except json.JSONDecodeError as e:
+        raise InputError(f"{path}: not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
+    if isinstance(data, dict):
+        if "patient_T_fid" not in data:
+            raise InputError(f"{path}: expected key 'patient_T_fid' (a 4x4 matrix)")
+        data = data["patient_T_fid"]
+    return data
+
+
+def _failed(name: str, reason: str, read_ms: float = 0.0):
+    from ctbot.registration.result import FAILED, RegistrationResult
+
+    r = RegistrationResult(FAILED, reason=reason, input=name)
+    r.timing_ms = {"read": read_ms, "detect": 0.0, "match": 0.0, "refine": 0.0, "total": read_ms}
+    return r
+
+
+def _summary(r) -> str:
+    t = r.timing_ms.get("total", float("nan"))
+    if r.status == "ok":
+        return (f"{r.input}: ok - {r.n_rods} rods matched, RMS residual {r.rms_mm:.3f} mm ({r.rms_px:.2f} px), "
+                f"predicted error {r.predicted_tre_mm:.2f} mm at {r.gate.tre_distance_mm:.0f} mm, "
+                f"{len(r.unmatched_rc)} other spot(s), {t:.1f} ms")
+    return f"{r.input}: {r.status.upper()} - {r.reason} ({t:.1f} ms)"
+
+
+def _iter_inputs(args, design, kw):
+    """Yield one RegistrationResult per input (frame), in order."""
+    from ctbot.registration.api import load_spots_json, register_slice, register_spots
+
+    for path in args.spots:
+        t0 = time.perf_counter()
+        try:
+            s = load_spots_json(path)
+        except InputError as e:
+            yield _failed(path, f"cannot read the spots file: {e}", (time.perf_counter() - t0) * 1e3)
+            continue
+        read_ms = (time.perf_counter() - t0) * 1e3
+        sig = kw["sigma_px"] if kw["sigma_px"] is not None else s["sigma_px"]
+        k2 = {k: v for k, v in kw.items() if k not in ("sigma_px", "threshold", "percentile")}
+        yield register_spots(s["rc_img"], s["pixel_spacing"], design, patient_T_slice=s["patient_T_slice"],
+                             sigma_px=sig, input_name=path, timing_ms={"read": read_ms}, **k2)
+    for path in args.images:
+        t0 = time.perf_counter()
+        try:
+            if path.lower().endswith((".nrrd", ".nhdr")):
+                from ctbot.imaging.nrrd import read_nrrd_slices
+
+                slices = read_nrrd_slices(path)
+                idx = args.slice_index if args.slice_index is not None else range(len(slices))
+                bad = [k for k in idx if not 0 <= k < len(slices)]
+                if bad:
+                    raise InputError(f"--slice-index {bad} out of range: the volume has {len(slices)} slices")
+                named = [(f"{path}#{k}", slices[k]) for k in idx]
+            else:
+                from ctbot.imaging.dicom import read_slices
+
+                slices = read_slices(path)
+                named = [(path if len(slices) == 1 else f"{path}#{k}", s) for k, s in enumerate(slices)]
+        except CtbotError as e:
+            yield _failed(path, f"cannot read the image: {e}", (time.perf_counter() - t0) * 1e3)
+            continue
+        read_ms = (time.perf_counter() - t0) * 1e3 / max(len(named), 1)
+        for name, s in named:
+            try:
+                yield register_slice(s, design, input_name=name, timing_ms={"read": read_ms}, **kw)
+            except InputError as e:  # e.g. a non-HU image without --threshold
+                yield _failed(name, str(e), read_ms)
+
+
+def run(args) -> int:
+    from ctbot.fiducial import load_design
+    from ctbot.registration.result import QualityGate
+
+    if not args.images and not args.spots:
+        print("ctbot register: error: give IMAGE file(s) or --spots SPOTS.json", file=sys.stderr)
+        return 2
+    try:
+        design = load_design(args.fiducial)
+        gate = QualityGate(min_rods=args.min_rods, max_rms_mm=args.max_rms_mm, max_rms_px=args.max_rms_px,
+                           max_tre_mm=args.max_tre_mm, tre_distance_mm=args.tre_distance_mm)
+        prior_pose = _load_pose(args.prior_pose) if args.prior_pose else None
+        kw = dict(gate=gate, sigma_px=args.sigma_px, gate_sigma=args.gate_sigma, prior_z=_prior_z(args.prior_z),
+                  prior_z_angle_deg=args.prior_z_angle, approx_patient_T_fid=prior_pose,
+                  prior_tol_mm=args.prior_tol_mm, prior_tol_deg=args.prior_tol_deg,
+                  threshold=args.threshold, percentile=args.percentile)
+        if args.sigma_px is not None and not args.sigma_px > 0:
+            raise InputError(f"--sigma-px must be positive, got {args.sigma_px}")
+        if not args.gate_sigma > 0:
+            raise InputError(f"--gate-sigma must be positive, got {args.gate_sigma}")
+    except CtbotError as e:
+        print(f"ctbot register: error: {e}", file=sys.stderr)
+        return 2
+    status = 0
+    for r in _iter_inputs(args, design, kw):
+        if r.status != "ok":
+            status = 1
+        if args.json:
+            print(json.dumps(r.to_dict()), flush=True)
+        else:
+            print(_summary(r), flush=True)
+    return status
