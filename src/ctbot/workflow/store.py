@@ -1,0 +1,537 @@
+"""The case store: DICOM files on disk, an index and an append-only audit log in SQLite.
+
+Layout under the store root::
+
+    <root>/ctbot.sqlite3                      index, workflow state, audit log (WAL)
+    <root>/cases/<case_id>/<sop_uid>.dcm      one file per received SOP instance
+
+Durability contract (what "acknowledged" means):
+
+- :meth:`CaseStore.put_instance` writes the file to a temporary name, ``fsync`` s it,
+  renames it into place, ``fsync`` s the directory, then commits the index row and the
+  ``image_received`` audit event in one SQLite transaction. SQLite runs in WAL mode
+  with ``synchronous=FULL``: a commit is on disk when it returns. Only after that does
+  the DICOM SCP answer *Success*. A crash at any point before leaves either nothing or
+  an orphan temporary file (removed at the next start), never an acknowledged slice
+  that is missing.
+- The audit log (table ``events``) is append-only: SQLite triggers abort any
+  ``UPDATE`` or ``DELETE``; each row carries the SHA-256 of the previous row's hash and
+  its own content, so an edit made behind the store's back is found by
+  :meth:`CaseStore.verify_audit`.
+
+File names come from network input (SOP Instance UIDs) and are accepted only when they
+are valid DICOM UIDs (digits and dots, at most 64 characters); case ids are generated
+here and checked against their pattern. :meth:`CaseStore.instance_path` resolves a path
+and refuses anything outside the store root.
+
+Examples
+--------
+>>> import tempfile
+>>> store = CaseStore(tempfile.mkdtemp())
+>>> case = store.create_case(label="demo")
+>>> ev = store.append_event(case["id"], "note", {"text": "hello"}, actor="operator")
+>>> [e["kind"] for e in store.events(case["id"])]
+['case_created', 'note']
+>>> store.verify_audit()
+(True, None)
+>>> store.close()
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import re
+import secrets
+import sqlite3
+import threading
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Iterator
+
+from ctbot.errors import CtbotError, InputError
+
+__all__ = ["CaseStore", "StoreError", "ConflictError", "UID_RE", "CASE_ID_RE", "check_uid", "check_case_id",
+           "fsync_dir"]
+
+log = logging.getLogger(__name__)
+
+UID_RE = re.compile(r"^(0|[1-9][0-9]*)(\.(0|[1-9][0-9]*))*$")
+CASE_ID_RE = re.compile(r"^c[0-9]{8}-[0-9]{6}-[0-9a-f]{6}$")
+_GENESIS = "0" * 64
+SCHEMA_VERSION = 1
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta(key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS cases(
+    id TEXT PRIMARY KEY,
+    created_at REAL NOT NULL,
+    label TEXT NOT NULL DEFAULT '',
+    study_uid TEXT,
+    phase TEXT NOT NULL,
+    version INTEGER NOT NULL DEFAULT 0,
+    data TEXT NOT NULL DEFAULT '{}',
+    closed INTEGER NOT NULL DEFAULT 0);
+CREATE TABLE IF NOT EXISTS instances(
+    sop_uid TEXT PRIMARY KEY,
+    case_id TEXT NOT NULL REFERENCES cases(id),
+    seq INTEGER NOT NULL,
+    sop_class_uid TEXT NOT NULL,
+    study_uid TEXT, series_uid TEXT, instance_number INTEGER,
+    path TEXT NOT NULL, sha256 TEXT NOT NULL, size INTEGER NOT NULL,
+    received_at REAL NOT NULL, calling_ae TEXT, role TEXT NOT NULL DEFAULT 'registration');
+CREATE INDEX IF NOT EXISTS instances_case ON instances(case_id, seq);
+CREATE TABLE IF NOT EXISTS registrations(
+    sop_uid TEXT NOT NULL REFERENCES instances(sop_uid),
+    case_id TEXT NOT NULL,
+    status TEXT NOT NULL,
+    result TEXT NOT NULL,
+    created_at REAL NOT NULL,
+    PRIMARY KEY(sop_uid));
+CREATE TABLE IF NOT EXISTS events(
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    case_id TEXT,
+    ts REAL NOT NULL,
+    kind TEXT NOT NULL,
+    actor TEXT NOT NULL,
+    payload TEXT NOT NULL,
+    prev_hash TEXT NOT NULL,
+    hash TEXT NOT NULL);
+CREATE INDEX IF NOT EXISTS events_case ON events(case_id, seq);
+CREATE TRIGGER IF NOT EXISTS events_no_update BEFORE UPDATE ON events
+    BEGIN SELECT RAISE(ABORT, 'the audit log is append-only'); END;
+CREATE TRIGGER IF NOT EXISTS events_no_delete BEFORE DELETE ON events
+    BEGIN SELECT RAISE(ABORT, 'the audit log is append-only'); END;
+"""
+
+
+class StoreError(CtbotError):
+    """The case store cannot do what was asked (disk, database, integrity)."""
+
+
+class ConflictError(InputError):
+    """A write conflicts with what is stored (same SOP Instance UID, other content; stale version)."""
+
+
+def check_uid(uid: Any, what: str = "UID") -> str:
+    """Return ``uid`` as a str if it is a valid DICOM UID, else raise :class:`InputError`.
+
+    >>> check_uid("1.2.840.10008.1.1")
+    '1.2.840.10008.1.1'
+    >>> check_uid("../../etc/passwd")
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.InputError: `UID` must be a DICOM UID (digits and dots, at most 64 characters), got '../../etc/passwd'
+    """
+    s = str(uid).strip().rstrip("\x00") if uid is not None else ""
+    if not s or len(s) > 64 or not UID_RE.match(s):
+        raise InputError(f"`{what}` must be a DICOM UID (digits and dots, at most 64 characters), got {str(uid)[:80]!r}")
+    return s
+
+
+def check_case_id(case_id: Any) -> str:
+    """Return ``case_id`` if it has the store's pattern (``cYYYYMMDD-HHMMSS-xxxxxx``), else raise."""
+    s = str(case_id)
+    if not CASE_ID_RE.match(s):
+        raise InputError(f"case id must look like 'c20240131-142501-a1b2c3', got {s[:80]!r}")
+    return s
+
+
+def fsync_dir(path: Path) -> None:
+    """``fsync`` a directory so that a rename or create inside it survives a power loss."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _canonical(obj: Any) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=False, default=_json_default)
+
+
+def _json_default(o: Any) -> Any:
+    try:
+        import numpy as np
+
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+        if isinstance(o, np.generic):
+            return o.item()
+    except ImportError:  # pragma: no cover
+        pass
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _event_hash(prev_hash: str, seq: int, case_id: str | None, ts: float, kind: str, actor: str, payload: str) -> str:
+    h = hashlib.sha256()
+    h.update(_canonical([prev_hash, seq, case_id, repr(float(ts)), kind, actor, payload]).encode())
+    return h.hexdigest()
+
+
+class CaseStore:
+    """Cases, their DICOM instances, registrations, workflow state and the audit log.
+
+    Thread-safe: one SQLite connection guarded by a lock (writes are serialised, which
+    is what SQLite does anyway).
+
+    Parameters
+    ----------
+    root : path
+        Store directory (created if missing).
+    """
+
+    def __init__(self, root: str | os.PathLike):
+        self.root = Path(root).resolve()
+        self.root.mkdir(parents=True, exist_ok=True)
+        (self.root / "cases").mkdir(exist_ok=True)
+        self.db_path = self.root / "ctbot.sqlite3"
+        self._lock = threading.RLock()
+        self._db = sqlite3.connect(self.db_path, check_same_thread=False, isolation_level=None, timeout=30.0)
+        self._db.row_factory = sqlite3.Row
+        mode = self._db.execute("PRAGMA journal_mode=WAL").fetchone()[0]
+        if str(mode).lower() != "wal":
+            raise StoreError(f"{self.db_path}: cannot switch SQLite to WAL mode (got {mode!r})")
+        self._db.execute("PRAGMA synchronous=FULL")
+        self._db.execute("PRAGMA foreign_keys=ON")
+        self._db.executescript(_SCHEMA)
+        row = self._db.execute("SELECT value FROM meta WHERE key='schema'").fetchone()
+        if row is None:
+            self._db.execute("INSERT INTO meta(key, value) VALUES('schema', ?)", (str(SCHEMA_VERSION),))
+        elif int(row[0]) != SCHEMA_VERSION:
+            raise StoreError(f"{self.db_path}: schema version {row[0]}, this ctbot reads {SCHEMA_VERSION}")
+        self._clean_temporaries()
+
+    # ------------------------------------------------------------------ plumbing
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+    def __enter__(self) -> "CaseStore":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @contextmanager
+    def _tx(self) -> Iterator[sqlite3.Connection]:
+        """One write transaction (BEGIN IMMEDIATE ... COMMIT), serialised by the lock."""
+        with self._lock:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                yield self._db
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+            else:
+                self._db.execute("COMMIT")
+
+    def _clean_temporaries(self) -> None:
+        for p in (self.root / "cases").glob("*/.tmp-*"):
+            log.warning("removing an unfinished write left by a crash: %s", p)
+            try:
+                p.unlink()
+            except OSError as e:  # pragma: no cover
+                log.error("cannot remove %s: %s", p, e)
+
+    def _append_event_tx(self, db: sqlite3.Connection, case_id: str | None, kind: str, payload: Any,
+                         actor: str) -> dict:
+        if not isinstance(kind, str) or not re.match(r"^[a-z][a-z0-9_]{0,63}$", kind):
+            raise InputError(f"event kind must be a lower-case identifier, got {kind!r}")
+        body = _canonical(payload if payload is not None else {})
+        last = db.execute("SELECT seq, hash FROM events ORDER BY seq DESC LIMIT 1").fetchone()
+        seq = (last["seq"] + 1) if last else 1
+        prev = last["hash"] if last else _GENESIS
+        ts = time.time()
+        h = _event_hash(prev, seq, case_id, ts, kind, str(actor), body)
+        db.execute("INSERT INTO events(seq, case_id, ts, kind, actor, payload, prev_hash, hash) VALUES(?,?,?,?,?,?,?,?)",
+                   (seq, case_id, ts, kind, str(actor), body, prev, h))
+        return {"seq": seq, "case_id": case_id, "ts": ts, "kind": kind, "actor": str(actor),
+                "payload": json.loads(body), "hash": h}
+
+    # ------------------------------------------------------------------ cases
+
+    def create_case(self, label: str = "", phase: str = "setup", actor: str = "system") -> dict:
+        """Create a case in ``phase`` and log ``case_created``; returns the case row."""
+        label = str(label)[:200]
+        now = time.time()
+        cid = "c" + time.strftime("%Y%m%d-%H%M%S", time.gmtime(now)) + "-" + secrets.token_hex(3)
+        with self._tx() as db:
+            db.execute("INSERT INTO cases(id, created_at, label, phase, version, data) VALUES(?,?,?,?,0,'{}')",
+                       (cid, now, label, phase))
+            self._append_event_tx(db, cid, "case_created", {"label": label, "phase": phase}, actor)
+        (self.root / "cases" / cid).mkdir(exist_ok=True)
+        fsync_dir(self.root / "cases")
+        return self.case(cid)
+
+    def case(self, case_id: str) -> dict:
+        """The case row as a dict (``data`` decoded); :class:`InputError` if unknown."""
+        check_case_id(case_id)
+        with self._lock:
+            row = self._db.execute("SELECT * FROM cases WHERE id=?", (case_id,)).fetchone()
+        if row is None:
+            raise InputError(f"no case {case_id!r} in the store")
+        d = dict(row)
+        d["data"] = json.loads(d["data"])
+        d["closed"] = bool(d["closed"])
+        return d
+
+    def cases(self) -> list[dict]:
+        """All cases, newest first, with their instance counts."""
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT c.*, (SELECT COUNT(*) FROM instances i WHERE i.case_id=c.id) AS n_instances "
+                "FROM cases c ORDER BY c.created_at DESC").fetchall()
+        out = []
+        for r in rows:
+            d = dict(r)
+            d["data"] = json.loads(d["data"])
+            d["closed"] = bool(d["closed"])
+            out.append(d)
+        return out
+
+    def update_case(self, case_id: str, *, expected_version: int | None, phase: str | None = None,
+                    data: dict | None = None, study_uid: str | None = None, closed: bool | None = None,
+                    event: tuple[str, Any, str] | None = None) -> tuple[dict, dict | None]:
+        """Change a case's phase/data and log ``event = (kind, payload, actor)``, atomically.
+
+        ``expected_version`` (optimistic concurrency) must equal the stored version, or
+        :class:`ConflictError`; ``None`` skips the check. Returns ``(case, event_row)``.
+        """
+        check_case_id(case_id)
+        with self._tx() as db:
+            ev = self._update_case_tx(db, case_id, expected_version=expected_version, phase=phase, data=data,
+                                      study_uid=study_uid, closed=closed, event=event)
+        return self.case(case_id), ev
+
+    def _update_case_tx(self, db, case_id, *, expected_version, phase=None, data=None, study_uid=None,
+                        closed=None, event=None):
+        row = db.execute("SELECT version, data FROM cases WHERE id=?", (case_id,)).fetchone()
+        if row is None:
+            raise InputError(f"no case {case_id!r} in the store")
+        if expected_version is not None and int(expected_version) != row["version"]:
+            raise ConflictError(f"case {case_id} changed meanwhile (version {row['version']}, "
+                                f"the request was made at version {expected_version}); reload and retry")
+        sets, vals = ["version=version+1"], []
+        if phase is not None:
+            sets.append("phase=?")
+            vals.append(phase)
+        if data is not None:
+            merged = json.loads(row["data"])
+            merged.update(data)
+            sets.append("data=?")
+            vals.append(_canonical(merged))
+        if study_uid is not None:
+            sets.append("study_uid=?")
+            vals.append(study_uid)
+        if closed is not None:
+            sets.append("closed=?")
+            vals.append(int(bool(closed)))
+        db.execute(f"UPDATE cases SET {', '.join(sets)} WHERE id=?", (*vals, case_id))
+        return self._append_event_tx(db, case_id, *event) if event else None
+
+    # ------------------------------------------------------------------ instances
+
+    def case_dir(self, case_id: str) -> Path:
+        return self.root / "cases" / check_case_id(case_id)
+
+    def put_instance(self, case_id: str, data: bytes, *, sop_uid: str, sop_class_uid: str,
+                     study_uid: str | None = None, series_uid: str | None = None,
+                     instance_number: int | None = None, calling_ae: str | None = None,
+                     role: str = "registration") -> tuple[dict, bool]:
+        """Store one DICOM instance durably; return ``(instance_row, is_new)``.
+
+        ``data`` is the whole file (preamble, file meta, data set). Returns only once
+        the file, its directory entry, the index row and the ``image_received`` audit
+        event are on disk. The same SOP Instance UID with the same bytes is accepted
+        again (``is_new`` False, logged as ``image_duplicate``); with different bytes it
+        is refused (:class:`ConflictError`), the first copy is kept. ``role`` is
+        ``"registration"`` or ``"control"`` (what the slice is for, decided on arrival).
+        """
+        if role not in ("registration", "control"):
+            raise InputError(f"`role` must be 'registration' or 'control', got {role!r}")
+        sop_uid = check_uid(sop_uid, "SOPInstanceUID")
+        sop_class_uid = check_uid(sop_class_uid, "SOPClassUID")
+        study_uid = check_uid(study_uid, "StudyInstanceUID") if study_uid else None
+        series_uid = check_uid(series_uid, "SeriesInstanceUID") if series_uid else None
+        if not isinstance(data, (bytes, bytearray, memoryview)) or len(data) < 132:
+            raise InputError(f"instance {sop_uid}: expected the bytes of a DICOM file, got {type(data).__name__} "
+                             f"of {len(data) if hasattr(data, '__len__') else '?'} bytes")
+        digest = hashlib.sha256(data).hexdigest()
+        existing = self.instance(sop_uid, missing_ok=True)
+        if existing is not None:
+            if existing["sha256"] == digest:
+                self.append_event(existing["case_id"], "image_duplicate",
+                                  {"sop_instance_uid": sop_uid, "sha256": digest, "calling_ae": calling_ae}, "scp")
+                return existing, False
+            self.append_event(existing["case_id"], "image_conflict",
+                              {"sop_instance_uid": sop_uid, "sha256": digest, "stored_sha256": existing["sha256"],
+                               "calling_ae": calling_ae}, "scp")
+            raise ConflictError(f"SOP instance {sop_uid} is already stored with other content "
+                                f"(sha256 {existing['sha256'][:12]}…, received {digest[:12]}…); kept the first")
+        cdir = self.case_dir(case_id)
+        cdir.mkdir(parents=True, exist_ok=True)
+        final = cdir / f"{sop_uid}.dcm"
+        tmp = cdir / f".tmp-{sop_uid}-{secrets.token_hex(4)}"
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o640)
+        try:
+            view = memoryview(data)
+            while view:
+                n = os.write(fd, view)
+                view = view[n:]
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, final)
+        fsync_dir(cdir)
+        rel = final.relative_to(self.root).as_posix()
+        now = time.time()
+        try:
+            with self._tx() as db:
+                seq = db.execute("SELECT COALESCE(MAX(seq), 0) + 1 FROM instances WHERE case_id=?",
+                                 (case_id,)).fetchone()[0]
+                db.execute("INSERT INTO instances(sop_uid, case_id, seq, sop_class_uid, study_uid, series_uid, "
+                           "instance_number, path, sha256, size, received_at, calling_ae, role) "
+                           "VALUES(?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                           (sop_uid, case_id, seq, sop_class_uid, study_uid, series_uid, instance_number, rel,
+                            digest, len(data), now, calling_ae, role))
+                self._append_event_tx(db, case_id, "image_received",
+                                      {"sop_instance_uid": sop_uid, "sop_class_uid": sop_class_uid,
+                                       "series_instance_uid": series_uid, "instance_number": instance_number,
+                                       "sha256": digest, "size": len(data), "calling_ae": calling_ae,
+                                       "role": role}, "scp")
+        except sqlite3.IntegrityError as e:
+            raise ConflictError(f"SOP instance {sop_uid}: {e}") from None
+        return self.instance(sop_uid), True
+
+    def instance(self, sop_uid: str, *, missing_ok: bool = False) -> dict | None:
+        sop_uid = check_uid(sop_uid, "SOPInstanceUID")
+        with self._lock:
+            row = self._db.execute("SELECT * FROM instances WHERE sop_uid=?", (sop_uid,)).fetchone()
+        if row is None:
+            if missing_ok:
+                return None
+            raise InputError(f"no instance {sop_uid} in the store")
+        return dict(row)
+
+    def instances(self, case_id: str) -> list[dict]:
+        """Instances of a case in arrival order, each with its registration status (or None)."""
+        check_case_id(case_id)
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT i.*, r.status AS reg_status FROM instances i LEFT JOIN registrations r "
+                "ON r.sop_uid=i.sop_uid WHERE i.case_id=? ORDER BY i.seq", (case_id,)).fetchall()
+        return [dict(r) for r in rows]
+
+    def instance_path(self, sop_uid: str) -> Path:
+        """Absolute path of an instance's file, guaranteed inside the store root."""
+        inst = self.instance(sop_uid)
+        p = (self.root / inst["path"]).resolve()
+        if not p.is_relative_to(self.root / "cases"):
+            raise InputError(f"instance {sop_uid}: stored path {inst['path']!r} lies outside the case store")
+        return p
+
+    def unregistered(self) -> list[dict]:
+        """Instances with no registration row yet (to be registered after a restart)."""
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT i.* FROM instances i LEFT JOIN registrations r ON r.sop_uid=i.sop_uid "
+                "WHERE r.sop_uid IS NULL ORDER BY i.received_at, i.seq").fetchall()
+        return [dict(r) for r in rows]
+
+    # ------------------------------------------------------------------ registrations
+
+    def put_registration(self, sop_uid: str, result: dict, *, summary: dict | None = None,
+                         case_update: dict | None = None) -> dict:
+        """Store the registration result of an instance and log ``registration``, atomically.
+
+        ``case_update`` (keyword arguments of :meth:`update_case`, ``expected_version``
+        required) is applied in the same transaction, so that a crash can never leave a
+        slice registered but its consequence for the workflow unapplied.
+        """
+        inst = self.instance(sop_uid)
+        status = str(result.get("status"))
+        body = _canonical(result)
+        with self._tx() as db:
+            db.execute("INSERT OR REPLACE INTO registrations(sop_uid, case_id, status, result, created_at) "
+                       "VALUES(?,?,?,?,?)", (inst["sop_uid"], inst["case_id"], status, body, time.time()))
+            ev = self._append_event_tx(db, inst["case_id"], "registration",
+                                       summary if summary is not None else
+                                       {"sop_instance_uid": inst["sop_uid"], "status": status}, "registration")
+            if case_update is not None:
+                self._update_case_tx(db, inst["case_id"], **case_update)
+        return ev
+
+    def registration(self, sop_uid: str) -> dict | None:
+        sop_uid = check_uid(sop_uid, "SOPInstanceUID")
+        with self._lock:
+            row = self._db.execute("SELECT result FROM registrations WHERE sop_uid=?", (sop_uid,)).fetchone()
+        return json.loads(row[0]) if row else None
+
+    def registrations(self, case_id: str) -> dict[str, str]:
+        """``{sop_uid: status}`` of a case's registered instances."""
+        check_case_id(case_id)
+        with self._lock:
+            rows = self._db.execute("SELECT sop_uid, status FROM registrations WHERE case_id=?", (case_id,)).fetchall()
+        return {r[0]: r[1] for r in rows}
+
+    # ------------------------------------------------------------------ audit log
+
+    def append_event(self, case_id: str | None, kind: str, payload: Any = None, actor: str = "system") -> dict:
+        """Append one event to the audit log (durable when this returns)."""
+        if case_id is not None:
+            check_case_id(case_id)
+        with self._tx() as db:
+            return self._append_event_tx(db, case_id, kind, payload, actor)
+
+    def events(self, case_id: str | None = None, *, after: int = 0, limit: int | None = None) -> list[dict]:
+        """Audit events (of one case, or all), in order, with ``seq`` > ``after``."""
+        q, args = "SELECT * FROM events WHERE seq > ?", [int(after)]
+        if case_id is not None:
+            check_case_id(case_id)
+            q += " AND case_id=?"
+            args.append(case_id)
+        q += " ORDER BY seq"
+        if limit is not None:
+            q += " LIMIT ?"
+            args.append(int(limit))
+        with self._lock:
+            rows = self._db.execute(q, args).fetchall()
+        out = []
+        for r in rows:
+            d = dict(r)
+            d["payload"] = json.loads(d["payload"])
+            out.append(d)
+        return out
+
+    def verify_audit(self) -> tuple[bool, str | None]:
+        """Check the hash chain of the whole audit log: ``(True, None)`` or ``(False, reason)``."""
+        prev = _GENESIS
+        with self._lock:
+            rows = self._db.execute("SELECT * FROM events ORDER BY seq").fetchall()
+        expected_seq = None
+        for r in rows:
+            if expected_seq is not None and r["seq"] != expected_seq:
+                return False, f"event {expected_seq} is missing (next is {r['seq']})"
+            if r["prev_hash"] != prev:
+                return False, f"event {r['seq']}: previous-hash link broken"
+            h = _event_hash(prev, r["seq"], r["case_id"], r["ts"], r["kind"], r["actor"], r["payload"])
+            if h != r["hash"]:
+                return False, f"event {r['seq']} ({r['kind']}): content does not match its hash"
+            prev = r["hash"]
+            expected_seq = r["seq"] + 1
+        return True, None
+
+    def export_case(self, case_id: str) -> dict:
+        """Everything about a case as one JSON-able dict: case, instances, registrations, audit events."""
+        case = self.case(case_id)
+        insts = self.instances(case_id)
+        regs = {i["sop_uid"]: self.registration(i["sop_uid"]) for i in insts if i.get("reg_status")}
+        ok, reason = self.verify_audit()
+        return {"format": "ctbot-case-export", "version": 1, "exported_at": time.time(), "case": case,
+                "instances": insts, "registrations": regs, "events": self.events(case_id),
+                "audit_chain": {"ok": ok, "reason": reason}}
