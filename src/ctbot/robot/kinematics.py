@@ -277,12 +277,13 @@ def _evaluate(geom: RobotGeometry, p: np.ndarray, d: np.ndarray, signs=CHOSEN_SI
         theta = sol["theta"]
         q[:, 2 * s : 2 * s + 2] = theta
         kinv, assembly, _, _ = _stage_conditioning(stage, theta, sol["E"], P)
+        ca = np.abs(sol["cos_a"])
+        ca[np.isnan(ca)] = 2.0
         for i in range(2):
-            ca = np.nan_to_num(sol["cos_a"][:, i], nan=2.0)
-            margins[f"{stage.name}_reach_{i + 1}"] = 1.0 - np.abs(ca)
+            margins[f"{stage.name}_reach_{i + 1}"] = 1.0 - ca[:, i]
             margins[f"{stage.name}_joint_{i + 1}"] = _joint_margin(theta[:, i], stage.joint_min[i], stage.joint_max[i])
-        reach_ok = np.all(np.abs(np.nan_to_num(sol["cos_a"], nan=2.0)) <= 1.0, axis=1)
-        margins[f"{stage.name}_assembly"] = np.where(reach_ok, np.nan_to_num(assembly, nan=-1.0), -1.0)
+        reach_ok = np.all(ca <= 1.0, axis=1)
+        margins[f"{stage.name}_assembly"] = np.where(reach_ok & ~np.isnan(assembly), assembly, -1.0)
         margins[f"{stage.name}_singularity"] = np.where(reach_ok, kinv, 0.0) - geom.min_inverse_condition
         info[f"{stage.name}_P"] = Pb
         info[f"{stage.name}_rho"] = sol["rho"]
