@@ -79,6 +79,12 @@ class DetectionParams:
         f: ... and at least this fraction of the way from background to peak.
     max_bright_frac : float
         Refuse a threshold that selects more than this fraction of the image.
+    margin_px : int
+        Extra pixels around a spot in its centroid window.
+    sigma_floor_px : float
+        Added in quadrature to each spot's noise-propagated ``sigma_px``: the error floor
+        of a centroid from pixel sampling and 12-bit saturation of the spot's top, measured
+        on noiseless simulated rods (~0.01 px RMS per axis).
     """
 
     max_tilt_deg: float = 60.0
@@ -88,6 +94,7 @@ class DetectionParams:
     clip_frac: float = 0.10
     max_bright_frac: float = 0.10
     margin_px: int = 2
+    sigma_floor_px: float = 0.01
 
 
 @dataclass(frozen=True)
@@ -535,6 +542,7 @@ def detect_spots(
                 rc[sel], sigma[sel] = _gauss_fit(pix, rc_bin[sel], int(h), clip_value)
         if method == "weighted" and k > 1:
             _refine_crowded(pix, rc, sigma, half, params)
+    sigma = np.hypot(sigma, params.sigma_floor_px)
     srt = np.lexsort((rc[:, 1], rc[:, 0]))
     return Spots(
         rc[srt], sigma[srt], gc.n[srt].astype(int), gc.peak[srt], gc.length_mm[srt], gc.width_mm[srt], thr,
