@@ -13,7 +13,9 @@ Centroid noise ``sigma_px``: the detector's per-spot estimate when there is one,
 else ``DEFAULT_SIGMA_PX`` (0.15 px, typical of sub-pixel centroids of 1 mm rods
 in CT); floored at ``SIGMA_FLOOR_PX`` (0.02 px: no detector is better than that on
 real data; the covariance is further scaled up when the residuals say the noise
-is larger). It sets the match tolerances
+is larger). When the best fit's reduced chi² exceeds ``NOISE_RESCALE_CHI2`` (4,
+with at least 4 degrees of freedom), the noise of the whole slice is scaled by
+``sqrt(chi²/dof)`` (at most 20×) and the search repeated. It sets the match tolerances
 (see :mod:`ctbot.registration.match`), the residual weights and the covariance.
 
 Examples
@@ -62,6 +64,8 @@ log = logging.getLogger(__name__)
 
 DEFAULT_SIGMA_PX = 0.15
 SIGMA_FLOOR_PX = 0.02
+NOISE_RESCALE_CHI2 = 4.0  # reduced chi² above which the detector's sigma is rescaled from the data
+NOISE_RESCALE_MAX = 20.0  # ... by at most this factor
 AMBIGUITY_DELTA_CHI2 = 25.0  # a rival within this chi² of the best is "equally good" (5σ evidence otherwise)
 
 
@@ -226,12 +230,26 @@ def register_spots(
 
     t1 = time.perf_counter()
     outcome = match_spots(design, xy, sig_xy, min_rods=4, gate_sigma=gate_sigma, prior=prior)
+    # The detector's sigma may be optimistic (MR, elongated spots, a design known less
+    # well than its file says). When the best fit with enough redundancy says so, the
+    # noise is rescaled by the square root of its reduced chi² and the search repeated,
+    # so tolerances, weights and covariance follow the data. One scale for the whole
+    # slice: a wrong hypothesis cannot widen its own gate.
+    scale = 1.0
+    b = outcome.best
+    if b is not None and b.refinement.dof >= 4 and b.chi2 / b.refinement.dof > NOISE_RESCALE_CHI2:
+        scale = float(min(np.sqrt(b.chi2 / b.refinement.dof), NOISE_RESCALE_MAX))
+        log.info("centroid noise rescaled x%.1f from the data (reduced chi2 %.1f)", scale, b.chi2 / b.refinement.dof)
+        rescaled = match_spots(design, xy, sig_xy * scale, min_rods=4, gate_sigma=gate_sigma, prior=prior)
+        rescaled.refine_s += outcome.refine_s
+        outcome = rescaled
+        res.sigma_px = res.sigma_px * scale
     t2 = time.perf_counter()
     # refinement is interleaved with the search: its share is timed there and split off
     timing["refine"] = outcome.refine_s * 1e3
     timing["match"] = (t2 - t1) * 1e3 - timing["refine"]
     res.stats = {"hypotheses": outcome.n_hypotheses, "refined": outcome.n_refined, "stages": outcome.stages,
-                 "rejected_by_prior": outcome.rejected_by_prior}
+                 "rejected_by_prior": outcome.rejected_by_prior, "noise_scale": scale}
 
     def finish(r):
         timing["total"] = timing.get("read", 0.0) + timing.get("detect", 0.0) + (time.perf_counter() - t0) * 1e3

@@ -43,9 +43,9 @@ is ``max(10·σ_max, rod radius)`` (the minimal solution extrapolates noise; two
 spots are never closer than a rod diameter); the final gate is ``gate_sigma`` (4)
 Mahalanobis units under the refined pose's predicted-spot covariance plus the spot
 noise. In all tolerances σ includes, in quadrature, ``model_sigma_mm`` (0.03 mm:
-how well a real rod follows its nominal line); the residual weights do not. When
-a refined fit's reduced chi² says the detector's σ is optimistic, the final gate
-widens by ``sqrt(chi²/dof)``, at most 3×.
+how well a real rod follows its nominal line); the residual weights do not.
+(When the detector's σ proves optimistic, :func:`ctbot.registration.api.register_spots`
+rescales it from the data and searches again.)
 
 Examples
 --------
@@ -78,7 +78,6 @@ __all__ = ["Hypothesis", "MatchOutcome", "match_spots", "segment_distance_bounds
 
 log = logging.getLogger(__name__)
 
-_MAX_GATE_SCALE = 3.0  # largest widening of the gate by the fit's reduced chi²
 _MAX_REFINE = 40  # unique assignments refined per stage (the best by count, then fit)
 
 
@@ -385,10 +384,6 @@ def _regate(design, xy, sig_gate, ref, gate_sigma, margin):
     q = np.column_stack([np.nan_to_num(pxy), np.zeros(m), np.ones(m)])
     fidpts = (invert_transform(T) @ q.T).T[:, :3]
     Cp = point_covariance(ref.cov, T, fidpts)[:, :2, :2] if np.all(np.isfinite(ref.cov)) else np.zeros((m, 2, 2))
-    # the detector's sigma can be optimistic (MR, elongated spots): widen the gate by the
-    # fit's own reduced chi² (capped at 3x, so a wrong fit cannot swallow everything)
-    if ref.dof > 0:
-        sig_gate = sig_gate * float(np.clip(np.sqrt(ref.chi2 / ref.dof), 1.0, _MAX_GATE_SCALE))
     diff = xy[None, :, :] - pxy[:, None, :]  # (m, n, 2)
     a = Cp[:, None, 0, 0] + sig_gate[None, :, 0] ** 2
     c = Cp[:, None, 1, 1] + sig_gate[None, :, 1] ** 2
