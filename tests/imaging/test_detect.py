@@ -47,10 +47,12 @@ def test_subpixel_accuracy_beats_binary_centroid():
 
 def test_sigma_estimate_grows_with_noise():
     truth = [[40.4, 40.7]]
-    lo = detect_spots(rod_image(truth, noise=5, seed=1))
-    hi = detect_spots(rod_image(truth, noise=80, seed=1))
-    assert hi.sigma_px[0] > 2 * lo.sigma_px[0] > 0
-    assert lo.sigma_px[0] >= DetectionParams().sigma_floor_px
+    no_floor = DetectionParams(sigma_floor_px=0.0)
+    lo = detect_spots(rod_image(truth, noise=5, seed=1), params=no_floor)
+    hi = detect_spots(rod_image(truth, noise=80, seed=1), params=no_floor)
+    assert hi.sigma_px[0] > 4 * lo.sigma_px[0] > 0
+    floored = detect_spots(rod_image(truth, noise=5, seed=1))
+    assert floored.sigma_px[0] == pytest.approx(np.hypot(lo.sigma_px[0], DetectionParams().sigma_floor_px))
 
 
 def test_shape_gate_rejects_clutter_and_keeps_rods():
