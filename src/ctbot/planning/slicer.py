@@ -1,0 +1,223 @@
+"""3D Slicer interop: ITK transform files, Markups JSON, OpenIGTLink messages.
+
+**ITK transform (.tfm).** ITK files are in LPS (the DICOM patient frame, which is ctbot's
+``patient`` frame: no sign flip is needed on our side) and in the *resampling*
+convention: the stored transform maps points of the fixed space to the moving space.
+Slicer reads such a file into a transform node as its "from parent" transform and
+converts LPS ↔ RAS itself (Slicer docs, *Developer guide → Transforms → Transform files*;
+``vtkITKTransformConverter``). To make the registration show up as a node whose "to
+parent" maps the fiducial's frame into the patient — so that a model of the fiducial
+in ``fid`` coordinates (LPS-declared) placed under it lands on the rods in the CT — the
+file holds the *inverse*, ``fid_T_patient``, as an ``AffineTransform_double_3_3``
+(9 matrix entries row by row, 3 translation, fixed parameters = centre 0 0 0).
+:func:`write_itk_transform` writes that text format directly (no dependency), and
+:func:`read_itk_transform` reads it back; the tests check both against SimpleITK.
+
+**Markups (.mrk.json).** Slicer's markups schema v1.0.3: ``{"@schema": URL, "markups":
+[{"type": "Fiducial" | "Line" | ..., "coordinateSystem": "LPS", "coordinateUnits":
+"mm", "controlPoints": [{"id", "label", "position": [x, y, z], "orientation": 9
+numbers, "selected", "locked", "visibility", "positionStatus": "defined"}]}]}``. ctbot
+writes positions in LPS (``coordinateSystem: "LPS"``), which Slicer converts on load.
+
+**OpenIGTLink.** The registration as a TRANSFORM message (``patient_T_fid`` converted to
+RAS — Slicer's OpenIGTLinkIF expects RAS, the convention of the OpenIGTLink community),
+and the plan as a POINT message (entry, target; RAS too), over a real TCP socket with
+the project's codec (:mod:`ctbot.net.igtl`).
+
+Examples
+--------
+>>> import numpy as np, tempfile, os
+>>> T = np.eye(4); T[:3, 3] = [10.0, -20.0, 30.0]
+>>> path = os.path.join(tempfile.mkdtemp(), "reg.tfm")
+>>> write_itk_transform(path, T)
+>>> bool(np.allclose(read_itk_transform(path), T))
+True
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import socket
+from pathlib import Path
+
+import numpy as np
+
+from ctbot.errors import InputError
+
+__all__ = ["MARKUPS_SCHEMA", "LPS_TO_RAS", "write_itk_transform", "read_itk_transform", "markups_document",
+           "plan_markups", "spots_markups", "write_markups", "lps_to_ras_transform", "igtl_messages_for_plan",
+           "send_igtl"]
+
+log = logging.getLogger(__name__)
+
+MARKUPS_SCHEMA = ("https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/"
+                  "Resources/Schema/markups-schema-v1.0.3.json#")
+LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
+
+
+def _rigid(T, name):
+    from ctbot.planning.trajectory import check_rigid
+
+    return check_rigid(T, name)
+
+
+def write_itk_transform(path, patient_T_fid) -> None:
+    """Write the registration as an ITK text transform file that 3D Slicer loads.
+
+    Parameters
+    ----------
+    path : str or Path
+        Output file (``.tfm`` or ``.txt``).
+    patient_T_fid : array_like, shape (4, 4)
+        Registration, LPS, mm. The file stores its inverse (ITK's resampling convention);
+        Slicer's node then has ``patient_T_fid`` as its "to parent" transform.
+    """
+    T = _rigid(patient_T_fid, "patient_T_fid")
+    inv = np.linalg.inv(T)
+    params = list(inv[:3, :3].reshape(-1)) + list(inv[:3, 3])
+    text = ("#Insight Transform File V1.0\n"
+            "#Transform 0\n"
+            "Transform: AffineTransform_double_3_3\n"
+            f"Parameters: {' '.join(repr(float(v)) for v in params)}\n"
+            "FixedParameters: 0 0 0\n")
+    Path(path).write_text(text, encoding="ascii")
+    log.info("wrote ITK transform %s", path)
+
+
+def read_itk_transform(path) -> np.ndarray:
+    """Read an affine ITK text transform written by :func:`write_itk_transform` (or Slicer).
+
+    Returns the "to parent" transform, i.e. ``patient_T_fid`` (4x4, LPS). Handles a
+    non-zero centre (FixedParameters).
+    """
+    try:
+        lines = Path(path).read_text(encoding="ascii").splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: cannot read ITK transform file: {e}") from None
+    kv = {}
+    for ln in lines:
+        if ":" in ln and not ln.startswith("#"):
+            k, v = ln.split(":", 1)
+            kv.setdefault(k.strip(), v.strip())
+    kind = kv.get("Transform", "")
+    if not kind.startswith(("AffineTransform_", "MatrixOffsetTransformBase_")):
+        raise InputError(f"{path}: expected an AffineTransform_double_3_3, got {kind!r}")
+    try:
+        p = np.array(kv["Parameters"].split(), float)
+        c = np.array(kv.get("FixedParameters", "0 0 0").split(), float)
+    except (KeyError, ValueError):
+        raise InputError(f"{path}: malformed Parameters/FixedParameters") from None
+    if p.shape != (12,) or c.shape != (3,):
+        raise InputError(f"{path}: expected 12 parameters and a 3-D centre, got {p.size} and {c.size}")
+    A = p[:9].reshape(3, 3)
+    t = p[9:] + c - A @ c
+    M = np.eye(4)
+    M[:3, :3], M[:3, 3] = A, t
+    return np.linalg.inv(M)
+
+
+def _point(label, p, idx, description=""):
+    p = np.asarray(p, float)
+    if p.shape != (3,) or not np.all(np.isfinite(p)):
+        raise InputError(f"markup point {label!r} must be 3 finite numbers (mm, LPS), got {p.tolist()!r}")
+    return {"id": str(idx), "label": label, "description": description, "associatedNodeID": "",
+            "position": [float(v) for v in p], "orientation": [-1.0, -0.0, -0.0, -0.0, -1.0, -0.0, 0.0, 0.0, 1.0],
+            "selected": True, "locked": True, "visibility": True, "positionStatus": "defined"}
+
+
+def _markup(kind, name, points, color=(1.0, 0.5, 0.5)):
+    return {"type": kind, "name": name, "coordinateSystem": "LPS", "coordinateUnits": "mm", "locked": True,
+            "fixedNumberOfControlPoints": kind == "Line", "labelFormat": "%N-%d", "controlPoints": points,
+            "measurements": [],
+            "display": {"visibility": True, "opacity": 1.0, "color": list(color), "selectedColor": list(color),
+                        "propertiesLabelVisibility": True, "pointLabelsVisibility": True, "textScale": 3.0,
+                        "glyphType": "Sphere3D", "glyphScale": 1.0, "glyphSize": 3.0, "useGlyphScale": True,
+                        "lineThickness": 0.2}}
+
+
+def markups_document(markups: list[dict]) -> dict:
+    """A Markups JSON document (schema v1.0.3) holding the given markups."""
+    return {"@schema": MARKUPS_SCHEMA, "markups": list(markups)}
+
+
+def plan_markups(plan) -> list[dict]:
+    """Markups for a :class:`~ctbot.planning.trajectory.Plan`: entry/target points and the trajectory line (LPS)."""
+    E, X = plan.entry_patient, plan.target_patient
+    pts = _markup("Fiducial", "ctbot plan", [_point("entry", E, 1, "skin entry point"),
+                                             _point("target", X, 2, "target")], (0.2, 0.9, 0.2))
+    line = _markup("Line", "ctbot trajectory", [_point("entry", E, 1), _point("target", X, 2)], (0.9, 0.9, 0.2))
+    out = [pts, line]
+    if plan.alternative is not None:
+        a = plan.alternative
+        out.append(_markup("Line", "ctbot alternative trajectory",
+                           [_point("entry", a.entry_patient, 1), _point("target", a.target_patient, 2)],
+                           (0.9, 0.4, 0.1)))
+    return out
+
+
+def spots_markups(points_patient, labels=None, name: str = "ctbot spots") -> list[dict]:
+    """A Fiducial markup of detected spots (patient LPS, mm), labelled by rod id when known."""
+    P = np.asarray(points_patient, float).reshape(-1, 3) if np.size(points_patient) else np.zeros((0, 3))
+    labels = labels or [f"spot-{i + 1}" for i in range(len(P))]
+    if len(labels) != len(P):
+        raise InputError(f"`labels` must have {len(P)} entries, got {len(labels)}")
+    return [_markup("Fiducial", name, [_point(str(lab), p, i + 1) for i, (lab, p) in enumerate(zip(labels, P))],
+                    (0.3, 0.6, 1.0))]
+
+
+def write_markups(path, markups: list[dict]) -> None:
+    """Write a ``.mrk.json`` file Slicer opens (drag and drop, or ``slicer.util.loadMarkups``)."""
+    Path(path).write_text(json.dumps(markups_document(markups), indent=2), encoding="utf-8")
+    log.info("wrote markups %s", path)
+
+
+def lps_to_ras_transform(T_lps) -> np.ndarray:
+    """Express a transform between two LPS frames in RAS on both sides: ``C T C`` (C = diag(-1, -1, 1))."""
+    return LPS_TO_RAS @ np.asarray(T_lps, float) @ LPS_TO_RAS
+
+
+def igtl_messages_for_plan(patient_T_fid, plan=None, *, device_prefix: str = "ctbot") -> list:
+    """OpenIGTLink messages for Slicer: the registration (TRANSFORM) and the plan (POINT), in RAS.
+
+    The TRANSFORM ``<prefix>_Registration`` carries ``patient_T_fid`` in RAS (its "to
+    parent" transform in Slicer); with a plan, TRANSFORM ``<prefix>_Guide`` carries
+    ``patient_T_guide`` and POINT ``<prefix>_Plan`` the entry and the target.
+    """
+    from ctbot.net import igtl
+
+    T = _rigid(patient_T_fid, "patient_T_fid")
+    msgs = [igtl.TransformMessage(device_name=f"{device_prefix}_Registration", matrix=lps_to_ras_transform(T))]
+    if plan is not None:
+        if np.all(np.isfinite(plan.patient_T_guide)):
+            msgs.append(igtl.TransformMessage(device_name=f"{device_prefix}_Guide",
+                                              matrix=lps_to_ras_transform(plan.patient_T_guide)))
+        ras = lambda p: tuple(float(v) for v in (LPS_TO_RAS[:3, :3] @ p))  # noqa: E731
+        els = [igtl.PointElement(name="entry", group="ctbot", rgba=(50, 230, 50, 255), position=ras(plan.entry_patient),
+                                 diameter=3.0, owner=f"{device_prefix}_Registration"),
+               igtl.PointElement(name="target", group="ctbot", rgba=(230, 50, 50, 255),
+                                 position=ras(plan.target_patient), diameter=3.0,
+                                 owner=f"{device_prefix}_Registration")]
+        msgs.append(igtl.PointMessage(device_name=f"{device_prefix}_Plan", points=els))
+    return msgs
+
+
+def send_igtl(host: str, port: int, messages, *, timeout_s: float = 5.0) -> int:
+    """Send OpenIGTLink messages to a server (e.g. Slicer's OpenIGTLinkIF) over TCP.
+
+    Returns the number of bytes sent. Raises :class:`~ctbot.errors.InputError` on a bad
+    port and :class:`ctbot.net.igtl.ConnectionClosed` (a ``ConnectionError``) when the
+    connection cannot be made or breaks.
+    """
+    from ctbot.net import igtl
+
+    if not (isinstance(port, int) and 0 < port < 65536):
+        raise InputError(f"`port` must be an integer in 1..65535, got {port!r}")
+    data = b"".join(igtl.encode(m) for m in messages)
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s) as s:
+            s.sendall(data)
+    except OSError as e:
+        raise igtl.ConnectionClosed(f"cannot send OpenIGTLink messages to {host}:{port}: {e}") from None
+    return len(data)
