@@ -161,6 +161,13 @@ def test_encode_validation():
         encode(StringMessage(header_version=3))
 
 
+def test_unencodable_text_is_an_input_error():
+    for m in [StringMessage(text="\ud800"), StatusMessage(status_string="\ud800"), StringMessage(device_name="\ud800"),
+              StringMessage(header_version=2, metadata={"k": "\ud800"})]:
+        with pytest.raises(InputError, match="cannot be encoded"):
+            encode(m)
+
+
 def test_utf8_strings():
     m = decode_message(encode(StringMessage(text="aiguille à 30°", timestamp=TS)))
     assert m.text == "aiguille à 30°"
@@ -234,8 +241,9 @@ def test_inconsistent_extended_header_is_protocol_error():
 
 names = st.text(st.characters(min_codepoint=33, max_codepoint=126), max_size=20)
 finite = st.floats(-1e4, 1e4, allow_nan=False, width=32)
+texts = st.text(st.characters(blacklist_categories=("Cs",)), max_size=200)  # encodable text
 meta = st.dictionaries(st.text(st.characters(min_codepoint=97, max_codepoint=122), min_size=1, max_size=8),
-                       st.text(max_size=30), max_size=4)
+                       st.text(st.characters(blacklist_categories=("Cs",)), max_size=30), max_size=4)
 
 
 @st.composite
@@ -250,10 +258,11 @@ def messages(draw):
         return TransformMessage(matrix=np.r_[np.array(draw(st.lists(finite, min_size=12, max_size=12))).reshape(3, 4),
                                              [[0, 0, 0, 1]]], **common)
     if kind == "S":
-        return StringMessage(text=draw(st.text(max_size=200)), **common)
+        return StringMessage(text=draw(texts), **common)
     if kind == "St":
         return StatusMessage(code=draw(st.integers(0, 20)), subcode=draw(st.integers(-2**63, 2**63 - 1)),
-                             error_name=draw(names), status_string=draw(st.text(st.characters(blacklist_characters="\0"),
+                             error_name=draw(names), status_string=draw(st.text(st.characters(blacklist_characters="\0",
+                                                                                                blacklist_categories=("Cs",)),
                                                                                 max_size=100)), **common)
     if kind == "P":
         return PositionMessage(position=np.array(draw(st.lists(finite, min_size=3, max_size=3))),

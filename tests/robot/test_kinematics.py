@@ -19,9 +19,10 @@ def unit(tilt, az):
     return np.array([math.sin(tilt) * math.cos(az), math.sin(tilt) * math.sin(az), math.cos(tilt)])
 
 
-# Central workspace: entry within 20 mm of the axis in the exit plane, tilt <= 30 deg.
-poses = st.tuples(st.floats(0, 20), st.floats(0, 2 * math.pi), st.floats(-3, 3),
-                  st.floats(0, math.radians(30)), st.floats(0, 2 * math.pi))
+# Guaranteed core of the workspace (docs/robot.md): exit point within 12 mm of the axis and
+# 3 mm of the exit plane, tilt <= 25 deg: every such pose is reachable.
+poses = st.tuples(st.floats(0, 12), st.floats(0, 2 * math.pi), st.floats(-3, 3),
+                  st.floats(0, math.radians(25)), st.floats(0, 2 * math.pi))
 
 
 @settings(max_examples=300, deadline=None)

@@ -195,8 +195,15 @@ class Header:
     crc: int
 
 
+def _utf8(text: str, what: str) -> bytes:
+    try:
+        return text.encode("utf-8")
+    except UnicodeEncodeError as e:
+        raise InputError(f"{what} cannot be encoded as UTF-8: {e.reason} at position {e.start}") from None
+
+
 def _fixed(text: str, n: int, what: str) -> bytes:
-    b = text.encode("utf-8")
+    b = _utf8(text, what)
     if len(b) > n:
         raise InputError(f"{what} must be at most {n} bytes, got {len(b)} ({text!r})")
     return b
@@ -298,7 +305,7 @@ class StringMessage(Message):
         try:
             b, enc = self.text.encode("ascii"), ASCII
         except UnicodeEncodeError:
-            b, enc = self.text.encode("utf-8"), UTF8
+            b, enc = _utf8(self.text, "STRING text"), UTF8
         if len(b) > 0xFFFF:
             raise InputError(f"STRING text must be at most 65535 bytes, got {len(b)}")
         return struct.pack(">HH", enc, len(b)) + b
@@ -335,7 +342,7 @@ class StatusMessage(Message):
         if not 0 <= int(self.code) <= 0xFFFF:
             raise InputError(f"STATUS code must be in [0, 65535], got {self.code}")
         name = _fixed(self.error_name, 20, "STATUS error_name")
-        return _STATUS.pack(int(self.code), int(self.subcode), name) + self.status_string.encode("utf-8") + b"\0"
+        return _STATUS.pack(int(self.code), int(self.subcode), name) + _utf8(self.status_string, "STATUS status_string") + b"\0"
 
     @classmethod
     def unpack_content(cls, content: bytes, **common) -> "StatusMessage":
@@ -472,12 +479,12 @@ def encode(msg: Message) -> bytes:
         keys = sorted(msg.metadata)  # key order of the reference library (std::map)
         mh, mb = [struct.pack(">H", len(keys))], []
         for k in keys:
-            kb = str(k).encode("utf-8")
+            kb = _utf8(str(k), "metadata key")
             v = str(msg.metadata[k])
             try:
                 vb, ve = v.encode("ascii"), ASCII
             except UnicodeEncodeError:
-                vb, ve = v.encode("utf-8"), UTF8
+                vb, ve = _utf8(v, f"metadata value of {k!r}"), UTF8
             if len(kb) > 0xFFFF:
                 raise InputError(f"metadata key too long ({len(kb)} bytes)")
             mh.append(_META_ENTRY.pack(len(kb), ve, len(vb)))
