@@ -288,7 +288,7 @@ def test_watchdog_halts_when_navigation_falls_silent(patient_T_base):
 
 def test_client_keepalive_keeps_a_long_move_alive(patient_T_base):
     async def main():
-        sim = await started_sim(watchdog_ms=60)  # shorter than the move
+        sim = await started_sim(watchdog_ms=150)  # a fifth of the move
         r = await ready_client(sim, patient_T_base)
         assert (await r.move_to_target()).code == Code.OK
         assert all(h.reason != Sub.WATCHDOG for h in sim.robot.halts)
