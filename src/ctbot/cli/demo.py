@@ -1,15 +1,26 @@
-"""``ctbot demo``: run the pipeline end to end on embedded defaults.
+"""``ctbot demo``: a whole simulated intervention on embedded defaults.
 
-Simulates a registration scan of the built-in ``ctbot-cube`` fiducial (a DICOM file
-with clutter), reads it back as a scanner file would be read, detects the rods'
-spots, registers the fiducial from that one slice, and prints what it found beside
-the simulator's ground truth.
+Starts ``ctbot robot-sim`` and ``ctbot serve`` (free ports, a temporary case store),
+then a simulated scanner pushes a registration scan of the built-in ``ctbot-cube``
+fiducial over DICOM C-STORE; the server registers it on arrival. The GUI URL is
+printed. With ``--headless`` a script then does what the radiologist would: plans a
+target, confirms the move, waits for the simulated robot to get there, declares the
+needle inserted, pushes a simulated control scan with the needle where the robot put it
+(the robot's own reported guide pose, needle at the planned depth), and prints the
+error the server measured in the control scan beside the simulator's ground truth.
+Without ``--headless`` the servers keep running until Ctrl+C, for the GUI.
+
+``ctbot demo --offline`` is the former pipeline demo: simulate → DICOM → read → detect,
+no servers.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import re
+import subprocess
 import sys
 import tempfile
 import time
@@ -17,17 +28,269 @@ from pathlib import Path
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="run the pipeline on a simulated scan and print what it found",
-                       description=__doc__)
+    p = sub.add_parser("demo", help="a simulated intervention: robot-sim + serve + scanner (--headless: scripted)",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--headless", action="store_true", help="run the scripted run-through, print the error, exit")
+    p.add_argument("--offline", action="store_true", help="the offline pipeline demo (no servers)")
     p.add_argument("--seed", type=int, default=7, help="simulation seed (default 7)")
+    p.add_argument("--store", type=Path, default=None, help="case store (default: a new temporary directory)")
+    p.add_argument("--port", type=int, default=8000, help="web GUI port (default 8000; 0 = any free)")
+    p.add_argument("--slices", type=int, default=5, help="slices in the registration scan (default 5)")
     p.add_argument("--out", type=Path, default=None, help="keep the simulated files in this directory")
-    p.add_argument("--blobs", type=int, default=4, help="bright blobs (outliers) in the slice (default 4)")
-    p.add_argument("--needles", type=int, default=1, help="needle-like clutter (default 1)")
-    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--json", action="store_true", help="print the result as JSON (headless/offline)")
+    p.add_argument("--blobs", type=int, default=4, help="bright blobs (outliers) in the slices (default 4)")
     p.set_defaults(func=run)
 
 
+# ---------------------------------------------------------------------------- scene
+
+
+def scene(seed: int):
+    """Fiducial pose, planned entry and target (patient mm) for the demo: reachable by construction."""
+    import numpy as np
+
+    from ctbot.fiducial import builtin_design
+    from ctbot.imaging.simulate import random_pose
+
+    design = builtin_design()
+    patient_T_fid = random_pose(design, seed, shape=(256, 256), pixel_spacing=(0.6, 0.6), tilt_deg_max=15.0)
+    patient_T_base = patient_T_fid @ np.linalg.inv(design.base_T_fid)
+    rng = np.random.default_rng(seed)
+    target_base = np.array([rng.uniform(-8, 8), rng.uniform(-8, 8), 70.0])
+    entry_base = np.array([target_base[0] * 0.3, target_base[1] * 0.3, 2.0])
+    to_p = lambda p: patient_T_base[:3, :3] @ p + patient_T_base[:3, 3]  # noqa: E731
+    return design, patient_T_fid, to_p(entry_base), to_p(target_base)
+
+
+def control_slice_geometry(tip, direction, shape=(256, 256), spacing=(0.6, 0.6)):
+    """``patient_T_slice`` of a plane containing the needle axis, the tip in the image's right half."""
+    import numpy as np
+
+    d = np.asarray(direction, float) / np.linalg.norm(direction)
+    ref = np.array([1.0, 0, 0]) if abs(d[0]) < 0.9 else np.array([0, 1.0, 0])
+    y = ref - ref.dot(d) * d
+    y /= np.linalg.norm(y)
+    z = np.cross(d, y)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2] = d, y, z
+    T[:3, 3] = np.asarray(tip, float) - 0.7 * shape[1] * spacing[1] * d - 0.5 * shape[0] * spacing[0] * y
+    return T
+
+
+# ---------------------------------------------------------------------------- processes
+
+
+class _Proc:
+    def __init__(self, args: list[str], ready: str, env=None, timeout: float = 30.0):
+        self.p = subprocess.Popen([sys.executable, "-m", "ctbot", *args], stdout=subprocess.PIPE, text=True,
+                                  env=env, bufsize=1)
+        self.lines: list[str] = []
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            line = self.p.stdout.readline()
+            if not line:
+                raise RuntimeError(f"{' '.join(args[:1])} exited early (status {self.p.poll()})")
+            self.lines.append(line.rstrip())
+            m = re.search(ready, line)
+            if m:
+                self.match = m
+                return
+        raise RuntimeError(f"{args[0]} did not start within {timeout:.0f} s")
+
+    def stop(self) -> None:
+        if self.p.poll() is None:
+            self.p.terminate()
+            try:
+                self.p.wait(10)
+            except subprocess.TimeoutExpired:
+                self.p.kill()
+
+
+def start_servers(store: Path, *, port: int = 0, token: str | None = None):
+    """Start ``ctbot robot-sim`` and ``ctbot serve``; returns (sim, serve, info dict)."""
+    import secrets
+
+    token = token or secrets.token_urlsafe(24)
+    sim = _Proc(["robot-sim", "--port", "0"], r"listening on ([\d.]+):(\d+)")
+    robot = f"{sim.match.group(1)}:{sim.match.group(2)}"
+    env = {**os.environ, "CTBOT_TOKEN": token}
+    try:
+        srv = _Proc(["serve", "--store", str(store), "--port", str(port), "--dicom-port", "0", "--robot", robot],
+                    r"ready web=([\d.]+:\d+) dicom=([\d.]+):(\d+)", env=env)
+    except Exception:
+        sim.stop()
+        raise
+    info = {"web": f"http://{srv.match.group(1)}", "dicom_host": srv.match.group(2),
+            "dicom_port": int(srv.match.group(3)), "token": token, "robot": robot,
+            "gui": f"http://{srv.match.group(1)}/#token={token}"}
+    return sim, srv, info
+
+
+class Api:
+    """Tiny JSON client of the server (stdlib only)."""
+
+    def __init__(self, base: str, token: str):
+        self.base, self.token = base, token
+
+    def __call__(self, method: str, path: str, body=None):
+        import urllib.error
+        import urllib.request
+
+        req = urllib.request.Request(self.base + path, method=method,
+                                     data=None if body is None else json.dumps(body).encode(),
+                                     headers={"Authorization": f"Bearer {self.token}",
+                                              "Content-Type": "application/json"})
+        try:
+            with urllib.request.urlopen(req, timeout=30) as r:
+                return json.loads(r.read())
+        except urllib.error.HTTPError as e:
+            raise RuntimeError(f"{method} {path}: HTTP {e.code}: {e.read().decode()[:300]}") from None
+
+    def wait(self, pred, what: str, timeout: float = 60.0, every: float = 0.1):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            out = pred()
+            if out:
+                return out
+            time.sleep(every)
+        raise RuntimeError(f"timed out waiting for {what}")
+
+
+# ---------------------------------------------------------------------------- run-through
+
+
+def push_registration_scan(info: dict, out_dir: Path, seed: int, n_slices: int, blobs: int = 4):
+    from ctbot.imaging.dicom_write import write_series
+    from ctbot.imaging.simulate import simulate_series
+    from ctbot.net.dicom_scp import send_files
+
+    design, patient_T_fid, entry, target = scene(seed)
+    vol = simulate_series(design, patient_T_fid, n_slices=n_slices, spacing_mm=1.0, seed=seed, shape=(256, 256),
+                          pixel_spacing=(0.6, 0.6), n_blobs=blobs, supersample=3)
+    paths = write_series(vol, out_dir / "registration-scan")
+    st = send_files(paths, info["dicom_host"], info["dicom_port"])
+    return {"paths": paths, "statuses": st, "patient_T_fid": patient_T_fid, "entry": entry, "target": target}
+
+
+def run_through(info: dict, out_dir: Path, seed: int = 7, n_slices: int = 5, blobs: int = 4, log=print) -> dict:
+    """The scripted intervention against running servers; returns the result dict."""
+    import numpy as np
+
+    from ctbot.imaging.dicom_write import write_dicom
+    from ctbot.imaging.simulate import simulate_slice
+    from ctbot.net.dicom_scp import send_files
+
+    api = Api(info["web"], info["token"])
+    t0 = time.perf_counter()
+    reg = push_registration_scan(info, out_dir, seed, n_slices, blobs)
+    if any(s != 0 for s in reg["statuses"]):
+        raise RuntimeError(f"the scanner's C-STORE statuses: {reg['statuses']}")
+    log(f"scanner: {len(reg['paths'])} slices sent over C-STORE, all acknowledged")
+    case_id = api.wait(lambda: api("GET", "/api/status")["active_case"], "a case")
+    view = api.wait(lambda: (lambda v: v if v["case"]["phase"] == "planning" and v["n_registered"] == v["n_instances"]
+                             else None)(api("GET", f"/api/cases/{case_id}")), "the registration")
+    r = view["case"]["data"]["registration"]
+    T_err = np.asarray(r["patient_T_fid"]) @ np.linalg.inv(reg["patient_T_fid"])
+    log(f"registration: {r['n_rods']} rods, residual {r['rms_residual_px']:.3f} px, predicted error at 80 mm "
+        f"{r['predicted_tre_mm']:.3f} mm (pose error vs. truth: {np.linalg.norm(T_err[:3, 3]):.3f} mm)")
+    log(f"GUI: {info['gui']}")
+    plan = api("POST", f"/api/cases/{case_id}/plan",
+               {"entry": {"patient": list(map(float, reg["entry"]))}, "target": {"patient": list(map(float, reg["target"]))}})
+    if plan["status"] != "ok":
+        raise RuntimeError(f"the demo plan is not reachable: {plan['reason']}")
+    log(f"plan {plan['plan_id']}: insertion depth {plan['insertion_depth_mm']:.1f} mm, predicted error at the target "
+        f"{plan['predicted_error']['rms_mm']:.2f} mm RMS")
+    api("POST", f"/api/cases/{case_id}/confirm", {"plan_id": plan["plan_id"]})
+    log("operator confirmed the move; robot moving...")
+    view = api.wait(lambda: (lambda v: v if v["case"]["phase"] in ("insertion", "planning", "emergency_stop") else None)(
+        api("GET", f"/api/cases/{case_id}")), "the robot to reach the target", timeout=60)
+    if view["case"]["phase"] != "insertion":
+        raise RuntimeError(f"the move did not complete: phase {view['case']['phase']}")
+    T_guide = np.asarray(view["case"]["data"]["position"]["patient_T_guide"], float)
+    log(f"robot at the target: guide exit at {np.round(T_guide[:3, 3], 2).tolist()} mm (patient)")
+    api("POST", f"/api/cases/{case_id}/event/begin_control")
+    # the needle where the robot really put it: the robot reports its guide pose through the
+    # *estimated* registration; in the simulated world the guide is at true_T_est @ reported
+    true_T_est = np.asarray(reg["patient_T_fid"]) @ np.linalg.inv(np.asarray(r["patient_T_fid"], float))
+    T_guide = true_T_est @ T_guide
+    exit_p, d = T_guide[:3, 3], T_guide[:3, 2]
+    tip_true = exit_p + plan["insertion_depth_mm"] * d
+    P = control_slice_geometry(tip_true, d)
+    ct, truth = simulate_slice(reg_design(), reg["patient_T_fid"], patient_T_slice=P, shape=(256, 256),
+                               pixel_spacing=(0.6, 0.6), seed=seed + 1, supersample=3,
+                               needle={"tip": tip_true.tolist(), "entry": exit_p.tolist(), "shaft_mm": 10.0},
+                               pose_kwargs=None)
+    cpath = write_dicom(ct, out_dir / "control-scan.dcm", truth=truth, study_uid=_study_of(reg["paths"][0]))
+    st = send_files([cpath], info["dicom_host"], info["dicom_port"])
+    if st != [0]:
+        raise RuntimeError(f"control scan C-STORE status {st}")
+    view = api.wait(lambda: (lambda v: v if v["case"]["data"].get("control") else None)(
+        api("GET", f"/api/cases/{case_id}")), "the control-scan measurement")
+    ctl = view["case"]["data"]["control"]
+    if ctl["status"] != "ok":
+        raise RuntimeError(f"needle not measured: {ctl['reason']}")
+    true_err = float(np.linalg.norm(tip_true - np.asarray(reg["target"])))
+    api("POST", f"/api/cases/{case_id}/event/accept")
+    result = {"case_id": case_id, "gui": info["gui"], "registration": {k: r[k] for k in ("n_rods", "rms_residual_px",
+                                                                                         "predicted_tre_mm")},
+              "plan_id": plan["plan_id"], "insertion_depth_mm": plan["insertion_depth_mm"],
+              "predicted_error_rms_mm": plan["predicted_error"]["rms_mm"],
+              "measured_tip_error_mm": ctl["tip_error_mm"], "measured_lateral_error_mm": ctl["lateral_error_mm"],
+              "measured_depth_error_mm": ctl["depth_error_mm"], "true_tip_error_mm": round(true_err, 4),
+              "tip_measurement_error_mm": round(float(np.linalg.norm(np.asarray(ctl["tip_patient"]) - tip_true)), 4),
+              "elapsed_s": round(time.perf_counter() - t0, 2)}
+    log(f"control scan: needle tip {ctl['tip_error_mm']:.2f} mm from the target (lateral {ctl['lateral_error_mm']:.2f} mm, "
+        f"depth {ctl['depth_error_mm']:+.2f} mm); simulator truth {true_err:.2f} mm")
+    log(f"FINAL ERROR TO TARGET: {ctl['tip_error_mm']:.2f} mm (measured in the control scan)")
+    return result
+
+
+def reg_design():
+    from ctbot.fiducial import builtin_design
+
+    return builtin_design()
+
+
+def _study_of(path) -> str:
+    from pydicom import dcmread
+
+    return str(dcmread(path, stop_before_pixels=True).StudyInstanceUID)
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.offline:
+        return _offline(args)
+    tmp = None
+    store = args.store
+    if store is None:
+        tmp = tempfile.mkdtemp(prefix="ctbot-demo-")
+        store = Path(tmp) / "store"
+    out_dir = args.out or Path(tempfile.mkdtemp(prefix="ctbot-demo-files-"))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    sim, srv, info = start_servers(store, port=0 if args.headless else args.port)
+    log = (lambda *a: print(*a, file=sys.stderr)) if args.json else print
+    try:
+        if args.headless:
+            res = run_through(info, out_dir, seed=args.seed, n_slices=args.slices, blobs=args.blobs, log=log)
+            if args.json:
+                print(json.dumps(res))
+            return 0
+        push_registration_scan(info, out_dir, args.seed, args.slices, args.blobs)
+        print(f"ctbot demo: registration scan sent. Open the GUI: {info['gui']}", flush=True)
+        print("ctbot demo: Ctrl+C to stop (servers: robot-sim, serve)", flush=True)
+        srv.p.wait()
+        return 0
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        srv.stop()
+        sim.stop()
+
+
+# ---------------------------------------------------------------------------- offline demo
+
+
+def _offline(args: argparse.Namespace) -> int:
     import numpy as np
 
     from ctbot.fiducial import builtin_design
@@ -39,10 +302,9 @@ def run(args: argparse.Namespace) -> int:
     design = builtin_design()
     out_dir = args.out or Path(tempfile.mkdtemp(prefix="ctbot-demo-"))
     out_dir.mkdir(parents=True, exist_ok=True)
-    ct, truth = simulate_slice(design, seed=args.seed, n_blobs=args.blobs, n_needles=args.needles)
+    ct, truth = simulate_slice(design, seed=args.seed, n_blobs=args.blobs, n_needles=1)
     path = write_dicom(ct, out_dir / "registration-scan.dcm", truth=truth)
     print(f"simulated registration scan: {path} (truth in {path}.json)", file=sys.stderr)
-
     t0 = time.perf_counter()
     slc = read_slice(path)
     t1 = time.perf_counter()
@@ -55,33 +317,16 @@ def run(args: argparse.Namespace) -> int:
         j = int(d[i].argmin()) if d.shape[1] else -1
         if j >= 0 and d[i, j] < 2.0:
             found[s["rod"]] = (j, float(d[i, j]))
-    result = {
-        "dicom": str(path),
-        "read_ms": round((t1 - t0) * 1e3, 2),
-        "detect_ms": round((t2 - t1) * 1e3, 2),
-        "spots": [{"row": round(float(r), 3), "col": round(float(c), 3)} for r, c in spots.rc_img],
-        "rods_found": {rod: {"spot": j, "error_px": round(e, 4)} for rod, (j, e) in found.items()},
-        "outliers_in_slice": len(truth.outliers),
-    }
-    reg = None
+    result = {"dicom": str(path), "read_ms": round((t1 - t0) * 1e3, 2), "detect_ms": round((t2 - t1) * 1e3, 2),
+              "spots": [{"row": round(float(r), 3), "col": round(float(c), 3)} for r, c in spots.rc_img],
+              "rods_found": {rod: {"spot": j, "error_px": round(e, 4)} for rod, (j, e) in found.items()},
+              "outliers_in_slice": len(truth.outliers)}
     if args.json:
         print(json.dumps(result))
         return 0
-    print(f"read {path.name}: {slc.shape[1]}x{slc.shape[0]} px at {slc.pixel_spacing[1]:.2f} x "
-          f"{slc.pixel_spacing[0]:.2f} mm, {result['read_ms']} ms")
-    print(f"detected {len(spots)} spots in {result['detect_ms']} ms "
-          f"({len(truth.spots)} rods cut, {len(truth.outliers)} clutter objects in the slice)")
+    print(f"read {path.name}: {slc.shape[1]}x{slc.shape[0]} px, {result['read_ms']} ms; "
+          f"detected {len(spots)} spots in {result['detect_ms']} ms ({len(truth.spots)} rods cut)")
     for rod, (j, e) in sorted(found.items()):
         r, c = spots.rc_img[j]
         print(f"  rod {rod}: spot at (row {r:8.3f}, col {c:8.3f}), {e:.3f} px from the truth")
-    missed = [s["rod"] for s in truth.spots if s["rod"] not in found]
-    if missed:
-        print(f"  rods not detected: {', '.join(missed)}")
-    if reg is not None:
-        print(f"registration: {reg['status']}"
-              + (f" ({reg['reason']})" if reg.get("reason") else "")
-              + (f", RMS residual {reg['rms_residual_px']:.3f} px" if reg.get("rms_residual_px") is not None else ""))
-        if "target_error_mm" in reg:
-            print(f"  error at a target 80 mm from the fiducial: {reg['target_error_mm']:.3f} mm "
-                  f"(predicted {reg.get('predicted_tre_mm', float('nan')):.3f} mm)")
     return 0

@@ -221,3 +221,30 @@ class StorageSCP:
         with self._count_lock:
             self.n_stored += 1
         return 0x0000
+
+
+def send_files(paths, host: str, port: int, *, calling_ae: str = "SCANNER", called_ae: str = "CTBOT",
+               timeout_s: float = 30.0) -> list[int]:
+    """C-STORE DICOM files to an SCP on one association (a simulated scanner); returns the statuses.
+
+    Raises :class:`~ctbot.errors.CtbotError` when the association is rejected or aborted.
+    """
+    from pydicom import dcmread
+    from pynetdicom import AE
+
+    ae = AE(ae_title=_check_ae(calling_ae, "`calling_ae`"))
+    ae.acse_timeout = ae.dimse_timeout = ae.network_timeout = timeout_s
+    datasets = [dcmread(p) for p in paths]
+    for uid in sorted({str(ds.SOPClassUID) for ds in datasets}):
+        ae.add_requested_context(uid, sorted({str(ds.file_meta.TransferSyntaxUID) for ds in datasets}))
+    assoc = ae.associate(host, int(port), ae_title=_check_ae(called_ae, "`called_ae`"))
+    if not assoc.is_established:
+        raise CtbotError(f"association to {called_ae}@{host}:{port} as {calling_ae} was rejected or failed")
+    out = []
+    try:
+        for ds in datasets:
+            st = assoc.send_c_store(ds)
+            out.append(int(st.Status) if st else -1)
+    finally:
+        assoc.release()
+    return out

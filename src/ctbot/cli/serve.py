@@ -1,0 +1,156 @@
+"""``ctbot serve``: the navigation server — DICOM SCP + workflow + robot link + web GUI, one process.
+
+Everything binds 127.0.0.1 unless ``--host`` says otherwise. The operator token is
+taken from ``--token-file`` or the ``CTBOT_TOKEN`` environment variable, else generated
+and printed (in the GUI URL's fragment, which browsers do not send to servers).
+
+Once listening it prints, on stdout::
+
+    ctbot serve: GUI http://127.0.0.1:8000/#token=...
+    ctbot serve: DICOM SCP CTBOT on 127.0.0.1:11112 (calling AE titles accepted: SCANNER)
+    ctbot serve ready web=127.0.0.1:8000 dicom=127.0.0.1:11112 store=/path
+
+(the last line is for scripts: ``--port 0`` / ``--dicom-port 0`` pick free ports).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("serve", help="run the navigation server (DICOM SCP, workflow, robot link, web GUI)",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--store", type=Path, default=Path("ctbot-store"),
+                   help="case store directory (created if missing; default ./ctbot-store)")
+    p.add_argument("--host", default="127.0.0.1", help="address for the web GUI and the SCP (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8000, help="web GUI/API port (default 8000; 0 = any free port)")
+    p.add_argument("--dicom-port", type=int, default=11112, help="DICOM SCP port (default 11112; 0 = any free)")
+    p.add_argument("--ae-title", default="CTBOT", help="the SCP's AE title (default CTBOT)")
+    p.add_argument("--allow-aet", action="append", default=None, metavar="AET",
+                   help="calling AE title allowed to send images (repeat; default SCANNER)")
+    p.add_argument("--robot", default="127.0.0.1:18944", metavar="HOST:PORT",
+                   help="BRP robot (ctbot robot-sim or a real one), default 127.0.0.1:18944; 'none' for no robot")
+    p.add_argument("--fiducial", default="ctbot-cube", help="fiducial design (built-in name or JSON; default ctbot-cube)")
+    p.add_argument("--geometry", default=None, help="robot geometry JSON (default built-in ctbot-5dof)")
+    p.add_argument("--token-file", type=Path, default=None,
+                   help="file holding the operator token (else $CTBOT_TOKEN, else a new one is generated)")
+    p.add_argument("--allowed-host", action="append", default=None, metavar="NAME",
+                   help="extra Host header value accepted by the web server (e.g. the machine's name)")
+    p.set_defaults(func=run)
+
+
+def _parse_hostport(s: str) -> tuple[str, int]:
+    from ctbot.errors import InputError
+
+    host, _, port = s.rpartition(":")
+    try:
+        port_i = int(port)
+    except ValueError:
+        raise InputError(f"--robot must be HOST:PORT or 'none', got {s!r}") from None
+    if not host or not 0 < port_i < 65536:
+        raise InputError(f"--robot must be HOST:PORT or 'none', got {s!r}")
+    return host, port_i
+
+
+def load_token(token_file: Path | None) -> tuple[str, str]:
+    """``(token, where it came from)``."""
+    import secrets
+
+    from ctbot.errors import InputError
+
+    if token_file is not None:
+        try:
+            tok = token_file.read_text().strip()
+        except OSError as e:
+            raise InputError(f"cannot read --token-file {token_file}: {e}") from None
+        src = str(token_file)
+    elif os.environ.get("CTBOT_TOKEN"):
+        tok, src = os.environ["CTBOT_TOKEN"].strip(), "$CTBOT_TOKEN"
+    else:
+        return secrets.token_urlsafe(24), "generated"
+    if len(tok) < 16:
+        raise InputError(f"the operator token from {src} must be at least 16 characters")
+    return tok, src
+
+
+def run(args: argparse.Namespace) -> int:
+    import asyncio
+    import logging
+    import socket
+
+    import uvicorn
+
+    from ctbot.fiducial import load_design
+    from ctbot.net.dicom_scp import StorageSCP
+    from ctbot.robot import builtin_geometry, load_geometry
+    from ctbot.web.app import create_app
+    from ctbot.workflow.navigator import Navigator
+    from ctbot.workflow.store import CaseStore
+
+    log = logging.getLogger("ctbot.serve")
+    design = load_design(args.fiducial)
+    geometry = load_geometry(args.geometry) if args.geometry else builtin_geometry()
+    token, token_src = load_token(args.token_file)
+    robot_connect = None
+    if args.robot.lower() != "none":
+        rhost, rport = _parse_hostport(args.robot)
+
+        async def robot_connect():
+            from ctbot.net.robot_client import RobotClient
+
+            return await RobotClient.connect(rhost, rport, connect_timeout_s=3.0)
+
+    store = CaseStore(args.store)
+    nav = Navigator(store, design, geometry=geometry, robot_connect=robot_connect).start()
+    allowed = args.allow_aet or ["SCANNER"]
+    scp = StorageSCP(nav.receive_instance, ae_title=args.ae_title, allowed_calling_aets=allowed, host=args.host,
+                     port=args.dicom_port,
+                     on_event=lambda kind, payload: store.append_event(None, kind, payload, "scp"))
+    sock = None
+    try:
+        scp.start()
+        sock = socket.socket(socket.AF_INET6 if ":" in args.host else socket.AF_INET, socket.SOCK_STREAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind((args.host, args.port))
+        sock.listen(64)
+        web_port = sock.getsockname()[1]
+        hosts = {"127.0.0.1", "localhost", "[::1]", args.host} | set(args.allowed_host or [])
+        app = create_app(nav, token=token, allowed_hosts=sorted(hosts),
+                         scp_info={"ae_title": scp.ae_title, "host": args.host, "port": scp.port,
+                                   "allowed_calling_aets": allowed})
+        if args.host not in ("127.0.0.1", "localhost", "::1"):
+            print(f"ctbot serve: WARNING: listening on {args.host}: reachable from the network; "
+                  "the token protects the robot, the images are patient data", file=sys.stderr)
+        shown = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
+        print(f"ctbot serve: GUI http://{shown}:{web_port}/#token={token}"
+              + ("" if token_src == "generated" else f"  (token from {token_src})"), flush=True)
+        print(f"ctbot serve: DICOM SCP {scp.ae_title} on {args.host}:{scp.port} "
+              f"(calling AE titles accepted: {', '.join(allowed)})", flush=True)
+        print(f"ctbot serve: robot {'none' if robot_connect is None else args.robot}; store {store.root}", flush=True)
+        print(f"ctbot serve ready web={shown}:{web_port} dicom={args.host}:{scp.port} store={store.root}", flush=True)
+        config = uvicorn.Config(app, log_level="warning", lifespan="off", ws="websockets-sansio"
+                                if _has_ws_sansio() else "auto")
+        server = uvicorn.Server(config)
+        asyncio.run(server.serve(sockets=[sock]))
+    finally:
+        log.info("shutting down")
+        scp.close()
+        nav.close()
+        store.append_event(None, "server_stopped", {}, "system")
+        store.close()
+        if sock is not None:
+            sock.close()
+    return 0
+
+
+def _has_ws_sansio() -> bool:
+    try:
+        import uvicorn.protocols.websockets.websockets_sansio_impl  # noqa: F401
+
+        return True
+    except ImportError:
+        return False

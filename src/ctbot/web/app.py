@@ -1,0 +1,277 @@
+"""The web GUI's server: a JSON API, a WebSocket of live updates and the static GUI (FastAPI).
+
+Security by default (see ``docs/server.md``):
+
+- ``ctbot serve`` binds 127.0.0.1 unless told otherwise; the ``Host`` header must name
+  an allowed host (protection against DNS rebinding from a web page);
+- every ``/api`` request except ``GET /api/health`` and ``POST /api/estop`` needs the
+  operator token (``Authorization: Bearer <token>`` or ``X-Ctbot-Token``; the WebSocket
+  takes ``?token=``), compared in constant time. The token is not a cookie, so another
+  site's page cannot make the browser send it (no CSRF);
+- the emergency stop needs no token: it can only stop the robot, and nothing may stand
+  between an operator and stopping it. It is logged with the client's address;
+- images are addressed by SOP Instance UID (validated as a DICOM UID) and read from the
+  path the store recorded, checked to lie inside the case store: no request names a file;
+- request bodies are validated (pydantic) and ctbot errors become JSON
+  ``{"error": "..."}`` with 400 (bad input), 404 (unknown), 409 (not allowed now /
+  changed meanwhile), 422 (unreachable), 503 (robot link).
+
+API (all JSON): ``GET /api/health``, ``GET /api/status``, ``GET|POST /api/cases``,
+``GET /api/cases/{id}``, ``GET /api/cases/{id}/events``, ``GET /api/cases/{id}/export``,
+``POST /api/cases/{id}/plan``, ``POST /api/cases/{id}/confirm``,
+``POST /api/cases/{id}/event/{event}``, ``POST /api/estop``,
+``GET /api/instances/{uid}`` (geometry + overlay), ``GET /api/instances/{uid}/pixels``
+(float32 little-endian, rows × cols), ``WS /ws``.
+"""
+
+import asyncio
+import logging
+import math
+import secrets
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fastapi import Depends, FastAPI, Header, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, Field
+from starlette.middleware.trustedhost import TrustedHostMiddleware
+
+from ctbot.errors import CtbotError, InputError, RobotFault, UnreachableError
+from ctbot.workflow.machine import TransitionError
+from ctbot.workflow.store import ConflictError, check_case_id, check_uid
+
+__all__ = ["create_app", "STATIC_DIR"]
+
+log = logging.getLogger(__name__)
+
+STATIC_DIR = Path(__file__).parent / "static"
+
+
+def _jsonable(o: Any) -> Any:
+    if isinstance(o, dict):
+        return {str(k): _jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_jsonable(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return _jsonable(o.tolist())
+    if isinstance(o, np.generic):
+        return _jsonable(o.item())
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return o
+
+
+# ---------------------------------------------------------------------- request bodies
+
+class Point(BaseModel):
+    patient: list[float] | None = Field(default=None, min_length=3, max_length=3)
+    sop_instance_uid: str | None = None
+    frame: int = Field(default=0, ge=0, le=100000)
+    row: float | None = None
+    col: float | None = None
+
+class PlanBody(BaseModel):
+    entry: Point
+    target: Point
+    version: int | None = None
+
+class ConfirmBody(BaseModel):
+    plan_id: str = Field(min_length=1, max_length=64)
+
+class CaseBody(BaseModel):
+    label: str = Field(default="", max_length=200)
+
+class EventBody(BaseModel):
+    version: int | None = None
+    note: str | None = Field(default=None, max_length=500)
+
+
+def create_app(nav, *, token: str, allowed_hosts=("127.0.0.1", "localhost"), scp_info: dict | None = None):
+    """Build the FastAPI application around a started :class:`~ctbot.workflow.navigator.Navigator`.
+
+    Parameters
+    ----------
+    nav : Navigator
+    token : str
+        The operator token (at least 16 characters).
+    allowed_hosts : sequence of str
+        Values accepted in the ``Host`` header (``"*"`` accepts any).
+    scp_info : dict, optional
+        Shown by ``/api/status`` (AE title, port).
+    """
+    if not isinstance(token, str) or len(token) < 16:
+        raise InputError("the operator token must be a string of at least 16 characters")
+    app = FastAPI(title="ctbot navigation", version="1", docs_url=None, redoc_url=None, openapi_url="/api/openapi.json")
+    app.add_middleware(TrustedHostMiddleware, allowed_hosts=list(allowed_hosts))
+    app.state.nav = nav
+
+    # ------------------------------------------------------------------ errors
+
+    @app.exception_handler(CtbotError)
+    async def _ctbot_error(request: Request, exc: CtbotError):
+        if isinstance(exc, (TransitionError, ConflictError)):
+            code = 409
+        elif isinstance(exc, UnreachableError):
+            code = 422
+        elif isinstance(exc, RobotFault):
+            code = 503
+        elif isinstance(exc, InputError) and str(exc).startswith("no "):
+            code = 404
+        else:
+            code = 400
+        return JSONResponse({"error": str(exc), "kind": type(exc).__name__}, status_code=code)
+
+    # ------------------------------------------------------------------ auth
+
+    def operator(request: Request, authorization: str | None = Header(default=None),
+                 x_ctbot_token: str | None = Header(default=None)) -> str:
+        given = x_ctbot_token
+        if authorization and authorization.lower().startswith("bearer "):
+            given = authorization[7:].strip()
+        if not given or not secrets.compare_digest(given.encode(), token.encode()):
+            raise HTTPException(status_code=401, detail="operator token missing or wrong",
+                                headers={"WWW-Authenticate": "Bearer"})
+        host = request.client.host if request.client else "?"
+        return f"operator@{host}"
+
+    def to_patient(p: Point) -> list[float]:
+        if p.patient is not None:
+            if not all(math.isfinite(v) for v in p.patient):
+                raise InputError(f"`patient` must be 3 finite numbers (mm), got {p.patient}")
+            return [float(v) for v in p.patient]
+        if p.sop_instance_uid is None or p.row is None or p.col is None:
+            raise InputError("a point is either {'patient': [x, y, z]} or {'sop_instance_uid', 'row', 'col'}")
+        return nav.rc_to_patient(check_uid(p.sop_instance_uid, "sop_instance_uid"), p.frame, p.row, p.col)
+
+    # ------------------------------------------------------------------ routes
+
+    @app.get("/", include_in_schema=False)
+    def index():
+        return FileResponse(STATIC_DIR / "index.html", headers={"Cache-Control": "no-store"})
+
+    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+
+    @app.get("/api/health")
+    def health():
+        return {"ok": True}
+
+    @app.get("/api/status")
+    def status(who: str = Depends(operator)):
+        case = nav.active_case()
+        return _jsonable({"active_case": case["id"] if case else None, "robot": nav.robot_status(),
+                          "scp": scp_info or {}, "design": nav.design.name})
+
+    @app.get("/api/cases")
+    def cases(who: str = Depends(operator)):
+        return _jsonable(nav.store.cases())
+
+    @app.post("/api/cases")
+    def new_case(body: CaseBody, who: str = Depends(operator)):
+        return _jsonable(nav.new_case(body.label, actor=who))
+
+    @app.get("/api/cases/{case_id}")
+    def case(case_id: str, who: str = Depends(operator)):
+        return _jsonable(nav.case_view(check_case_id(case_id)))
+
+    @app.get("/api/cases/{case_id}/events")
+    def events(case_id: str, after: int = Query(default=0, ge=0), who: str = Depends(operator)):
+        return _jsonable(nav.store.events(check_case_id(case_id), after=after))
+
+    @app.get("/api/cases/{case_id}/export")
+    def export(case_id: str, who: str = Depends(operator)):
+        cid = check_case_id(case_id)
+        nav.store.append_event(cid, "case_exported", {"by": who}, who)
+        return JSONResponse(_jsonable(nav.store.export_case(cid)),
+                            headers={"Content-Disposition": f'attachment; filename="{cid}.json"'})
+
+    @app.post("/api/cases/{case_id}/plan")
+    def plan(case_id: str, body: PlanBody, who: str = Depends(operator)):
+        cid = check_case_id(case_id)
+        return _jsonable(nav.plan(cid, to_patient(body.entry), to_patient(body.target), actor=who,
+                                  expected_version=body.version))
+
+    @app.post("/api/cases/{case_id}/confirm")
+    def confirm(case_id: str, body: ConfirmBody, who: str = Depends(operator)):
+        nav.confirm_move(check_case_id(case_id), body.plan_id, actor=who)
+        return {"ok": True, "phase": "positioning"}
+
+    @app.post("/api/cases/{case_id}/event/{event}")
+    def operator_event(case_id: str, event: str, body: EventBody | None = None, who: str = Depends(operator)):
+        body = body or EventBody()
+        case = nav.operator_event(check_case_id(case_id), event, actor=who,
+                                  payload={"note": body.note} if body.note else None, expected_version=body.version)
+        return _jsonable({"ok": True, "phase": case["phase"], "version": case["version"]})
+
+    @app.post("/api/estop")
+    def estop(request: Request, case_id: str | None = Query(default=None)):
+        host = request.client.host if request.client else "?"
+        return _jsonable(nav.emergency_stop(check_case_id(case_id) if case_id else None, actor=f"estop@{host}"))
+
+    @app.get("/api/instances/{sop_uid}")
+    def instance(sop_uid: str, frame: int = Query(default=0, ge=0, le=100000), who: str = Depends(operator)):
+        uid = check_uid(sop_uid, "sop_instance_uid")
+        inst = nav.store.instance(uid)
+        slc = nav.slice_of(uid, frame)
+        reg = nav.store.registration(uid) or {}
+        out = {"instance": inst, "frame": frame, "rows": slc.shape[0], "cols": slc.shape[1],
+               "pixel_spacing": list(slc.pixel_spacing), "patient_T_slice": slc.patient_T_slice,
+               "modality": slc.modality, "is_hu": slc.is_hu, "registration": None, "control": reg.get("control")}
+        frames = reg.get("frames") or []
+        if frame < len(frames):
+            fr = frames[frame]
+            ov = {k: fr.get(k) for k in ("status", "reason", "n_rods", "rods_expected", "rms_residual_mm",
+                                         "rms_residual_px", "predicted_tre_mm", "matches", "unmatched_spots")}
+            ov["predicted"] = []
+            if fr.get("fid_T_slice") is not None:
+                xy, inside, _ = nav.design.intersect_plane(np.asarray(fr["fid_T_slice"], float))
+                sp = slc.pixel_spacing
+                for rod, (x, y), ins in zip(nav.design.ids, xy, inside):
+                    if np.all(np.isfinite([x, y])):
+                        ov["predicted"].append({"rod": rod, "row": y / sp[0], "col": x / sp[1], "inside": bool(ins)})
+            out["registration"] = ov
+        return _jsonable(out)
+
+    @app.get("/api/instances/{sop_uid}/pixels")
+    def pixels(sop_uid: str, frame: int = Query(default=0, ge=0, le=100000), who: str = Depends(operator)):
+        slc = nav.slice_of(check_uid(sop_uid, "sop_instance_uid"), frame)
+        data = np.ascontiguousarray(slc.pixels, dtype="<f4").tobytes()
+        return Response(data, media_type="application/octet-stream",
+                        headers={"X-Rows": str(slc.shape[0]), "X-Cols": str(slc.shape[1]),
+                                 "Cache-Control": "private, max-age=3600"})
+
+    # ------------------------------------------------------------------ live updates
+
+    @app.websocket("/ws")
+    async def ws(websocket: WebSocket, token_q: str | None = Query(default=None, alias="token")):
+        if not token_q or not secrets.compare_digest(token_q.encode(), token.encode()):
+            await websocket.close(code=4401)
+            return
+        await websocket.accept()
+        loop = asyncio.get_running_loop()
+        q: asyncio.Queue = asyncio.Queue(maxsize=1000)
+
+        def push(msg: dict) -> None:
+            def put() -> None:
+                if q.full():
+                    q.get_nowait()  # drop the oldest: the GUI reloads state on each message anyway
+                q.put_nowait(msg)
+
+            loop.call_soon_threadsafe(put)
+
+        off = nav.listen(push)
+        try:
+            case = nav.active_case()
+            await websocket.send_json(_jsonable({"type": "hello", "active_case": case["id"] if case else None,
+                                                 "robot": nav.robot_status()}))
+            while True:
+                msg = await q.get()
+                await websocket.send_json(_jsonable(msg))
+        except (WebSocketDisconnect, RuntimeError):
+            pass
+        finally:
+            off()
+
+    return app
