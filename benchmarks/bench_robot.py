@@ -28,8 +28,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from ctbot.net import brp
-from ctbot.net.brp import Command
-from ctbot.net.igtl import Connection, StatusMessage, StringMessage, encode
+from ctbot.net.igtl import Connection, StatusMessage, encode
 from ctbot.net.robot_client import RobotClient
 from ctbot.net.robot_sim import RobotSimServer
 from ctbot.robot import builtin_geometry, fk, guide_frame, home_joints, ik, ik_batch, task_coordinates

@@ -47,7 +47,7 @@ from ctbot.errors import UnreachableError
 from ctbot.net import brp
 from ctbot.net.brp import Code, Command, Sub
 from ctbot.net.igtl import (DEFAULT_MAX_BODY_SIZE, ConnectionClosed, Connection, FatalProtocolError, Message,
-                            QueryMessage, RawMessage, StringMessage, TransformMessage, wire_type)
+                            QueryMessage, RawMessage, TransformMessage, wire_type)
 from ctbot.robot.geometry import RobotGeometry, load_geometry
 from ctbot.robot.kinematics import fk, guide_frame, home_joints, ik
 from ctbot.robot.motion import TrapezoidProfile, check_path, plan_trapezoid
