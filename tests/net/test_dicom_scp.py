@@ -1,0 +1,130 @@
+"""The DICOM Storage SCP against a real DICOM peer (dcmtk's storescu / echoscu) and pynetdicom.
+
+A 300-slice simulated series goes through storescu: every slice acknowledged is stored
+(file bytes hashed as received), every one is registered, none is lost.
+"""
+
+import hashlib
+import shutil
+import subprocess
+
+import pytest
+
+from ctbot.fiducial import builtin_design
+from ctbot.net.dicom_scp import StorageSCP, send_files
+from ctbot.workflow.navigator import Navigator
+from ctbot.workflow.store import CaseStore
+
+pytestmark = pytest.mark.skipif(shutil.which("storescu") is None, reason="dcmtk (storescu) not installed")
+
+
+@pytest.fixture(scope="module")
+def series300(tmp_path_factory):
+    from ctbot.imaging.dicom_write import write_series
+    from ctbot.imaging.simulate import simulate_series
+
+    d = tmp_path_factory.mktemp("series")
+    vol = simulate_series(builtin_design(), n_slices=300, spacing_mm=0.5, seed=11, shape=(192, 192), supersample=2)
+    paths = write_series([v[0] for v in vol], d, sidecar=False)
+    n_cut = sum(len(t.spots) >= 5 for _, t in vol)
+    return paths, n_cut
+
+
+@pytest.fixture
+def server(tmp_path):
+    store = CaseStore(tmp_path / "store")
+    nav = Navigator(store, builtin_design()).start()
+    scp = StorageSCP(nav.receive_instance, port=0, allowed_calling_aets=["SCANNER"],
+                     on_event=lambda k, p: store.append_event(None, k, p, "scp")).start()
+    yield store, nav, scp
+    scp.close()
+    nav.close()
+    store.close()
+
+
+def _storescu(port, paths, aet="SCANNER"):
+    return subprocess.run(["storescu", "-aet", aet, "-aec", "CTBOT", "127.0.0.1", str(port), *map(str, paths)],
+                          capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.slow
+def test_storescu_300_slices_all_stored_and_registered(server, series300):
+    store, nav, scp = server
+    paths, n_cut = series300
+    r = _storescu(scp.port, paths)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert scp.n_stored == 300 and scp.n_failed == 0
+    assert nav.wait_idle(120)
+    case = nav.active_case()
+    insts = store.instances(case["id"])
+    assert len(insts) == 300
+    from pydicom import dcmread
+    sent = {str(dcmread(p, stop_before_pixels=True).SOPInstanceUID) for p in paths}
+    assert {i["sop_uid"] for i in insts} == sent
+    for i in insts[::37]:  # the stored bytes are the bytes received, and their hash is logged
+        assert hashlib.sha256(store.instance_path(i["sop_uid"]).read_bytes()).hexdigest() == i["sha256"]
+    regs = store.registrations(case["id"])
+    assert len(regs) == 300  # every slice registered (most do not cut the fiducial: failed, with a reason)
+    n_ok = sum(s == "ok" for s in regs.values())
+    assert n_ok >= 0.8 * n_cut and n_ok > 20
+    assert case["phase"] == "planning" and case["data"]["registration"]["n_rods"] == 6
+    kinds = [e["kind"] for e in store.events(case["id"])]
+    assert kinds.count("image_received") == 300 and kinds.count("registration") == 300
+    assert store.verify_audit() == (True, None)
+
+
+def test_echoscu_answers(server):
+    store, _, scp = server
+    r = subprocess.run(["echoscu", "-aet", "SCANNER", "-aec", "CTBOT", "127.0.0.1", str(scp.port)],
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0, r.stderr
+    assert "echo" in [e["kind"] for e in store.events()]
+
+
+def test_unknown_calling_ae_is_refused_and_logged(server, series300):
+    store, _, scp = server
+    r = _storescu(scp.port, series300[0][:2], aet="INTRUDER")
+    assert r.returncode != 0
+    assert "Calling AE Title Not Recognized" in r.stderr
+    r = subprocess.run(["echoscu", "-aet", "INTRUDER", "-aec", "CTBOT", "127.0.0.1", str(scp.port)],
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode != 0
+    assert store.cases() == [] and scp.n_stored == 0
+    rej = [e for e in store.events() if e["kind"] == "association_rejected"]
+    assert len(rej) == 2 and rej[0]["payload"]["calling_ae"] == "INTRUDER"
+
+
+def test_wrong_called_ae_is_refused(server, series300):
+    _, _, scp = server
+    r = subprocess.run(["echoscu", "-aet", "SCANNER", "-aec", "NOTCTBOT", "127.0.0.1", str(scp.port)],
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode != 0 and "Called AE Title Not Recognized" in r.stderr
+
+
+def test_non_image_sop_class_is_not_negotiated(server, tmp_path):
+    _, _, scp = server
+    from pydicom.dataset import Dataset, FileMetaDataset
+    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+
+    ds = Dataset()
+    ds.SOPClassUID = "1.2.840.10008.5.1.4.1.1.7"  # Secondary Capture
+    ds.SOPInstanceUID = generate_uid()
+    ds.file_meta = FileMetaDataset()
+    ds.file_meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    ds.file_meta.MediaStorageSOPClassUID = ds.SOPClassUID
+    ds.file_meta.MediaStorageSOPInstanceUID = ds.SOPInstanceUID
+    p = tmp_path / "sc.dcm"
+    ds.save_as(p, enforce_file_format=True)
+    r = _storescu(scp.port, [p])
+    assert r.returncode != 0 or "No presentation context" in r.stderr or "no acceptable" in r.stderr.lower()
+    assert scp.n_stored == 0
+
+
+def test_resending_the_same_instance_is_acknowledged_once_stored(server, series300):
+    store, nav, scp = server
+    p = series300[0][150]
+    assert send_files([p], "127.0.0.1", scp.port) == [0]
+    assert send_files([p], "127.0.0.1", scp.port) == [0]
+    nav.wait_idle(30)
+    case = nav.active_case()
+    assert len(store.instances(case["id"])) == 1

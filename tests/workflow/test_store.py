@@ -1,0 +1,141 @@
+"""The case store: durable instances, append-only hash-chained audit log, path safety, validation."""
+
+import json
+import sqlite3
+
+import pytest
+
+from ctbot.errors import InputError
+from ctbot.workflow.store import CaseStore, ConflictError, check_case_id, check_uid
+
+CT = "1.2.840.10008.5.1.4.1.1.2"
+
+
+def _bytes(tag: int) -> bytes:
+    return b"\0" * 128 + b"DICM" + bytes([tag]) * 200
+
+
+@pytest.fixture
+def store(tmp_path):
+    s = CaseStore(tmp_path / "store")
+    yield s
+    s.close()
+
+
+def test_instance_is_stored_indexed_and_audited(store):
+    case = store.create_case("c1")
+    inst, new = store.put_instance(case["id"], _bytes(1), sop_uid="1.2.3.4", sop_class_uid=CT, series_uid="1.2.3",
+                                   instance_number=7, calling_ae="SCANNER")
+    assert new
+    p = store.instance_path("1.2.3.4")
+    assert p.read_bytes() == _bytes(1)
+    assert p.parent == store.root / "cases" / case["id"]
+    ev = store.events(case["id"])[-1]
+    assert ev["kind"] == "image_received"
+    assert ev["payload"]["sop_instance_uid"] == "1.2.3.4"
+    import hashlib
+    assert ev["payload"]["sha256"] == hashlib.sha256(_bytes(1)).hexdigest() == inst["sha256"]
+    assert [i["sop_uid"] for i in store.instances(case["id"])] == ["1.2.3.4"]
+    assert not list(p.parent.glob(".tmp-*"))
+
+
+def test_duplicate_same_bytes_is_idempotent_other_bytes_refused(store):
+    case = store.create_case()
+    store.put_instance(case["id"], _bytes(1), sop_uid="1.2.3.4", sop_class_uid=CT)
+    _, new = store.put_instance(case["id"], _bytes(1), sop_uid="1.2.3.4", sop_class_uid=CT)
+    assert not new
+    with pytest.raises(ConflictError, match="already stored with other content"):
+        store.put_instance(case["id"], _bytes(2), sop_uid="1.2.3.4", sop_class_uid=CT)
+    assert store.instance_path("1.2.3.4").read_bytes() == _bytes(1)
+    kinds = [e["kind"] for e in store.events(case["id"])]
+    assert kinds.count("image_received") == 1 and "image_duplicate" in kinds and "image_conflict" in kinds
+
+
+@pytest.mark.parametrize("bad", ["../../etc/passwd", "1.2.03", "1..2", "", "1.2.3/4", "a.b", "1" * 65])
+def test_uids_from_the_network_are_validated(store, bad):
+    case = store.create_case()
+    with pytest.raises(InputError, match="must be a DICOM UID"):
+        store.put_instance(case["id"], _bytes(1), sop_uid=bad, sop_class_uid=CT)
+    assert not any((store.root / "cases" / case["id"]).iterdir())
+    with pytest.raises(InputError, match="DICOM UID"):
+        check_uid(bad)
+
+
+def test_case_ids_are_checked():
+    with pytest.raises(InputError, match="case id must look like"):
+        check_case_id("../x")
+
+
+def test_audit_log_is_append_only_and_tamper_evident(store):
+    case = store.create_case()
+    for i in range(5):
+        store.append_event(case["id"], "note", {"i": i}, "operator")
+    assert store.verify_audit() == (True, None)
+    db = sqlite3.connect(store.db_path)
+    with pytest.raises(sqlite3.DatabaseError, match="append-only"):
+        db.execute("UPDATE events SET payload='{}' WHERE seq=3")
+    with pytest.raises(sqlite3.DatabaseError, match="append-only"):
+        db.execute("DELETE FROM events WHERE seq=3")
+    # someone drops the triggers and edits a row behind the store's back: the chain says so
+    db.execute("DROP TRIGGER events_no_update")
+    db.execute("UPDATE events SET payload=? WHERE seq=3", (json.dumps({"i": 99}),))
+    db.commit()
+    db.close()
+    ok, why = store.verify_audit()
+    assert not ok and "event 3" in why
+
+
+def test_state_survives_reopening(tmp_path):
+    s = CaseStore(tmp_path / "st")
+    case = s.create_case("x")
+    s.update_case(case["id"], expected_version=case["version"], phase="planning", data={"a": 1},
+                  event=("transition", {"to": "planning"}, "t"))
+    s.put_instance(case["id"], _bytes(3), sop_uid="1.5", sop_class_uid=CT)
+    s.close()
+    s2 = CaseStore(tmp_path / "st")
+    c2 = s2.case(case["id"])
+    assert c2["phase"] == "planning" and c2["data"] == {"a": 1} and c2["version"] == 1
+    assert s2.unregistered()[0]["sop_uid"] == "1.5"
+    assert s2.verify_audit() == (True, None)
+    assert s2._db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    assert s2._db.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
+    s2.close()
+
+
+def test_stale_version_is_refused(store):
+    case = store.create_case()
+    store.update_case(case["id"], expected_version=0, data={"k": 1})
+    with pytest.raises(ConflictError, match="changed meanwhile"):
+        store.update_case(case["id"], expected_version=0, data={"k": 2})
+    assert store.case(case["id"])["data"]["k"] == 1
+
+
+def test_registration_and_case_update_are_one_transaction(store):
+    case = store.create_case()
+    store.put_instance(case["id"], _bytes(1), sop_uid="1.9", sop_class_uid=CT)
+    with pytest.raises(ConflictError):
+        store.put_registration("1.9", {"status": "ok"}, case_update=dict(expected_version=42, phase="planning"))
+    assert store.registration("1.9") is None  # rolled back with the case update
+    assert store.case(case["id"])["phase"] == "setup"
+    store.put_registration("1.9", {"status": "ok"}, case_update=dict(expected_version=0, phase="planning"))
+    assert store.registration("1.9") == {"status": "ok"} and store.case(case["id"])["phase"] == "planning"
+
+
+def test_export_case_is_json(store):
+    case = store.create_case()
+    store.put_instance(case["id"], _bytes(1), sop_uid="1.9", sop_class_uid=CT)
+    store.put_registration("1.9", {"status": "failed", "reason": "no rods"})
+    ex = json.loads(json.dumps(store.export_case(case["id"])))
+    assert ex["case"]["id"] == case["id"] and ex["registrations"]["1.9"]["reason"] == "no rods"
+    assert [e["kind"] for e in ex["events"]] == ["case_created", "image_received", "registration"]
+    assert ex["audit_chain"]["ok"]
+
+
+def test_orphan_temporaries_are_removed_at_start(tmp_path):
+    s = CaseStore(tmp_path / "st")
+    case = s.create_case()
+    orphan = s.root / "cases" / case["id"] / ".tmp-1.2-abcd"
+    orphan.write_bytes(b"partial")
+    s.close()
+    CaseStore(tmp_path / "st").close()
+    assert not orphan.exists()
