@@ -118,7 +118,7 @@ def test_rms_gate_fires_on_misfit():
     T = np.eye(4)
     T[:3, 3] = [-90.0, -80.0, 20.0]
     rc = _rc(d, T, (0.5, 0.5), rng, sigma_px=0.3)  # noisy: 0.15 mm per axis
-    res = register_spots(rc, (0.5, 0.5), d, sigma_px=0.3, gate=QualityGate(max_rms_mm=0.05, max_tre_mm=100))
+    res = register_spots(rc, (0.5, 0.5), d, sigma_px=0.3, max_sigma_px=1.0, gate=QualityGate(max_rms_mm=0.05, max_tre_mm=100))
     assert res.status == "failed" and "RMS misfit" in res.reason
 
 

@@ -64,6 +64,7 @@ log = logging.getLogger(__name__)
 
 DEFAULT_SIGMA_PX = 0.15
 SIGMA_FLOOR_PX = 0.02
+MAX_SIGMA_PX = 0.25  # spots less precise than this are not rod cuts (fragments of bone, streaks)
 NOISE_RESCALE_CHI2 = 4.0  # reduced chi² above which the detector's sigma is rescaled from the data
 NOISE_RESCALE_MAX = 20.0  # ... by at most this factor
 AMBIGUITY_DELTA_CHI2 = 25.0  # a rival within this chi² of the best is "equally good" (5σ evidence otherwise)
@@ -164,6 +165,7 @@ def register_spots(
     prior_tol_deg: float = 20.0,
     gate_sigma: float = 4.0,
     ambiguity_delta_chi2: float = AMBIGUITY_DELTA_CHI2,
+    max_sigma_px: float = MAX_SIGMA_PX,
     input_name: str = "",
     timing_ms: dict | None = None,
 ) -> RegistrationResult:
@@ -187,6 +189,10 @@ def register_spots(
     ambiguity_delta_chi2 : float
         A rival with as many rods and a chi² within this of the best makes the result
         ``ambiguous``.
+    max_sigma_px : float
+        Spots whose own centroid uncertainty exceeds this (px) are not considered as
+        rod cuts (a rod cut is a compact, high-contrast spot: ~0.01-0.05 px; fragments
+        of bone edges or streaks come at 0.3-1 px). They are reported unmatched.
 
     Returns
     -------
@@ -217,8 +223,9 @@ def register_spots(
             raise InputError("`sigma_px` must be finite and non-negative")
     sig_px = np.maximum(sig_px, SIGMA_FLOOR_PX)
     spacing_xy = np.array([sp[1], sp[0]])
-    xy = rc[:, ::-1] * spacing_xy
-    sig_xy = sig_px[:, None] * spacing_xy[None, :]
+    cand = np.flatnonzero(sig_px <= max_sigma_px)  # spots that may be rod cuts
+    xy = rc[cand, ::-1] * spacing_xy
+    sig_xy = sig_px[cand, None] * spacing_xy[None, :]
     if prior is None:
         prior = make_prior(P, z_axis_patient=prior_z, z_angle_deg=prior_z_angle_deg,
                            approx_patient_T_fid=approx_patient_T_fid, tol_mm=prior_tol_mm, tol_deg=prior_tol_deg)
@@ -261,8 +268,8 @@ def register_spots(
         if outcome.rejected_by_prior:
             res.reason = (f"Fiducial poses were found but none agrees with the prior given "
                           f"({outcome.rejected_by_prior} rejected); check the prior.")
-        elif n < 4:
-            res.reason = (f"Only {n} bright spot(s) found in the slice; at least 4 rod cross-sections of the "
+        elif len(cand) < 4:
+            res.reason = (f"Only {len(cand)} bright spot(s) found in the slice; at least 4 rod cross-sections of the "
                           f"fiducial are needed. Is the fiducial in this slice?")
         else:
             res.reason = (f"The {n} bright spots found do not match the fiducial '{design.name}' "
@@ -271,7 +278,7 @@ def register_spots(
         return finish(res)
 
     # the chosen interpretation, described
-    _describe(res, design, best, rc, xy, sp, P, gate)
+    _describe(res, design, best, rc, cand, sp, P, gate)
     rivals = [h for h in outcome.hypotheses[1:]
               if h.n_rods == best.n_rods and h.chi2 <= best.chi2 + ambiguity_delta_chi2
               and h.refinement.rms_mm <= gate.max_rms_mm]
@@ -302,10 +309,10 @@ def register_spots(
     return finish(res)
 
 
-def _describe(res, design, hyp, rc, xy, sp, P, gate) -> None:
+def _describe(res, design, hyp, rc, cand, sp, P, gate) -> None:
     ref = hyp.refinement
     S = ref.slice_T_fid
-    rods, spots = hyp.rods, hyp.spots
+    rods, spots = hyp.rods, cand[hyp.spots]  # spot indices into rc
     res.n_rods = hyp.n_rods
     _, _, inside = predict_spots(design, S)
     res.rods_expected = int(np.sum(inside))

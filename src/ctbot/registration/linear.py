@@ -174,6 +174,42 @@ def _solve_t(A, b, R):
     return np.linalg.lstsq(A[:, 6:], rhs, rcond=None)[0]
 
 
+def _cubic_roots_real(a, b, c, d):
+    """Real parts of the roots of a x³ + b x² + c x + d (shape (...,) -> (..., 3)), vectorised.
+
+    Three real roots: trigonometric form. One real root: Cardano, and the real part of
+    the complex pair repeated (a harmless extra candidate). Near-zero ``a``: the roots
+    of the quadratic. Callers polish with Newton steps.
+    """
+    a = np.asarray(a, float)
+    small = np.abs(a) < 1e-14 * (np.abs(b) + np.abs(c) + np.abs(d) + 1e-300)
+    aa = np.where(small, 1.0, a)
+    B, C, Dd = b / aa, c / aa, d / aa
+    p = C - B * B / 3
+    q = 2 * B**3 / 27 - B * C / 3 + Dd
+    disc = (q / 2) ** 2 + (p / 3) ** 3
+    shift = -B / 3
+    # three real roots (disc <= 0)
+    m = 2 * np.sqrt(np.maximum(-p / 3, 0.0))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        arg = np.where(m > 0, 3 * q / (np.where(m > 0, m, 1.0) * p) , 0.0)
+    theta = np.arccos(np.clip(arg, -1, 1)) / 3
+    trig = np.stack([m * np.cos(theta - 2 * np.pi * k / 3) for k in range(3)], axis=-1) + shift[..., None]
+    # one real root (disc > 0)
+    sd = np.sqrt(np.maximum(disc, 0.0))
+    u = np.cbrt(-q / 2 + sd)
+    w = np.cbrt(-q / 2 - sd)
+    r1 = u + w + shift
+    re = -(u + w) / 2 + shift
+    card = np.stack([r1, re, re], axis=-1)
+    roots = np.where((disc > 0)[..., None], card, trig)
+    # degenerate leading coefficient: quadratic b x² + c x + d
+    bb = np.where(np.abs(b) > 1e-300, b, 1.0)
+    qd = np.sqrt(np.maximum(c * c - 4 * b * d, 0.0))
+    quad = np.stack([(-c + qd) / (2 * bb), (-c - qd) / (2 * bb), -c / (2 * bb)], axis=-1)
+    return np.where(small[..., None], quad, roots)
+
+
 def _best_gamma(x0, v):
     """γ minimising the squared violation of all three orthonormality constraints.
 
@@ -198,18 +234,9 @@ def _best_gamma(x0, v):
     c2 = np.sum(w * (be * be + 2 * al * ka), -1)
     c1 = np.sum(w * 2 * be * ka, -1)
     c0 = np.sum(w * ka * ka, -1)
-    # f' = 4 c4 γ³ + 3 c3 γ² + 2 c2 γ + c1: roots via companion matrix
-    lead = 4 * c4
-    safe = np.where(np.abs(lead) > 1e-300, lead, 1.0)
-    p2, p1, p0 = 3 * c3 / safe, 2 * c2 / safe, c1 / safe
-    comp = np.zeros(x0.shape[:-1] + (3, 3))
-    comp[..., 0, 0] = -p2
-    comp[..., 0, 1] = -p1
-    comp[..., 0, 2] = -p0
-    comp[..., 1, 0] = 1.0
-    comp[..., 2, 1] = 1.0
-    roots = np.linalg.eigvals(comp)
-    g = roots.real  # complex pairs: the real part is a harmless extra candidate
+    # f' = 4 c4 γ³ + 3 c3 γ² + 2 c2 γ + c1 = 0: the three (real parts of the) roots in
+    # closed form (Cardano / trigonometric), vectorised
+    g = _cubic_roots_real(4 * c4, 3 * c3, 2 * c2, c1)
     # polish every stationary point: Newton on f' (eigenvalue roots are good to ~1e-8)
     C = [c[..., None] for c in (c4, c3, c2, c1, c0)]
     for _ in range(3):

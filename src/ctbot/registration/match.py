@@ -38,8 +38,8 @@ Computer*, 1990, cut at depth 4 and finished by prediction):
 
 Tolerances come from the data: ``σ`` is the detector's centroid noise per spot
 (mm along slice x and y, from ``sigma_px`` × pixel spacing) with a floor; the pair
-tolerance is ``τ = 4·√2·σ_max``; the verification tolerance for a 4-point hypothesis
-is ``max(10·σ_max, rod radius)`` (the minimal solution extrapolates noise; two real
+tolerance of spots a, b is ``τ_ab = 4·sqrt(σ_a² + σ_b²)``; the verification tolerance
+of spot a for a 4-point hypothesis is ``max(10·σ_a, rod radius)`` (the minimal solution extrapolates noise; two real
 spots are never closer than a rod diameter); the final gate is ``gate_sigma`` (4)
 Mahalanobis units under the refined pose's predicted-spot covariance plus the spot
 noise. In all tolerances σ includes, in quadrature, ``model_sigma_mm`` (0.03 mm:
@@ -307,7 +307,7 @@ def _quads_for(comp, quad):
 def _assign_nearest(pred_xy, pred_ok, xy, tol):
     """Batch: for each hypothesis and rod, the nearest spot within tol (or -1), one spot per rod.
 
-    pred_xy (H, m, 2), pred_ok (H, m), xy (n, 2). Conflicts (one spot nearest to two rods)
+    pred_xy (H, m, 2), pred_ok (H, m), xy (n, 2), tol (n,) per spot. Conflicts (one spot nearest to two rods)
     keep the closer rod.
     """
     H, m, _ = pred_xy.shape
@@ -317,7 +317,7 @@ def _assign_nearest(pred_xy, pred_ok, xy, tol):
     nearest = np.argmin(D2, axis=2)
     dist = np.sqrt(np.take_along_axis(D2, nearest[:, :, None], 2)[:, :, 0])
     dist = np.where(pred_ok & np.isfinite(dist), dist, np.inf)
-    assign = np.where(dist <= tol, nearest, -1)
+    assign = np.where(dist <= tol[nearest], nearest, -1)
     # resolve conflicts: a spot claimed by two rods goes to the closer one
     for r1 in range(m):
         for r2 in range(r1 + 1, m):
@@ -466,13 +466,13 @@ def match_spots(
     tab = design_tables(design)
     design = tab.fast
     sig_gate = np.sqrt(sig**2 + float(model_sigma_mm) ** 2)
-    smax = float(np.max(sig_gate))
-    tau = 4 * np.sqrt(2) * smax
+    s_spot = np.max(sig_gate, axis=1)  # (n,) per spot, the larger axis
     radius = float(np.min(design.diameters)) / 2
-    tol_verify = max(10 * smax, radius)
+    tol_verify = np.maximum(10 * s_spot, radius)  # (n,) per spot
     margin = float(np.max(design.diameters)) / 2
 
     D = np.linalg.norm(xy[:, None] - xy[None], axis=2)
+    tau = 4 * np.sqrt(s_spot[:, None] ** 2 + s_spot[None, :] ** 2)  # (n, n) per pair
     np.fill_diagonal(D, np.nan)
     with np.errstate(invalid="ignore"):
         comp = (D[None, None] >= tab.dmin[:, :, None, None] - tau) & (D[None, None] <= tab.dmax[:, :, None, None] + tau)
@@ -503,7 +503,7 @@ def match_spots(
     for h in ranked:
         if h.n_rods < min_rods:
             continue
-        if any(_pose_distance_mm(design, h.slice_T_fid, g.slice_T_fid) < max(tol_verify, 1.0) for g in distinct):
+        if any(_pose_distance_mm(design, h.slice_T_fid, g.slice_T_fid) < 1.0 for g in distinct):
             continue
         distinct.append(h)
     out.hypotheses = distinct

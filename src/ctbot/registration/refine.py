@@ -318,8 +318,9 @@ def refine_pose(
                 improved = True
                 break
             mu *= 10
-        small_step = improved and (np.linalg.norm(step[:3]) < 1e-10 and np.linalg.norm(step[3:]) < 1e-8)
-        if not improved or small_step or (improved and rel < 1e-12):
+        # converged when the step moves points 100 mm away by < 1e-7 mm, or the cost stalls
+        small_step = improved and (100 * np.linalg.norm(step[:3]) + np.linalg.norm(step[3:]) < 1e-7)
+        if not improved or small_step or (improved and rel < 1e-10):
             converged = True
             break
     H = Jw.T @ Jw
