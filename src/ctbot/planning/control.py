@@ -291,7 +291,9 @@ def detect_needle(slices, entry_patient, target_patient, *, roi_mm: float = 10.0
             W.append(np.ones(1))
     P, W = np.vstack(P), np.concatenate(W)
     c, axis = _principal_axis(P, W, d)
-    if lines and (len(lines) == len(seen) or len(seen) == 1):
+    spots = [f for f in seen if f.kind == "spot"]
+    keep = _consensus(spots, d) if len(spots) >= 2 else []
+    if lines and (len(lines) == len(seen) or len(seen) == 1 or len(keep) < 2):
         # in-plane needle: the line that reaches farthest along the axis holds the tip
         far = max(lines, key=lambda f: float(((f.points_patient - c) @ axis).max()))
         ct = slices[far.index]
@@ -299,11 +301,13 @@ def detect_needle(slices, entry_patient, target_patient, *, roi_mm: float = 10.0
             _, axis = _principal_axis(far.points_patient, far.weights, d)
         tip = _edge_tip(ct, far, axis, threshold_hu)
         n = ct.patient_T_slice[:3, 2]
-        cov = (thickness[far.index] ** 2 / 12) * np.outer(n, n) + 0.2**2 * np.outer(axis, axis) + 0.05**2 * np.eye(3)
+        # along the axis: the clipped 50 % edge reads ~0.3 mm deep (docs/planning.md)
+        cov = (thickness[far.index] ** 2 / 12) * np.outer(n, n) + 0.35**2 * np.outer(axis, axis) + 0.05**2 * np.eye(3)
         return NeedleObservation("line", tip, axis, None, cov, seen)
-    # spots over a series. Robust start: drop centroids off the common line one by one
-    spots = [f for f in seen if f.kind == "spot"]
-    keep = _consensus(spots, d)
+    # spots over a series: centroids on one common line (consensus), then refined
+    if len(keep) < 2:
+        sn = min(spots, key=lambda f: f.distance_to_plan_mm)
+        return NeedleObservation("spot", None, None, sn.centroid_patient, np.full((3, 3), np.nan), [sn])
     P = np.array([f.centroid_patient for f in keep])
     c, axis = _principal_axis(P, np.ones(len(P)), d)
     # then re-measure every slice within a small radius of the fitted line (rods and
