@@ -270,6 +270,14 @@ def refine_pose(
     T = np.asarray(slice_T_fid0, float).copy()
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise InputError(f"`slice_T_fid0` must be a finite (4, 4) transform, got shape {T.shape}")
+    # Work in the slice frame shifted to the spots' centroid (still z = 0): rotations then
+    # turn about the fiducial, not about pixel (0, 0) 100-200 mm away, which decouples
+    # rotation from translation (a well-conditioned problem and a meaningful damping).
+    c2 = xy.mean(axis=0)
+    shift = np.eye(4)
+    shift[:2, 3] = c2
+    xy = xy - c2
+    T[:2, 3] -= c2
     L = design.lengths[rods]
     margin = design.diameters[rods] / 2 if extent_margin_mm is None else np.full(K, float(extent_margin_mm))
     sig_lam = float(np.min(sig)) / 100  # stiffness of the extent penalty (hinge, 100x the spot weight)
@@ -297,12 +305,18 @@ def refine_pose(
         # scale-invariant damping (Marquardt): mu * diag(H)
         D = np.diag(np.maximum(np.diag(H), 1e-12))
         improved = False
+        small_step = False
         for _ in range(10):
             try:
                 step = -np.linalg.solve(H + mu * D, g)
             except np.linalg.LinAlgError:
                 mu *= 10
                 continue
+            # predicted decrease of the quadratic model; negligible: we are at the optimum
+            pred = -(g @ step) - 0.5 * (step @ H @ step)
+            if pred <= 1e-12 * cost + 1e-300 or 100 * np.linalg.norm(step[:3]) + np.linalg.norm(step[3:]) < 1e-7:
+                small_step = True
+                break
             Tn = se3_exp_update(T, step)
             try:
                 wn, Jwn, hn, Jhn, rn, lamn = cost_terms(Tn)
@@ -318,9 +332,7 @@ def refine_pose(
                 improved = True
                 break
             mu *= 10
-        # converged when the step moves points 100 mm away by < 1e-7 mm, or the cost stalls
-        small_step = improved and (100 * np.linalg.norm(step[:3]) + np.linalg.norm(step[3:]) < 1e-7)
-        if not improved or small_step or (improved and rel < 1e-10):
+        if small_step or not improved or rel < 1e-10:
             converged = True
             break
     H = Jw.T @ Jw
@@ -328,6 +340,10 @@ def refine_pose(
         cov = np.linalg.inv(H)
     except np.linalg.LinAlgError:
         cov = np.full((6, 6), np.inf)
+    # back to the slice frame: the pose, and the covariance of the perturbation about its origin
+    T = shift @ T
+    Ad = adjoint(shift)
+    cov = Ad @ cov @ Ad.T
     dof = 2 * K - 6
     chi2 = float(w @ w)
     if scale_cov_by_residual and dof > 0:
