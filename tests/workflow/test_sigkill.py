@@ -81,10 +81,12 @@ def test_sigkill_mid_series_loses_nothing_acknowledged(tmp_path):
         assoc.release()
         cid = _wait(lambda: _get(base, "/api/status")["active_case"])
         view = _wait(lambda: (lambda v: v if v["case"]["phase"] == "planning" else None)(_get(base, f"/api/cases/{cid}")))
-        T = np.asarray(view["case"]["data"]["registration"]["patient_T_fid"])
+        T = np.asarray(view["case"]["data"]["registration"]["patient_T_fid"]) @ np.linalg.inv(
+            builtin_design().base_T_fid)  # patient_T_base
         to_p = lambda p: (T[:3, :3] @ p + T[:3, 3]).tolist()  # noqa: E731
         plan = _post(base, f"/api/cases/{cid}/plan", {"entry": {"patient": to_p(np.array([0, 0, 2.0]))},
                                                      "target": {"patient": to_p(np.array([3, -2, 70.0]))}})
+        assert plan["status"] == "ok", plan["reason"]
         # 2. the rest of the series; SIGKILL after 60 acknowledgements, while slices keep coming
         assoc = ae.associate("127.0.0.1", dport, ae_title="CTBOT")
         acked = [str(ds.SOPInstanceUID) for ds in first]

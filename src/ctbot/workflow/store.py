@@ -149,8 +149,21 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def _finite(obj: Any) -> Any:
+    """NaN and infinities become None (JSON has no such numbers); numpy becomes Python."""
+    if isinstance(obj, dict):
+        return {str(k): _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    if hasattr(obj, "tolist") and not isinstance(obj, (str, bytes)):
+        return _finite(obj.tolist())
+    if isinstance(obj, float) and (obj != obj or obj in (float("inf"), float("-inf"))):
+        return None
+    return obj
+
+
 def _canonical(obj: Any) -> str:
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=False, default=_json_default)
+    return json.dumps(_finite(obj), sort_keys=True, separators=(",", ":"), allow_nan=False, default=_json_default)
 
 
 def _json_default(o: Any) -> Any:

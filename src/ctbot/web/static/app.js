@@ -376,3 +376,14 @@ function start() {
   refreshCase().catch(showErr);
 }
 start();
+
+// test and automation hook: client (page) coordinates of image pixel (row, col) of the shown slice
+window.ctbot = {
+  state: S,
+  rcToClient(r, c) {
+    const it = current(); if (!it) return null;
+    const [x, y] = toCanvas(r, c, it.meta), rect = canvas.getBoundingClientRect(), k = rect.width / canvas.width;
+    return [rect.left + x * k, rect.top + y * k];
+  },
+  show: (i) => { S.followLatest = false; return showIndex(i); },
+};

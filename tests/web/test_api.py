@@ -1,0 +1,141 @@
+"""The JSON API's security and validation, over real HTTP/WebSocket to a real ``ctbot serve``."""
+
+import asyncio
+import json
+import urllib.error
+import urllib.request
+
+import pytest
+
+
+def _req(base, method, path, body=None, token=None, headers=None):
+    h = dict(headers or {})
+    if token:
+        h["Authorization"] = f"Bearer {token}"
+    if body is not None:
+        h["Content-Type"] = "application/json"
+    req = urllib.request.Request(base + path, method=method, headers=h,
+                                 data=None if body is None else json.dumps(body).encode())
+    try:
+        with urllib.request.urlopen(req, timeout=10) as r:
+            return r.status, r.read()
+    except urllib.error.HTTPError as e:
+        return e.code, e.read()
+
+
+@pytest.fixture(scope="module")
+def case(servers):
+    from ctbot.cli.demo import Api, push_registration_scan
+
+    push_registration_scan(servers, servers["files"], seed=9, n_slices=3)
+    api = Api(servers["web"], servers["token"])
+    cid = api.wait(lambda: api("GET", "/api/status")["active_case"], "case")
+    api.wait(lambda: api("GET", f"/api/cases/{cid}")["case"]["phase"] == "planning", "registration")
+    return cid
+
+
+@pytest.mark.parametrize("method,path,body", [
+    ("GET", "/api/cases", None), ("POST", "/api/cases", {"label": "x"}), ("GET", "/api/status", None),
+    ("POST", "/api/cases/c20240101-000000-abcdef/confirm", {"plan_id": "p1"}),
+    ("POST", "/api/cases/c20240101-000000-abcdef/plan", {"entry": {"patient": [0, 0, 0]}, "target": {"patient": [0, 0, 9]}}),
+    ("POST", "/api/cases/c20240101-000000-abcdef/event/reset", None),
+])
+def test_token_required(servers, method, path, body):
+    for tok in (None, "wrong-token-wrong-token"):
+        code, data = _req(servers["web"], method, path, body, token=tok)
+        assert code == 401, (path, code, data)
+
+
+def test_health_without_token(servers):
+    assert _req(servers["web"], "GET", "/api/health")[0] == 200
+
+
+def test_dns_rebinding_host_is_refused(servers):
+    code, _ = _req(servers["web"], "GET", "/api/health", headers={"Host": "evil.example.com"})
+    assert code == 400
+
+
+def test_no_path_reaches_outside_the_store(servers):
+    t = servers["token"]
+    for path in ["/api/instances/..%2F..%2Fctbot.sqlite3/pixels", "/api/instances/1.2.3%2F..%2F..%2Fx/pixels",
+                 "/api/instances/..%2Fctbot.sqlite3"]:
+        code, data = _req(servers["web"], "GET", path, token=t)
+        assert code in (400, 404), (path, code)
+        assert b"SQLite" not in data
+    code, data = _req(servers["web"], "GET", "/static/..%2F..%2F..%2Fworkflow%2Fstore.py")
+    assert code == 404 and b"CaseStore" not in data
+    code, data = _req(servers["web"], "GET", "/api/instances/1.2.3.4.5/pixels", token=t)
+    assert code == 404 and b"no instance" in data
+
+
+def test_inputs_are_validated(servers, case):
+    t = servers["token"]
+    code, data = _req(servers["web"], "POST", f"/api/cases/{case}/plan", {"entry": {"patient": [0, 0]}}, token=t)
+    assert code == 422
+    code, data = _req(servers["web"], "POST", f"/api/cases/{case}/plan",
+                      {"entry": {"row": 3}, "target": {"patient": [0, 0, 1]}}, token=t)
+    assert code == 400 and b"a point is either" in data
+    code, data = _req(servers["web"], "GET", "/api/cases/not-a-case", token=t)
+    assert code == 400 and b"case id must look like" in data
+    code, data = _req(servers["web"], "POST", f"/api/cases/{case}/event/confirm_move", token=t)
+    assert code == 400 and b"dedicated endpoint" in data
+
+
+def test_confirm_needs_the_plan_the_operator_saw(servers, case):
+    t = servers["token"]
+    from ctbot.cli.demo import Api
+    import numpy as np
+
+    api = Api(servers["web"], t)
+    reg = api("GET", f"/api/cases/{case}")["case"]["data"]["registration"]
+    from ctbot.fiducial import builtin_design
+
+    T = np.asarray(reg["patient_T_fid"]) @ np.linalg.inv(builtin_design().base_T_fid)  # patient_T_base
+    to_p = lambda p: (T[:3, :3] @ np.asarray(p, float) + T[:3, 3]).tolist()  # noqa: E731
+    # an unreachable plan (direction 80 degrees off the base axis) is stored with its reason, cannot be confirmed
+    bad = api("POST", f"/api/cases/{case}/plan", {"entry": {"patient": to_p([0, 0, 2])}, "target": {"patient": to_p([60, 0, 12])}})
+    assert bad["status"] == "unreachable" and bad["reason"]
+    code, data = _req(servers["web"], "POST", f"/api/cases/{case}/confirm", {"plan_id": bad["plan_id"]}, token=t)
+    assert code == 422 and b"cannot be executed" in data
+    good = api("POST", f"/api/cases/{case}/plan", {"entry": {"patient": to_p([0, 0, 2])}, "target": {"patient": to_p([2, 1, 60])}})
+    assert good["status"] == "ok", good["reason"]
+    code, data = _req(servers["web"], "POST", f"/api/cases/{case}/confirm", {"plan_id": bad["plan_id"]}, token=t)
+    assert code == 409 and b"the plan changed" in data
+    assert api("GET", f"/api/cases/{case}")["case"]["phase"] == "planning"  # nothing moved
+
+
+def test_estop_needs_no_token_and_latches(servers, case):
+    code, data = _req(servers["web"], "POST", f"/api/estop?case_id={case}")
+    assert code == 200
+    out = json.loads(data)
+    assert out["phase"] == "emergency_stop"
+    assert out["robot"]["code"] == 1  # the simulator acknowledged EMERGENCY
+    from ctbot.cli.demo import Api
+
+    api = Api(servers["web"], servers["token"])
+    assert api("GET", f"/api/cases/{case}")["allowed"] == ["reset", "emergency_stop"]
+    evs = api("GET", f"/api/cases/{case}/events")
+    assert any(e["kind"] == "robot_status" and e["payload"]["command"] == "EMERGENCY" for e in evs)
+    api("POST", f"/api/cases/{case}/event/reset")
+    view = api("GET", f"/api/cases/{case}")
+    assert view["case"]["phase"] == "registration_scan" and view["case"]["data"]["registration"] is None
+
+
+def test_websocket_needs_token_and_pushes_updates(servers):
+    import websockets
+    import websockets.exceptions
+
+    url = servers["web"].replace("http", "ws") + "/ws"
+
+    async def go():
+        with pytest.raises((websockets.exceptions.ConnectionClosed, websockets.exceptions.InvalidStatus)):
+            async with websockets.connect(url + "?token=nope") as ws:
+                await ws.recv()
+        async with websockets.connect(url + f"?token={servers['token']}") as ws:
+            hello = json.loads(await asyncio.wait_for(ws.recv(), 5))
+            assert hello["type"] == "hello"
+            await asyncio.to_thread(_req, servers["web"], "POST", "/api/cases", {"label": "ws"}, servers["token"])
+            msg = json.loads(await asyncio.wait_for(ws.recv(), 5))
+            assert msg["type"] == "case"
+
+    asyncio.run(go())
