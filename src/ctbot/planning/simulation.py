@@ -4,7 +4,7 @@ One case (:func:`run_case`, seeded):
 
 1. A patient-mounted robot: base z into the patient along patient +y (anterior →
    posterior), tilted up to 10°, the fiducial beside the needle path above the skin
-   (``MOUNT_base_T_fid``: its rods cross axial slices).
+   (the built-in design's ``base_T_fid``: its rods cross axial slices).
 2. A registration slice (512², 0.5 mm, 1 mm thick) is simulated and registered with the
    real pipeline (:func:`ctbot.registration.api.register_slice`).
 3. A target 60-100 mm deep and a skin entry are drawn around a reachable guide pose;
@@ -19,7 +19,6 @@ One case (:func:`run_case`, seeded):
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -30,10 +29,7 @@ from ctbot.planning.control import NeedleNotFound, control_report, detect_needle
 from ctbot.planning.trajectory import plan_trajectory
 from ctbot.planning.uncertainty import RobotAccuracy, radial_quantile
 
-__all__ = ["MOUNT_base_T_fid", "run_case"]
-
-#: fiducial x → base x, y → base z (into the patient), z → base -y; block above the skin.
-MOUNT_base_T_fid = np.array([[1.0, 0, 0, 30.0], [0, 0, -1, 20.0], [0, 1, 0, -45.0], [0, 0, 0, 1]])
+__all__ = ["run_case"]
 
 
 def _rot(axis, angle):
@@ -51,14 +47,14 @@ def run_case(seed: int, *, mode: str = "series", accuracy: RobotAccuracy | None 
     rng = np.random.default_rng(seed)
     acc = RobotAccuracy() if accuracy is None else accuracy
     geom = builtin_geometry()
-    design = dataclasses.replace(load_design(None), base_T_fid=MOUNT_base_T_fid)
+    design = load_design(None)
     # 1. robot on the patient
     R = np.column_stack([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
     R = _rot(rng.normal(size=3), math.radians(rng.uniform(0, 10))) @ R
     P_B = np.eye(4)
     P_B[:3, :3] = R
     P_B[:3, 3] = [rng.uniform(-20, 20), -60.0 + rng.uniform(-5, 5), rng.uniform(-5, 5)]
-    P_F = P_B @ MOUNT_base_T_fid
+    P_F = P_B @ design.base_T_fid
     fid_mid = (P_F @ np.r_[15.0, 15.0, 20.0, 1])[:3]
     # 2. registration slice through the fiducial
     ct, _ = simulate_slice(design, P_F, seed=rng, slice_z=float(fid_mid[2] + rng.uniform(-8, 8)))
