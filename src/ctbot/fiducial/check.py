@@ -1,0 +1,215 @@
+"""``ctbot design check``: is a fiducial design fit for single-slice registration?
+
+Three questions, each over the slices the design is meant to be cut by (heights
+from 15 % to 85 % of the body's z extent, tilts of the slice normal from the design's
+z axis of 0-30° in four directions):
+
+1. **Degeneracy.** Fewer than 4 rods, parallel rods, coplanar triples (their spots
+   are always collinear) and, decisively, whether the slices leave enough rod 4-sets
+   that determine a pose (the conditioning test of the linear solver).
+2. **Ambiguity.** A rigid motion or reflection mapping the rods onto themselves
+   (:func:`ctbot.fiducial.analysis.symmetries`) makes poses ambiguous outright. Beyond
+   exact symmetry, the *ambiguity margin* is how far apart the spots of the nearest
+   rival interpretation fall: for each sampled slice, the exact spots are matched with
+   a loose tolerance and the best rival assignment (another pose explaining as many
+   rods) is refined; its RMS misfit is that slice's margin. The design's margin is the
+   smallest over the slices. A margin of a few centroid standard deviations is not
+   enough: noise could swap the interpretations.
+3. **Predicted accuracy.** The Cramér–Rao bound on the error of a target 80 mm from
+   the fiducial's centre (RMS 3-D, worst of ±x, ±y, ±z), for a stated centroid noise
+   (default 0.05 px of 0.5 mm: 0.025 mm, about twice what ctbot's detector achieves
+   on simulated CT), per slice.
+
+The design passes when it is not degenerate, not symmetric, its margin is at least
+``min_margin_sigma`` (5) centroid standard deviations and the bound stays under ``max_tre_mm`` (the registration
+gate's default, 1.5 mm) in at least 90 % of the sampled slices that cut 5 rods.
+
+This module sits in :mod:`ctbot.fiducial` but uses the registration's solver, matcher
+and bound (imported inside the functions).
+
+Examples
+--------
+>>> from ctbot.fiducial import builtin_design
+>>> rep = check_design(builtin_design("zframe"), n_heights=3, tilts_deg=(0, 20))
+>>> rep.passed, rep.reasons[0][:40]
+(False, 'symmetric: a rotation or reflection maps')
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ctbot.errors import InputError
+from ctbot.fiducial.analysis import coplanar_triples, parallel_pairs, symmetries
+from ctbot.fiducial.design import Design, invert_transform
+
+__all__ = ["DesignReport", "check_design", "sample_slices"]
+
+
+@dataclass
+class DesignReport:
+    """Outcome of :func:`check_design`; ``passed`` and ``reasons`` say it all."""
+
+    design: str
+    n_rods: int
+    passed: bool
+    reasons: list[str]
+    parallel: list
+    coplanar: list
+    symmetries: int
+    well_conditioned_quads: int
+    quads: int
+    margin_mm: float
+    margin_where: dict | None
+    margin_sigma: float
+    sigma_mm: float
+    target_mm: float
+    rows: list[dict] = field(default_factory=list)  # per sampled slice
+
+    def to_dict(self) -> dict[str, Any]:
+        def f(x):
+            return None if x is None or not np.isfinite(x) else round(float(x), 4)
+
+        return {
+            "design": self.design, "n_rods": self.n_rods, "passed": self.passed, "reasons": self.reasons,
+            "parallel_pairs": [list(p[:2]) + [round(p[2], 2)] for p in self.parallel],
+            "coplanar_triples": [list(t) for t in self.coplanar], "symmetries": self.symmetries,
+            "well_conditioned_quads": self.well_conditioned_quads, "quads": self.quads,
+            "ambiguity_margin_mm": f(self.margin_mm), "ambiguity_margin_at": self.margin_where,
+            "ambiguity_margin_sigma": f(self.margin_mm / self.sigma_mm), "min_margin_sigma": self.margin_sigma,
+            "sigma_mm": self.sigma_mm, "target_mm": self.target_mm,
+            "slices": [{k: (f(v) if isinstance(v, float) else v) for k, v in r.items()} for r in self.rows],
+        }
+
+
+def sample_slices(design: Design, n_heights: int = 9, tilts_deg=(0, 10, 20, 30), azimuths_deg=(0, 90, 180, 270)):
+    """Slice planes through the design: list of (height_mm, tilt_deg, azimuth_deg, fid_T_slice).
+
+    The slice frame's origin is on the plane at the body's centre line; x, y in-plane.
+    """
+    lo, size = design.body_box()
+    out = []
+    for frac in np.linspace(0.15, 0.85, n_heights):
+        h = lo[2] + size[2] * frac
+        for tilt in tilts_deg:
+            for az in (azimuths_deg if tilt else (0,)):
+                t, a = math.radians(tilt), math.radians(az)
+                n = np.array([math.sin(t) * math.cos(a), math.sin(t) * math.sin(a), math.cos(t)])
+                x = np.cross([0.0, 1.0, 0.0] if abs(n[1]) < 0.9 else [1.0, 0, 0], n)
+                x /= np.linalg.norm(x)
+                y = np.cross(n, x)
+                T = np.eye(4)
+                T[:3, :3] = np.column_stack([x, y, n])
+                c = lo + size / 2
+                c[2] = h
+                # put the fiducial ~100 mm from pixel (0, 0), as in a real image
+                T[:3, 3] = c - 100.0 * x - 100.0 * y
+                out.append((float(h), float(tilt), float(az), T))
+    return out
+
+
+def check_design(
+    design: Design,
+    *,
+    sigma_px: float = 0.05,
+    pixel_mm: float = 0.5,
+    target_mm: float = 80.0,
+    max_tre_mm: float = 1.5,
+    min_margin_sigma: float = 5.0,
+    n_heights: int = 9,
+    tilts_deg=(0, 10, 20, 30),
+) -> DesignReport:
+    """Check a design for single-slice registration (see the module docstring).
+
+    Parameters
+    ----------
+    design : Design
+    sigma_px, pixel_mm : float
+        The stated centroid noise, px, and the pixel size, mm (σ = product).
+    target_mm : float
+        Distance of the reference target from the fiducial's centre.
+    max_tre_mm : float
+        Pass threshold for the bound.
+    min_margin_sigma : float
+        Pass threshold for the ambiguity margin, in centroid standard deviations: a
+        rival whose spots fall 5σ RMS away has a chi² ~25 per spot above the truth's.
+    """
+    from ctbot.registration.match import design_tables, match_spots
+    from ctbot.registration.refine import crb, predicted_tre
+
+    for name, v in (("sigma_px", sigma_px), ("pixel_mm", pixel_mm), ("target_mm", target_mm),
+                    ("max_tre_mm", max_tre_mm), ("min_margin_sigma", min_margin_sigma)):
+        if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+            raise InputError(f"`{name}` must be a positive number, got {v!r}")
+    if int(n_heights) < 1:
+        raise InputError(f"`n_heights` must be at least 1, got {n_heights}")
+    m = len(design.rods)
+    sigma = sigma_px * pixel_mm
+    reasons: list[str] = []
+    par = parallel_pairs(design)
+    cop = coplanar_triples(design)
+    sym = symmetries(design, tol_mm=0.05)
+    tab = design_tables(design)
+    n_quads = math.comb(m, 4)
+    good_quads = sum(1 for sc, _ in tab.quads if sc > 1e-3)
+    if sym:
+        pairs = ", ".join(f"{a}->{b}" for a, b, _ in sym[0] if a != b) or "each rod onto itself, flipped"
+        reasons.append(f"symmetric: a rotation or reflection maps the rods onto themselves ({pairs}); "
+                       f"two poses explain every slice equally well, registration needs a prior")
+    if good_quads == 0:
+        reasons.append("degenerate: no 4 rods determine a pose in the design's slices "
+                       "(parallel or coplanar rods)")
+    c = design.centre()
+    targets = c + target_mm * np.vstack([np.eye(3), -np.eye(3)])
+    rows = []
+    margin, where = np.inf, None
+    for h, tilt, az, F in sample_slices(design, n_heights, tilts_deg):
+        S = invert_transform(F)
+        xy, inside, _ = design.intersect_plane(F)
+        k = int(inside.sum())
+        row: dict[str, Any] = {"height_mm": round(h, 2), "tilt_deg": tilt, "azimuth_deg": az, "rods_cut": k}
+        if k >= 3:
+            C = crb(design, S, sigma)
+            tre = float(np.max(predicted_tre(C, S, targets))) if np.all(np.isfinite(C)) else float("inf")
+        else:
+            tre = float("inf")
+        row["crb_tre_mm"] = tre
+        # ambiguity: loose matching of the exact spots, nearest rival interpretation
+        rival = float("inf")
+        if k >= 4:
+            pts = xy[inside]
+            out = match_spots(design, pts, np.full((k, 2), 0.25), model_sigma_mm=0.0)
+            for hyp in out.hypotheses:
+                same = np.array_equal(np.sort(hyp.rods), np.flatnonzero(inside)) and np.allclose(
+                    hyp.slice_T_fid, S, atol=1e-3)
+                if not same and hyp.n_rods >= k:
+                    rival = min(rival, hyp.refinement.rms_mm)
+        row["rival_rms_mm"] = rival
+        if rival < margin:
+            margin, where = rival, {"height_mm": round(h, 2), "tilt_deg": tilt, "azimuth_deg": az}
+        rows.append(row)
+    full = [r for r in rows if r["rods_cut"] >= min(5, m)]
+    if not full:
+        reasons.append(f"no sampled slice cuts {min(5, m)} rods: the rods do not span the body's height")
+    else:
+        good = sum(r["crb_tre_mm"] <= max_tre_mm for r in full)
+        if good < 0.9 * len(full):
+            worst = max(r["crb_tre_mm"] for r in full)
+            reasons.append(
+                f"inaccurate: the predicted error of a target {target_mm:.0f} mm away exceeds {max_tre_mm} mm in "
+                f"{len(full) - good} of {len(full)} slices (worst {worst:.2f} mm at {sigma:.3f} mm centroid noise)")
+    if not sym and margin < min_margin_sigma * sigma:
+        reasons.append(
+            f"ambiguous: in some slices another interpretation of the spots fits within {margin:.3f} mm RMS "
+            f"(at height {where['height_mm']} mm, tilt {where['tilt_deg']} deg); at least {min_margin_sigma:g} "
+            f"centroid sigmas ({min_margin_sigma * sigma:.3f} mm) needed")
+    return DesignReport(
+        design=design.name, n_rods=m, passed=not reasons, reasons=reasons, parallel=par, coplanar=cop,
+        symmetries=len(sym), well_conditioned_quads=good_quads, quads=n_quads, margin_mm=float(margin),
+        margin_where=where, margin_sigma=min_margin_sigma, sigma_mm=sigma, target_mm=target_mm, rows=rows,
+    )
