@@ -366,7 +366,7 @@ def main(argv=None):
         if "A" in a.sections:
             section_a(design, 12 if q else 60, root, 3 if q else 10)
         if "B" in a.sections:
-            section_b(design, 12 if q else 100, root, 0 if q else 2)
+            section_b(design, 12 if q else 100, root, 0 if q else 1)
     if "C" in a.sections:
         section_c(4 if q else 20)
     if "D" in a.sections:

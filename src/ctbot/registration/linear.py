@@ -107,6 +107,21 @@ def _orthonormal_pairs(r1, r2):
     return np.stack([q1, q2, np.cross(q1, q2)], axis=-1)
 
 
+def _inv3(M):
+    """Inverse of symmetric-or-not 3 x 3 matrices (..., 3, 3) by cofactors."""
+    a, b, c = M[..., 0, 0], M[..., 0, 1], M[..., 0, 2]
+    d, e, f = M[..., 1, 0], M[..., 1, 1], M[..., 1, 2]
+    g, h, i = M[..., 2, 0], M[..., 2, 1], M[..., 2, 2]
+    A_, B_, C_ = e * i - f * h, -(d * i - f * g), d * h - e * g
+    det = a * A_ + b * B_ + c * C_
+    inv = np.stack([
+        np.stack([A_, -(b * i - c * h), b * f - c * e], -1),
+        np.stack([B_, a * i - c * g, -(a * f - c * d)], -1),
+        np.stack([C_, -(a * h - b * g), a * e - b * d], -1),
+    ], -2)
+    return inv / det[..., None, None]
+
+
 def perpendicular_basis(y) -> np.ndarray:
     """Two orthonormal vectors orthogonal to each unit direction ``y`` (M, 3) -> (M, 2, 3)."""
     y = np.asarray(y, float).reshape(-1, 3)
@@ -405,21 +420,24 @@ def solve_minimal_batch(xy, rod_points, rod_dirs, *, cond_tol: float = 1e-4):
     ok = (tr < 1.5) & (np.linalg.norm(v[:, :6], axis=1) > 1e-6)
     gammas, fs = _best_gamma(x0, v)  # (K, 2)
     # two candidates per sample: the second only where it satisfies the constraints too
-    ok = np.stack([ok, ok & (fs[:, 1] < _SECOND_ROOT_TOL)], axis=1).reshape(-1)
-    x = (x0[:, None, :] + gammas[:, :, None] * v[:, None, :]).reshape(-1, 9)
-    A = np.repeat(A, 2, axis=0)
-    b = np.repeat(b, 2, axis=0)
-    c, o, s = np.repeat(c, 2, axis=0), np.repeat(o, 2, axis=0), np.repeat(s, 2, axis=0)
-    K = 2 * K
-    R = _orthonormal_pairs(x[:, 0:3], x[:, 3:6])
-    # t with R fixed: normal equations on the last 3 columns
+    ok = np.stack([ok, ok & (fs[:, 1] < _SECOND_ROOT_TOL)], axis=1)  # (K, 2)
+    x = x0[:, None, :] + gammas[:, :, None] * v[:, None, :]  # (K, 2, 9)
+    R = _orthonormal_pairs(x[..., 0:3], x[..., 3:6])  # (K, 2, 3, 3)
+    # t with R fixed: normal equations on the last 3 columns (shared by both candidates),
+    # 3 x 3 inverse in closed form
     At = A[:, :, 6:]
-    rhs_t = b - np.einsum("kij,kj->ki", A[:, :, :6], np.concatenate([R[:, :, 0], R[:, :, 1]], axis=1))
-    AtA = At.transpose(0, 2, 1) @ At + 1e-12 * np.eye(3)
-    tn = np.linalg.solve(AtA, np.einsum("kij,ki->kj", At, rhs_t)[:, :, None])[:, :, 0]
-    T = np.zeros((K, 4, 4))
-    T[:, :3, :3] = R
-    T[:, :3, 3] = o + s[:, None] * tn - c[:, 0, None] * R[:, :, 0] - c[:, 1, None] * R[:, :, 1]
-    T[:, 3, 3] = 1.0
+    M = At.transpose(0, 2, 1) @ At + 1e-12 * np.eye(3)
+    Minv = _inv3(M)
+    r12 = np.concatenate([R[..., :, 0], R[..., :, 1]], axis=-1)  # (K, 2, 6)
+    rhs_t = b[:, None, :] - np.einsum("kij,kcj->kci", A[:, :, :6], r12)  # (K, 2, 8)
+    tn = np.einsum("kab,kib,kci->kca", Minv, At, rhs_t)  # (K, 2, 3)
+    T = np.zeros((K, 2, 4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = (o[:, None, :] + s[:, None, None] * tn
+                     - c[:, None, 0, None] * R[..., :, 0] - c[:, None, 1, None] * R[..., :, 1])
+    T[..., 3, 3] = 1.0
+    K = 2 * K
+    T = T.reshape(K, 4, 4)
+    ok = ok.reshape(K)
     ok &= np.all(np.isfinite(T.reshape(K, -1)), axis=1)
     return T, ok

@@ -26,7 +26,9 @@ Computer*, 1990, cut at depth 4 and finished by prediction):
    predicted-spot covariance plus the centroid noise is below ``gate_sigma``, and the
    crossing lies on the rod; repeat until the assignment is stable.
 5. **Which rod 4-sets.** Any assignment with ``k`` rods explained contains a
-   4-subset of its rods. If the best refined hypothesis explains ``k_best`` rods, a
+   4-subset of its rods, and for the tuple of that subset each of its other ``k − 4``
+   rods has a spot compatible (pairwise bounds) with all four: tuples that cannot
+   extend to ``k`` rods are skipped at level ``k`` (and tried at lower levels). If the best refined hypothesis explains ``k_best`` rods, a
    rival explaining ``≥ k_best`` must contain one of a *covering family* of 4-sets
    for ``k_best``-subsets of the rods. The search starts with the cover for
    ``k = m`` (one well-conditioned 4-set when all rods are visible), and extends the
@@ -304,6 +306,19 @@ def _quads_for(comp, quad):
     return np.stack([a[p], b[p], c[p], d], axis=1)
 
 
+def _extension_count(comp, quad, t, m):
+    """For each spot 4-tuple of ``quad``, how many other rods have a spot compatible with all four."""
+    a, b, c, d = t.T
+    i, j, k, l = quad
+    ext = np.zeros(len(t), int)
+    for r in range(m):
+        if r in quad:
+            continue
+        ok = comp[i, r][a] & comp[j, r][b] & comp[k, r][c] & comp[l, r][d]
+        ext += ok.any(axis=1)
+    return ext
+
+
 def _assign_nearest(pred_xy, pred_ok, xy, tol):
     """Batch: for each hypothesis and rod, the nearest spot within tol (or -1), one spot per rod.
 
@@ -478,15 +493,28 @@ def match_spots(
         comp = (D[None, None] >= tab.dmin[:, :, None, None] - tau) & (D[None, None] <= tab.dmax[:, :, None, None] + tau)
 
     hyps: dict[tuple, Hypothesis] = {}
-    tried: set = set()
+    done: dict = {}  # rod 4-set -> smallest extension level already enumerated
     k_best = 0
     for k in range(m, min_rods - 1, -1):
         out.stages.append(k)
-        new_quads = [q for q in _cover(tab, m, k) if q not in tried]
-        tried.update(new_quads)
+        lo = k - 4  # a rival explaining >= k rods: each of its other rods has a compatible spot
+        quads = _cover(tab, m, k)
+        if k == m:
+            # any one good 4-set will do when all rods must be explained: with many spots, the
+            # one with the fewest tuples
+            cands = [q for _, q in tab.quads[: (8 if n > 12 else 1)]]
+            tup = {q: _quads_for(comp, q) for q in cands}
+            quads = [min(cands, key=lambda q: len(tup[q]))]
         tuples, rodsets = [], []
-        for q in new_quads:
-            t = _quads_for(comp, q)
+        for q in quads:
+            hi = done.get(q, np.inf)
+            if hi <= lo:
+                continue
+            t = tup[q] if k == m else _quads_for(comp, q)
+            if len(t):
+                ext = _extension_count(comp, q, t, m)
+                t = t[(ext >= lo) & (ext < hi)]
+            done[q] = lo
             if len(t):
                 tuples.append(t)
                 rodsets.append(np.broadcast_to(np.array(q), t.shape))
@@ -528,6 +556,20 @@ def _stage(design, xy, sig, sig_gate, spot_idx, rod_idx, tol_verify, gate_sigma,
     T_sf[:, 3, 3] = 1.0
     pxy, lam, _ = predict_spots(design, T_sf)
     inside = np.isfinite(lam) & (lam >= -margin) & (lam <= design.lengths + margin)
+    # cheap screen first: the seed rods must cross within their extents, and enough of the
+    # other rods must land near some spot; the full assignment only for the survivors
+    seeds = rod_idx[src]  # (H, 4)
+    seed_in = np.all(np.take_along_axis(inside, seeds, 1), axis=1)
+    others = np.ones((len(T_sf), m), bool)
+    np.put_along_axis(others, seeds, False, 1)
+    dx = pxy[:, :, None, 0] - xy[None, None, :, 0]
+    dy = pxy[:, :, None, 1] - xy[None, None, :, 1]
+    near = (dx * dx + dy * dy <= tol_verify[None, None, :] ** 2).any(axis=2) & inside & others
+    pre = seed_in & (4 + near.sum(axis=1) >= max(4, k - 1))
+    if not np.any(pre):
+        return
+    sel = np.flatnonzero(pre)
+    T_sf, pxy, inside, src = T_sf[sel], pxy[sel], inside[sel], src[sel]
     assign, dist = _assign_nearest(pxy, inside, xy, tol_verify)
     # the 4 seed correspondences must themselves be consistent (extents, one spot per rod)
     seed_ok = np.all(np.take_along_axis(assign, rod_idx[src], 1) == spot_idx[src], axis=1)
