@@ -14,7 +14,8 @@ def test_headless_run_through(servers):
     res = run_through(servers, servers["files"], seed=3, n_slices=5, log=lines.append)
     assert res["registration"]["n_rods"] == 6
     # the needle tip the server measured in the control scan agrees with the simulator's truth
-    assert res["tip_measurement_error_mm"] < 0.5
+    # (the saturated needle's tip is found up to ~1 px = 0.5 mm beyond its end: docs/server.md)
+    assert res["tip_measurement_error_mm"] < 0.8
     assert res["measured_tip_error_mm"] < 1.5 and res["true_tip_error_mm"] < 1.5
     assert any(line.startswith("FINAL ERROR TO TARGET") for line in lines)
     from ctbot.cli.demo import Api

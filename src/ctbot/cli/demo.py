@@ -45,24 +45,60 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 # ---------------------------------------------------------------------------- scene
 
 
-def scene(seed: int):
-    """Fiducial pose, planned entry and target (patient mm) for the demo: reachable by construction."""
+#: the simulated scanner's images: 320 x 320 pixels of 0.5 mm (a 160 mm field of view)
+SCAN = {"shape": (320, 320), "pixel_spacing": (0.5, 0.5)}
+
+
+def scene(seed: int) -> dict:
+    """The demo's world: ``design``, ``patient_T_fid``, ``entry``, ``target`` (patient mm) and
+    ``patient_T_slice`` (the scanner's central axial plane, z = 0, centred on the scene).
+
+    The target is drawn in the robot's base frame (45-85 mm along the needle axis) until
+    the plan is reachable and the fiducial, the entry and the target all lie inside the
+    scanner's field of view.
+    """
     import numpy as np
 
     from ctbot.fiducial import builtin_design
-    from ctbot.imaging.simulate import random_pose
+    from ctbot.planning.trajectory import plan_trajectory
 
     design = builtin_design()
-    patient_T_fid = random_pose(design, seed, shape=(256, 256), pixel_spacing=(0.6, 0.6), tilt_deg_max=15.0)
-    patient_T_base = patient_T_fid @ np.linalg.inv(design.base_T_fid)
     rng = np.random.default_rng(seed)
-    target_base = np.array([rng.uniform(-8, 8), rng.uniform(-8, 8), 70.0])
-    entry_base = np.array([target_base[0] * 0.3, target_base[1] * 0.3, 2.0])
+    # the robot lies on the anterior skin, needle axis (base z) pointing posterior (patient +y);
+    # base y along patient -z (feet), so the fiducial's rods cross axial slices; tilted a little
+    R0 = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
+    a, b = np.radians(rng.uniform(-8, 8, 2))
+    Rx = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    Rz = np.array([[np.cos(b), -np.sin(b), 0], [np.sin(b), np.cos(b), 0], [0, 0, 1]])
+    patient_T_base = np.eye(4)
+    patient_T_base[:3, :3] = Rz @ Rx @ R0
+    patient_T_base[:3, 3] = [-40 + rng.uniform(-5, 5), -60 + rng.uniform(-5, 5), 0.0]
+    patient_T_fid = patient_T_base @ design.base_T_fid
+    # centre the fiducial's rods on the table position z = 0
+    mid = 0.5 * (design.starts + design.ends).mean(0)
+    patient_T_fid[2, 3] -= (patient_T_fid[:3, :3] @ mid + patient_T_fid[:3, 3])[2]
+    patient_T_base = patient_T_fid @ np.linalg.inv(design.base_T_fid)
     to_p = lambda p: patient_T_base[:3, :3] @ p + patient_T_base[:3, 3]  # noqa: E731
-    return design, patient_T_fid, to_p(entry_base), to_p(target_base)
+    from ctbot.imaging.simulate import slice_geometry
+
+    half = 0.5 * SCAN["shape"][0] * SCAN["pixel_spacing"][0] - 15.0
+    fid_c = patient_T_fid[:3, :3] @ mid + patient_T_fid[:3, 3]
+    cov = np.diag([1e-8] * 3 + [1e-4] * 3)
+    for _ in range(500):
+        target_base = np.array([rng.uniform(-10, 10), rng.uniform(-10, 10), rng.uniform(45, 85)])
+        entry_base = np.array([0.3 * target_base[0], 0.3 * target_base[1], 2.0])
+        e, t = to_p(entry_base), to_p(target_base)
+        pts = np.array([fid_c, e, t])[:, :2]
+        centre = 0.5 * (pts.min(0) + pts.max(0))
+        if np.any(np.abs(pts - centre) > half):
+            continue
+        if plan_trajectory(e, t, patient_T_fid, cov, base_T_fid=design.base_T_fid, search_alternative=False):
+            P = slice_geometry(SCAN["shape"], SCAN["pixel_spacing"], slice_z=0.0, centre_patient=tuple(centre))
+            return {"design": design, "patient_T_fid": patient_T_fid, "entry": e, "target": t, "patient_T_slice": P}
+    raise RuntimeError(f"seed {seed}: no reachable target inside the field of view; try another seed")
 
 
-def control_slice_geometry(tip, direction, shape=(256, 256), spacing=(0.6, 0.6)):
+def control_slice_geometry(tip, direction, shape=SCAN["shape"], spacing=SCAN["pixel_spacing"]):
     """``patient_T_slice`` of a plane containing the needle axis, the tip in the image's right half."""
     import numpy as np
 
@@ -164,12 +200,13 @@ def push_registration_scan(info: dict, out_dir: Path, seed: int, n_slices: int, 
     from ctbot.imaging.simulate import simulate_series
     from ctbot.net.dicom_scp import send_files
 
-    design, patient_T_fid, entry, target = scene(seed)
-    vol = simulate_series(design, patient_T_fid, n_slices=n_slices, spacing_mm=1.0, seed=seed, shape=(256, 256),
-                          pixel_spacing=(0.6, 0.6), n_blobs=blobs, supersample=3)
+    sc = scene(seed)
+    vol = simulate_series(sc["design"], sc["patient_T_fid"], n_slices=n_slices, spacing_mm=1.0, seed=seed,
+                          n_blobs=blobs, supersample=3, patient_T_slice=sc["patient_T_slice"], **SCAN)
     paths = write_series(vol, out_dir / "registration-scan")
     st = send_files(paths, info["dicom_host"], info["dicom_port"])
-    return {"paths": paths, "statuses": st, "patient_T_fid": patient_T_fid, "entry": entry, "target": target}
+    return {"paths": paths, "statuses": st, "patient_T_fid": sc["patient_T_fid"], "entry": sc["entry"],
+            "target": sc["target"]}
 
 
 def run_through(info: dict, out_dir: Path, seed: int = 7, n_slices: int = 5, blobs: int = 4, log=print) -> dict:
@@ -190,9 +227,11 @@ def run_through(info: dict, out_dir: Path, seed: int = 7, n_slices: int = 5, blo
     view = api.wait(lambda: (lambda v: v if v["case"]["phase"] == "planning" and v["n_registered"] == v["n_instances"]
                              else None)(api("GET", f"/api/cases/{case_id}")), "the registration")
     r = view["case"]["data"]["registration"]
-    T_err = np.asarray(r["patient_T_fid"]) @ np.linalg.inv(reg["patient_T_fid"])
+    E = np.asarray(r["patient_T_fid"]) @ np.linalg.inv(reg["patient_T_fid"])
+    reg_err_target = float(np.linalg.norm(E[:3, :3] @ reg["target"] + E[:3, 3] - reg["target"]))
     log(f"registration: {r['n_rods']} rods, residual {r['rms_residual_px']:.3f} px, predicted error at 80 mm "
-        f"{r['predicted_tre_mm']:.3f} mm (pose error vs. truth: {np.linalg.norm(T_err[:3, 3]):.3f} mm)")
+        f"{r['predicted_tre_mm']:.3f} mm (registration error at the target vs. the simulator's truth: "
+        f"{reg_err_target:.3f} mm)")
     log(f"GUI: {info['gui']}")
     plan = api("POST", f"/api/cases/{case_id}/plan",
                {"entry": {"patient": list(map(float, reg["entry"]))}, "target": {"patient": list(map(float, reg["target"]))}})
@@ -216,8 +255,8 @@ def run_through(info: dict, out_dir: Path, seed: int = 7, n_slices: int = 5, blo
     exit_p, d = T_guide[:3, 3], T_guide[:3, 2]
     tip_true = exit_p + plan["insertion_depth_mm"] * d
     P = control_slice_geometry(tip_true, d)
-    ct, truth = simulate_slice(reg_design(), reg["patient_T_fid"], patient_T_slice=P, shape=(256, 256),
-                               pixel_spacing=(0.6, 0.6), seed=seed + 1, supersample=3,
+    ct, truth = simulate_slice(reg_design(), reg["patient_T_fid"], patient_T_slice=P, seed=seed + 1, supersample=3,
+                               **SCAN,
                                needle={"tip": tip_true.tolist(), "entry": exit_p.tolist(), "shaft_mm": 10.0},
                                pose_kwargs=None)
     cpath = write_dicom(ct, out_dir / "control-scan.dcm", truth=truth, study_uid=_study_of(reg["paths"][0]))
@@ -233,7 +272,7 @@ def run_through(info: dict, out_dir: Path, seed: int = 7, n_slices: int = 5, blo
     api("POST", f"/api/cases/{case_id}/event/accept")
     result = {"case_id": case_id, "gui": info["gui"], "registration": {k: r[k] for k in ("n_rods", "rms_residual_px",
                                                                                          "predicted_tre_mm")},
-              "plan_id": plan["plan_id"], "insertion_depth_mm": plan["insertion_depth_mm"],
+              "registration_error_at_target_mm": round(reg_err_target, 4), "plan_id": plan["plan_id"], "insertion_depth_mm": plan["insertion_depth_mm"],
               "predicted_error_rms_mm": plan["predicted_error"]["rms_mm"],
               "measured_tip_error_mm": ctl["tip_error_mm"], "measured_lateral_error_mm": ctl["lateral_error_mm"],
               "measured_depth_error_mm": ctl["depth_error_mm"], "true_tip_error_mm": round(true_err, 4),

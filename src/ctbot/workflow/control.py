@@ -6,7 +6,9 @@ Two views of a needle in one slice:
   is a long bright streak. Its axis is the principal axis of the thresholded streak; its
   tip is where the intensity profile along the axis falls to half way between the
   needle's plateau and the background (for a blurred step, the half-maximum point is the
-  true end). Reported: the tip (patient mm), the 3-D tip-to-target error, its lateral
+  true end; when the needle saturates the scanner's range, the clipped profile's half
+  maximum lies beyond the end — by ~0.4 mm (0.8 px) in ctbot's simulated scans — and the
+  result says so in ``tip_method``). Reported: the tip (patient mm), the 3-D tip-to-target error, its lateral
   and depth components along the needle, and the angle to the planned direction.
 - **across** (the slice cuts the needle): only the needle's cross-section is seen; the
   lateral offset from the planned line where it crosses the slice is reported, the tip
@@ -143,6 +145,13 @@ def measure_needle(slc, *, entry_patient, target_patient, threshold: float | Non
             t_tip = t[j - 1] + f * (t[j] - t[j - 1])
         else:
             t_tip = t[j]
+        tip_method = "half-maximum"
+        hi = float(img.max())
+        saturated = bool(np.count_nonzero(img[rr, cc] >= hi - 0.5) >= 3 and plateau >= hi - 0.5)
+        if saturated:
+            # values clipped at the scanner's range: the half-maximum of the clipped profile lies
+            # beyond the true end (by ~0.8 px in ctbot's simulations: see docs/server.md)
+            tip_method = "half-maximum of a saturated profile (tip biased outwards by up to ~1 px)"
         tip_rc = centre + t_tip * ax_rc
         tip = slc.rc_to_patient(tip_rc[None])[0]
         axis = slc.rc_to_patient((tip_rc + ax_rc)[None])[0] - tip
@@ -151,7 +160,7 @@ def measure_needle(slc, *, entry_patient, target_patient, threshold: float | Non
         depth = float(np.dot(err, axis))
         lateral = float(np.linalg.norm(err - depth * axis))
         ang = float(np.degrees(np.arccos(np.clip(np.dot(axis, d_plan), -1, 1))))
-        out.update(status="ok", reason=None, view="in_plane", tip_rc=[float(tip_rc[0]), float(tip_rc[1])],
+        out.update(status="ok", reason=None, view="in_plane", tip_method=tip_method, tip_rc=[float(tip_rc[0]), float(tip_rc[1])],
                    tip_patient=[float(x) for x in tip], axis_patient=[float(x) for x in axis],
                    tip_error_mm=float(np.linalg.norm(err)), lateral_error_mm=lateral, depth_error_mm=depth,
                    angle_deg=ang, needle_length_in_slice_mm=best_len)

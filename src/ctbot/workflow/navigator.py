@@ -228,9 +228,24 @@ class Navigator:
             self._enqueue(inst["sop_uid"])
         if todo:
             log.info("resuming: %d stored instance(s) had no result yet, queued again", len(todo))
+        for c in self.store.cases():
+            if not c["closed"] and c["phase"] == "positioning":
+                # never re-send a motion after a restart: say so, let the operator decide (cancel / e-stop)
+                self.store.append_event(c["id"], "alarm", {"what": "the server restarted during a move",
+                                                           "why": "the move's outcome is unknown; the robot is not "
+                                                                  "moved again. Cancel to re-plan, or stop."},
+                                        "navigator")
         self._worker = threading.Thread(target=self._work, name="registration-worker", daemon=True)
         self._worker.start()
+        if self.robot is not None:  # connect early so the GUI shows the link; failures are logged, not fatal
+            self.robot.submit(self._connect_quietly())
         return self
+
+    async def _connect_quietly(self) -> None:
+        try:
+            await self.robot.ensure()
+        except CtbotError as e:
+            log.warning("%s", e)
 
     def close(self) -> None:
         self._stopping = True
@@ -488,7 +503,13 @@ class Navigator:
         if not reg or reg.get("status") != "ok":
             raise InputError("no successful registration in this case yet: send a registration scan first")
         cov = reg.get("pose_covariance")
-        cov = np.asarray(cov, float) if cov is not None else np.diag([1e-6] * 3 + [0.01] * 3)
+        if cov is None:
+            raise InputError("the case's registration has no pose covariance: cannot predict the error; rescan")
+        # the stored covariance is rounded JSON: make it exactly symmetric and PSD again
+        cov = np.asarray(cov, float)
+        cov = 0.5 * (cov + cov.T)
+        w, V = np.linalg.eigh(cov)
+        cov = (V * np.clip(w, 0.0, None)) @ V.T
         p = plan_trajectory(entry_patient, target_patient, reg["patient_T_fid"], cov,
                             base_T_fid=self.design.base_T_fid, geometry=self.geometry)
         d = p.to_dict()

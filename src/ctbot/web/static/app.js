@@ -158,7 +158,7 @@ function words(reg) {
   const q = tre == null ? "" : tre < 0.5 ? "excellent" : tre < 1.0 ? "good" : tre < 1.5 ? "acceptable" : "poor";
   return [`Robot registered: ${reg.n_rods} of ${reg.rods_expected ?? "?"} rods matched, residual ${(reg.rms_residual_mm ?? 0).toFixed(3)} mm ` +
     `(${(reg.rms_residual_px ?? 0).toFixed(2)} px). Predicted error 80 mm from the fiducial: ${tre?.toFixed(2)} mm — ${q} quality. ` +
-    `From slice #${reg.sop_instance_uid.split(".").slice(-1)[0]}.`, tre != null && tre < 1.5 ? "good" : "warn"];
+    `From image #${(S.series.find((i) => i.sop_uid === reg.sop_instance_uid) || {}).instance_number ?? "?"}${reg.frame ? ` frame ${reg.frame}` : ""}.`, tre != null && tre < 1.5 ? "good" : "warn"];
 }
 function setBox(id, text, cls) { const b = $(id); b.textContent = text; b.className = "status-box " + (cls || ""); }
 
@@ -201,7 +201,10 @@ function renderRobot(r) {
   $("link").textContent = st.connected ? "robot connected" : st.configured ? "robot not connected" : "no robot";
   $("link").className = "link" + (st.connected ? " ok" : "");
   const ph = S.view ? S.view.case.phase : "";
-  setBox("robot-status", `${st.moving ? "MOVING" : "idle"} · ${st.connected ? "connected" : "not connected"}` + (st.error ? ` · ${st.error}` : "") +
+  if (ph === "emergency_stop") {
+    setBox("robot-status", "EMERGENCY STOP: robot halted and latched" + (S.estopMsg || "") +
+      ". Check the patient; Reset requires a new registration scan.", "bad");
+  } else setBox("robot-status", `${st.moving ? "MOVING" : "idle"} · ${st.connected ? "connected" : "not connected"}` + (st.error ? ` · ${st.error}` : "") +
     (S.plan ? ` · plan ${S.plan.status === "ok" ? "reachable" : "NOT reachable"}` : "") + (ph === "positioning" ? " · positioning…" : ""),
     st.moving ? "warn" : st.error ? "bad" : "");
   const j = st.joints;
@@ -365,7 +368,8 @@ $("estop").addEventListener("click", async () => {
   try {
     const r = await fetch(`/api/estop${S.caseId ? `?case_id=${S.caseId}` : ""}`, { method: "POST", headers: S.token ? { "Authorization": "Bearer " + S.token } : {} });
     const d = await r.json();
-    setBox("robot-status", "EMERGENCY STOP sent" + (d.robot ? ` — robot: ${d.robot.status}` : d.robot_error ? ` — robot did not answer: ${d.robot_error}` : ""), "bad");
+    S.estopMsg = d.robot ? ` (robot answered: ${d.robot.status})` : d.robot_error ? ` — THE ROBOT DID NOT ANSWER: ${d.robot_error}; use the hardware stop` : "";
+    setBox("robot-status", "EMERGENCY STOP sent" + S.estopMsg, "bad");
   } catch (e) { setBox("robot-status", "EMERGENCY STOP: request failed: " + e.message + " — use the hardware stop", "bad"); }
   scheduleRefresh();
 });

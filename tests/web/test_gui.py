@@ -1,0 +1,116 @@
+"""The GUI in real headless Chromium (Playwright driving /usr/bin/chromium), against real servers.
+
+Open the case, see the registration overlay, pick an entry point and a target on the
+images, plan, confirm, watch the simulated robot move, press the emergency stop.
+Screenshots go to test-artifacts/ (gitignored).
+"""
+
+import math
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+CHROMIUM = "/usr/bin/chromium"
+ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts"
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="Debian chromium not installed"),
+              pytest.mark.skipif(shutil.which("storescu") is None, reason="dcmtk not installed")]
+
+
+@pytest.fixture(scope="module")
+def browser(tmp_path_factory):
+    sync_api = pytest.importorskip("playwright.sync_api")
+    with sync_api.sync_playwright() as pw:
+        ctx = pw.chromium.launch_persistent_context(str(tmp_path_factory.mktemp("chromium-profile")),
+                                                    executable_path=CHROMIUM, headless=True, args=ARGS,
+                                                    viewport={"width": 1400, "height": 900})
+        yield ctx
+        ctx.close()
+
+
+def _scan_to_target(servers, seed=4):
+    """A registration series long enough to hold both the entry and the target (so they can be clicked)."""
+    from ctbot.cli.demo import SCAN, scene
+    from ctbot.imaging.dicom_write import write_series
+    from ctbot.imaging.simulate import simulate_series
+    from ctbot.net.dicom_scp import send_files
+
+    sc = scene(seed)
+    entry, target = sc["entry"], sc["target"]
+    spacing = 2.5
+    half = max(abs(entry[2]), abs(target[2]), 5.0)
+    n = 2 * int(math.ceil(half / spacing)) + 3  # centred on z = 0, where the fiducial is
+    vol = simulate_series(sc["design"], sc["patient_T_fid"], n_slices=n, spacing_mm=spacing, seed=seed,
+                          n_blobs=2, supersample=2, patient_T_slice=sc["patient_T_slice"], **SCAN)
+    paths = write_series(vol, servers["files"] / "gui-series")
+    assert all(s == 0 for s in send_files(paths, servers["dicom_host"], servers["dicom_port"]))
+    return vol, entry, target
+
+
+def _pick(page, vol, p_patient, which):
+    """Scroll to the slice nearest to the point, click its pixel."""
+    zs = [ct.patient_T_slice[2, 3] for ct, _ in vol]
+    k = int(np.argmin([abs(z - p_patient[2]) for z in zs]))
+    ct = vol[k][0]
+    rc = ct.slice_to_rc(ct.patient_to_slice(np.asarray(p_patient)[None])[:, :2])[0]
+    page.evaluate(f"window.ctbot.show({k})")
+    page.wait_for_function(f"document.getElementById('slice').value == {k}")
+    page.check(f"input[name=pick][value={which}]")
+    x, y = page.evaluate(f"window.ctbot.rcToClient({rc[0]}, {rc[1]})")
+    page.mouse.click(x, y)
+
+
+def test_gui_register_plan_move_estop(servers, browser):
+    ARTIFACTS.mkdir(exist_ok=True)
+    vol, entry, target = _scan_to_target(servers)
+    page = browser.new_page()
+    errors = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(servers["gui"])
+    # the registration arrives and is described in plain words, with the overlay drawn
+    page.wait_for_function("document.getElementById('reg-status').textContent.includes('Robot registered')",
+                           timeout=30000)
+    page.wait_for_function("document.getElementById('phase').dataset.phase == 'planning'")
+    page.wait_for_function("(() => { const p = document.getElementById('progress-text').textContent;"
+                           " const m = p.match(/(\\d+)\\/(\\d+)/); return m && m[1] == m[2]; })()", timeout=30000)
+    assert "6 of 6 rods" in page.text_content("#reg-status")
+    reg = page.evaluate("window.ctbot.state.view.case.data.registration")
+    page.evaluate(f"window.ctbot.show(window.ctbot.state.series.findIndex(i => i.sop_uid == '{reg['sop_instance_uid']}'))")
+    page.wait_for_timeout(300)
+    n_green = page.evaluate("""(() => { const c = document.getElementById('view'), d = c.getContext('2d')
+        .getImageData(0, 0, c.width, c.height).data; let n = 0;
+        for (let i = 0; i < d.length; i += 4) if (d[i] < 90 && d[i+1] > 220 && d[i+2] < 140) n++; return n; })()""")
+    assert n_green > 100  # matched-rod circles (#39ff6a) are drawn
+    page.screenshot(path=str(ARTIFACTS / "gui-registration.png"))
+    # pick the entry and the target on the images, plan
+    _pick(page, vol, entry, "entry")
+    _pick(page, vol, target, "target")
+    page.click("#plan-btn")
+    page.wait_for_function("document.getElementById('plan-status').textContent.includes('Reachable')")
+    assert "predicted error at target" in page.text_content("#plan-status")
+    # the move needs the explicit confirmation
+    assert page.is_disabled("#move-btn")
+    page.check("#confirm-check")
+    assert page.is_enabled("#move-btn")
+    page.screenshot(path=str(ARTIFACTS / "gui-plan.png"))
+    page.click("#move-btn")
+    page.wait_for_function("document.getElementById('robot-status').textContent.includes('MOVING')", timeout=10000)
+    page.screenshot(path=str(ARTIFACTS / "gui-moving.png"))
+    page.wait_for_function("document.getElementById('phase').dataset.phase == 'insertion'", timeout=30000)
+    assert "needle depth" in page.text_content("#joints")
+    # the emergency stop, always visible
+    assert page.is_visible("#estop")
+    page.click("#estop")
+    page.wait_for_function("document.getElementById('phase').dataset.phase == 'emergency_stop'", timeout=10000)
+    page.wait_for_function("document.getElementById('robot-status').textContent.includes('EMERGENCY STOP')")
+    assert "robot answered: emergency stop" in page.text_content("#robot-status")
+    assert page.is_enabled("#reset-btn") and page.is_disabled("#move-btn")
+    page.wait_for_function("document.getElementById('history').textContent.includes('emergency_stop')")
+    page.screenshot(path=str(ARTIFACTS / "gui-estop.png"))
+    assert errors == []
