@@ -208,6 +208,7 @@ class Navigator:
         self._listeners: list[Callable[[dict], None]] = []
         self._llock = threading.Lock()
         self._route_lock = threading.Lock()
+        self._study_case: dict[str, str] = {}  # StudyInstanceUID -> case id (a cache of the store's binding)
         self._queue: queue.Queue = queue.Queue()
         self._pending = 0
         self._pending_cv = threading.Condition()
@@ -311,21 +312,29 @@ class Navigator:
 
     def _route(self, study_uid: str | None) -> dict:
         with self._route_lock:
+            cid = self._study_case.get(study_uid) if study_uid else None
+            if cid is not None:
+                c = self.store.case(cid)
+                if not c["closed"]:
+                    return c
             cases = [c for c in self.store.cases() if not c["closed"]]
             if study_uid:
                 for c in cases:
                     if c["study_uid"] == study_uid:
+                        self._study_case[study_uid] = c["id"]
                         return c
             if cases and not cases[0]["study_uid"]:
                 c = cases[0]
                 if study_uid:
                     c, _ = self.store.update_case(c["id"], expected_version=None, study_uid=study_uid,
                                                   event=("study_bound", {"study_instance_uid": study_uid}, "scp"))
+                    self._study_case[study_uid] = c["id"]
                 return c
             c = self.store.create_case(label=f"study {study_uid}" if study_uid else "", actor="scp")
             if study_uid:
                 c, _ = self.store.update_case(c["id"], expected_version=None, study_uid=study_uid,
                                               event=("study_bound", {"study_instance_uid": study_uid}, "scp"))
+                self._study_case[study_uid] = c["id"]
             self._emit("case", case_id=c["id"], phase=c["phase"])
             return c
 
