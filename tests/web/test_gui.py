@@ -114,3 +114,25 @@ def test_gui_register_plan_move_estop(servers, browser):
     page.wait_for_function("document.getElementById('history').textContent.includes('emergency_stop')")
     page.screenshot(path=str(ARTIFACTS / "gui-estop.png"))
     assert errors == []
+
+
+def test_gui_shows_the_control_scan_error(servers, browser):
+    from ctbot.cli.demo import run_through
+
+    res = run_through(servers, servers["files"], seed=5, n_slices=3, log=lambda *a: None)
+    page = browser.new_page()
+    page.goto(servers["gui"])
+    page.wait_for_function(f"window.ctbot.state.view && window.ctbot.state.view.case.id == '{res['case_id']}'")
+    page.wait_for_function("document.getElementById('phase').dataset.phase == 'done'")
+    text = page.text_content("#control-status")
+    assert text.startswith("Needle tip ") and f"{res['measured_tip_error_mm']:.2f} mm from the target" in text
+    k = page.evaluate("window.ctbot.state.series.findIndex(i => i.role == 'control')")
+    assert k >= 0
+    page.evaluate(f"window.ctbot.show({k})")
+    page.wait_for_function("document.getElementById('slice-info').textContent.includes('control')")
+    page.wait_for_timeout(300)
+    n_magenta = page.evaluate("""(() => { const c = document.getElementById('view'), d = c.getContext('2d')
+        .getImageData(0, 0, c.width, c.height).data; let n = 0;
+        for (let i = 0; i < d.length; i += 4) if (d[i] > 230 && d[i+1] < 30 && d[i+2] > 230) n++; return n; })()""")
+    assert n_magenta > 20  # the measured needle tip (#ff00ff) is marked
+    page.screenshot(path=str(ARTIFACTS / "gui-control.png"))

@@ -171,6 +171,10 @@ function renderCase() {
   const reg = data.registration;
   $("reg-table").innerHTML = reg && reg.status === "ok" ? `<tr><th>predicted error at 80 mm</th><td>${reg.predicted_tre_mm} mm</td></tr>` : "";
   S.plan = data.plan || null;
+  if (S.plan && !S.picksDirty) {
+    $("entry-txt").textContent = S.plan.entry_patient.map((v) => v.toFixed(1)).join(", ") + " mm (planned)";
+    $("target-txt").textContent = S.plan.target_patient.map((v) => v.toFixed(1)).join(", ") + " mm (planned)";
+  }
   if (S.plan) {
     const e = S.plan.predicted_error || {};
     if (S.plan.status === "ok") setBox("plan-status", `Reachable. Insertion depth ${S.plan.insertion_depth_mm.toFixed(1)} mm; ` +
