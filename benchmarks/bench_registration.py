@@ -188,13 +188,20 @@ def section_b(design, n, root, n_base):
     print(f"ctbot: median {np.median(tt):.2f} ms, p90 {np.percentile(tt, 90):.2f} ms, max {max(tt):.2f} ms (goal <= 20 ms); "
           f"correct **{100 * ok / n:.1f} %** (goal >= 99 %)")
     if n_base:
-        bt, bok = [], 0
+        # the plain method needs ~C(n,4)-scale samples here: time a budget of 20 samples and
+        # extrapolate to the count RANSAC prescribes (stated as such)
+        from ctbot.imaging.dicom import read_slice
+
+        est = []
         for k, (p, truth) in enumerate(files[:n_base]):
-            P, dt, nh = baseline_file(p, design, k)
-            bt.append(dt)
-            if P is not None and target_errors(design, P, truth.patient_T_fid, truth.patient_T_slice)[0] < 1.0:
-                bok += 1
-        print(f"paper method on the first {n_base}: median {np.median(bt):.0f} ms, correct {bok}/{n_base}")
+            s = read_slice(p)
+            xy = s.rc_to_slice(pb.detect_binary(s.pixels))
+            t0 = time.perf_counter()
+            pb.ransac_register(xy, design, rng=np.random.default_rng(k), max_samples=20)
+            per_sample = (time.perf_counter() - t0) / 20
+            est.append(per_sample * pb.ransac_samples(len(xy), len(design.rods)) * 1e3)
+        print(f"paper method on the first {n_base}: {np.median(est) / 1e3:.0f} s per slice (timed on 20 RANSAC samples, "
+              f"extrapolated to the {pb.ransac_samples(len(xy), len(design.rods))} samples its 99 % rule needs)")
 
 
 # ---------------------------------------------------------------------------- C
@@ -366,7 +373,7 @@ def main(argv=None):
         if "A" in a.sections:
             section_a(design, 12 if q else 60, root, 3 if q else 10)
         if "B" in a.sections:
-            section_b(design, 12 if q else 100, root, 0 if q else 1)
+            section_b(design, 12 if q else 100, root, 1 if q else 3)
     if "C" in a.sections:
         section_c(4 if q else 20)
     if "D" in a.sections:

@@ -133,17 +133,30 @@ def _validate(arrays, T, xy, tol_mm):
     return int(ok.sum()), float(np.sum(dj[ok] ** 2)), {r: int(j[r]) for r in np.flatnonzero(ok)}
 
 
-def ransac_register(xy, design, *, tol_mm=1.0, rng=None, confidence=0.99):
-    """Returns (fid_T_slice or None, matches {rod: spot}, n_hypotheses)."""
+def ransac_samples(n, m, confidence=0.99):
+    """RANSAC's sample count for 99 % confidence, with the inlier ratio m / n, at most C(n, 4)."""
+    w_ratio = min(1.0, m / n) if n else 1.0
+    if w_ratio >= 1:
+        return 1
+    k = math.ceil(math.log(1 - confidence) / math.log(max(1e-12, 1 - w_ratio**4)))
+    return min(k, math.comb(n, 4))
+
+
+def ransac_register(xy, design, *, tol_mm=1.0, rng=None, confidence=0.99, max_samples=None):
+    """Returns (fid_T_slice or None, matches {rod: spot}, n_hypotheses).
+
+    ``max_samples`` caps the samples (for timing a budget on cluttered slices; the
+    result is then not the method's).
+    """
     rng = np.random.default_rng(0) if rng is None else rng
     n, m = len(xy), len(design.rods)
     if n < 4:
         return None, {}, 0
     Y, W = design.directions, design.moments
     arrays = (design.starts, Y, design.lengths)
-    w_ratio = min(1.0, m / n)
-    n_samples = math.ceil(math.log(1 - confidence) / math.log(max(1e-12, 1 - w_ratio**4))) if w_ratio < 1 else 1
-    n_samples = min(n_samples, math.comb(n, 4))
+    n_samples = ransac_samples(n, m, confidence)
+    if max_samples is not None:
+        n_samples = min(n_samples, int(max_samples))
     arrangements = list(itertools.permutations(range(m), 4))
     best = (-1, np.inf, None, {})
     n_hyp = 0

@@ -153,3 +153,40 @@ def test_nearest_rotation_proper():
     R = nearest_rotation(M)
     assert np.allclose(R @ R.transpose(0, 2, 1), np.eye(3), atol=1e-12)
     assert np.allclose(np.linalg.det(R), 1.0)
+
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), m=st.integers(4, 10))
+def test_property_random_designs_and_poses_exact(seed, m):
+    """Any non-degenerate design, any pose cutting >= 4 rods: the linear solvers are exact."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    a = rng.uniform(0, 2 * np.pi, m)
+    tw = rng.uniform(np.radians(60), np.radians(140), m)
+    r = rng.uniform(6, 14, m)
+    rods = [{"id": str(i), "start": [r[i] * np.cos(a[i]), r[i] * np.sin(a[i]), 0.0],
+             "end": [r[i] * np.cos(a[i] + tw[i]), r[i] * np.sin(a[i] + tw[i]), 40.0]} for i in range(m)]
+    d = design_from_dict({"name": "rand", "rods": rods})
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(rng.normal(0, 0.3, 3)).as_matrix()
+    T[:3, 3] = [0, 0, rng.uniform(8, 32)] - rng.uniform(50, 200, 2) @ T[:3, :3][:, :2].T
+    xy, inside, _ = d.intersect_plane(T)
+    idx = np.flatnonzero(inside)
+    if len(idx) < 4:
+        return
+    try:
+        TN = solve_linear(xy[idx], d.starts[idx], d.directions[idx])
+    except DegenerateError:
+        return  # e.g. three spots nearly collinear by chance: refused, not solved into garbage
+    assert np.abs(TN - T).max() < 1e-7
+    sub = idx[:4]
+    try:
+        sols = solve_minimal(xy[sub], d.starts[sub], d.directions[sub], all_solutions=True)
+    except DegenerateError:
+        return
+    assert min(np.abs(S - T).max() for S in sols) < 1e-6
