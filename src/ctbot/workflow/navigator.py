@@ -172,6 +172,11 @@ class RobotLink:
         async def _close():
             if self.client is not None:
                 await self.client.close()
+            me = asyncio.current_task()
+            tasks = [t for t in asyncio.all_tasks() if t is not me]
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
 
         try:
             self.call(_close(), timeout=5.0)
@@ -179,6 +184,8 @@ class RobotLink:
             pass
         self.loop.call_soon_threadsafe(self.loop.stop)
         self._thread.join(timeout=5.0)
+        if not self._thread.is_alive():
+            self.loop.close()
 
 
 def _joints_json(j: dict | None) -> dict | None:

@@ -1,0 +1,214 @@
+"""The navigator without the network edges: routing, registration on arrival, plans, restarts, robot faults.
+
+Real DICOM files (simulated scans), a real store on disk, the real robot simulator as a subprocess.
+"""
+
+import time
+
+import numpy as np
+import pytest
+
+from ctbot.cli.demo import SCAN, scene
+from ctbot.errors import RobotFault
+from ctbot.workflow.machine import TransitionError
+from ctbot.workflow.navigator import Navigator
+from ctbot.workflow.store import CaseStore
+
+
+def _series(tmp_path, seed, n=3, name="s"):
+    from ctbot.imaging.dicom_write import write_series
+    from ctbot.imaging.simulate import simulate_series
+
+    sc = scene(seed)
+    vol = simulate_series(sc["design"], sc["patient_T_fid"], n_slices=n, spacing_mm=1.0, seed=seed, supersample=2,
+                          patient_T_slice=sc["patient_T_slice"], **SCAN)
+    return sc, write_series(vol, tmp_path / f"{name}{seed}", sidecar=False)
+
+
+def _receive(nav, path):
+    from pydicom import dcmread
+
+    ds = dcmread(path, stop_before_pixels=True)
+    return nav.receive_instance(path.read_bytes(), sop_uid=ds.SOPInstanceUID, sop_class_uid=ds.SOPClassUID,
+                                study_uid=ds.StudyInstanceUID, series_uid=ds.SeriesInstanceUID,
+                                instance_number=int(ds.InstanceNumber), calling_ae="TEST")
+
+
+def _plan_points(sc):
+    T = sc["patient_T_fid"] @ np.linalg.inv(sc["design"].base_T_fid)
+    return sc["entry"].tolist(), sc["target"].tolist(), T
+
+
+@pytest.fixture
+def nav(tmp_path):
+    store = CaseStore(tmp_path / "store")
+    sc = scene(3)
+    n = Navigator(store, sc["design"]).start()
+    yield n
+    n.close()
+    store.close()
+
+
+def test_routing_by_study(nav, tmp_path):
+    _, a = _series(tmp_path, 3, n=2)
+    _, b = _series(tmp_path, 5, n=1)
+    i1 = _receive(nav, a[0])
+    i2 = _receive(nav, b[0])
+    i3 = _receive(nav, a[1])
+    assert i1["case_id"] == i3["case_id"] != i2["case_id"]
+    assert nav.wait_idle(30)
+    assert nav.store.case(i1["case_id"])["phase"] == "planning"
+
+
+def test_a_new_registration_clears_the_plan(nav, tmp_path):
+    sc, a = _series(tmp_path, 3, n=2)
+    _receive(nav, a[0])
+    nav.wait_idle(30)
+    cid = nav.active_case()["id"]
+    e, t, _ = _plan_points(sc)
+    plan = nav.plan(cid, e, t)
+    assert plan["status"] == "ok"
+    # a rescan: a new series of the same study (the same slice, new UIDs)
+    from pydicom import dcmread
+    from pydicom.uid import generate_uid
+
+    ds = dcmread(a[1])
+    ds.SeriesInstanceUID, ds.SOPInstanceUID = generate_uid(), generate_uid()
+    ds.file_meta.MediaStorageSOPInstanceUID = ds.SOPInstanceUID
+    p = tmp_path / "rescan.dcm"
+    ds.save_as(p)
+    _receive(nav, p)
+    nav.wait_idle(30)
+    case = nav.store.case(cid)
+    assert case["data"]["registration"]["sop_instance_uid"] == str(ds.SOPInstanceUID)
+    assert case["data"]["plan"] is None
+    tr = [e for e in nav.store.events(cid) if e["kind"] == "transition" and e["payload"].get("plan_invalidated")]
+    assert len(tr) == 1
+
+
+def test_confirm_without_a_robot_is_refused_and_nothing_changes(nav, tmp_path):
+    sc, a = _series(tmp_path, 3, n=1)
+    _receive(nav, a[0])
+    nav.wait_idle(30)
+    cid = nav.active_case()["id"]
+    plan = nav.plan(cid, *_plan_points(sc)[:2])
+    with pytest.raises(RobotFault, match="no robot is configured"):
+        nav.confirm_move(cid, plan["plan_id"])
+    assert nav.store.case(cid)["phase"] == "planning"
+
+
+def test_registration_crash_is_recorded_not_lost(tmp_path):
+    store = CaseStore(tmp_path / "st")
+    calls = []
+
+    def broken(path, design):  # fault injection: an unexpected bug inside registration
+        calls.append(path)
+        raise ZeroDivisionError("boom")
+
+    sc, a = _series(tmp_path, 3, n=2)
+    nav = Navigator(store, sc["design"], register=broken).start()
+    try:
+        for p in a:
+            _receive(nav, p)
+        assert nav.wait_idle(30)
+        cid = nav.active_case()["id"]
+        regs = store.registrations(cid)
+        assert len(regs) == 2 and set(regs.values()) == {"failed"}
+        assert "internal error: boom" in store.registration(store.instances(cid)[0]["sop_uid"])["reason"]
+    finally:
+        nav.close()
+        store.close()
+
+
+def test_restart_during_a_move_raises_an_alarm_and_does_not_move(tmp_path):
+    store = CaseStore(tmp_path / "st")
+    sc, a = _series(tmp_path, 3, n=1)
+    nav = Navigator(store, sc["design"]).start()
+    _receive(nav, a[0])
+    nav.wait_idle(30)
+    cid = nav.active_case()["id"]
+    nav.plan(cid, *_plan_points(sc)[:2])
+    nav.workflow.apply(cid, "confirm_move", actor="operator")  # as if the process died right after
+    nav.close()
+    nav2 = Navigator(store, sc["design"]).start()
+    try:
+        alarms = [e for e in store.events(cid) if e["kind"] == "alarm"]
+        assert alarms and "restarted during a move" in alarms[-1]["payload"]["what"]
+        assert store.case(cid)["phase"] == "positioning"
+        assert not [e for e in store.events(cid) if e["kind"] == "command_sent"]
+        nav2.operator_event(cid, "cancel")
+        assert store.case(cid)["phase"] == "planning"
+        with pytest.raises(TransitionError):
+            nav2.operator_event(cid, "accept")
+    finally:
+        nav2.close()
+        store.close()
+
+
+def test_robot_unreachable_link_fails_the_move_safely(tmp_path):
+    import socket
+
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()  # nothing listens there
+
+    async def connect():
+        from ctbot.net.robot_client import RobotClient
+
+        return await RobotClient.connect("127.0.0.1", port, connect_timeout_s=1.0)
+
+    store = CaseStore(tmp_path / "st")
+    sc, a = _series(tmp_path, 3, n=1)
+    nav = Navigator(store, sc["design"], robot_connect=connect).start()
+    try:
+        _receive(nav, a[0])
+        nav.wait_idle(30)
+        cid = nav.active_case()["id"]
+        plan = nav.plan(cid, *_plan_points(sc)[:2])
+        out = nav.confirm_move(cid, plan["plan_id"]).result(10)
+        assert not out["ok"] and "cannot connect" in out["reason"]
+        assert store.case(cid)["phase"] == "planning"
+        kinds = [e["kind"] for e in store.events(cid)]
+        assert "alarm" in kinds and "command_sent" not in kinds
+    finally:
+        nav.close()
+        store.close()
+
+
+def test_emergency_stop_during_the_move_latches_the_simulator(tmp_path):
+    from ctbot.cli.demo import _Proc
+
+    sim = _Proc(["robot-sim", "--port", "0"], r"listening on ([\d.]+):(\d+)")
+    host, port = sim.match.group(1), int(sim.match.group(2))
+
+    async def connect():
+        from ctbot.net.robot_client import RobotClient
+
+        return await RobotClient.connect(host, port)
+
+    store = CaseStore(tmp_path / "st")
+    sc, a = _series(tmp_path, 3, n=1)
+    nav = Navigator(store, sc["design"], robot_connect=connect).start()
+    try:
+        _receive(nav, a[0])
+        nav.wait_idle(30)
+        cid = nav.active_case()["id"]
+        plan = nav.plan(cid, *_plan_points(sc)[:2])
+        fut = nav.confirm_move(cid, plan["plan_id"])
+        end = time.monotonic() + 10
+        while not any(e["payload"].get("command") == "MOVE_TO_TARGET"
+                      for e in store.events(cid) if e["kind"] == "command_sent"):
+            assert time.monotonic() < end
+            time.sleep(0.005)
+        out = nav.emergency_stop(cid)
+        res = fut.result(10)
+        assert out["phase"] == "emergency_stop" and out["robot"]["code"] == 1
+        assert store.case(cid)["phase"] == "emergency_stop"  # the failed move does not overwrite it
+        assert not res["ok"]
+        with pytest.raises(TransitionError):
+            nav.confirm_move(cid, plan["plan_id"])
+    finally:
+        nav.close()
+        store.close()
+        sim.stop()
