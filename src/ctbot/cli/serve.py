@@ -80,6 +80,7 @@ def load_token(token_file: Path | None) -> tuple[str, str]:
 def run(args: argparse.Namespace) -> int:
     import asyncio
     import logging
+    import signal
     import socket
 
     import uvicorn
@@ -126,8 +127,10 @@ def run(args: argparse.Namespace) -> int:
             print(f"ctbot serve: WARNING: listening on {args.host}: reachable from the network; "
                   "the token protects the robot, the images are patient data", file=sys.stderr)
         shown = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
-        print(f"ctbot serve: GUI http://{shown}:{web_port}/#token={token}"
-              + ("" if token_src == "generated" else f"  (token from {token_src})"), flush=True)
+        if token_src == "generated":
+            print(f"ctbot serve: GUI http://{shown}:{web_port}/#token={token}", flush=True)
+        else:  # a configured token is not echoed into logs
+            print(f"ctbot serve: GUI http://{shown}:{web_port}/#token=<the token from {token_src}>", flush=True)
         print(f"ctbot serve: DICOM SCP {scp.ae_title} on {args.host}:{scp.port} "
               f"(calling AE titles accepted: {', '.join(allowed)})", flush=True)
         print(f"ctbot serve: robot {'none' if robot_connect is None else args.robot}; store {store.root}", flush=True)
@@ -135,6 +138,9 @@ def run(args: argparse.Namespace) -> int:
         config = uvicorn.Config(app, log_level="warning", lifespan="off", ws="websockets-sansio"
                                 if _has_ws_sansio() else "auto")
         server = uvicorn.Server(config)
+        # uvicorn shuts down gracefully on SIGTERM, then re-raises it; with a no-op handler
+        # installed here the re-raise returns and the store is closed properly below
+        signal.signal(signal.SIGTERM, lambda signum, frame: None)
         asyncio.run(server.serve(sockets=[sock]))
     finally:
         log.info("shutting down")

@@ -164,7 +164,8 @@ def measure_needle(slc, *, entry_patient, target_patient, threshold: float | Non
                    tip_patient=[float(x) for x in tip], axis_patient=[float(x) for x in axis],
                    tip_error_mm=float(np.linalg.norm(err)), lateral_error_mm=lateral, depth_error_mm=depth,
                    angle_deg=ang, needle_length_in_slice_mm=best_len)
-        if off > max(slc.slice_thickness, 1.0):
+        thick = slc.slice_thickness if math.isfinite(slc.slice_thickness) else 1.0
+        if off > max(thick, 1.0):
             out["reason"] = (f"the target lies {off:.1f} mm from the control slice: the error is measured "
                              f"to a target outside the slice")
         return out
