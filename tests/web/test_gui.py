@@ -135,4 +135,28 @@ def test_gui_shows_the_control_scan_error(servers, browser):
         .getImageData(0, 0, c.width, c.height).data; let n = 0;
         for (let i = 0; i < d.length; i += 4) if (d[i] > 230 && d[i+1] < 30 && d[i+2] > 230) n++; return n; })()""")
     assert n_magenta > 20  # the measured needle tip (#ff00ff) is marked
+    # the radiologist can click the tip too: the distance to the target is shown
+    tip_rc = page.evaluate("window.ctbot.state.view.case.data.control.tip_rc")
+    page.check("input[name=pick][value=tip]")
+    x, y = page.evaluate(f"window.ctbot.rcToClient({tip_rc[0]}, {tip_rc[1]})")
+    page.mouse.click(x, y)
+    manual = page.text_content("#manual-tip")
+    assert manual.startswith("Needle tip you clicked")
+    d = float(manual.split(":")[1].split("mm")[0])
+    assert abs(d - res["measured_tip_error_mm"]) < 0.6  # a click is within a pixel or so of the measured tip
+    # window/level and zoom change what is drawn
+    def centre_sum():
+        return page.evaluate("""(() => { const c = document.getElementById('view'), d = c.getContext('2d')
+            .getImageData(c.width / 2 - 50, c.height / 2 - 50, 100, 100).data; let s = 0;
+            for (let i = 0; i < d.length; i += 4) s += d[i]; return s; })()""")
+    before = centre_sum()
+    page.select_option("#preset", "400,40")
+    assert centre_sum() != before
+    z0 = page.evaluate("window.ctbot.state.zoom")
+    box = page.locator("#view").bounding_box()
+    page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    page.keyboard.down("Control")
+    page.mouse.wheel(0, -200)
+    page.keyboard.up("Control")
+    page.wait_for_function(f"window.ctbot.state.zoom > {z0}")
     page.screenshot(path=str(ARTIFACTS / "gui-control.png"))

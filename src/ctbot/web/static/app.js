@@ -131,6 +131,7 @@ function drawOverlay(meta, s) {
     const [x, y] = toCanvas(rc[0], rc[1], meta);
     circle(x, y, 7, col, 2.5); label(x + 9, y + 12, `${k}${Math.abs(rc[2]) > 1 ? ` (${rc[2].toFixed(1)} mm off slice)` : ""}`, col);
   }
+  if (S.manualTip && S.manualTip.uid === S.series[S.idx].sop_uid) { const [x, y] = toCanvas(S.manualTip.row, S.manualTip.col, meta); circle(x, y, 6, "#ffffff", 2); label(x + 8, y + 14, "your tip", "#ffffff"); }
   const ctl = meta.control;
   if (ctl && ctl.tip_rc) { const [x, y] = toCanvas(ctl.tip_rc[0], ctl.tip_rc[1], meta); cross(x, y, 10, "#ff00ff"); label(x + 10, y - 8, "needle tip", "#ff00ff"); }
 }
@@ -326,6 +327,12 @@ function pick(e) {
   const [r, c] = fromCanvas((e.clientX - rect.left) * k, (e.clientY - rect.top) * k, it.meta);
   if (r < -0.5 || c < -0.5 || r > it.meta.rows - 0.5 || c > it.meta.cols - 0.5) return;
   const which = document.querySelector("input[name=pick]:checked").value;
+  if (which === "tip") { // manual check of the control scan: distance from the clicked tip to the planned target
+    const p = rcToPatient(it.meta, r, c); S.manualTip = { row: r, col: c, uid: S.series[S.idx].sop_uid, patient: p };
+    const tgt = S.plan ? S.plan.target_patient : S.picks.target && S.picks.target.patient;
+    $("manual-tip").textContent = tgt ? `Needle tip you clicked: ${Math.hypot(...p.map((v, i) => v - tgt[i])).toFixed(2)} mm from the target.` : "No target planned yet.";
+    draw(); return;
+  }
   S.picks[which] = { sop_instance_uid: S.series[S.idx].sop_uid, frame: it.meta.frame, row: r, col: c, patient: rcToPatient(it.meta, r, c) };
   $(which + "-txt").textContent = S.picks[which].patient.map((v) => v.toFixed(1)).join(", ") + " mm";
   if (which === "entry") document.querySelector("input[name=pick][value=target]").checked = true;
