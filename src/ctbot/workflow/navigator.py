@@ -637,9 +637,12 @@ class Navigator:
             self._log_robot(case_id, "robot_status", {"command": step, **st(tgt.status),
                                                       "reachable_target": np.asarray(tgt.reachable_T).tolist()})
             # the robot must reach the planned target itself, not a nearby one
-            dev = float(np.linalg.norm(np.asarray(tgt.reachable_T)[:3, 3] - patient_T_target[:3, 3]))
-            if dev > 0.5:
-                raise UnreachableError(f"the robot would reach the target only within {dev:.2f} mm; not moving")
+            RT = np.asarray(tgt.reachable_T, float)
+            dev = float(np.linalg.norm(RT[:3, 3] - patient_T_target[:3, 3]))
+            ang = float(np.degrees(np.arccos(np.clip(RT[:3, 2] @ patient_T_target[:3, 2], -1.0, 1.0))))
+            if dev > 0.5 or ang > 0.5:
+                raise UnreachableError(f"the robot would reach the target only within {dev:.2f} mm and {ang:.2f} deg "
+                                       "of the plan (limits 0.5 mm, 0.5 deg); not moving")
             step = "MOVE_TO_TARGET"
             self._log_robot(case_id, "command_sent", {"command": step, "plan_id": plan_id})
             self.robot_state["moving"] = True
