@@ -116,3 +116,25 @@ def test_validation():
         match_spots(d, np.zeros((5, 2)), -np.ones(5))
     with pytest.raises(InputError, match="`min_rods` must be at least 4"):
         match_spots(d, np.zeros((5, 2)), np.ones(5), min_rods=3)
+
+
+def test_tuple_budget_makes_search_incomplete_not_a_guess(synth):
+    from ctbot.registration.api import register_spots
+
+    d = builtin_design()
+    rng = np.random.default_rng(8)
+    T = synth.random_fid_T_slice(d, rng)
+    pts, lab = synth.make_spots(d, T, rng, sigma_mm=0.01, n_out=20, spread_mm=40)
+    m = match_spots(d, pts, np.full((len(pts), 2), 0.01), max_tuples=50)
+    assert m.incomplete and m.n_tuples <= 50
+    res = register_spots(pts[:, ::-1] / 0.5, (0.5, 0.5), d, sigma_px=0.02)
+    assert res.status == "ok"  # the default budget is ample here
+    import ctbot.registration.match as M
+
+    old = M.DEFAULT_MAX_TUPLES
+    try:
+        M.DEFAULT_MAX_TUPLES = 50
+        res = register_spots(pts[:, ::-1] / 0.5, (0.5, 0.5), d, sigma_px=0.02)
+    finally:
+        M.DEFAULT_MAX_TUPLES = old
+    assert res.status == "failed" and "Too many bright spots" in res.reason and res.patient_T_fid is None

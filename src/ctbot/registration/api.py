@@ -264,6 +264,10 @@ def register_spots(
         return r
 
     best = outcome.best
+    if outcome.incomplete:
+        res.reason = (f"Too many bright spots near the fiducial ({len(cand)}) to compare every interpretation in "
+                      f"time; no pose is given. Remove metal or contrast from the field, or give a prior.")
+        return finish(res)
     if best is None:
         if outcome.rejected_by_prior:
             res.reason = (f"Fiducial poses were found but none agrees with the prior given "

@@ -80,7 +80,9 @@ __all__ = ["Hypothesis", "MatchOutcome", "match_spots", "segment_distance_bounds
 
 log = logging.getLogger(__name__)
 
-_MAX_REFINE = 40  # unique assignments refined per stage (the best by count, then fit)
+_MAX_REFINE = 40
+_CHUNK = 4096  # 4-tuples solved and verified per batch (memory ~ chunk x rods x spots)
+DEFAULT_MAX_TUPLES = 300_000  # beyond this the search is abandoned (the result says so): ~5-10 s  # unique assignments refined per stage (the best by count, then fit)
 
 
 # ---------------------------------------------------------------------------- geometry
@@ -281,6 +283,8 @@ class MatchOutcome:
     stages: list[int] = field(default_factory=list)  # k targets searched
     rejected_by_prior: int = 0
     refine_s: float = 0.0  # time spent refining hypotheses, s
+    n_tuples: int = 0  # spot 4-tuples generated
+    incomplete: bool = False  # the tuple budget was exhausted: the search is not exhaustive
 
     @property
     def best(self) -> Hypothesis | None:
@@ -290,20 +294,34 @@ class MatchOutcome:
 # ---------------------------------------------------------------------------- search
 
 
-def _quads_for(comp, quad):
-    """All spot 4-tuples (a, b, c, d) for rods quad=(i, j, k, l) passing the 6 pairwise tests."""
+class _Budget(Exception):
+    """The tuple budget was exceeded."""
+
+
+def _quads_for(comp, quad, budget=DEFAULT_MAX_TUPLES):
+    """All spot 4-tuples (a, b, c, d) for rods quad=(i, j, k, l) passing the 6 pairwise tests.
+
+    Memory stays bounded (triples joined in chunks); raises :class:`_Budget` when more
+    than ``budget`` tuples would be produced.
+    """
     i, j, k, l = quad
     a, b = np.nonzero(comp[i, j])
     if len(a) == 0:
         return np.zeros((0, 4), int)
-    M = comp[i, k][a] & comp[j, k][b]
-    p, c = np.nonzero(M)
-    if len(p) == 0:
-        return np.zeros((0, 4), int)
-    a, b = a[p], b[p]
-    M = comp[i, l][a] & comp[j, l][b] & comp[k, l][c]
-    p, d = np.nonzero(M)
-    return np.stack([a[p], b[p], c[p], d], axis=1)
+    out, total = [], 0
+    for p0 in range(0, len(a), 2048):
+        a1, b1 = a[p0:p0 + 2048], b[p0:p0 + 2048]
+        p, c = np.nonzero(comp[i, k][a1] & comp[j, k][b1])
+        a2, b2 = a1[p], b1[p]
+        for q0 in range(0, len(a2), 8192):
+            a3, b3, c3 = a2[q0:q0 + 8192], b2[q0:q0 + 8192], c[q0:q0 + 8192]
+            M = comp[i, l][a3] & comp[j, l][b3] & comp[k, l][c3]
+            total += int(np.count_nonzero(M))
+            if total > budget:
+                raise _Budget()
+            r, d = np.nonzero(M)
+            out.append(np.stack([a3[r], b3[r], c3[r], d], axis=1))
+    return np.concatenate(out) if out else np.zeros((0, 4), int)
 
 
 def _extension_count(comp, quad, t, m):
@@ -434,6 +452,7 @@ def match_spots(
     gate_sigma: float = 4.0,
     prior=None,
     model_sigma_mm: float = 0.03,
+    max_tuples: int | None = None,
 ) -> MatchOutcome:
     """Find the assignment of spots to rods that explains the most rods, best fit first.
 
@@ -451,6 +470,9 @@ def match_spots(
     prior : callable, optional
         ``prior(slice_T_fid) -> bool``; hypotheses it rejects are dropped before
         ranking (see :func:`ctbot.registration.api.make_prior`).
+    max_tuples : int
+        Budget of spot 4-tuples (default ``DEFAULT_MAX_TUPLES``); when exceeded the search stops and ``incomplete`` is set
+        (the caller must not trust a best it may not have compared with all rivals).
     model_sigma_mm : float
         Tolerance of the design itself (rod placement, straightness), added in
         quadrature to the spot noise in the tolerances and gates (not in the weights).
@@ -475,6 +497,7 @@ def match_spots(
     if int(min_rods) < 4:
         raise InputError(f"`min_rods` must be at least 4, got {min_rods}")
     m = len(design.rods)
+    max_tuples = DEFAULT_MAX_TUPLES if max_tuples is None else int(max_tuples)
     out = MatchOutcome([])
     if n < min_rods:
         return out
@@ -495,37 +518,48 @@ def match_spots(
     hyps: dict[tuple, Hypothesis] = {}
     done: dict = {}  # rod 4-set -> smallest extension level already enumerated
     k_best = 0
-    for k in range(m, min_rods - 1, -1):
-        out.stages.append(k)
-        lo = k - 4  # a rival explaining >= k rods: each of its other rods has a compatible spot
-        quads = _cover(tab, m, k)
-        if k == m:
-            # any one good 4-set will do when all rods must be explained: with many spots, the
-            # one with the fewest tuples
-            cands = [q for _, q in tab.quads[: (8 if n > 12 else 1)]]
-            tup = {q: _quads_for(comp, q) for q in cands}
-            quads = [min(cands, key=lambda q: len(tup[q]))]
-        tuples, rodsets = [], []
-        for q in quads:
-            hi = done.get(q, np.inf)
-            if hi <= lo:
-                continue
-            t = tup[q] if k == m else _quads_for(comp, q)
-            if len(t):
-                ext = _extension_count(comp, q, t, m)
-                t = t[(ext >= lo) & (ext < hi)]
-            done[q] = lo
-            if len(t):
-                tuples.append(t)
-                rodsets.append(np.broadcast_to(np.array(q), t.shape))
-        if tuples:
-            spot_idx = np.concatenate(tuples)
-            rod_idx = np.concatenate(rodsets)
-            _stage(design, xy, sig, sig_gate, spot_idx, rod_idx, tol_verify, gate_sigma, margin, k, hyps, prior, out)
-        if hyps:
-            k_best = max(h.n_rods for h in hyps.values())
-        if k_best >= k:
-            break
+    try:
+        for k in range(m, min_rods - 1, -1):
+            out.stages.append(k)
+            lo = k - 4  # a rival explaining >= k rods: each of its other rods has a compatible spot
+            quads = _cover(tab, m, k)
+            tup = {}
+            if k == m:
+                # any one good 4-set will do when all rods must be explained: with many spots, the
+                # one with the fewest tuples
+                cands = [q for _, q in tab.quads[: (8 if n > 12 else 1)]]
+                for q in cands:
+                    try:
+                        tup[q] = _quads_for(comp, q, max_tuples - out.n_tuples)
+                    except _Budget:
+                        continue
+                if not tup:
+                    raise _Budget()
+                quads = [min(tup, key=lambda q: len(tup[q]))]
+            for q in quads:
+                hi = done.get(q, np.inf)
+                if hi <= lo:
+                    continue
+                t = tup[q] if q in tup else _quads_for(comp, q, max_tuples - out.n_tuples)
+                if len(t):
+                    ext = _extension_count(comp, q, t, m)
+                    t = t[(ext >= lo) & (ext < hi)]
+                done[q] = lo
+                if out.n_tuples + len(t) > max_tuples:
+                    raise _Budget()
+                out.n_tuples += len(t)
+                for c0 in range(0, len(t), _CHUNK):  # bounded memory
+                    tt = t[c0:c0 + _CHUNK]
+                    _stage(design, xy, sig, sig_gate, tt, np.broadcast_to(np.array(q), tt.shape), tol_verify,
+                           gate_sigma, margin, k, hyps, prior, out)
+            if hyps:
+                k_best = max(h.n_rods for h in hyps.values())
+            if k_best >= k:
+                break
+    except _Budget:
+        # a guaranteed search would take too long: say so rather than guess
+        out.incomplete = True
+        log.warning("matching stopped: more than %d candidate 4-tuples of spots", max_tuples)
     ranked = sorted(hyps.values(), key=lambda h: (-h.n_rods, h.chi2))
     distinct: list[Hypothesis] = []
     for h in ranked:
