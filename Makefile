@@ -28,7 +28,9 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: setup
-	$(BIN)/ctbot demo
+	$(BIN)/ctbot demo --headless
+	@if [ -t 0 ] && [ -z "$$CI" ]; then \
+	  echo "Now serving a fresh simulated case for the GUI (Ctrl+C to stop):"; $(BIN)/ctbot demo; fi
 
 test: setup
 	$(BIN)/python -m pytest -q
