@@ -81,6 +81,8 @@ class DetectionParams:
         Refuse a threshold that selects more than this fraction of the image.
     margin_px : int
         Extra pixels around a spot in its centroid window.
+    max_split_spots : int
+        A component is tried as touching spots only if it could hold at most this many.
     sigma_floor_px : float
         Added in quadrature to each spot's noise-propagated ``sigma_px``: the error floor
         of a centroid from pixel sampling and 12-bit saturation of the spot's top, measured
@@ -95,6 +97,7 @@ class DetectionParams:
     max_bright_frac: float = 0.10
     margin_px: int = 2
     sigma_floor_px: float = 0.01
+    max_split_spots: int = 3
 
 
 @dataclass(frozen=True)
@@ -259,8 +262,20 @@ def _shape_reason(comp: _Comp, i: int, g: dict[str, float]) -> str | None:
     return None
 
 
-def _try_split(pix: np.ndarray, rows, cols, vals, g, sp, depth: int = 0) -> list[np.ndarray] | None:
+def _noise_sigma(pix: np.ndarray) -> float:
+    """Robust image noise estimate from adjacent-pixel differences on a sparse grid of rows."""
+    d = np.diff(pix[::8, :].astype(np.float32), axis=1).ravel()
+    return float(1.4826 * np.median(np.abs(d)) / math.sqrt(2)) or 1.0
+
+
+def _try_split(pix: np.ndarray, rows, cols, vals, g, sp, noise: float, max_parts: int,
+               depth: int = 0) -> list[np.ndarray] | None:
     """Split one oversized component into touching spots by raising the threshold.
+
+    A split is accepted only where the parts are separated by a real dip: each part's
+    peak stands at least 8 noise standard deviations above the level that separates
+    them (a flat bright region broken up by noise is not several rods), and there are
+    at most ``max_parts`` parts.
 
     Returns a list of boolean masks over the component's pixels (one per spot),
     grown back to the original threshold by nearest-seed assignment, or None.
@@ -283,6 +298,12 @@ def _try_split(pix: np.ndarray, rows, cols, vals, g, sp, depth: int = 0) -> list
         big = np.flatnonzero(sizes >= max(1, 0.1 * sizes.max()))
         if len(big) < 2:
             continue
+        if len(big) > max_parts:
+            return None
+        peaks = np.full(k, -np.inf)
+        np.maximum.at(peaks, lab, vals[sub])
+        if peaks[big].min() - level < 8 * noise:
+            return None
         seeds_r = np.array([rows[sub][lab == b].mean() for b in big]) * sp[0]
         seeds_c = np.array([cols[sub][lab == b].mean() for b in big]) * sp[1]
         d2 = (rows[:, None] * sp[0] - seeds_r) ** 2 + (cols[:, None] * sp[1] - seeds_c) ** 2
@@ -294,7 +315,7 @@ def _try_split(pix: np.ndarray, rows, cols, vals, g, sp, depth: int = 0) -> list
             if _shape_reason(comp, 0, g) is None:
                 out.append(m)
             else:
-                again = _try_split(pix, rows[m], cols[m], vals[m], g, sp, depth + 1)
+                again = _try_split(pix, rows[m], cols[m], vals[m], g, sp, noise, max_parts, depth + 1)
                 if again is None:
                     return None
                 for a in again:
@@ -490,6 +511,7 @@ def detect_spots(
     comp = _moments(rows, cols, vals, lab, ncomp, *sp)
 
     groups: list[np.ndarray] = []  # indices into idx, one array per accepted spot
+    noise = None
     rej_rc, rej_reason = [], []
     order = np.argsort(lab, kind="stable")
     bounds = np.searchsorted(lab[order], np.arange(ncomp + 1))
@@ -499,9 +521,13 @@ def detect_spots(
         if reason is None:
             groups.append(members)
             continue
-        if comp.n[i] > g["area_min"] and ("large" in reason or "long" in reason or "wide" in reason):
-            parts = _try_split(pix, rows[members], cols[members], vals[members], g, sp)
-            if parts is not None:
+        if g["area_min"] < comp.n[i] <= params.max_split_spots * g["area_max"] and (
+            "large" in reason or "long" in reason or "wide" in reason
+        ):
+            if noise is None:
+                noise = _noise_sigma(pix)
+            parts = _try_split(pix, rows[members], cols[members], vals[members], g, sp, noise, params.max_split_spots)
+            if parts is not None and len(parts) <= params.max_split_spots:
                 groups.extend(members[m] for m in parts)
                 continue
         rej_rc.append((comp.r[i], comp.c[i]))
