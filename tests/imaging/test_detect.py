@@ -117,3 +117,13 @@ def test_params_change_gate():
     slc = rod_image([[40.0, 40.0]], noise=2)
     strict = detect_spots(slc, params=DetectionParams(min_area_frac=50.0))
     assert len(strict) == 0 and "too small" in strict.rejected_reason[0]
+
+
+def test_flat_bright_region_is_not_shattered_into_spots():
+    """A bone-like patch a few rod sections large, flat but noisy, is one rejected object."""
+    slc = rod_image([[20.3, 20.6]], shape=(96, 96), noise=15, seed=4)
+    rng = np.random.default_rng(5)
+    slc.pixels[50:60, 40:52] = 2600 + rng.normal(0, 15, (10, 12))
+    spots = detect_spots(slc, builtin_design())
+    assert len(spots) == 1 and np.allclose(spots.rc_img[0], [20.3, 20.6], atol=0.1)
+    assert any("too" in r for r in spots.rejected_reason)
