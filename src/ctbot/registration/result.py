@@ -65,8 +65,10 @@ def _r(x, nd=4):
     return None if x is None or not np.isfinite(x) else round(float(x), nd)
 
 
-def _mat(T, nd=6):
-    return None if T is None else [[round(float(v), nd) for v in row] for row in np.asarray(T)]
+def _mat(T):
+    """A matrix at full float precision: poses and covariances read back from the JSON must
+    stay rigid and positive semi-definite (rounding breaks both)."""
+    return None if T is None else [[float(v) for v in row] for row in np.asarray(T)]
 
 
 @dataclass
@@ -144,7 +146,7 @@ class RegistrationResult:
         d["predicted_tre_mm"] = _r(self.predicted_tre_mm)
         d["pose_covariance"] = (
             None if self.pose_cov_patient is None or self.status != OK
-            else [[float(f"{v:.4g}") for v in row] for row in self.pose_cov_patient]
+            else _mat(self.pose_cov_patient)
         )
         d["sigma_px"] = _r(self.sigma_px)
         d["design"] = self.design_name
