@@ -46,7 +46,7 @@ def _fmt(x, nd=2):
 
 def run(args) -> int:
     from ctbot.fiducial import load_design
-    from ctbot.fiducial.check import check_design
+    from ctbot.registration.design_check import check_design
 
     try:
         design = load_design(args.design)

@@ -6,7 +6,7 @@ import pytest
 from ctbot.cli import main
 from ctbot.errors import InputError
 from ctbot.fiducial import builtin_design, design_from_dict
-from ctbot.fiducial.check import check_design, sample_slices
+from ctbot.registration.design_check import check_design, sample_slices
 
 
 def test_builtin_cube_passes():

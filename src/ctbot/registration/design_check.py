@@ -47,6 +47,8 @@ import numpy as np
 from ctbot.errors import InputError
 from ctbot.fiducial.analysis import coplanar_triples, parallel_pairs, symmetries
 from ctbot.fiducial.design import Design, invert_transform
+from ctbot.registration.match import design_tables, match_spots
+from ctbot.registration.refine import crb, predicted_tre
 
 __all__ = ["DesignReport", "check_design", "sample_slices"]
 
@@ -139,8 +141,6 @@ def check_design(
         Pass threshold for the ambiguity margin, in centroid standard deviations: a
         rival whose spots fall 5σ RMS away has a chi² ~25 per spot above the truth's.
     """
-    from ctbot.registration.match import design_tables, match_spots
-    from ctbot.registration.refine import crb, predicted_tre
 
     for name, v in (("sigma_px", sigma_px), ("pixel_mm", pixel_mm), ("target_mm", target_mm),
                     ("max_tre_mm", max_tre_mm), ("min_margin_sigma", min_margin_sigma)):
