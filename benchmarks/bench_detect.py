@@ -99,7 +99,7 @@ def main(argv=None) -> int:
     t_ctbot = np.median([time_per_call(lambda s=s: detect_spots(s, design)) for s in slices[:5]])
     t_bin = np.median([time_per_call(lambda s=s: detect_spots(s, design, method="binary")) for s in slices[:5]])
     t_base = np.median([time_per_call(lambda s=s: baseline_detect(s.pixels)) for s in slices[:5]])
-    print(f"\n# Speed per 512x512 slice, one core (median over 5 slices, best of 5x20 calls)")
+    print("\n# Speed per 512x512 slice, one core (median over 5 slices, best of 5x20 calls)")
     print(f"{'ctbot detect_spots (weighted)':<36} {t_ctbot:>8.3f} ms")
     print(f"{'ctbot detect_spots (binary)':<36} {t_bin:>8.3f} ms")
     print(f"{'baseline ndimage label+com':<36} {t_base:>8.3f} ms")

@@ -57,7 +57,7 @@ def test_load_roundtrip(tmp_path):
         ('{"rods": [{"start": [NaN, 0, 0], "end": [0, 0, 1]}, {}, {}, {}]}', "NaN or infinite"),
         ({"rods": rods4()[:3] + [{"id": "q", "start": [0, 0], "end": [1, 1, 1]}]}, "rod 'q' 'start' must be 3 numbers"),
         ({"rods": rods4()[:3] + [{"id": "q", "end": [1, 1, 1]}]}, "missing key 'start'"),
-        ({"rods": rods4(), "base_T_fid": [[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}, "not a proper rotation"),
+        ({"rods": rods4(), "base_T_fid": [[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}, "`base_T_fid` must be a rigid transform: the rotation part is not orthonormal"),
         ({"rods": [dict(r, diameter=-1) for r in rods4()]}, "'diameter' must be a positive"),
         ([1, 2], "must be a JSON object"),
     ],

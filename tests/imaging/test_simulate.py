@@ -368,7 +368,7 @@ def test_bad_parameters_are_refused_clearly(kwargs, match):
 def test_bad_pose_and_impossible_requests():
     bad = np.eye(4)
     bad[0, 0] = 2.0
-    with pytest.raises(InputError, match=r"`patient_T_fid` rotation part is not a proper rotation"):
+    with pytest.raises(InputError, match=r"`patient_T_fid` must be a rigid transform: the rotation part is not orthonormal"):
         simulate_slice(DESIGN, bad)
     with pytest.raises(InputError, match=r"`min_rods` must be between 1 and 6"):
         random_pose(DESIGN, 0, min_rods=7)

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from ctbot.fiducial import load_design
-from ctbot.fiducial.design import invert_transform
 from ctbot.imaging.dicom_write import write_dicom, write_series
 from ctbot.imaging.simulate import simulate_series, simulate_slice, slice_geometry
 

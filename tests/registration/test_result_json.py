@@ -6,7 +6,7 @@ import numpy as np
 
 from ctbot.fiducial import builtin_design
 from ctbot.imaging.simulate import simulate_slice
-from ctbot.planning.trajectory import check_rigid
+from ctbot.transforms import as_rigid
 from ctbot.registration.api import register_slice
 
 
@@ -17,7 +17,7 @@ def test_json_pose_and_covariance_survive_a_round_trip():
         res = register_slice(ct, design)
         assert res.ok, res.reason
         d = json.loads(json.dumps(res.to_dict()))
-        T = check_rigid(d["patient_T_fid"], "patient_T_fid")  # raises if rounding broke rigidity
+        T = as_rigid(d["patient_T_fid"], "patient_T_fid")  # raises if rounding broke rigidity
         assert np.array_equal(T, res.patient_T_fid)
         C = np.asarray(d["pose_covariance"])
         assert np.array_equal(C, res.pose_cov_patient)

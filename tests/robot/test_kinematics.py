@@ -191,7 +191,7 @@ def test_geometry_file_roundtrip_and_validation(tmp_path):
     del bad["stages"][1]["distal_mm"]
     with pytest.raises(InputError, match=r"stages\[1\]: missing key 'distal_mm'"):
         geometry_from_dict(bad)
-    with pytest.raises(InputError, match="cannot read robot geometry"):
+    with pytest.raises(InputError, match="robot geometry file not found: .*missing.json"):
         load_geometry(tmp_path / "missing.json")
     (tmp_path / "bad.json").write_text("{")
     with pytest.raises(InputError, match="not valid JSON"):

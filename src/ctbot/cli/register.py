@@ -22,9 +22,9 @@ import json
 import logging
 import sys
 import time
-from pathlib import Path
 
 from ctbot.errors import CtbotError, InputError
+from ctbot.transforms import read_pose_json
 
 log = logging.getLogger(__name__)
 
@@ -82,22 +82,6 @@ def _prior_z(values):
     if len(v) != 3:
         raise InputError(f"--prior-z takes 3 numbers X Y Z or the word 'normal', got {' '.join(values)}")
     return v
-
-
-def _load_pose(path: str):
-    try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(f"pose file not found: {path}") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"{path}: cannot read pose file: {e}") from None
-    except json.JSONDecodeError as e:
-        raise InputError(f"{path}: not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
-    if isinstance(data, dict):
-        if "patient_T_fid" not in data:
-            raise InputError(f"{path}: expected key 'patient_T_fid' (a 4x4 matrix)")
-        data = data["patient_T_fid"]
-    return data
 
 
 def _failed(name: str, reason: str, read_ms: float = 0.0):
@@ -172,7 +156,7 @@ def run(args) -> int:
         design = load_design(args.fiducial)
         gate = QualityGate(min_rods=args.min_rods, max_rms_mm=args.max_rms_mm, max_rms_px=args.max_rms_px,
                            max_tre_mm=args.max_tre_mm, tre_distance_mm=args.tre_distance_mm)
-        prior_pose = _load_pose(args.prior_pose) if args.prior_pose else None
+        prior_pose = read_pose_json(args.prior_pose) if args.prior_pose else None
         kw = dict(gate=gate, sigma_px=args.sigma_px, gate_sigma=args.gate_sigma, prior_z=_prior_z(args.prior_z),
                   prior_z_angle_deg=args.prior_z_angle, approx_patient_T_fid=prior_pose,
                   prior_tol_mm=args.prior_tol_mm, prior_tol_deg=args.prior_tol_deg,

@@ -13,11 +13,11 @@ Prints the path(s) written on stdout, one per line, and a one-line summary on st
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 from ctbot.errors import InputError
+from ctbot.transforms import read_pose_json
 
 _HELP = "render a simulated CT slice (or series) of a fiducial as DICOM with a JSON truth sidecar"
 
@@ -55,22 +55,6 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def _load_pose(path: str):
-    try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(f"pose file not found: {path}") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"{path}: cannot read pose file: {e}") from None
-    except json.JSONDecodeError as e:
-        raise InputError(f"{path}: not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
-    if isinstance(data, dict):
-        if "patient_T_fid" not in data:
-            raise InputError(f"{path}: expected key 'patient_T_fid' (a 4x4 matrix)")
-        data = data["patient_T_fid"]
-    return data
-
-
 def run(args) -> int:
     import numpy as np
 
@@ -79,7 +63,7 @@ def run(args) -> int:
     from ctbot.imaging.simulate import simulate_series, simulate_slice
 
     design = load_design(args.fiducial)
-    pose = None if args.pose is None else _load_pose(args.pose)
+    pose = None if args.pose is None else read_pose_json(args.pose)
     if args.seed < 0:
         raise InputError(f"--seed must be >= 0, got {args.seed}")
     if args.series is None and args.slice_spacing is not None:

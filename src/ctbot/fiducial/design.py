@@ -36,6 +36,8 @@ from typing import Any
 import numpy as np
 
 from ctbot.errors import DesignError
+from ctbot.transforms import as_rigid, read_json
+from ctbot.transforms import invert as invert_transform  # re-exported: many modules import it from here
 
 __all__ = [
     "Rod",
@@ -192,7 +194,7 @@ class Design:
         lam : ndarray, shape (M,)
             Distance along each rod from its start to the crossing, mm.
         """
-        T = _as_transform(fid_T_slice, "fid_T_slice")
+        T = as_rigid(fid_T_slice, "fid_T_slice", error=DesignError)
         slice_T_fid = invert_transform(T)
         R, t = slice_T_fid[:3, :3], slice_T_fid[:3, 3]
         p = self.starts @ R.T + t  # rod starts in slice frame
@@ -202,30 +204,6 @@ class Design:
         xy = p[:, :2] + lam[:, None] * d[:, :2]
         inside = np.isfinite(lam) & (lam >= 0) & (lam <= self.lengths)
         return xy, inside, lam
-
-
-def invert_transform(T) -> np.ndarray:
-    """Inverse of a rigid 4x4 transform."""
-    T = np.asarray(T, float)
-    R, t = T[:3, :3], T[:3, 3]
-    out = np.eye(4)
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ t
-    return out
-
-
-def _as_transform(T, name: str) -> np.ndarray:
-    T = np.asarray(T, float)
-    if T.shape != (4, 4):
-        raise DesignError(f"`{name}` must have shape (4, 4), got {T.shape}")
-    if not np.all(np.isfinite(T)):
-        raise DesignError(f"`{name}` contains NaN or infinite values")
-    R = T[:3, :3]
-    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9):
-        raise DesignError(f"`{name}` last row must be [0, 0, 0, 1], got {T[3].tolist()}")
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
-        raise DesignError(f"`{name}` rotation part is not a proper rotation (orthonormal, det +1)")
-    return T
 
 
 def _vec3(value: Any, where: str) -> np.ndarray:
@@ -299,11 +277,9 @@ def design_from_dict(data: Any, source: str = "design") -> Design:
                 raise DesignError(f"{source}: rods '{a.id}' and '{b.id}' are duplicates (same segment)")
     base = data.get("base_T_fid", np.eye(4).tolist())
     try:
-        base_T_fid = _as_transform(base, "base_T_fid")
+        base_T_fid = as_rigid(base, "base_T_fid", error=DesignError)
     except DesignError as e:
         raise DesignError(f"{source}: {e}") from None
-    except (TypeError, ValueError):
-        raise DesignError(f"{source}: 'base_T_fid' must be a 4x4 matrix of numbers") from None
     body_size = body_origin = None
     if "body" in data:
         body = data["body"]
@@ -352,12 +328,5 @@ def load_design(source: str | Path | Design | None = None) -> Design:
         raise DesignError(
             f"design file not found: {s} (built-in designs: {', '.join(builtin_names())})"
         )
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as e:
-        raise DesignError(f"{s}: cannot read design file: {e}") from None
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise DesignError(f"{s}: not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
+    data = read_json(path, "design file", error=DesignError)
     return design_from_dict(data, source=s)

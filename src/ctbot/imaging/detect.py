@@ -326,11 +326,10 @@ def _try_split(pix: np.ndarray, rows, cols, vals, g, sp, noise: float, max_parts
     return None
 
 
-def _weighted_centroids(pix, rc0, half, owner_img, own_label, params, clip_value):
+def _weighted_centroids(pix, rc0, half, owner_img, own_label, params):
     """Clip-level weighted centroids in windows of half-size ``half`` around rc0 (K, 2)."""
     H, W = pix.shape
     k = len(rc0)
-    size = 2 * half + 1
     d = np.arange(-half, half + 1)
     centre = np.rint(rc0).astype(int)
     est = rc0.astype(float).copy()
@@ -362,9 +361,6 @@ def _weighted_centroids(pix, rc0, half, owner_img, own_label, params, clip_value
         support = w > 0
         var_r = noise**2 * (support * (gr - er[:, None, None]) ** 2).sum(axis=(1, 2)) / tot_safe**2
         var_c = noise**2 * (support * (gc - ec[:, None, None]) ** 2).sum(axis=(1, 2)) / tot_safe**2
-        # clipped pixels carry no noise information about position but do not add noise either
-        if clip_value is not None:
-            pass
         sig = np.sqrt(np.maximum(var_r, var_c))
         new_centre = np.rint(est).astype(int)
         if np.array_equal(new_centre, centre):
@@ -562,7 +558,7 @@ def detect_spots(
             sel = np.flatnonzero(half == h)
             if method == "weighted":
                 rc[sel], sigma[sel] = _weighted_centroids(
-                    pix, rc_bin[sel], int(h), owner, sel + 1, params, clip_value
+                    pix, rc_bin[sel], int(h), owner, sel + 1, params
                 )
             else:
                 rc[sel], sigma[sel] = _gauss_fit(pix, rc_bin[sel], int(h), clip_value)

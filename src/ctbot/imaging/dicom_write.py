@@ -42,6 +42,7 @@ import numpy as np
 
 from ctbot.errors import InputError
 from ctbot.imaging.slice import CTSlice
+from ctbot.transforms import read_json
 
 __all__ = ["write_dicom", "write_series", "sidecar_path", "read_sidecar", "CT_IMAGE_STORAGE"]
 
@@ -62,12 +63,7 @@ def read_sidecar(path: str | os.PathLike) -> dict:
     """Read the JSON sidecar of DICOM file ``path`` (or the sidecar itself)."""
     p = Path(path)
     side = p if p.name.endswith(".json") else sidecar_path(p)
-    try:
-        return json.loads(side.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(f"no sidecar {side}") from None
-    except json.JSONDecodeError as e:
-        raise InputError(f"{side}: not valid JSON: {e.msg} at line {e.lineno}") from None
+    return read_json(side, "truth sidecar")
 
 
 def write_dicom(ct: CTSlice, path: str | os.PathLike, *, truth: Any = None, sidecar: bool = True,

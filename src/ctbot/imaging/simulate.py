@@ -49,6 +49,7 @@ from scipy import ndimage
 from ctbot.errors import InputError
 from ctbot.fiducial.design import Design, invert_transform, load_design
 from ctbot.imaging.slice import CTSlice
+from ctbot.transforms import as_rigid
 
 __all__ = [
     "HU_MIN",
@@ -333,7 +334,7 @@ def random_pose(design: Design | str | None = None, rng=0, *, patient_T_slice=No
     need = n_rods if min_rods is None else int(min_rods)
     if not 1 <= need <= n_rods:
         raise InputError(f"`min_rods` must be between 1 and {n_rods} (the design's rods), got {min_rods!r}")
-    P = slice_geometry((rows, cols), (sr, sc)) if patient_T_slice is None else _check_rigid(patient_T_slice, "patient_T_slice")
+    P = slice_geometry((rows, cols), (sr, sc)) if patient_T_slice is None else as_rigid(patient_T_slice, "patient_T_slice")
     lo, size = design.body_box()
     centre_fid = lo + size / 2
     zs = np.concatenate([design.starts[:, 2], design.ends[:, 2]])
@@ -455,7 +456,7 @@ def simulate_slice(design: Design | str | None = None, patient_T_fid=None, *, se
         P = slice_geometry((rows, cols), spacing, slice_z=0.0 if slice_z is None else slice_z,
                            gantry_tilt_deg=0.0 if gantry_tilt_deg is None else gantry_tilt_deg)
     else:
-        P = _check_rigid(patient_T_slice, "patient_T_slice")
+        P = as_rigid(patient_T_slice, "patient_T_slice")
     out = simulate_series(design, patient_T_fid, n_slices=1, spacing_mm=1.0, seed=seed, shape=(rows, cols),
                           pixel_spacing=spacing, slice_thickness=slice_thickness, patient_T_slice=P,
                           noise_hu=noise_hu, noise_corr_mm=noise_corr_mm, blur_mm=blur_mm, rod_hu=rod_hu,
@@ -526,7 +527,7 @@ def simulate_series(design: Design | str | None = None, patient_T_fid=None, *, n
         P0 = slice_geometry((rows, cols), spacing, slice_z=0.0 if slice_z is None else slice_z,
                             gantry_tilt_deg=0.0 if gantry_tilt_deg is None else gantry_tilt_deg)
     else:
-        P0 = _check_rigid(patient_T_slice, "patient_T_slice")
+        P0 = as_rigid(patient_T_slice, "patient_T_slice")
     if n > 1 and abs(P0[2, 2]) < 0.5:
         raise InputError("a series moves the table along patient z; the slice plane must be within 60 degrees of axial")
     if patient_T_fid is None:
@@ -535,7 +536,7 @@ def simulate_series(design: Design | str | None = None, patient_T_fid=None, *, n
         patient_T_fid = random_pose(design, gen, patient_T_slice=P0, shape=(rows, cols), pixel_spacing=spacing, **kw)
     elif pose_kwargs:
         raise InputError("`pose_kwargs` only applies when `patient_T_fid` is not given")
-    T_fid = _check_rigid(patient_T_fid, "patient_T_fid")
+    T_fid = as_rigid(patient_T_fid, "patient_T_fid")
 
     offsets = (np.arange(n) - (n - 1) / 2) * dz
     planes = []
@@ -1413,20 +1414,3 @@ def _check_int(v, name: str, lo: int, hi: int) -> int:
     if not lo <= int(v) <= hi:
         raise InputError(f"`{name}` must be between {lo} and {hi}, got {v}")
     return int(v)
-
-
-def _check_rigid(T, name: str) -> np.ndarray:
-    try:
-        A = np.asarray(T, float)
-    except (TypeError, ValueError):
-        raise InputError(f"`{name}` must be a 4x4 matrix of numbers") from None
-    if A.shape != (4, 4):
-        raise InputError(f"`{name}` must have shape (4, 4), got {A.shape}")
-    if not np.all(np.isfinite(A)):
-        raise InputError(f"`{name}` contains NaN or infinite values")
-    if not np.allclose(A[3], [0, 0, 0, 1], atol=1e-9):
-        raise InputError(f"`{name}` last row must be [0, 0, 0, 1], got {A[3].tolist()}")
-    R = A[:3, :3]
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
-        raise InputError(f"`{name}` rotation part is not a proper rotation (orthonormal, det +1)")
-    return A

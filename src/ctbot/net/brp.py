@@ -41,6 +41,7 @@ from enum import Enum, IntEnum
 import numpy as np
 
 from ctbot.net.igtl import Message, QueryMessage, StatusMessage, StringMessage, TransformMessage
+from ctbot.transforms import rigid_problem
 
 __all__ = [
     "Command", "Code", "Sub", "CMD", "ACK", "CLB", "TGT",
@@ -172,20 +173,10 @@ def parse_command(msg: Message) -> tuple[str, Command | str] | None:
 
 def rigid_error(matrix) -> str | None:
     """Why a 4x4 is not a usable rigid transform (float32 wire precision), or None."""
-    M = np.asarray(matrix, float)
-    if M.shape != (4, 4) or not np.all(np.isfinite(M)):
-        return "the matrix is not a finite 4x4"
-    R = M[:3, :3]
-    err = float(np.abs(R.T @ R - np.eye(3)).max())
-    if err > 1e-4:
-        return f"the rotation part is not orthonormal (|R^T R - I| = {err:.2g})"
-    if np.linalg.det(R) < 0:
-        return "the rotation part is a reflection (det < 0)"
-    if np.abs(M[3] - [0, 0, 0, 1]).max() > 1e-9:
-        return "the last row is not [0, 0, 0, 1]"
-    if np.abs(M[:3, 3]).max() > 1e5:
+    why = rigid_problem(matrix, tol=1e-4)
+    if why is None and np.abs(np.asarray(matrix, float)[:3, 3]).max() > 1e5:
         return "the translation is implausibly large (> 100 m)"
-    return None
+    return None if why is None else f"the matrix {why}"
 
 
 def joint_state_message(q, qd, *, moving: bool, phase: str, **kw) -> StringMessage:

@@ -36,7 +36,7 @@ import numpy as np
 
 from ctbot.errors import InputError
 from ctbot.fiducial.design import invert_transform
-from ctbot.planning.trajectory import check_rigid
+from ctbot.transforms import as_rigid
 from ctbot.planning.uncertainty import RobotAccuracy, check_pose_cov, radial_quantile, registration_displacement_cov
 
 __all__ = ["Displacement", "point_and_click", "relative_displacement"]
@@ -103,8 +103,8 @@ def relative_displacement(tip_patient, target_patient, patient_T_fid, pose_cov, 
     """
     a = _p3(tip_patient, "tip_patient")
     b = _p3(target_patient, "target_patient")
-    P_F = check_rigid(patient_T_fid, "patient_T_fid")
-    B_F = check_rigid(base_T_fid, "base_T_fid")
+    P_F = as_rigid(patient_T_fid, "patient_T_fid")
+    B_F = as_rigid(base_T_fid, "base_T_fid")
     C = check_pose_cov(pose_cov)
     acc = RobotAccuracy() if accuracy is None else accuracy
     R_bp = (B_F @ invert_transform(P_F))[:3, :3]

@@ -38,13 +38,13 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import socket
 from pathlib import Path
 
 import numpy as np
 
 from ctbot.errors import InputError
+from ctbot.transforms import as_rigid
 
 __all__ = ["MARKUPS_SCHEMA", "LPS_TO_RAS", "write_itk_transform", "read_itk_transform", "markups_document",
            "plan_markups", "spots_markups", "write_markups", "lps_to_ras_transform", "igtl_messages_for_plan",
@@ -55,12 +55,6 @@ log = logging.getLogger(__name__)
 MARKUPS_SCHEMA = ("https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/"
                   "Resources/Schema/markups-schema-v1.0.3.json#")
 LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
-
-
-def _rigid(T, name):
-    from ctbot.planning.trajectory import check_rigid
-
-    return check_rigid(T, name)
 
 
 def write_itk_transform(path, patient_T_fid) -> None:
@@ -74,7 +68,7 @@ def write_itk_transform(path, patient_T_fid) -> None:
         Registration, LPS, mm. The file stores its inverse (ITK's resampling convention);
         Slicer's node then has ``patient_T_fid`` as its "to parent" transform.
     """
-    T = _rigid(patient_T_fid, "patient_T_fid")
+    T = as_rigid(patient_T_fid, "patient_T_fid")
     inv = np.linalg.inv(T)
     params = list(inv[:3, :3].reshape(-1)) + list(inv[:3, 3])
     text = ("#Insight Transform File V1.0\n"
@@ -187,7 +181,7 @@ def igtl_messages_for_plan(patient_T_fid, plan=None, *, device_prefix: str = "ct
     """
     from ctbot.net import igtl
 
-    T = _rigid(patient_T_fid, "patient_T_fid")
+    T = as_rigid(patient_T_fid, "patient_T_fid")
     msgs = [igtl.TransformMessage(device_name=f"{device_prefix}_Registration", matrix=lps_to_ras_transform(T))]
     if plan is not None:
         if np.all(np.isfinite(plan.patient_T_guide)):

@@ -47,25 +47,13 @@ import numpy as np
 
 from ctbot.errors import InputError, UnreachableError
 from ctbot.fiducial.design import invert_transform
+from ctbot.transforms import as_rigid
 from ctbot.planning.uncertainty import (ErrorPrediction, RobotAccuracy, check_pose_cov, predict_error,
                                         registration_point_cov, robot_cov, skew)
 
-__all__ = ["Plan", "plan_trajectory", "line_to_guide", "check_rigid"]
+__all__ = ["Plan", "plan_trajectory", "line_to_guide"]
 
 log = logging.getLogger(__name__)
-
-
-def check_rigid(T, name: str) -> np.ndarray:
-    """Validate a rigid 4x4 transform; return it as float array."""
-    A = np.asarray(T, float)
-    if A.shape != (4, 4):
-        raise InputError(f"`{name}` must have shape (4, 4), got {A.shape}")
-    if not np.all(np.isfinite(A)):
-        raise InputError(f"`{name}` must be finite")
-    R = A[:3, :3]
-    if not np.allclose(A[3], [0, 0, 0, 1], atol=1e-9) or np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
-        raise InputError(f"`{name}` must be a rigid transform (orthonormal rotation, det +1, last row [0 0 0 1])")
-    return A
 
 
 def _point(v, name: str) -> np.ndarray:
@@ -300,8 +288,8 @@ def plan_trajectory(entry_patient, target_patient, patient_T_fid, pose_cov, *, b
     X = _point(target_patient, "target_patient")
     if np.linalg.norm(X - E) < 1.0:
         raise InputError(f"entry and target must be at least 1 mm apart, got {np.linalg.norm(X - E):.3f} mm")
-    P_F = check_rigid(patient_T_fid, "patient_T_fid")
-    B_F = check_rigid(base_T_fid, "base_T_fid")
+    P_F = as_rigid(patient_T_fid, "patient_T_fid")
+    B_F = as_rigid(base_T_fid, "base_T_fid")
     C = check_pose_cov(pose_cov)
     B_P = B_F @ invert_transform(P_F)
     P_B = invert_transform(B_P)

@@ -35,7 +35,6 @@ True
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from pathlib import Path
@@ -46,6 +45,7 @@ import numpy as np
 from ctbot.errors import InputError
 from ctbot.fiducial.design import Design, invert_transform, load_design
 from ctbot.registration.match import match_spots
+from ctbot.transforms import read_json
 from ctbot.registration.refine import adjoint, predict_spots, predicted_tre
 from ctbot.registration.result import AMBIGUOUS, FAILED, OK, QualityGate, RegistrationResult
 
@@ -357,14 +357,7 @@ def load_spots_json(path) -> dict:
     from ctbot.imaging.slice import patient_T_slice_from_dicom
 
     p = Path(path)
-    try:
-        data = json.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(f"{p}: spots file not found") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"{p}: cannot read spots file: {e}") from None
-    except json.JSONDecodeError as e:
-        raise InputError(f"{p}: not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
+    data = read_json(p, "spots file")
     if not isinstance(data, dict):
         raise InputError(f"{p}: a spots file must be a JSON object, got {type(data).__name__}")
     for key in ("pixel_spacing", "spots"):

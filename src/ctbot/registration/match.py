@@ -369,7 +369,6 @@ def _refine_assignment(design, xy, sig, sig_gate, assign, start_T, gate_sigma, m
     ``sig`` (n, 2) weighs the residuals; ``sig_gate`` (n, 2) is the spot noise used in
     the gate (``sig`` plus the model tolerance).
     """
-    m = len(design.rods)
     T = start_T
     ref = None
     seen = set()

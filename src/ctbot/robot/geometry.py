@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from ctbot.errors import InputError
+from ctbot.transforms import read_json
 
 __all__ = ["FiveBarStage", "NeedleDriver", "RobotGeometry", "load_geometry", "builtin_geometry", "geometry_from_dict"]
 
@@ -257,15 +258,7 @@ def load_geometry(source: str | Path | RobotGeometry | None = None) -> RobotGeom
     if source is None or str(source) == BUILTIN_NAME:
         return builtin_geometry()
     path = Path(source)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as e:
-        raise InputError(f"cannot read robot geometry {path}: {e.strerror or e}") from None
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise InputError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
-    return geometry_from_dict(data, str(path))
+    return geometry_from_dict(read_json(path, "robot geometry file"), str(path))
 
 
 _BUILTIN: RobotGeometry | None = None

@@ -1,0 +1,100 @@
+"""Rigid transforms (4 × 4, ``<to>_T_<from>``) and JSON files: the checks every layer shares.
+
+Examples
+--------
+>>> import numpy as np
+>>> T = np.eye(4); T[:3, 3] = [1.0, 2.0, 3.0]
+>>> invert(T)[:3, 3].tolist()
+[-1.0, -2.0, -3.0]
+>>> rigid_problem(np.diag([2.0, 1, 1, 1]))
+'must be a rigid transform: the rotation part is not orthonormal (|R^T R - I| = 3)'
+>>> as_rigid(np.diag([1.0, 1, -1, 1]), "patient_T_fid")
+Traceback (most recent call last):
+...
+ctbot.errors.InputError: `patient_T_fid` must be a rigid transform: the rotation part is a reflection (det < 0)
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ctbot.errors import InputError
+
+__all__ = ["rigid_problem", "as_rigid", "invert", "read_json", "read_pose_json"]
+
+
+def rigid_problem(T, *, tol: float = 1e-6) -> str | None:
+    """Why ``T`` is not a rigid 4 × 4 transform (rotation, det +1, last row [0 0 0 1]), or None.
+
+    The answer completes a sentence about the matrix: "`patient_T_fid` <answer>".
+    ``tol`` bounds ``max |RᵀR − I|``; 1e-6 for float64 poses, ~1e-4 for float32 on a wire.
+    """
+    try:
+        A = np.asarray(T, float)
+    except (TypeError, ValueError):
+        return "must be a 4x4 matrix of numbers"
+    if A.shape != (4, 4):
+        return f"must have shape (4, 4), got {A.shape}"
+    if not np.all(np.isfinite(A)):
+        return "contains NaN or infinite values"
+    rigid = "must be a rigid transform: "
+    if np.abs(A[3] - [0, 0, 0, 1]).max() > 1e-9:
+        return rigid + f"the last row must be [0, 0, 0, 1], got {A[3].tolist()}"
+    R = A[:3, :3]
+    err = float(np.abs(R.T @ R - np.eye(3)).max())
+    if err > tol:
+        return rigid + f"the rotation part is not orthonormal (|R^T R - I| = {err:.2g})"
+    if np.linalg.det(R) < 0:
+        return rigid + "the rotation part is a reflection (det < 0)"
+    return None
+
+
+def as_rigid(T, name: str, *, tol: float = 1e-6, error: type[Exception] = InputError) -> np.ndarray:
+    """``T`` as a float (4, 4) array, or ``error`` naming ``name`` and what is wrong."""
+    problem = rigid_problem(T, tol=tol)
+    if problem is not None:
+        raise error(f"`{name}` {problem}")
+    return np.asarray(T, float)
+
+
+def invert(T) -> np.ndarray:
+    """Inverse of a rigid 4 × 4 transform (``a_T_b`` → ``b_T_a``), exact for rigid input."""
+    T = np.asarray(T, float)
+    R, t = T[:3, :3], T[:3, 3]
+    out = np.eye(4)
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ t
+    return out
+
+
+def read_json(path, what: str = "JSON file", *, error: type[Exception] = InputError) -> Any:
+    """Parse a JSON file, or raise ``error`` saying which file and what is wrong with it.
+
+    ``what`` names the file's role in the messages ("design file", "pose file", ...).
+    """
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise error(f"{what} not found: {p}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise error(f"{p}: cannot read {what}: {e}") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise error(f"{p}: not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
+
+
+def read_pose_json(path, key: str = "patient_T_fid") -> np.ndarray:
+    """A rigid pose from a JSON file: a bare 4 × 4 matrix, or an object holding it under ``key``
+    (a simulator sidecar, a ``ctbot register --json`` line)."""
+    data = read_json(path, "pose file")
+    if isinstance(data, dict):
+        if key not in data:
+            raise InputError(f"{path}: expected key '{key}' (a 4x4 matrix)")
+        data = data[key]
+    return as_rigid(data, key)
