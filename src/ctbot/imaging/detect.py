@@ -4,9 +4,9 @@ Pipeline (paper §3.1, made sub-pixel and robust):
 
 1. **Threshold**: +2000 HU by default for CT; for images that are not in HU an
    explicit value or a percentile is required.
-2. **Connected components** (8-connected) of the pixels above threshold, computed on
-   the sparse set of bright pixels only (a 512 × 512 slice has a few hundred), which
-   is several times faster than labelling the whole image.
+2. **Connected components** (8-connected) of the pixels above threshold, labelled on a
+   compact grid of only the rows and columns the bright pixels use (a 512 × 512 slice
+   has a few hundred), several times faster than labelling the whole image.
 3. **Shape gate** from the design and the slice: a rod of diameter *d* cut by a slab
    of thickness *T* at up to ``max_tilt_deg`` from the slice normal makes an
    elliptical spot no wider than *d* and no longer than ``d/cos θ + T tan θ``, both
@@ -47,8 +47,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
+from scipy import ndimage
 
 from ctbot.errors import InputError
 from ctbot.imaging.slice import CTSlice
@@ -58,7 +57,7 @@ __all__ = ["Spots", "DetectionParams", "detect_spots", "resolve_threshold", "DEF
 log = logging.getLogger(__name__)
 
 DEFAULT_HU_THRESHOLD = 2000.0
-_NEIGHBOURS_8 = ((0, 1), (1, -1), (1, 0), (1, 1))  # forward half of the 8-neighbourhood
+_EIGHT = np.ones((3, 3), bool)  # 8-connectivity
 
 
 @dataclass(frozen=True)
@@ -173,25 +172,34 @@ def resolve_threshold(slc: CTSlice, threshold: float | None = None, percentile: 
     return DEFAULT_HU_THRESHOLD
 
 
+def _compress_axis(v: np.ndarray) -> np.ndarray:
+    """Map used row (or column) indices to a compact axis that keeps 8-adjacency exactly.
+
+    Consecutive used indices stay consecutive; a run of unused ones becomes one empty
+    index, so two pixels are neighbours in the compact grid iff they were in the image.
+    """
+    u, inv = np.unique(v, return_inverse=True)
+    step = np.minimum(np.diff(u), 2)
+    pos = np.concatenate([[0], np.cumsum(step)])
+    return pos[inv]
+
+
 def _components(idx: np.ndarray, width: int) -> tuple[np.ndarray, int]:
-    """8-connected components of sparse pixel indices (sorted, flat, row-major)."""
+    """8-connected components of sparse pixel indices (flat, row-major).
+
+    The bright pixels are labelled on a compact grid made of only the rows and columns
+    they use (see :func:`_compress_axis`): a 512 × 512 slice with a few hundred bright
+    pixels labels a grid of a few thousand cells instead of 262 144.
+    """
     n = len(idx)
     if n == 0:
         return np.zeros(0, np.int64), 0
     rows, cols = np.divmod(idx, width)
-    src_list, dst_list = [], []
-    for dr, dc in _NEIGHBOURS_8:
-        target = idx + dr * width + dc
-        pos = np.searchsorted(idx, target)
-        pos_c = np.minimum(pos, n - 1)
-        ok = (idx[pos_c] == target) & (cols + dc >= 0) & (cols + dc < width)
-        src_list.append(np.flatnonzero(ok))
-        dst_list.append(pos_c[ok])
-    src = np.concatenate(src_list)
-    dst = np.concatenate(dst_list)
-    graph = coo_matrix((np.ones(len(src), np.int8), (src, dst)), shape=(n, n))
-    ncomp, lab = connected_components(graph, directed=False)
-    return lab, int(ncomp)
+    r, c = _compress_axis(rows), _compress_axis(cols)
+    grid = np.zeros((int(r.max()) + 1, int(c.max()) + 1), bool)
+    grid[r, c] = True
+    lab, ncomp = ndimage.label(grid, structure=_EIGHT)
+    return lab[r, c] - 1, int(ncomp)
 
 
 @dataclass
