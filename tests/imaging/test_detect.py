@@ -127,3 +127,23 @@ def test_flat_bright_region_is_not_shattered_into_spots():
     spots = detect_spots(slc, builtin_design())
     assert len(spots) == 1 and np.allclose(spots.rc_img[0], [20.3, 20.6], atol=0.1)
     assert any("too" in r for r in spots.rejected_reason)
+
+
+def test_sigma_accounts_for_undersampled_spots():
+    """A 1 mm rod at 0.8 mm pixels is centroided ~3x worse than at 0.5 mm: sigma_px must say so."""
+    from ctbot.imaging.simulate import simulate_slice
+
+    design = builtin_design()
+    ratios = {}
+    for sp in (0.5, 0.8):
+        err, sig = [], []
+        for seed in range(6):
+            ct, truth = simulate_slice(design, seed=seed, pixel_spacing=(sp, sp))
+            spots = detect_spots(ct, design)
+            d = np.linalg.norm(truth.spots_rc[:, None] - spots.rc_img[None], axis=-1)
+            j = d.argmin(axis=1)
+            err.extend((spots.rc_img[j] - truth.spots_rc).ravel())
+            sig.extend(np.repeat(spots.sigma_px[j], 2))
+        ratios[sp] = np.sqrt(np.mean(np.square(err))) / np.sqrt(np.mean(np.square(sig)))
+    # the estimate is within a factor 1.5 of the real per-axis scatter at both spacings
+    assert all(0.6 < r < 1.5 for r in ratios.values()), ratios

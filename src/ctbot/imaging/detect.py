@@ -85,7 +85,13 @@ class DetectionParams:
     sigma_floor_px : float
         Added in quadrature to each spot's noise-propagated ``sigma_px``: the error floor
         of a centroid from pixel sampling and 12-bit saturation of the spot's top, measured
-        on noiseless simulated rods (~0.01 px RMS per axis).
+        on simulated rods (~0.01 px RMS per axis for spots >= 2.5 px wide).
+    undersampled_floor_px : float
+        Extra floor for spots the pixels undersample: it ramps from 0 for spots 2.5 px
+        wide to this value at 1.5 px and below (a 1 mm rod at 0.8 mm pixels). Measured on
+        the simulator: centroid errors of 0.05 px for spots under 2 px wide, 0.023 px at
+        2-2.5 px, 0.015 px above. Without it the registration trusts such spots 3x too
+        much and predicts target errors 3x too small.
     """
 
     max_tilt_deg: float = 60.0
@@ -96,6 +102,7 @@ class DetectionParams:
     max_bright_frac: float = 0.10
     margin_px: int = 2
     sigma_floor_px: float = 0.01
+    undersampled_floor_px: float = 0.04
     max_split_spots: int = 3
 
 
@@ -572,7 +579,9 @@ def detect_spots(
                 rc[sel], sigma[sel] = _gauss_fit(pix, rc_bin[sel], int(h), clip_value)
         if method == "weighted" and k > 1:
             _refine_crowded(pix, rc, sigma, half, params)
-    sigma = np.hypot(sigma, params.sigma_floor_px)
+    width_px = gc.width_mm / max(sp)
+    undersampled = np.clip(2.5 - width_px, 0.0, 1.0) * params.undersampled_floor_px
+    sigma = np.sqrt(sigma**2 + params.sigma_floor_px**2 + undersampled**2)
     srt = np.lexsort((rc[:, 1], rc[:, 0]))
     return Spots(
         rc[srt], sigma[srt], gc.n[srt].astype(int), gc.peak[srt], gc.length_mm[srt], gc.width_mm[srt], thr,
