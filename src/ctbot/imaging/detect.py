@@ -106,6 +106,9 @@ class DetectionParams:
     max_split_spots: int = 3
 
 
+_DEFAULT_PARAMS = DetectionParams()
+
+
 @dataclass(frozen=True)
 class Spots:
     """Detected spots of one slice.
@@ -278,9 +281,20 @@ def _shape_reason(comp: _Comp, i: int, g: dict[str, float]) -> str | None:
 
 
 def _noise_sigma(pix: np.ndarray) -> float:
-    """Robust image noise estimate from adjacent-pixel differences on a sparse grid of rows."""
-    d = np.diff(pix[::8, :].astype(np.float32), axis=1).ravel()
-    return float(1.4826 * np.median(np.abs(d)) / math.sqrt(2)) or 1.0
+    """Robust image noise estimate from adjacent-pixel differences on a sparse grid of rows.
+
+    Every 24th row: about 10 000 differences on a 512² slice, so the MAD's own error is
+    about 1.5 %.
+    """
+    d = np.abs(np.diff(pix[::24, :], axis=1)).ravel()
+    return float(1.4826 * np.median(d) / math.sqrt(2)) or 1.0
+
+
+def _row_median(a: np.ndarray) -> np.ndarray:
+    """np.median(a, axis=1) for short rows, by a sort (several times faster there)."""
+    s = np.sort(a, axis=1)
+    n = a.shape[1]
+    return 0.5 * (s[:, (n - 1) // 2] + s[:, n // 2])
 
 
 def _try_split(pix: np.ndarray, rows, cols, vals, g, sp, noise: float, max_parts: int,
@@ -341,6 +355,17 @@ def _try_split(pix: np.ndarray, rows, cols, vals, g, sp, noise: float, max_parts
     return None
 
 
+def _lookup(keys_sorted: np.ndarray, values: np.ndarray):
+    """A function mapping an array of keys to their values (0 for absent keys)."""
+    last = len(keys_sorted) - 1
+
+    def get(q: np.ndarray) -> np.ndarray:
+        pos = np.minimum(np.searchsorted(keys_sorted, q), last)
+        return np.where(keys_sorted[pos] == q, values[pos], 0)
+
+    return get
+
+
 def _weighted_centroids(pix, rc0, half, owner_img, own_label, params):
     """Clip-level weighted centroids in windows of half-size ``half`` around rc0 (K, 2)."""
     H, W = pix.shape
@@ -350,25 +375,25 @@ def _weighted_centroids(pix, rc0, half, owner_img, own_label, params):
     est = rc0.astype(float).copy()
     sig = np.full(k, np.nan)
     for _ in range(2):
-        rr = np.clip(centre[:, 0, None, None] + d[None, :, None], 0, H - 1)
-        cc = np.clip(centre[:, 1, None, None] + d[None, None, :], 0, W - 1)
+        gr = centre[:, 0, None, None] + d[None, :, None]
+        gc = centre[:, 1, None, None] + d[None, None, :]
+        inside = centre.min() >= half and centre[:, 0].max() < H - half and centre[:, 1].max() < W - half
+        rr, cc = (gr, gc) if inside else (np.clip(gr, 0, H - 1), np.clip(gc, 0, W - 1))
         patch = pix[rr, cc].astype(np.float64)  # (K, size, size)
         ring = np.concatenate(
             [patch[:, 0, :], patch[:, -1, :], patch[:, 1:-1, 0], patch[:, 1:-1, -1]], axis=1
         )
-        bg = np.median(ring, axis=1)
-        noise = 1.4826 * np.median(np.abs(ring - bg[:, None]), axis=1)
+        bg = _row_median(ring)
+        noise = 1.4826 * _row_median(np.abs(ring - bg[:, None]))
         noise = np.maximum(noise, 1e-6)
         peak = patch.max(axis=(1, 2))
         t = bg + np.maximum(params.clip_sigma * noise, params.clip_frac * (peak - bg))
         w = np.clip(patch - t[:, None, None], 0, None)
         if owner_img is not None:
-            other = owner_img[rr, cc]
+            other = owner_img(rr * W + cc)
             w[(other != 0) & (other != own_label[:, None, None])] = 0
         tot = w.sum(axis=(1, 2))
         tot_safe = np.where(tot > 0, tot, 1.0)
-        gr = centre[:, 0, None, None] + d[None, :, None]
-        gc = centre[:, 1, None, None] + d[None, None, :]
         er = (w * gr).sum(axis=(1, 2)) / tot_safe
         ec = (w * gc).sum(axis=(1, 2)) / tot_safe
         ok = tot > 0
@@ -504,7 +529,7 @@ def detect_spots(
         raise InputError(f"`slc` must be a CTSlice, got {type(slc).__name__}")
     if method not in ("weighted", "binary", "fit"):
         raise InputError(f"`method` must be 'weighted', 'binary' or 'fit', got {method!r}")
-    params = params or DetectionParams()
+    params = params or _DEFAULT_PARAMS
     thr = resolve_threshold(slc, threshold, percentile)
     pix = slc.pixels
     H, W = pix.shape
@@ -565,10 +590,10 @@ def detect_spots(
         rc = np.empty((k, 2))
         sigma = np.empty(k)
         owner = None
-        if k > 1:
-            owner = np.zeros(H * W, np.int32)
-            owner[idx[gidx]] = glab + 1
-            owner = owner.reshape(H, W)
+        if k > 1:  # flat pixel index -> 1 + its spot, 0 for no spot
+            flat = idx[gidx]
+            o = np.argsort(flat)
+            owner = _lookup(flat[o], glab[o] + 1)
         for h in np.unique(half):
             sel = np.flatnonzero(half == h)
             if method == "weighted":

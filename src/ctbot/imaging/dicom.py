@@ -71,6 +71,7 @@ from pydicom.dataset import Dataset
 from pydicom.errors import InvalidDicomError
 
 from ctbot.errors import CtbotError, DicomError, InputError
+from ctbot.imaging.dicom_plain import PlainHeader, parse_plain
 from ctbot.imaging.slice import CTSlice, patient_T_slice_from_dicom
 
 __all__ = [
@@ -128,6 +129,11 @@ def read_dataset(source: Source) -> Dataset:
     """
     if isinstance(source, Dataset):
         return source
+    return _dataset_from_bytes(_read_bytes(source), source)
+
+
+def _read_bytes(source: Source) -> bytes:
+    """The whole file, with clear errors for a missing, unreadable or empty one."""
     name = _source_name(source)
     try:
         if hasattr(source, "read"):
@@ -150,6 +156,12 @@ def read_dataset(source: Source) -> Dataset:
         raise InputError(f"{name}: the file-like object must be opened in binary mode")
     if len(data) == 0:
         raise DicomError(f"{name}: the file is empty, not a DICOM file")
+    return data
+
+
+def _dataset_from_bytes(data: bytes, source: Source) -> Dataset:
+    """pydicom's reading of a file's bytes, with clear errors."""
+    name = _source_name(source)
     try:
         if data[128:132] == b"DICM":
             ds = pydicom.dcmread(io.BytesIO(data))
@@ -205,14 +217,15 @@ def read_pixels(source: Source) -> np.ndarray:
     name = _source_name(source, ds)
     try:
         rescales = [_rescale(ds, i, name) for i in range(int(ds.get("NumberOfFrames", 1) or 1))]
-        out = _decode(ds, name).astype(np.float32)
+        raw = _decode(ds, name)
     except CtbotError:
         raise
     except Exception as e:  # a malformed attribute value deep in pydicom
         raise DicomError(f"{name}: malformed DICOM attributes ({type(e).__name__}: {e})") from e
+    out = np.empty(raw.shape, np.float32)
     for i in range(out.shape[0]):
         slope, intercept, _ = rescales[min(i, len(rescales) - 1)]
-        _apply_rescale(out[i], slope, intercept)
+        _rescaled(raw[i], slope, intercept, out=out[i])
     return out
 
 
@@ -260,7 +273,11 @@ def read_slices(
     >>> [s.frame_index for s in read_slices(get_testdata_file("CT_small.dcm", download=False))]
     [0]
     """
-    ds = read_dataset(source)
+    if isinstance(source, Dataset):
+        ds = source
+    else:  # a plain uncompressed file is parsed directly (fast), anything else by pydicom
+        data = _read_bytes(source)
+        ds = parse_plain(data) or _dataset_from_bytes(data, source)
     name = _source_name(source, ds)
     try:
         return _build_slices(ds, name, require_hu=require_hu, allow_lossy=allow_lossy)
@@ -406,6 +423,8 @@ def _decode(ds: Dataset, name: str) -> np.ndarray:
     from pydicom.pixels.decoders.base import get_decoder
 
     rows, cols, bits = _check_image(ds, name)
+    if isinstance(ds, PlainHeader):  # parsed and checked by parse_plain: one frame
+        return ds.pixels[None]
     frames = int(ds.get("NumberOfFrames", 1) or 1)
     if frames < 1:
         raise DicomError(f"{name}: NumberOfFrames must be at least 1, got {frames}")
@@ -528,11 +547,15 @@ def _rescale(ds: Dataset, frame: int, name: str) -> tuple[float, float, str | No
     return slope, intercept, rtype
 
 
-def _apply_rescale(out: np.ndarray, slope: float, intercept: float) -> None:
+def _rescaled(raw: np.ndarray, slope: float, intercept: float, out: np.ndarray) -> np.ndarray:
+    """``out`` = float32(raw) * slope + intercept, in float32 (one pass when slope is 1)."""
     if slope != 1.0:
-        out *= np.float32(slope)
-    if intercept != 0.0:
-        out += np.float32(intercept)
+        np.multiply(raw, np.float32(slope), out=out, dtype=np.float32)
+        if intercept != 0.0:
+            out += np.float32(intercept)
+    else:
+        np.add(raw, np.float32(intercept), out=out, dtype=np.float32)
+    return out
 
 
 def _hu_problem(modality: str, rescale: tuple[float, float, str | None]) -> str | None:
@@ -636,13 +659,13 @@ def _build_slices(ds: Dataset, name: str, *, require_hu: bool, allow_lossy: bool
         i = next(i for i, p in enumerate(hu_problems) if p is not None)
         raise DicomError(f"{name}: frame {i}: {hu_problems[i]}")
     raw = _decode(ds, name)
-    pixels = raw.astype(np.float32)  # the one copy: stored values -> float32
+    pixels = np.empty(raw.shape, np.float32)  # the one copy: stored values -> float32, rescaled
+    for i in range(frames):
+        _rescaled(raw[i], *rescales[i][:2], out=pixels[i])
     series, study = str(ds.get("SeriesInstanceUID", "") or ""), str(ds.get("StudyInstanceUID", "") or "")
     sop = str(ds.get("SOPInstanceUID", "") or "")
     out = []
     for i in range(frames):
-        slope, intercept, _ = rescales[i]
-        _apply_rescale(pixels[i], slope, intercept)
         (spacing, thickness, T) = geoms[i]
         out.append(CTSlice(
             pixels=pixels[i],
@@ -657,6 +680,7 @@ def _build_slices(ds: Dataset, name: str, *, require_hu: bool, allow_lossy: bool
             frame_index=i,
             source=name,
         ))
-    logger.debug("%s: %d frame(s) %s, %s, %s", name, frames, pixels.shape[1:], modality,
-                 _transfer_syntax(ds).name)
+    if logger.isEnabledFor(logging.DEBUG):
+        logger.debug("%s: %d frame(s) %s, %s, %s", name, frames, pixels.shape[1:], modality,
+                     _transfer_syntax(ds).name)
     return out

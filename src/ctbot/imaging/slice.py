@@ -20,6 +20,7 @@ Examples
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -52,21 +53,25 @@ def patient_T_slice_from_dicom(image_position, image_orientation) -> np.ndarray:
         raise InputError(f"ImagePositionPatient must be 3 finite numbers, got {ipp.tolist()}")
     if iop.shape != (6,) or not np.all(np.isfinite(iop)):
         raise InputError(f"ImageOrientationPatient must be 6 finite numbers, got {iop.tolist()}")
-    u, v = iop[:3], iop[3:]
-    nu, nv = np.linalg.norm(u), np.linalg.norm(v)
-    if abs(nu - 1) > 1e-2 or abs(nv - 1) > 1e-2 or abs(u @ v) > 1e-2:
+    # plain floats: this runs once per slice read, where numpy's per-call cost dominates
+    u0, u1, u2, v0, v1, v2 = iop.tolist()
+    nu, nv = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2), math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    if abs(nu - 1) > 1e-2 or abs(nv - 1) > 1e-2 or abs(u0 * v0 + u1 * v1 + u2 * v2) > 1e-2:
         raise InputError(
             f"ImageOrientationPatient {iop.tolist()} is not two orthogonal unit vectors"
         )
-    u = u / nu
-    v = v - (v @ u) * u
-    v = v / np.linalg.norm(v)
-    T = np.eye(4)
-    T[:3, 0] = u
-    T[:3, 1] = v
-    T[:3, 2] = np.cross(u, v)
-    T[:3, 3] = ipp
-    return T
+    u0, u1, u2 = u0 / nu, u1 / nu, u2 / nu
+    d = v0 * u0 + v1 * u1 + v2 * u2
+    v0, v1, v2 = v0 - d * u0, v1 - d * u1, v2 - d * u2
+    nv = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    v0, v1, v2 = v0 / nv, v1 / nv, v2 / nv
+    x, y, z = ipp.tolist()
+    return np.array([
+        [u0, v0, u1 * v2 - u2 * v1, x],
+        [u1, v1, u2 * v0 - u0 * v2, y],
+        [u2, v2, u0 * v1 - u1 * v0, z],
+        [0.0, 0.0, 0.0, 1.0],
+    ])
 
 
 @dataclass
