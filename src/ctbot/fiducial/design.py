@@ -29,6 +29,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -104,6 +105,11 @@ class Rod:
         return np.cross(self.direction, self.start)
 
 
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
 @dataclass(frozen=True)
 class Design:
     """A fiducial design: rods (bounded segments) plus its mounting on the robot.
@@ -117,33 +123,35 @@ class Design:
     body_size: np.ndarray | None = None  # optional (3,) mm extent of the plastic body
     body_origin: np.ndarray | None = None  # optional (3,) mm corner of the body
 
-    @property
+    # The arrays are computed once per design (a design is immutable) and read-only, so
+    # that the registration's inner loops can use them freely.
+    @cached_property
     def ids(self) -> list[str]:
         return [r.id for r in self.rods]
 
-    @property
+    @cached_property
     def starts(self) -> np.ndarray:
-        return np.array([r.start for r in self.rods])
+        return _frozen(np.array([r.start for r in self.rods]))
 
-    @property
+    @cached_property
     def ends(self) -> np.ndarray:
-        return np.array([r.end for r in self.rods])
+        return _frozen(np.array([r.end for r in self.rods]))
 
-    @property
+    @cached_property
     def directions(self) -> np.ndarray:
-        return plucker(self.starts, self.ends)[0]
+        return _frozen(plucker(self.starts, self.ends)[0])
 
-    @property
+    @cached_property
     def moments(self) -> np.ndarray:
-        return plucker(self.starts, self.ends)[1]
+        return _frozen(plucker(self.starts, self.ends)[1])
 
-    @property
+    @cached_property
     def lengths(self) -> np.ndarray:
-        return np.linalg.norm(self.ends - self.starts, axis=1)
+        return _frozen(np.linalg.norm(self.ends - self.starts, axis=1))
 
-    @property
+    @cached_property
     def diameters(self) -> np.ndarray:
-        return np.array([r.diameter for r in self.rods])
+        return _frozen(np.array([r.diameter for r in self.rods]))
 
     def body_box(self) -> tuple[np.ndarray, np.ndarray]:
         """Corner and size (mm, ``fid``) of the plastic body; the rods' bounding box if unset."""

@@ -332,7 +332,8 @@ def _describe(res, design, hyp, rc, cand, sp, P, gate) -> None:
          "residual_mm": float(np.linalg.norm(r[i]))}
         for i in order
     ]
-    unmatched = np.setdiff1d(np.arange(len(rc)), spots)
+    unmatched = np.ones(len(rc), bool)
+    unmatched[spots] = False
     res.unmatched_rc = rc[unmatched]
     Ad = adjoint(P)
     res.pose_cov_patient = Ad @ ref.cov @ Ad.T

@@ -85,6 +85,13 @@ def nearest_rotation(M) -> np.ndarray:
     return U @ Vt
 
 
+def cross3(a, b) -> np.ndarray:
+    """``np.cross`` for (..., 3) arrays, several times faster on small batches."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def _orthonormal_pairs(r1, r2):
     """Rotations [q1 q2 q1×q2] with (q1, q2) the nearest orthonormal pair to (r1, r2), batched.
 
@@ -104,22 +111,7 @@ def _orthonormal_pairs(r1, r2):
     i11, i12, i22 = m22 * idet, -m12 * idet, m11 * idet
     q1 = r1 * i11[..., None] + r2 * i12[..., None]
     q2 = r1 * i12[..., None] + r2 * i22[..., None]
-    return np.stack([q1, q2, np.cross(q1, q2)], axis=-1)
-
-
-def _inv3(M):
-    """Inverse of symmetric-or-not 3 x 3 matrices (..., 3, 3) by cofactors."""
-    a, b, c = M[..., 0, 0], M[..., 0, 1], M[..., 0, 2]
-    d, e, f = M[..., 1, 0], M[..., 1, 1], M[..., 1, 2]
-    g, h, i = M[..., 2, 0], M[..., 2, 1], M[..., 2, 2]
-    A_, B_, C_ = e * i - f * h, -(d * i - f * g), d * h - e * g
-    det = a * A_ + b * B_ + c * C_
-    inv = np.stack([
-        np.stack([A_, -(b * i - c * h), b * f - c * e], -1),
-        np.stack([B_, a * i - c * g, -(a * f - c * d)], -1),
-        np.stack([C_, -(a * h - b * g), a * e - b * d], -1),
-    ], -2)
-    return inv / det[..., None, None]
+    return np.stack([q1, q2, cross3(q1, q2)], axis=-1)
 
 
 def perpendicular_basis(y) -> np.ndarray:
@@ -129,9 +121,9 @@ def perpendicular_basis(y) -> np.ndarray:
     k = np.argmin(np.abs(y), axis=1)
     a = np.zeros_like(y)
     a[np.arange(len(y)), k] = 1.0
-    e1 = np.cross(y, a)
+    e1 = cross3(y, a)
     e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    e2 = np.cross(y, e1)
+    e2 = cross3(y, e1)
     return np.stack([e1, e2], axis=1)
 
 
@@ -189,40 +181,9 @@ def _solve_t(A, b, R):
     return np.linalg.lstsq(A[:, 6:], rhs, rcond=None)[0]
 
 
-def _cubic_roots_real(a, b, c, d):
-    """Real parts of the roots of a x³ + b x² + c x + d (shape (...,) -> (..., 3)), vectorised.
-
-    Three real roots: trigonometric form. One real root: Cardano, and the real part of
-    the complex pair repeated (a harmless extra candidate). Near-zero ``a``: the roots
-    of the quadratic. Callers polish with Newton steps.
-    """
-    a = np.asarray(a, float)
-    small = np.abs(a) < 1e-14 * (np.abs(b) + np.abs(c) + np.abs(d) + 1e-300)
-    aa = np.where(small, 1.0, a)
-    B, C, Dd = b / aa, c / aa, d / aa
-    p = C - B * B / 3
-    q = 2 * B**3 / 27 - B * C / 3 + Dd
-    disc = (q / 2) ** 2 + (p / 3) ** 3
-    shift = -B / 3
-    # three real roots (disc <= 0)
-    m = 2 * np.sqrt(np.maximum(-p / 3, 0.0))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        arg = np.where(m > 0, 3 * q / (np.where(m > 0, m, 1.0) * p) , 0.0)
-    theta = np.arccos(np.clip(arg, -1, 1)) / 3
-    trig = np.stack([m * np.cos(theta - 2 * np.pi * k / 3) for k in range(3)], axis=-1) + shift[..., None]
-    # one real root (disc > 0)
-    sd = np.sqrt(np.maximum(disc, 0.0))
-    u = np.cbrt(-q / 2 + sd)
-    w = np.cbrt(-q / 2 - sd)
-    r1 = u + w + shift
-    re = -(u + w) / 2 + shift
-    card = np.stack([r1, re, re], axis=-1)
-    roots = np.where((disc > 0)[..., None], card, trig)
-    # degenerate leading coefficient: quadratic b x² + c x + d
-    bb = np.where(np.abs(b) > 1e-300, b, 1.0)
-    qd = np.sqrt(np.maximum(c * c - 4 * b * d, 0.0))
-    quad = np.stack([(-c + qd) / (2 * bb), (-c - qd) / (2 * bb), -c / (2 * bb)], axis=-1)
-    return np.where(small[..., None], quad, roots)
+_W = np.array([1.0, 1.0, 2.0])  # weights of the constraints |r1|² = 1, |r2|² = 1, r1·r2 = 0
+_TARGET = np.array([1.0, 1.0, 0.0])
+_II, _JJ = [0, 1, 0], [0, 1, 1]  # the constraints as pairs of columns (r_i · r_j)
 
 
 def _best_gamma(x0, v):
@@ -232,41 +193,43 @@ def _best_gamma(x0, v):
     minima γ (..., 2) and f(γ) (..., 2), best first (f = inf when there is no
     distinct second minimum). Some samples (e.g. two rods parallel, as in Z-frames)
     have two exact solutions, mirror tilts of the slice: both have f = 0.
+
+    With x = x0 + γ v, each constraint is a quadratic α γ² + β γ + κ in γ, and
+    f = Σ w (α γ² + β γ + κ)² a quartic. Its stationary points are the roots of the
+    cubic f′, taken as the eigenvalues of the cubic's companion matrix (as
+    ``numpy.roots`` does: backward stable, no case analysis), then polished by Newton
+    steps on f′.
     """
-    a1, a2 = x0[..., 0:3], x0[..., 3:6]
-    b1, b2 = v[..., 0:3], v[..., 3:6]
-    dot = lambda p, q: np.sum(p * q, axis=-1)  # noqa: E731
-    # three quadratics q(γ) = α γ² + β γ + κ
-    q1 = np.stack([dot(b1, b1), 2 * dot(a1, b1), dot(a1, a1) - 1], axis=-1)
-    q2 = np.stack([dot(b2, b2), 2 * dot(a2, b2), dot(a2, a2) - 1], axis=-1)
-    q3 = np.stack([dot(b1, b2), dot(a1, b2) + dot(a2, b1), dot(a1, a2)], axis=-1)
-    w = np.array([1.0, 1.0, 2.0])
-    Q = np.stack([q1, q2, q3], axis=-2)  # (..., 3, 3): [constraint, coeff]
-    # f = sum_k w_k q_k² : quartic coefficients (highest first)
-    al, be, ka = Q[..., 0], Q[..., 1], Q[..., 2]
-    c4 = np.sum(w * al * al, -1)
-    c3 = np.sum(w * 2 * al * be, -1)
-    c2 = np.sum(w * (be * be + 2 * al * ka), -1)
-    c1 = np.sum(w * 2 * be * ka, -1)
-    c0 = np.sum(w * ka * ka, -1)
-    # f' = 4 c4 γ³ + 3 c3 γ² + 2 c2 γ + c1 = 0: the three (real parts of the) roots in
-    # closed form (Cardano / trigonometric), vectorised
-    g = _cubic_roots_real(4 * c4, 3 * c3, 2 * c2, c1)
-    # polish every stationary point: Newton on f' (eigenvalue roots are good to ~1e-8)
-    C = [c[..., None] for c in (c4, c3, c2, c1, c0)]
-    for _ in range(3):
-        d1 = ((4 * C[0] * g + 3 * C[1]) * g + 2 * C[2]) * g + C[3]
-        d2 = (12 * C[0] * g + 6 * C[1]) * g + 2 * C[2]
+    shape = x0.shape[:-1]
+    x0, v = x0.reshape(-1, 9), v.reshape(-1, 9)
+    K = len(x0)
+    X = np.concatenate([x0[:, :6], v[:, :6]], axis=1).reshape(K, 2, 2, 3)  # [x0|v][r1|r2][xyz]
+    D = np.einsum("kpix,kqjx->kpqij", X, X)[..., _II, _JJ]  # (K, 2, 2, 3) dot products
+    al = D[:, 1, 1]
+    be = D[:, 0, 1] + D[:, 1, 0]
+    ka = D[:, 0, 0] - _TARGET
+    # f = Σ_c w_c (α γ² + β γ + κ)²: quartic coefficients, highest first (K, 5)
+    C = np.einsum("kcp,c->kp", np.stack([al * al, 2 * al * be, be * be + 2 * al * ka, 2 * be * ka, ka * ka],
+                                        axis=-1), _W)
+    good = np.isfinite(C).all(axis=1) & (C[:, 0] > 1e-300)
+    comp = np.zeros((K, 3, 3))
+    comp[:, 0, :] = C[:, 1:4] * (-np.array([3.0, 2.0, 1.0]) / (4 * np.where(good, C[:, 0], 1.0))[:, None])
+    comp[:, 1, 0] = comp[:, 2, 1] = 1.0
+    comp[~good] = 0.0
+    g = np.linalg.eigvals(comp).real  # (K, 3); the real part of a complex pair is a harmless extra candidate
+    c4, c3, c2, c1, c0 = C[:, :, None].transpose(1, 0, 2)  # each (K, 1)
+    for _ in range(2):  # Newton on f' from eigenvalues good to ~1e-10: to machine precision
+        d1 = ((4 * c4 * g + 3 * c3) * g + 2 * c2) * g + c1
+        d2 = (12 * c4 * g + 6 * c3) * g + 2 * c2
         g = np.where(d2 > 0, g - d1 / np.where(d2 > 0, d2, 1.0), g)
-    f = (((C[0] * g + C[1]) * g + C[2]) * g + C[3]) * g + C[4]
-    order = np.argsort(f, axis=-1)
-    g = np.take_along_axis(g, order, -1)[..., :2]
-    f = np.take_along_axis(f, order, -1)[..., :2]
+    f = (((c4 * g + c3) * g + c2) * g + c1) * g + c0
+    rows = np.arange(K)[:, None]
+    order = np.argsort(f, axis=1)[:, :2]
+    g, f = g[rows, order], f[rows, order]
     # the second candidate must be a distinct minimum (not a duplicate root of the first)
-    dup = np.abs(g[..., 1] - g[..., 0]) < 1e-6 * (1 + np.abs(g[..., 0]))
-    f = f.copy()
-    f[..., 1] = np.where(dup, np.inf, f[..., 1])
-    return g, f
+    dup = np.abs(g[:, 1] - g[:, 0]) < 1e-6 * (1 + np.abs(g[:, 0]))
+    f[:, 1] = np.where(dup, np.inf, f[:, 1])
+    return g.reshape(shape + (2,)), f.reshape(shape + (2,))
 
 
 def solve_minimal(
@@ -361,7 +324,7 @@ def solve_linear(xy_slice, rod_points, rod_dirs, *, cond_tol: float = DEFAULT_CO
     return _denormalise(R, tn, c, o, s)
 
 
-def solve_minimal_batch(xy, rod_points, rod_dirs, *, cond_tol: float = 1e-4):
+def solve_minimal_batch(xy, rod_points, rod_dirs, *, cond_tol: float = 1e-4, perp=None):
     """Many 4-point problems at once, for hypothesis generation (no Python loop).
 
     Same model as :func:`solve_minimal`, but instead of one SVD per sample (~20 µs)
@@ -378,6 +341,9 @@ def solve_minimal_batch(xy, rod_points, rod_dirs, *, cond_tol: float = 1e-4):
         Spot centres, slice mm.
     rod_points, rod_dirs : array_like, shape (K, 4, 3)
         A point and the unit direction of each matched rod, ``fid`` mm.
+    perp : array_like, shape (K, 4, 2, 3), optional
+        ``perpendicular_basis`` of each ``rod_dirs`` when the caller has it already
+        (a design's rods are fixed: the matcher computes it once per design).
 
     Returns
     -------
@@ -403,7 +369,7 @@ def solve_minimal_batch(xy, rod_points, rod_dirs, *, cond_tol: float = 1e-4):
     s = np.maximum(s, 1e-9)
     u = (xy - c[:, None]) / s[:, None, None]
     p = (P - o[:, None]) / s[:, None, None]
-    E = perpendicular_basis(Y.reshape(-1, 3)).reshape(K, 4, 2, 3)
+    E = perpendicular_basis(Y.reshape(-1, 3)).reshape(K, 4, 2, 3) if perp is None else perp
     A = np.concatenate([u[..., 0, None, None] * E, u[..., 1, None, None] * E, E], axis=3).reshape(K, 8, 9)
     b = np.einsum("kntj,knj->knt", E, p).reshape(K, 8)
     G = A @ A.transpose(0, 2, 1)
@@ -427,10 +393,9 @@ def solve_minimal_batch(xy, rod_points, rod_dirs, *, cond_tol: float = 1e-4):
     # 3 x 3 inverse in closed form
     At = A[:, :, 6:]
     M = At.transpose(0, 2, 1) @ At + 1e-12 * np.eye(3)
-    Minv = _inv3(M)
     r12 = np.concatenate([R[..., :, 0], R[..., :, 1]], axis=-1)  # (K, 2, 6)
     rhs_t = b[:, None, :] - np.einsum("kij,kcj->kci", A[:, :, :6], r12)  # (K, 2, 8)
-    tn = np.einsum("kab,kib,kci->kca", Minv, At, rhs_t)  # (K, 2, 3)
+    tn = np.linalg.solve(M, At.transpose(0, 2, 1) @ rhs_t.transpose(0, 2, 1)).transpose(0, 2, 1)  # (K, 2, 3)
     T = np.zeros((K, 2, 4, 4))
     T[..., :3, :3] = R
     T[..., :3, 3] = (o[:, None, :] + s[:, None, None] * tn

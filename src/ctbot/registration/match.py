@@ -73,7 +73,7 @@ import numpy as np
 
 from ctbot.errors import InputError, RegistrationError
 from ctbot.fiducial.design import Design, invert_transform
-from ctbot.registration.linear import solve_minimal_batch
+from ctbot.registration.linear import perpendicular_basis, solve_minimal_batch
 from ctbot.registration.refine import Refinement, point_covariance, predict_spots, refine_pose
 
 __all__ = ["Hypothesis", "MatchOutcome", "match_spots", "segment_distance_bounds", "design_tables"]
@@ -138,6 +138,7 @@ class _FastDesign:
         self.directions = design.directions
         self.lengths = design.lengths
         self.diameters = design.diameters
+        self.perp = perpendicular_basis(self.directions)  # (m, 2, 3), for the minimal solver
 
     def body_box(self):
         return self.design.body_box()
@@ -153,6 +154,7 @@ class _Tables:
 
 
 _CACHE: dict = {}
+_LAST: dict = {}  # id(design) -> (design, tables): the design object used last
 
 
 def _design_key(design: Design):
@@ -183,8 +185,13 @@ def _quad_score(design: Design, quad) -> float:
 
 def design_tables(design: Design) -> _Tables:
     """Pairwise segment distance bounds and well-conditioned rod 4-sets (cached per design)."""
+    hit = _LAST.get(id(design))
+    if hit is not None and hit[0] is design:  # the same object as last time: skip hashing its arrays
+        return hit[1]
     key = _design_key(design)
     if key in _CACHE:
+        _LAST.clear()
+        _LAST[id(design)] = (design, _CACHE[key])
         return _CACHE[key]
     m = len(design.rods)
     S, E = design.starts, design.ends
@@ -206,6 +213,8 @@ def design_tables(design: Design) -> _Tables:
     if len(_CACHE) > 32:
         _CACHE.clear()
     _CACHE[key] = tab
+    _LAST.clear()
+    _LAST[id(design)] = (design, tab)
     return tab
 
 
@@ -574,7 +583,7 @@ def match_spots(
 def _stage(design, xy, sig, sig_gate, spot_idx, rod_idx, tol_verify, gate_sigma, margin, k, hyps, prior, out):
     m = len(design.rods)
     S, Y = design.starts, design.directions
-    T_fs, ok = solve_minimal_batch(xy[spot_idx], S[rod_idx], Y[rod_idx])
+    T_fs, ok = solve_minimal_batch(xy[spot_idx], S[rod_idx], Y[rod_idx], perp=design.perp[rod_idx])
     out.n_hypotheses += int(np.sum(ok))
     src = np.repeat(np.arange(len(spot_idx)), 2)[ok]
     T_fs = T_fs[ok]

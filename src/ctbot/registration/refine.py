@@ -46,6 +46,7 @@ Examples
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -82,21 +83,30 @@ def _skew(v):
 
 
 def _exp_so3(w):
-    th = float(np.linalg.norm(w))
-    K = _skew(w)
+    """Rodrigues' formula, in plain floats (it runs at every iteration of every refinement)."""
+    w0, w1, w2 = (float(x) for x in w)
+    th2 = w0 * w0 + w1 * w1 + w2 * w2
+    th = math.sqrt(th2)
     if th < 1e-12:
-        return np.eye(3) + K
-    return np.eye(3) + np.sin(th) / th * K + (1 - np.cos(th)) / th**2 * (K @ K)
+        a, b = 1.0, 0.0
+    else:
+        a, b = math.sin(th) / th, (1 - math.cos(th)) / th2
+    # I + a K + b K², K = [w]x, K² = w wᵀ - th² I
+    return np.array([
+        [1 + b * (w0 * w0 - th2), b * w0 * w1 - a * w2, b * w0 * w2 + a * w1],
+        [b * w0 * w1 + a * w2, 1 + b * (w1 * w1 - th2), b * w1 * w2 - a * w0],
+        [b * w0 * w2 - a * w1, b * w1 * w2 + a * w0, 1 + b * (w2 * w2 - th2)],
+    ])
 
 
 def se3_exp_update(T, xi) -> np.ndarray:
     """Apply the left perturbation ``ξ = (ω, v)`` to ``T`` (4x4): ``[Exp(ω) R, Exp(ω) t + v]``."""
     T = np.asarray(T, float)
     xi = np.asarray(xi, float)
-    Rw = _exp_so3(xi[:3])
-    out = np.eye(4)
-    out[:3, :3] = Rw @ T[:3, :3]
-    out[:3, 3] = Rw @ T[:3, 3] + xi[3:]
+    out = np.empty((4, 4))
+    out[:3, :] = _exp_so3(xi[:3]) @ T[:3, :]
+    out[:3, 3] += xi[3:]
+    out[3] = (0.0, 0.0, 0.0, 1.0)
     return out
 
 
@@ -161,22 +171,52 @@ def residuals_and_jacobian(design, slice_T_fid, rods, xy_obs):
     -------
     r : (K, 2) mm;  J : (K, 2, 6);  lam : (K,) mm;  Jlam : (K, 6)
     """
-    T = np.asarray(slice_T_fid, float)
     S, Y, _ = _rod_arrays(design)
-    S, Y = S[rods], Y[rods]
+    rods = np.asarray(rods, int)
+    r, J, lam, Jlam = _crossings_and_jacobian(np.asarray(slice_T_fid, float), S[rods], Y[rods],
+                                               np.asarray(xy_obs, float))
+    if r is None:
+        bad = [design.rods[i].id for i in rods[lam]]
+        raise RegistrationError(f"rod(s) {', '.join(bad)} lie in the slice plane at this pose: no crossing")
+    return r, J, lam, Jlam
+
+
+def _crossings_and_jacobian(T, S, Y, xy_obs):
+    """Core of :func:`residuals_and_jacobian` on the matched rods' arrays (S, Y: (K, 3)).
+
+    A left perturbation ξ = (ω, v) moves a point q to q + ω × q + v. The crossing
+    q = p + λ d of rod (p, d) with the plane z = 0 has λ = -p_z / d_z, so with
+    a = d_x / d_z, b = d_y / d_z (and q_z = 0):
+
+        ∂(q_x, q_y)/∂ξ = [[-a q_y, a q_x, -q_y, 1, 0, -a],
+                          [-b q_y, b q_x,  q_x, 0, 1, -b]],
+        ∂λ/∂ξ = [-q_y, q_x, 0, 0, 0, -1] / d_z.
+
+    Returns (None, None, mask of rods in the plane, None) when a rod lies in the plane.
+    """
     R, t = T[:3, :3], T[:3, 3]
     p = S @ R.T + t
     d = Y @ R.T
     dz = d[:, 2]
-    if np.any(np.abs(dz) < _MIN_DZ):
-        bad = [design.rods[i].id for i in np.asarray(rods)[np.abs(dz) < _MIN_DZ]]
-        raise RegistrationError(f"rod(s) {', '.join(bad)} lie in the slice plane at this pose: no crossing")
+    flat = np.abs(dz) < _MIN_DZ
+    if flat.any():
+        return None, None, flat, None
     lam = -p[:, 2] / dz
-    q = p + lam[:, None] * d
-    Jq = np.concatenate([-_skew(q), np.broadcast_to(np.eye(3), (len(q), 3, 3))], axis=2)  # (K,3,6)
-    Jlam = -Jq[:, 2, :] / dz[:, None]
-    J = Jq + d[:, :, None] * Jlam[:, None, :]
-    return q[:, :2] - xy_obs, J[:, :2, :], lam, Jlam
+    q = p[:, :2] + lam[:, None] * d[:, :2]  # (K, 2)
+    ab = d[:, :2] / dz[:, None]
+    qx, qy = q[:, 0], q[:, 1]
+    J = np.zeros((len(q), 2, 6))
+    J[:, :, 0] = -ab * qy[:, None]
+    J[:, :, 1] = ab * qx[:, None]
+    J[:, 0, 2] = -qy
+    J[:, 1, 2] = qx
+    J[:, 0, 3] = J[:, 1, 4] = 1.0
+    J[:, :, 5] = -ab
+    Jlam = np.zeros((len(q), 6))
+    Jlam[:, 0] = -qy / dz
+    Jlam[:, 1] = qx / dz
+    Jlam[:, 5] = -1.0 / dz
+    return q - xy_obs, J, lam, Jlam
 
 
 @dataclass
@@ -282,52 +322,61 @@ def refine_pose(
     margin = design.diameters[rods] / 2 if extent_margin_mm is None else np.full(K, float(extent_margin_mm))
     sig_lam = float(np.min(sig)) / 100  # stiffness of the extent penalty (hinge, 100x the spot weight)
 
-    def cost_terms(T):
-        r, J, lam, Jlam = residuals_and_jacobian(design, T, rods, xy)
-        w = (r / sig).reshape(-1)
-        Jw = (J / sig[:, :, None]).reshape(-1, 6)
-        over = lam - (L + margin)
-        under = -margin - lam
-        h = np.where(over > 0, over, np.where(under > 0, -under, 0.0)) / sig_lam
-        Jh = np.where((over > 0) | (under > 0), 1.0, 0.0)[:, None] * Jlam / sig_lam
-        return w, Jw, h, Jh, r, lam
+    S, Y = design.starts[rods], design.directions[rods]
+    inv_sig = 1.0 / sig
+    lo, hi = -margin, L + margin
 
-    w, Jw, h, Jh, r, lam = cost_terms(T)
-    cost = w @ w + h @ h
+    def cost_terms(T):
+        r, J, lam, Jlam = _crossings_and_jacobian(T, S, Y, xy)
+        if r is None:
+            return None
+        w = (r * inv_sig).reshape(-1)
+        Jw = (J * inv_sig[:, :, None]).reshape(-1, 6)
+        out = (lam > hi) | (lam < lo)
+        if out.any():  # the extent hinge: a crossing beyond its rod's end is pulled back
+            h = np.where(lam > hi, lam - hi, lam - lo)[out] / sig_lam
+            Jh = Jlam[out] / sig_lam
+            cost = float(w @ w + h @ h)
+            H = Jw.T @ Jw + Jh.T @ Jh
+            g = Jw.T @ w + Jh.T @ h
+        else:
+            cost = float(w @ w)
+            H = Jw.T @ Jw
+            g = Jw.T @ w
+        return cost, H, g, w, Jw, r, lam
+
+    terms = cost_terms(T)
+    if terms is None:
+        raise RegistrationError("a matched rod lies in the slice plane at the starting pose: no crossing")
+    cost, H, g, w, Jw, r, lam = terms
     mu = 1e-3
     converged = False
     it = 0
+    rel = np.inf
     for it in range(1, max_iter + 1):
-        Jt = np.vstack([Jw, Jh])
-        e = np.concatenate([w, h])
-        H = Jt.T @ Jt
-        g = Jt.T @ e
         # scale-invariant damping (Marquardt): mu * diag(H)
-        D = np.diag(np.maximum(np.diag(H), 1e-12))
+        dH = np.maximum(np.diag(H), 1e-12)
         improved = False
         small_step = False
         for _ in range(10):
             try:
-                step = -np.linalg.solve(H + mu * D, g)
+                step = -np.linalg.solve(H + np.diag(mu * dH), g)
             except np.linalg.LinAlgError:
                 mu *= 10
                 continue
             # predicted decrease of the quadratic model; negligible: we are at the optimum
             pred = -(g @ step) - 0.5 * (step @ H @ step)
-            if pred <= 1e-12 * cost + 1e-300 or 100 * np.linalg.norm(step[:3]) + np.linalg.norm(step[3:]) < 1e-7:
+            if pred <= 1e-12 * cost + 1e-300 or 100 * math.sqrt(step[:3] @ step[:3]) + math.sqrt(step[3:] @ step[3:]) < 1e-7:
                 small_step = True
                 break
             Tn = se3_exp_update(T, step)
-            try:
-                wn, Jwn, hn, Jhn, rn, lamn = cost_terms(Tn)
-            except RegistrationError:
+            new = cost_terms(Tn)
+            if new is None:  # a rod turned into the plane: a smaller step
                 mu *= 10
                 continue
-            cn = wn @ wn + hn @ hn
-            if cn <= cost:
-                T, w, Jw, h, Jh, r, lam = Tn, wn, Jwn, hn, Jhn, rn, lamn
-                rel = (cost - cn) / max(cost, 1e-300)
-                cost = cn
+            if new[0] <= cost:
+                rel = (cost - new[0]) / max(cost, 1e-300)
+                T, (cost, H, g, w, Jw, r, lam) = Tn, new
                 mu = max(mu / 10, 1e-12)
                 improved = True
                 break
