@@ -42,6 +42,7 @@ Examples
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from dataclasses import dataclass, field
@@ -187,11 +188,14 @@ def _compress_axis(v: np.ndarray) -> np.ndarray:
 
     Consecutive used indices stay consecutive; a run of unused ones becomes one empty
     index, so two pixels are neighbours in the compact grid iff they were in the image.
+    (A presence table over the axis: cheaper than sorting for image-sized axes.)
     """
-    u, inv = np.unique(v, return_inverse=True)
-    step = np.minimum(np.diff(u), 2)
-    pos = np.concatenate([[0], np.cumsum(step)])
-    return pos[inv]
+    present = np.zeros(int(v.max()) + 1, bool)
+    present[v] = True
+    u = np.flatnonzero(present)
+    pos = np.zeros(len(present), np.int64)
+    pos[u[1:]] = np.cumsum(np.minimum(np.diff(u), 2))
+    return pos[v]
 
 
 def _components(idx: np.ndarray, width: int) -> tuple[np.ndarray, int]:
@@ -297,7 +301,7 @@ def _row_median(a: np.ndarray) -> np.ndarray:
     return 0.5 * (s[:, (n - 1) // 2] + s[:, n // 2])
 
 
-def _try_split(pix: np.ndarray, rows, cols, vals, g, sp, noise: float, max_parts: int,
+def _try_split(pix: np.ndarray, rows, cols, vals, g, sp, noise, max_parts: int,
                depth: int = 0) -> list[np.ndarray] | None:
     """Split one oversized component into touching spots by raising the threshold.
 
@@ -305,6 +309,9 @@ def _try_split(pix: np.ndarray, rows, cols, vals, g, sp, noise: float, max_parts
     peak stands at least 8 noise standard deviations above the level that separates
     them (a flat bright region broken up by noise is not several rods), and there are
     at most ``max_parts`` parts.
+
+    ``noise`` is a function giving the image noise sigma (computed only when a level
+    does break the component up: a single blob, the common case, never needs it).
 
     Returns a list of boolean masks over the component's pixels (one per spot),
     grown back to the original threshold by nearest-seed assignment, or None.
@@ -314,7 +321,11 @@ def _try_split(pix: np.ndarray, rows, cols, vals, g, sp, noise: float, max_parts
     width = pix.shape[1]
     idx = rows * width + cols
     order = np.argsort(idx)
-    levels = np.quantile(vals, [0.3, 0.5, 0.7, 0.85])
+    srt = np.sort(vals)  # quantiles 0.3, 0.5, 0.7, 0.85 (linear interpolation), cheaply
+    at = np.array([0.3, 0.5, 0.7, 0.85]) * (len(srt) - 1)
+    lo = np.floor(at).astype(int)
+    hi = np.minimum(lo + 1, len(srt) - 1)
+    levels = srt[lo] + (at - lo) * (srt[hi] - srt[lo])
     for level in levels:
         keep = vals > level
         if keep.sum() < 2:
@@ -331,7 +342,7 @@ def _try_split(pix: np.ndarray, rows, cols, vals, g, sp, noise: float, max_parts
             return None
         peaks = np.full(k, -np.inf)
         np.maximum.at(peaks, lab, vals[sub])
-        if peaks[big].min() - level < 8 * noise:
+        if peaks[big].min() - level < 8 * noise():
             return None
         seeds_r = np.array([rows[sub][lab == b].mean() for b in big]) * sp[0]
         seeds_c = np.array([cols[sub][lab == b].mean() for b in big]) * sp[1]
@@ -547,7 +558,7 @@ def detect_spots(
     comp = _moments(rows, cols, vals, lab, ncomp, *sp)
 
     groups: list[np.ndarray] = []  # indices into idx, one array per accepted spot
-    noise = None
+    noise_of_image = functools.cache(lambda: _noise_sigma(pix))  # computed at most once, if needed
     rej_rc, rej_reason = [], []
     order = np.argsort(lab, kind="stable")
     bounds = np.searchsorted(lab[order], np.arange(ncomp + 1))
@@ -560,9 +571,8 @@ def detect_spots(
         if g["area_min"] < comp.n[i] <= params.max_split_spots * g["area_max"] and (
             "large" in reason or "long" in reason or "wide" in reason
         ):
-            if noise is None:
-                noise = _noise_sigma(pix)
-            parts = _try_split(pix, rows[members], cols[members], vals[members], g, sp, noise, params.max_split_spots)
+            parts = _try_split(pix, rows[members], cols[members], vals[members], g, sp, noise_of_image,
+                               params.max_split_spots)
             if parts is not None and len(parts) <= params.max_split_spots:
                 groups.extend(members[m] for m in parts)
                 continue

@@ -72,9 +72,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ctbot.errors import InputError, RegistrationError
-from ctbot.fiducial.design import Design, invert_transform
+from ctbot.fiducial.design import Design
 from ctbot.registration.linear import perpendicular_basis, solve_minimal_batch
-from ctbot.registration.refine import Refinement, point_covariance, predict_spots, refine_pose
+from ctbot.registration.refine import Refinement, predict_spots, refine_pose
 
 __all__ = ["Hypothesis", "MatchOutcome", "match_spots", "segment_distance_bounds", "design_tables"]
 
@@ -360,16 +360,21 @@ def _assign_nearest(pred_xy, pred_ok, xy, tol):
     dist = np.sqrt(np.take_along_axis(D2, nearest[:, :, None], 2)[:, :, 0])
     dist = np.where(pred_ok & np.isfinite(dist), dist, np.inf)
     assign = np.where(dist <= tol[nearest], nearest, -1)
-    # resolve conflicts: a spot claimed by two rods goes to the closer one
-    for r1 in range(m):
-        for r2 in range(r1 + 1, m):
-            same = (assign[:, r1] >= 0) & (assign[:, r1] == assign[:, r2])
-            if np.any(same):
-                lose1 = same & (dist[:, r1] > dist[:, r2])
-                lose2 = same & ~lose1
-                assign[lose1, r1] = -1
-                assign[lose2, r2] = -1
+    assign[_claim_losers(assign, dist)] = -1  # a spot claimed by two rods goes to the closer one
     return assign, np.where(assign >= 0, dist, np.inf)
+
+
+def _claim_losers(assign, score):
+    """Rods (..., m) that lose their spot to another rod claiming it with a lower score.
+
+    Ties go to the lower rod index. ``assign`` (..., m) spot per rod (-1: none).
+    """
+    m = assign.shape[-1]
+    same = (assign[..., :, None] == assign[..., None, :]) & (assign[..., :, None] >= 0)
+    other, mine = score[..., None, :], score[..., :, None]
+    lower = np.arange(m)[None, :] < np.arange(m)[:, None]  # [r, r']: r' < r
+    beaten = (other < mine) | ((other == mine) & lower)
+    return (same & beaten).any(axis=-1)
 
 
 def _refine_assignment(design, xy, sig, sig_gate, assign, start_T, gate_sigma, margin, max_rounds=4):
@@ -421,26 +426,27 @@ def _regate(design, xy, sig_gate, ref, gate_sigma, margin):
     new = np.full(m, -1)
     if not np.any(ok):
         return new
-    # predicted-spot covariance in the plane, from the pose covariance at the crossing points
-    q = np.column_stack([np.nan_to_num(pxy), np.zeros(m), np.ones(m)])
-    fidpts = (invert_transform(T) @ q.T).T[:, :3]
-    Cp = point_covariance(ref.cov, T, fidpts)[:, :2, :2] if np.all(np.isfinite(ref.cov)) else np.zeros((m, 2, 2))
+    # predicted-spot covariance in the plane: the pose covariance moved to the crossing
+    # point p = (x, y, 0): ∂p/∂ξ rows x, y = [0, 0, -y, 1, 0, 0], [0, 0, x, 0, 1, 0]
+    if np.all(np.isfinite(ref.cov)):
+        px = np.nan_to_num(pxy)
+        Jp = np.zeros((m, 2, 6))
+        Jp[:, 0, 2], Jp[:, 1, 2] = -px[:, 1], px[:, 0]
+        Jp[:, 0, 3] = Jp[:, 1, 4] = 1.0
+        Cp = Jp @ ref.cov @ Jp.transpose(0, 2, 1)
+    else:
+        Cp = np.zeros((m, 2, 2))
     diff = xy[None, :, :] - pxy[:, None, :]  # (m, n, 2)
     a = Cp[:, None, 0, 0] + sig_gate[None, :, 0] ** 2
     c = Cp[:, None, 1, 1] + sig_gate[None, :, 1] ** 2
-    b = Cp[:, None, 0, 1] + 0 * sig_gate[None, :, 0]
+    b = Cp[:, None, 0, 1]
     det = a * c - b * b
     d2 = (c * diff[..., 0] ** 2 - 2 * b * diff[..., 0] * diff[..., 1] + a * diff[..., 1] ** 2) / det
     d2 = np.where(ok[:, None] & np.isfinite(d2), d2, np.inf)
     s = np.argmin(d2, axis=1)
     best = d2[np.arange(m), s]
     new = np.where(best <= gate_sigma**2, s, -1)
-    # one spot per rod: the rod it fits best keeps it
-    for spot in set(new[new >= 0].tolist()):
-        rs = np.flatnonzero(new == spot)
-        if len(rs) > 1:
-            keep = rs[np.argmin(best[rs])]
-            new[rs[rs != keep]] = -1
+    new[_claim_losers(new, best)] = -1  # one spot per rod: the rod it fits best keeps it
     return new
 
 
