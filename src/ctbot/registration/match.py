@@ -357,7 +357,7 @@ def _assign_nearest(pred_xy, pred_ok, xy, tol):
     dy = pred_xy[:, :, None, 1] - xy[None, None, :, 1]
     D2 = dx * dx + dy * dy  # (H, m, n)
     nearest = np.argmin(D2, axis=2)
-    dist = np.sqrt(np.take_along_axis(D2, nearest[:, :, None], 2)[:, :, 0])
+    dist = np.sqrt(np.min(D2, axis=2))
     dist = np.where(pred_ok & np.isfinite(dist), dist, np.inf)
     assign = np.where(dist <= tol[nearest], nearest, -1)
     assign[_claim_losers(assign, dist)] = -1  # a spot claimed by two rods goes to the closer one
@@ -607,9 +607,10 @@ def _stage(design, xy, sig, sig_gate, spot_idx, rod_idx, tol_verify, gate_sigma,
     # cheap screen first: the seed rods must cross within their extents, and enough of the
     # other rods must land near some spot; the full assignment only for the survivors
     seeds = rod_idx[src]  # (H, 4)
-    seed_in = np.all(np.take_along_axis(inside, seeds, 1), axis=1)
+    rows = np.arange(len(T_sf))[:, None]
+    seed_in = inside[rows, seeds].all(axis=1)
     others = np.ones((len(T_sf), m), bool)
-    np.put_along_axis(others, seeds, False, 1)
+    others[rows, seeds] = False
     dx = pxy[:, :, None, 0] - xy[None, None, :, 0]
     dy = pxy[:, :, None, 1] - xy[None, None, :, 1]
     near = (dx * dx + dy * dy <= tol_verify[None, None, :] ** 2).any(axis=2) & inside & others
@@ -620,7 +621,7 @@ def _stage(design, xy, sig, sig_gate, spot_idx, rod_idx, tol_verify, gate_sigma,
     T_sf, pxy, inside, src = T_sf[sel], pxy[sel], inside[sel], src[sel]
     assign, dist = _assign_nearest(pxy, inside, xy, tol_verify)
     # the 4 seed correspondences must themselves be consistent (extents, one spot per rod)
-    seed_ok = np.all(np.take_along_axis(assign, rod_idx[src], 1) == spot_idx[src], axis=1)
+    seed_ok = (assign[np.arange(len(assign))[:, None], rod_idx[src]] == spot_idx[src]).all(axis=1)
     count = np.sum(assign >= 0, axis=1)
     keep = seed_ok & (count >= max(4, k - 1))
     if not np.any(keep):

@@ -68,6 +68,10 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 _MIN_DZ = 1e-6  # |d_z| below this: the rod lies in the slice plane
+# Converged when a step changes the (whitened) cost by less than this fraction of it:
+# the pose then moves by ~1e-4 of its own standard deviation or less (statistically
+# nothing), and one more iteration would only confirm it.
+_CONVERGED = 1e-9
 
 
 def _skew(v):
@@ -150,8 +154,9 @@ def predict_spots(design, slice_T_fid, rods=None) -> tuple[np.ndarray, np.ndarra
         rods = np.asarray(rods, int)
         S, Y, L = S[rods], Y[rods], L[rods]
     R, t = T[..., :3, :3], T[..., :3, 3]
-    p = np.einsum("...ij,mj->...mi", R, S) + t[..., None, :]
-    d = np.einsum("...ij,mj->...mi", R, Y)
+    Rt = np.swapaxes(R, -1, -2)
+    p = S @ Rt + t[..., None, :]
+    d = Y @ Rt
     dz = d[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         lam = np.where(np.abs(dz) > _MIN_DZ, -p[..., 2] / np.where(np.abs(dz) > _MIN_DZ, dz, 1.0), np.nan)
@@ -366,7 +371,7 @@ def refine_pose(
                 continue
             # predicted decrease of the quadratic model; negligible: we are at the optimum
             pred = -(g @ step) - 0.5 * (step @ H @ step)
-            if pred <= 1e-12 * cost + 1e-300 or 100 * math.sqrt(step[:3] @ step[:3]) + math.sqrt(step[3:] @ step[3:]) < 1e-7:
+            if pred <= _CONVERGED * cost + 1e-300 or 100 * math.sqrt(step[:3] @ step[:3]) + math.sqrt(step[3:] @ step[3:]) < 1e-7:
                 small_step = True
                 break
             Tn = se3_exp_update(T, step)
@@ -381,7 +386,7 @@ def refine_pose(
                 improved = True
                 break
             mu *= 10
-        if small_step or not improved or rel < 1e-10:
+        if small_step or not improved or rel < _CONVERGED:
             converged = True
             break
     H = Jw.T @ Jw
