@@ -139,13 +139,12 @@ def _read_bytes(source: Source) -> bytes:
         if hasattr(source, "read"):
             data = source.read()
         else:
-            path = os.fspath(source)
-            if not os.path.exists(path):
-                raise DicomError(f"{name}: no such file")
-            if os.path.isdir(path):
-                raise DicomError(f"{name}: is a directory, expected a DICOM file")
-            with open(path, "rb") as f:
+            with open(os.fspath(source), "rb") as f:
                 data = f.read()
+    except FileNotFoundError as e:
+        raise DicomError(f"{name}: no such file") from e
+    except IsADirectoryError as e:
+        raise DicomError(f"{name}: is a directory, expected a DICOM file") from e
     except OSError as e:
         raise DicomError(f"{name}: cannot read the file: {e}") from e
     except TypeError as e:

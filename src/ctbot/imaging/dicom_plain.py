@@ -227,9 +227,11 @@ def _parse(data: bytes) -> PlainHeader | None:
     if not rows * cols * 2 <= pixel_at[1] < 2 * rows * cols * 2:
         return None  # truncated (the general path says so), or holding excess frames
     arr = np.frombuffer(data, "<i2" if rep else "<u2", rows * cols, pixel_at[0]).reshape(rows, cols)
-    if stored < bits:  # as pydicom: clear the unused bits (unsigned) or extend the sign
-        shift = bits - stored
-        arr = np.left_shift(arr, shift)
-        np.right_shift(arr, shift, out=arr)
+    if stored < bits:  # as pydicom: clear the unused bits (unsigned) or extend the sign...
+        lo, hi = (-(1 << (stored - 1)), 1 << (stored - 1)) if rep else (0, 1 << stored)
+        if not (arr.max() < hi and (rep == 0 or arr.min() >= lo)):  # ...a no-op when they are clean
+            shift = bits - stored
+            arr = np.left_shift(arr, shift)
+            np.right_shift(arr, shift, out=arr)
     hdr.pixels = arr
     return hdr
