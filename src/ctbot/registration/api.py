@@ -233,7 +233,7 @@ def register_spots(
     need = gate.rods_needed(m_rods)
     timing = dict(timing_ms or {})
     res = RegistrationResult(FAILED, input=input_name, unmatched_rc=rc, design_name=design.name, gate=gate,
-                             sigma_px=float(np.median(sig_px)) if n else float("nan"))
+                             sigma_px=float(np.sort(sig_px)[(n - 1) // 2:n // 2 + 1].mean()) if n else float("nan"))  # the median
 
     t1 = time.perf_counter()
     outcome = match_spots(design, xy, sig_xy, min_rods=4, gate_sigma=gate_sigma, prior=prior)

@@ -435,7 +435,11 @@ def point_covariance(cov, slice_T_fid, points_fid) -> np.ndarray:
     pts = np.asarray(points_fid, float).reshape(-1, 3)
     T = np.asarray(slice_T_fid, float)
     p = pts @ T[:3, :3].T + T[:3, 3]
-    Jp = np.concatenate([-_skew(p), np.broadcast_to(np.eye(3), (len(p), 3, 3))], axis=2)
+    Jp = np.zeros((len(p), 3, 6))  # ∂p/∂ξ = [-[p]x, I]
+    Jp[:, 0, 1], Jp[:, 0, 2] = p[:, 2], -p[:, 1]
+    Jp[:, 1, 0], Jp[:, 1, 2] = -p[:, 2], p[:, 0]
+    Jp[:, 2, 0], Jp[:, 2, 1] = p[:, 1], -p[:, 0]
+    Jp[:, 0, 3] = Jp[:, 1, 4] = Jp[:, 2, 5] = 1.0
     return Jp @ np.asarray(cov, float) @ Jp.transpose(0, 2, 1)
 
 
