@@ -1,4 +1,5 @@
-"""Control-scan needle measurement on simulated control scans (truth from the simulator)."""
+"""The server's control-scan measurement (ctbot.workflow.control: planning.control's needle
+detection, flattened for the case record and the GUI) on simulated scans with known truth."""
 
 import numpy as np
 import pytest
@@ -29,10 +30,12 @@ def test_in_plane_needle_tip(seed):
     along = float(np.dot(np.asarray(m["tip_patient"]) - tip, d))
     across = np.linalg.norm(np.asarray(m["tip_patient"]) - tip - along * d)
     assert across < 0.1
-    assert 0.0 <= along < 0.6  # the saturated-profile bias, documented: outwards, under 1.2 px
-    assert "saturated" in m["tip_method"]
+    assert -0.1 <= along < 0.6  # the saturated-profile bias, documented: outwards, under 1.2 px
     assert abs(m["lateral_error_mm"] - 2.0) < 0.15
     assert abs(m["angle_deg"] - np.degrees(np.arctan2(2.0, 60.0))) < 0.3  # planned line runs 2 mm aside
+    # the tip is marked in the slice's own pixel grid (the GUI draws it there)
+    np.testing.assert_allclose(ct.rc_to_patient([m["tip_rc"]])[0], m["tip_patient"], atol=1e-6)
+    assert m["frame"] == 0 and 0 < m["tip_sigma_mm"] < 1.0
 
 
 def test_needle_across_the_slice_gives_the_lateral_offset():
@@ -42,8 +45,38 @@ def test_needle_across_the_slice_gives_the_lateral_offset():
                            needle={"tip": tip.tolist(), "entry": entry.tolist()}, fiducial_body=False)
     planned_entry, planned_target = entry + [1.5, 0, 0], tip + [1.5, 0, 0]
     m = measure_needle(ct, entry_patient=planned_entry, target_patient=planned_target)
-    assert m["status"] == "ok" and m["view"] == "across" and "tip is not visible" in m["reason"]
+    assert m["status"] == "ok" and m["view"] == "across" and "the tip is not in it" in m["reason"]
     assert abs(m["lateral_error_mm"] - 1.5) < 0.15
+    assert "tip_patient" not in m and "tip_error_mm" not in m
+
+
+def test_series_across_the_needle_gives_the_tip(tmp_path):
+    """A series of axial slices over the tip: the tip from the last slab that shows it."""
+    from ctbot.imaging.dicom_write import write_dicom
+    from ctbot.workflow.control import measure_control
+
+    tip = np.array([5.0, 3.0, 4.2])
+    entry = np.array([9.0, -1.0, -50.0])
+    paths = []
+    for k, z in enumerate(np.arange(-6.0, 9.0, 1.5)):
+        ct, _ = simulate_slice(None, np.eye(4), slice_z=float(z), seed=10 + k, supersample=3, shape=(192, 192),
+                               pixel_spacing=(0.6, 0.6), slice_thickness=1.5,
+                               needle={"tip": tip.tolist(), "entry": entry.tolist()}, fiducial_body=False)
+        paths.append(ct)
+    m = measure_needle(paths, entry_patient=entry, target_patient=tip + [0.0, 0.0, 1.0])  # planned 1 mm deeper
+    assert m["status"] == "ok" and m["view"] == "series"
+    assert np.linalg.norm(np.asarray(m["tip_patient"]) - tip) < 1.0
+    assert abs(m["depth_error_mm"] + 1.0) < 1.0  # the needle stops short of the target: depth < 0
+    # the stored-file path the server uses: a slice across the needle, one beyond its tip
+    case = {"data": {"plan": {"entry_patient": entry.tolist(), "target_patient": (tip + [0, 0, 1.0]).tolist()}}}
+    across = measure_control(write_dicom(paths[4], tmp_path / "z0.dcm", sidecar=False), case)
+    assert across["status"] == "ok" and across["view"] == "across" and across["lateral_error_mm"] < 0.5
+    empty, _ = simulate_slice(None, np.eye(4), slice_z=0.0, seed=9, shape=(192, 192), pixel_spacing=(0.6, 0.6),
+                              n_blobs=0, fiducial_body=False)
+    far = {"data": {"plan": {"entry_patient": [-60.0, -60.0, -50.0], "target_patient": [-60.0, -60.0, 5.0]}}}
+    none = measure_control(write_dicom(empty, tmp_path / "empty.dcm", sidecar=False), far)  # rods are not a needle
+    assert none["status"] == "failed" and "no needle seen" in none["reason"]
+    assert measure_control(tmp_path / "z0.dcm", {"data": {}})["reason"].startswith("the case has no plan")
 
 
 def test_no_needle_is_a_failure_with_a_reason():

@@ -190,7 +190,7 @@ function renderCase() {
   $("replan-btn").disabled = !al.has("replan");
   $("reset-btn").disabled = !al.has("reset");
   const ctl = data.control;
-  if (ctl) setBox("control-status", ctl.status === "ok" ? (ctl.view === "in_plane"
+  if (ctl) setBox("control-status", ctl.status === "ok" ? (ctl.tip_error_mm != null
     ? `Needle tip ${ctl.tip_error_mm.toFixed(2)} mm from the target (lateral ${ctl.lateral_error_mm.toFixed(2)} mm, depth ${ctl.depth_error_mm >= 0 ? "+" : ""}${ctl.depth_error_mm.toFixed(2)} mm, angle ${ctl.angle_deg.toFixed(1)}°).`
     : `Needle seen across the slice, ${ctl.lateral_error_mm.toFixed(2)} mm from the planned line (tip not visible).`) : `Needle not measured: ${ctl.reason}`,
     ctl.status === "ok" ? (ctl.tip_error_mm != null && ctl.tip_error_mm < 2 ? "good" : "warn") : "bad");
