@@ -39,6 +39,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ctbot.errors import CtbotError, InputError, RobotFault, UnreachableError
+from ctbot.transforms import as_rigid
 from ctbot.workflow.machine import TransitionError, Workflow, allowed_events
 from ctbot.workflow.store import CaseStore, ConflictError, check_case_id
 
@@ -56,22 +57,9 @@ def registration_summary(sop_uid: str, series_uid: str | None, frame: int, resul
             "n_rods", "rods_expected", "predicted_tre_mm")
     out = {k: result.get(k) for k in keys}
     if out.get("patient_T_fid") is not None:
-        out["patient_T_fid"] = rigid(out["patient_T_fid"]).tolist()
+        # the registration's JSON keeps full precision: a pose that is not rigid is an error, not rounding
+        out["patient_T_fid"] = as_rigid(out["patient_T_fid"], "patient_T_fid").tolist()
     out.update(sop_instance_uid=sop_uid, series_instance_uid=series_uid, frame=frame)
-    return out
-
-
-def rigid(T) -> np.ndarray:
-    """The nearest rigid transform (SVD) to a 4x4 that JSON rounding made slightly non-orthonormal."""
-    A = np.asarray(T, float)
-    if A.shape != (4, 4) or not np.all(np.isfinite(A)):
-        raise InputError(f"expected a finite 4x4 transform, got shape {A.shape}")
-    U, _, Vt = np.linalg.svd(A[:3, :3])
-    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
-    if np.max(np.abs(R - A[:3, :3])) > 1e-3:
-        raise InputError("the stored pose is not a rotation (more than rounding away from one)")
-    out = np.eye(4)
-    out[:3, :3], out[:3, 3] = R, A[:3, 3]
     return out
 
 
