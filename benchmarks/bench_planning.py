@@ -40,4 +40,6 @@ def main(n: int = 40) -> None:
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 40)
+    # bench_planning.py [N] [--quick]: N seeded cases per mode (default 40; 8 with --quick)
+    args = [a for a in sys.argv[1:] if a != "--quick"]
+    main(int(args[0]) if args else (8 if "--quick" in sys.argv[1:] else 40))
