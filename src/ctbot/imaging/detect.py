@@ -558,6 +558,7 @@ def detect_spots(
     comp = _moments(rows, cols, vals, lab, ncomp, *sp)
 
     groups: list[np.ndarray] = []  # indices into idx, one array per accepted spot
+    whole: list[int] = []  # the components accepted as they are
     noise_of_image = functools.cache(lambda: _noise_sigma(pix))  # computed at most once, if needed
     rej_rc, rej_reason = [], []
     order = np.argsort(lab, kind="stable")
@@ -567,6 +568,7 @@ def detect_spots(
         reason = _shape_reason(comp, i, g)
         if reason is None:
             groups.append(members)
+            whole.append(i)
             continue
         if g["area_min"] < comp.n[i] <= params.max_split_spots * g["area_max"] and (
             "large" in reason or "long" in reason or "wide" in reason
@@ -585,9 +587,12 @@ def detect_spots(
             np.zeros((0, 2)), np.zeros(0), np.zeros(0, int), np.zeros(0), np.zeros(0), np.zeros(0), thr,
             np.array(rej_rc, float).reshape(-1, 2), rej_reason,
         )
-    glab = np.concatenate([np.full(len(m), j) for j, m in enumerate(groups)])
+    glab = np.repeat(np.arange(k), [len(m) for m in groups])
     gidx = np.concatenate(groups)
-    gc = _moments(rows[gidx], cols[gidx], vals[gidx], glab, k, *sp)
+    if len(whole) == k:  # no component was split: the spots' moments are the components'
+        gc = _Comp(*(getattr(comp, f)[whole] for f in ("n", "r", "c", "peak", "length_mm", "width_mm")))
+    else:
+        gc = _moments(rows[gidx], cols[gidx], vals[gidx], glab, k, *sp)
     rc_bin = np.stack([gc.r, gc.c], axis=1)
     sigma = np.full(k, np.nan)
     if method == "binary":
