@@ -190,3 +190,41 @@ def test_property_random_designs_and_poses_exact(seed, m):
     except DegenerateError:
         return
     assert min(np.abs(S - T).max() for S in sols) < 1e-6
+
+
+def test_closed_form_cubic_roots_match_numpy_roots():
+    from ctbot.registration.linear import _monic_cubic_roots
+
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(300, 3)) * rng.choice([0.01, 1.0, 100.0], size=(300, 1))
+    got = _monic_cubic_roots(a)
+    for k in range(len(a)):
+        ref = np.roots(np.r_[1.0, a[k]])
+        real = np.sort(ref[np.abs(ref.imag) < 1e-9 * (1 + np.abs(ref))].real)
+        if len(real) == 3:  # three real roots: all of them
+            np.testing.assert_allclose(np.sort(got[k]), real, rtol=1e-6, atol=1e-6)
+        else:  # one real root, and the complex pair's real part (twice)
+            np.testing.assert_allclose(np.sort(got[k]), np.sort(np.r_[real, ref[np.abs(ref.imag) > 0].real]),
+                                       rtol=1e-6, atol=1e-6)
+
+
+def test_batch_solver_agrees_for_few_and_many_hypotheses():
+    """The same 4-point problems solved in one big batch and in small ones give the same poses."""
+    d = builtin_design()
+    rng = np.random.default_rng(8)
+    xs, Ps, Ys = [], [], []
+    for _ in range(150):
+        T = np.eye(4)
+        T[:3, 3] = [-30 + rng.normal(), -10 + rng.normal(), 20 + 3 * rng.normal()]
+        xy, inside, _ = d.intersect_plane(T)
+        q = rng.permutation(np.flatnonzero(inside))[:4]
+        xs.append(xy[q] + rng.normal(0, 0.01, (4, 2)))
+        Ps.append(d.starts[q])
+        Ys.append(d.directions[q])
+    xs, Ps, Ys = np.array(xs), np.array(Ps), np.array(Ys)
+    T_big, ok_big = solve_minimal_batch(xs, Ps, Ys)
+    parts = [solve_minimal_batch(xs[i:i + 10], Ps[i:i + 10], Ys[i:i + 10]) for i in range(0, len(xs), 10)]
+    T_small, ok_small = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+    np.testing.assert_array_equal(ok_big, ok_small)
+    assert ok_big[::2].all()
+    np.testing.assert_allclose(T_big[ok_big], T_small[ok_small], atol=1e-7)

@@ -186,6 +186,34 @@ _TARGET = np.array([1.0, 1.0, 0.0])
 _II, _JJ = [0, 1, 0], [0, 1, 1]  # the constraints as pairs of columns (r_i · r_j)
 
 
+def _monic_cubic_roots(a) -> np.ndarray:
+    """Real parts of the roots of γ³ + a[:, 0] γ² + a[:, 1] γ + a[:, 2], shape (K, 3) -> (K, 3).
+
+    Cardano / trigonometric closed form, vectorised over all K cubics at once (a
+    cluttered slice gives hundreds of hypotheses; per-cubic LAPACK eigenvalue calls cost
+    2.4x more there, and about the same for a few). A complex pair contributes its real
+    part twice, a harmless extra candidate; the caller polishes every root with Newton
+    steps.
+    """
+    B, C, D = a[:, 0], a[:, 1], a[:, 2]
+    p = C - B * B / 3
+    q = 2 * B**3 / 27 - B * C / 3 + D
+    disc = (q / 2) ** 2 + (p / 3) ** 3
+    shift = -B / 3
+    # three real roots (disc <= 0): trigonometric form
+    m = 2 * np.sqrt(np.maximum(-p / 3, 0.0))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        arg = np.where(m > 0, 3 * q / (np.where(m > 0, m, 1.0) * p), 0.0)
+    theta = np.arccos(np.clip(arg, -1, 1)) / 3
+    trig = m[:, None] * np.cos(theta[:, None] - 2 * np.pi / 3 * np.arange(3)) + shift[:, None]
+    # one real root (disc > 0): Cardano, and the complex pair's real part
+    sd = np.sqrt(np.maximum(disc, 0.0))
+    u, w = np.cbrt(-q / 2 + sd), np.cbrt(-q / 2 - sd)
+    re = -(u + w) / 2 + shift
+    card = np.stack([u + w + shift, re, re], axis=1)
+    return np.where((disc > 0)[:, None], card, trig)
+
+
 def _best_gamma(x0, v):
     """γ minimising the squared violation of all three orthonormality constraints.
 
@@ -196,15 +224,15 @@ def _best_gamma(x0, v):
 
     With x = x0 + γ v, each constraint is a quadratic α γ² + β γ + κ in γ, and
     f = Σ w (α γ² + β γ + κ)² a quartic. Its stationary points are the roots of the
-    cubic f′, taken as the eigenvalues of the cubic's companion matrix (as
-    ``numpy.roots`` does: backward stable, no case analysis), then polished by Newton
-    steps on f′.
+    cubic f′, in closed form for all samples at once (:func:`_monic_cubic_roots`), then
+    polished by Newton steps on f′.
     """
     shape = x0.shape[:-1]
     x0, v = x0.reshape(-1, 9), v.reshape(-1, 9)
     K = len(x0)
-    X = np.concatenate([x0[:, :6], v[:, :6]], axis=1).reshape(K, 2, 2, 3)  # [x0|v][r1|r2][xyz]
-    D = np.einsum("kpix,kqjx->kpqij", X, X)[..., _II, _JJ]  # (K, 2, 2, 3) dot products
+    X = np.concatenate([x0[:, :6], v[:, :6]], axis=1).reshape(K, 4, 3)  # rows x0_r1, x0_r2, v_r1, v_r2
+    # all dot products [p][q] x_p,ri · x_q,rj from one Gram matrix, then the 3 constraint pairs (i, j)
+    D = (X @ X.transpose(0, 2, 1)).reshape(K, 2, 2, 2, 2).transpose(0, 1, 3, 2, 4)[..., _II, _JJ]  # (K, 2, 2, 3)
     al = D[:, 1, 1]
     be = D[:, 0, 1] + D[:, 1, 0]
     ka = D[:, 0, 0] - _TARGET
@@ -212,13 +240,12 @@ def _best_gamma(x0, v):
     C = np.einsum("kcp,c->kp", np.stack([al * al, 2 * al * be, be * be + 2 * al * ka, 2 * be * ka, ka * ka],
                                         axis=-1), _W)
     good = np.isfinite(C).all(axis=1) & (C[:, 0] > 1e-300)
-    comp = np.zeros((K, 3, 3))
-    comp[:, 0, :] = C[:, 1:4] * (-np.array([3.0, 2.0, 1.0]) / (4 * np.where(good, C[:, 0], 1.0))[:, None])
-    comp[:, 1, 0] = comp[:, 2, 1] = 1.0
-    comp[~good] = 0.0
-    g = np.linalg.eigvals(comp).real  # (K, 3); the real part of a complex pair is a harmless extra candidate
+    # f'/(4 c4) = γ³ + a2 γ² + a1 γ + a0
+    mono = C[:, 1:4] * (np.array([3.0, 2.0, 1.0]) / (4 * np.where(good, C[:, 0], 1.0))[:, None])
+    mono[~good] = 0.0
+    g = _monic_cubic_roots(mono)  # (K, 3); the real part of a complex pair is a harmless extra candidate
     c4, c3, c2, c1, c0 = C[:, :, None].transpose(1, 0, 2)  # each (K, 1)
-    for _ in range(2):  # Newton on f' from eigenvalues good to ~1e-10: to machine precision
+    for _ in range(3):  # Newton on f': the closed form loses digits near double roots
         d1 = ((4 * c4 * g + 3 * c3) * g + 2 * c2) * g + c1
         d2 = (12 * c4 * g + 6 * c3) * g + 2 * c2
         g = np.where(d2 > 0, g - d1 / np.where(d2 > 0, d2, 1.0), g)
@@ -378,10 +405,13 @@ def solve_minimal_batch(xy, rod_points, rod_dirs, *, cond_tol: float = 1e-4, per
     rhs = np.concatenate([A, b[:, :, None]], axis=2)  # (K, 8, 10)
     Z = np.linalg.solve(G, rhs)
     x0 = np.einsum("kij,ki->kj", A, Z[:, :, 9])
-    Pn = np.eye(9) - A.transpose(0, 2, 1) @ Z[:, :, :9]
-    tr = np.trace(Pn, axis1=1, axis2=2)
-    kcol = np.argmax(np.einsum("kii->ki", Pn), axis=1)
-    v = Pn[np.arange(K), :, kcol]
+    # P = I - Aᵀ Z_A: only its diagonal (for the trace and the largest column) and that column
+    diag = 1.0 - np.einsum("kij,kij->kj", A, Z[:, :, :9])
+    tr = diag.sum(axis=1)
+    kcol = np.argmax(diag, axis=1)
+    rows = np.arange(K)
+    v = -np.einsum("kij,ki->kj", A, Z[rows, :, kcol])
+    v[rows, kcol] += 1.0
     v = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
     ok = (tr < 1.5) & (np.linalg.norm(v[:, :6], axis=1) > 1e-6)
     gammas, fs = _best_gamma(x0, v)  # (K, 2)

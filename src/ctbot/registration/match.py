@@ -334,16 +334,33 @@ def _quads_for(comp, quad, budget=DEFAULT_MAX_TUPLES):
 
 
 def _extension_count(comp, quad, t, m):
-    """For each spot 4-tuple of ``quad``, how many other rods have a spot compatible with all four."""
+    """For each spot 4-tuple of ``quad``, an upper bound on how many other rods it can explain.
+
+    A hypothesis that explains rods ``quad`` + E puts, on each rod of E, a spot compatible
+    with all four seed spots, and those spots are pairwise compatible too (the same
+    distance-bound test as the seeds). So |E| is at most the number of other rods with a
+    candidate spot, and at most the largest clique of the graph joining two such rods
+    when some of their candidates are compatible: bounded here by 1 + its largest degree.
+    In clutter the second bound prunes most chance tuples (two rods each with "some"
+    compatible spot, but no compatible pair).
+    """
     a, b, c, d = t.T
     i, j, k, l = quad
-    ext = np.zeros(len(t), int)
-    for r in range(m):
-        if r in quad:
-            continue
-        ok = comp[i, r][a] & comp[j, r][b] & comp[k, r][c] & comp[l, r][d]
-        ext += ok.any(axis=1)
-    return ext
+    others = [r for r in range(m) if r not in quad]
+    cand = {r: comp[i, r][a] & comp[j, r][b] & comp[k, r][c] & comp[l, r][d] for r in others}  # (T, n) each
+    has = {r: cand[r].any(axis=1) for r in others}
+    ext = sum((has[r].astype(int) for r in others), np.zeros(len(t), int))
+    if len(others) < 2 or not np.any(ext >= 2):
+        return ext
+    degree = {r: np.zeros(len(t), int) for r in others}
+    for x, r1 in enumerate(others):
+        f1 = cand[r1].astype(np.float32)
+        for r2 in others[x + 1:]:
+            linked = ((f1 @ comp[r1, r2].astype(np.float32)) * cand[r2]).any(axis=1)  # a compatible pair exists
+            degree[r1] += linked
+            degree[r2] += linked
+    clique = 1 + np.max(np.stack([np.where(has[r], degree[r], -1) for r in others]), axis=0)
+    return np.minimum(ext, np.maximum(clique, 0))
 
 
 def _assign_nearest(pred_xy, pred_ok, xy, tol):
