@@ -489,10 +489,14 @@ class Navigator:
 
     # ------------------------------------------------------------------ geometry helpers
 
-    def slice_of(self, sop_uid: str, frame: int = 0):
+    def slices_of(self, sop_uid: str) -> list:
+        """Every frame of a stored instance, as CTSlices (one for a single-frame image)."""
         from ctbot.imaging.dicom import read_slices
 
-        slices = read_slices(self.store.instance_path(sop_uid))
+        return read_slices(self.store.instance_path(sop_uid))
+
+    def slice_of(self, sop_uid: str, frame: int = 0):
+        slices = self.slices_of(sop_uid)
         if not 0 <= int(frame) < len(slices):
             raise InputError(f"instance {sop_uid} has {len(slices)} frame(s), frame {frame} asked")
         return slices[int(frame)]

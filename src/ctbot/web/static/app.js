@@ -4,7 +4,7 @@
 
 const $ = (id) => document.getElementById(id);
 const S = {
-  token: null, caseId: null, view: null, series: [], idx: 0, cache: new Map(),
+  token: null, caseId: null, view: null, series: [], idx: 0, frame: 0, cache: new Map(),
   ww: 2000, wl: 300, zoom: 1, panX: 0, panY: 0, picks: { entry: null, target: null },
   plan: null, robot: {}, ws: null, refreshTimer: null, followLatest: true, lastRegUid: null,
 };
@@ -59,16 +59,20 @@ function patientToRc(meta, p) { // returns [row, col, z_mm]
 const canvas = $("view"), ctx = canvas.getContext("2d");
 const off = document.createElement("canvas"), offCtx = off.getContext("2d");
 
-async function loadImage(uid) {
-  if (S.cache.has(uid)) return S.cache.get(uid);
-  const [meta, buf] = await Promise.all([api("GET", `/api/instances/${uid}`), api("GET", `/api/instances/${uid}/pixels`)]);
+// One image per (instance, frame): an Enhanced multi-frame instance holds many slices.
+const key = (uid, frame) => `${uid}#${frame}`;
+async function loadImage(uid, frame = 0) {
+  const k = key(uid, frame);
+  if (S.cache.has(k)) return S.cache.get(k);
+  const q = `?frame=${frame}`;
+  const [meta, buf] = await Promise.all([api("GET", `/api/instances/${uid}${q}`), api("GET", `/api/instances/${uid}/pixels${q}`)]);
   const item = { meta, px: new Float32Array(buf) };
-  S.cache.set(uid, item);
+  S.cache.set(k, item);
   if (S.cache.size > 400) S.cache.delete(S.cache.keys().next().value);
   return item;
 }
 
-function current() { return S.series[S.idx] ? S.cache.get(S.series[S.idx].sop_uid) : null; }
+function current() { return S.series[S.idx] ? S.cache.get(key(S.series[S.idx].sop_uid, S.frame)) : null; }
 
 function toCanvas(r, c, meta) { // image (row, col) -> canvas px
   const s = Math.min(canvas.width / meta.cols, canvas.height / meta.rows) * S.zoom;
@@ -131,23 +135,41 @@ function drawOverlay(meta, s) {
     const [x, y] = toCanvas(rc[0], rc[1], meta);
     circle(x, y, 7, col, 2.5); label(x + 9, y + 12, `${k}${Math.abs(rc[2]) > 1 ? ` (${rc[2].toFixed(1)} mm off slice)` : ""}`, col);
   }
-  if (S.manualTip && S.manualTip.uid === S.series[S.idx].sop_uid) { const [x, y] = toCanvas(S.manualTip.row, S.manualTip.col, meta); circle(x, y, 6, "#ffffff", 2); label(x + 8, y + 14, "your tip", "#ffffff"); }
+  if (S.manualTip && S.manualTip.uid === S.series[S.idx].sop_uid && S.manualTip.frame === S.frame) { const [x, y] = toCanvas(S.manualTip.row, S.manualTip.col, meta); circle(x, y, 6, "#ffffff", 2); label(x + 8, y + 14, "your tip", "#ffffff"); }
   const ctl = meta.control;
-  if (ctl && ctl.tip_rc) { const [x, y] = toCanvas(ctl.tip_rc[0], ctl.tip_rc[1], meta); cross(x, y, 10, "#ff00ff"); label(x + 10, y - 8, "needle tip", "#ff00ff"); }
+  if (ctl && ctl.tip_rc && (ctl.frame ?? 0) === S.frame) { const [x, y] = toCanvas(ctl.tip_rc[0], ctl.tip_rc[1], meta); cross(x, y, 10, "#ff00ff"); label(x + 10, y - 8, "needle tip", "#ff00ff"); }
 }
 
-async function showIndex(i) {
+// Show instance i at frame f (f < 0: its last frame; clamped to the frames it has).
+async function showIndex(i, f = 0) {
   if (!S.series.length) { $("slice-info").textContent = "no image"; draw(); return; }
   S.idx = Math.max(0, Math.min(S.series.length - 1, i));
   $("slice").max = S.series.length - 1; $("slice").value = S.idx;
-  const inst = S.series[S.idx];
-  try { await loadImage(inst.sop_uid); } catch (e) { $("slice-info").textContent = "cannot load: " + e.message; return; }
-  if (S.series[S.idx] !== inst) return;
-  const it = current();
-  const reg = it.meta.registration;
-  $("slice-info").textContent = `${S.idx + 1}/${S.series.length} · #${inst.instance_number ?? "?"} · ${inst.role}` +
+  const inst = S.series[S.idx], seq = S.showSeq = (S.showSeq || 0) + 1;
+  S.wantFrame = f; // what is being shown (S.frame: what is drawn, until it has loaded)
+  let it;
+  try {
+    const n = (await loadImage(inst.sop_uid, 0)).meta.n_frames || 1;
+    f = Math.max(0, Math.min(n - 1, f < 0 ? n - 1 : f));
+    it = await loadImage(inst.sop_uid, f);
+  } catch (e) { $("slice-info").textContent = "cannot load: " + e.message; return; }
+  if (seq !== S.showSeq) return; // a later request to show something else has been made meanwhile
+  S.frame = f;
+  const reg = it.meta.registration, n = it.meta.n_frames || 1;
+  $("slice-info").textContent = `${S.idx + 1}/${S.series.length} · #${inst.instance_number ?? "?"}` +
+    (n > 1 ? ` · frame ${f + 1}/${n}` : "") + ` · ${inst.role}` +
     (reg ? ` · ${reg.status}${reg.n_rods ? ` (${reg.n_rods} rods)` : ""}` : inst.reg_status ? "" : " · registering…");
   draw();
+}
+
+// One step through the series: frame by frame inside a multi-frame instance, then on to the next instance.
+function step(d) {
+  S.followLatest = false;
+  const it = current(), n = it ? (it.meta.n_frames || 1) : 1;
+  if (d > 0 && S.frame < n - 1) return showIndex(S.idx, S.frame + 1);
+  if (d < 0 && S.frame > 0) return showIndex(S.idx, S.frame - 1);
+  if (S.idx + d < 0 || S.idx + d >= S.series.length) return;
+  return showIndex(S.idx + d, d > 0 ? 0 : -1);
 }
 
 // ------------------------------------------------------------------ panels
@@ -242,15 +264,18 @@ async function refreshCase(jump) {
   const reg = S.view.case.data.registration;
   const prevLen = S.series.length, prevUid = S.series[S.idx]?.sop_uid;
   S.series = S.view.instances;
-  let idx = S.series.findIndex((i) => i.sop_uid === prevUid);
+  let idx = S.series.findIndex((i) => i.sop_uid === prevUid), frame = S.wantFrame ?? S.frame;
   if (reg && reg.sop_instance_uid !== S.lastRegUid) { // a new registration: show its slice
     S.lastRegUid = reg.sop_instance_uid; idx = S.series.findIndex((i) => i.sop_uid === reg.sop_instance_uid);
-  } else if (S.followLatest && S.series.length > prevLen && (!reg || S.view.case.phase !== "planning")) idx = S.series.length - 1;
+    frame = reg.frame || 0;
+  } else if (S.followLatest && S.series.length > prevLen && (!reg || S.view.case.phase !== "planning")) { idx = S.series.length - 1; frame = 0; }
   const ctl = S.view.case.data.control;
-  if (jump === "control" && ctl) idx = S.series.findIndex((i) => i.sop_uid === ctl.sop_instance_uid);
-  for (const i of S.series) if (i.reg_status && !S.cache.get(i.sop_uid)?.meta.registration && !S.cache.get(i.sop_uid)?.meta.control) S.cache.delete(i.sop_uid);
+  if (jump === "control" && ctl) { idx = S.series.findIndex((i) => i.sop_uid === ctl.sop_instance_uid); frame = ctl.frame || 0; }
+  // images loaded before their registration (or control measurement) was done: fetch them again
+  const processed = new Set(S.series.filter((i) => i.reg_status).map((i) => i.sop_uid));
+  for (const [k, v] of [...S.cache]) if (processed.has(k.split("#")[0]) && !v.meta.registration && !v.meta.control) S.cache.delete(k);
   renderCase();
-  await showIndex(idx < 0 ? S.series.length - 1 : idx);
+  await showIndex(idx < 0 ? S.series.length - 1 : idx, idx < 0 ? 0 : frame);
   refreshHistory();
   refreshCases();
 }
@@ -314,11 +339,11 @@ canvas.addEventListener("mousemove", (e) => {
 canvas.addEventListener("wheel", (e) => {
   e.preventDefault();
   if (e.ctrlKey) { S.zoom = Math.max(0.25, Math.min(20, S.zoom * (e.deltaY < 0 ? 1.15 : 1 / 1.15))); draw(); }
-  else { S.followLatest = false; showIndex(S.idx + (e.deltaY > 0 ? 1 : -1)); }
+  else step(e.deltaY > 0 ? 1 : -1);
 }, { passive: false });
 window.addEventListener("keydown", (e) => {
   if (e.target.tagName === "INPUT") return;
-  if (e.key === "ArrowUp") showIndex(S.idx - 1); if (e.key === "ArrowDown") showIndex(S.idx + 1);
+  if (e.key === "ArrowUp") step(-1); if (e.key === "ArrowDown") step(1);
 });
 
 function pick(e) {
@@ -328,7 +353,7 @@ function pick(e) {
   if (r < -0.5 || c < -0.5 || r > it.meta.rows - 0.5 || c > it.meta.cols - 0.5) return;
   const which = document.querySelector("input[name=pick]:checked").value;
   if (which === "tip") { // manual check of the control scan: distance from the clicked tip to the planned target
-    const p = rcToPatient(it.meta, r, c); S.manualTip = { row: r, col: c, uid: S.series[S.idx].sop_uid, patient: p };
+    const p = rcToPatient(it.meta, r, c); S.manualTip = { row: r, col: c, uid: S.series[S.idx].sop_uid, frame: S.frame, patient: p };
     const tgt = S.plan ? S.plan.target_patient : S.picks.target && S.picks.target.patient;
     $("manual-tip").textContent = tgt ? `Needle tip you clicked: ${Math.hypot(...p.map((v, i) => v - tgt[i])).toFixed(2)} mm from the target.` : "No target planned yet.";
     draw(); return;
@@ -345,8 +370,8 @@ $("wl").addEventListener("input", () => { S.wl = +$("wl").value; draw(); });
 $("preset").addEventListener("change", () => { const v = $("preset").value; if (!v) return; [S.ww, S.wl] = v.split(",").map(Number); $("ww").value = S.ww; $("wl").value = S.wl; draw(); });
 $("fit").addEventListener("click", () => { S.zoom = 1; S.panX = S.panY = 0; draw(); });
 $("slice").addEventListener("input", () => { S.followLatest = false; showIndex(+$("slice").value); });
-$("prev").addEventListener("click", () => { S.followLatest = false; showIndex(S.idx - 1); });
-$("next").addEventListener("click", () => { S.followLatest = false; showIndex(S.idx + 1); });
+$("prev").addEventListener("click", () => step(-1));
+$("next").addEventListener("click", () => step(1));
 $("show-overlay").addEventListener("change", draw);
 $("confirm-check").addEventListener("change", renderCase);
 $("case-select").addEventListener("change", () => { S.caseId = $("case-select").value; S.series = []; S.lastRegUid = null; S.picks = { entry: null, target: null }; scheduleRefresh(); });
@@ -400,5 +425,6 @@ window.ctbot = {
     const [x, y] = toCanvas(r, c, it.meta), rect = canvas.getBoundingClientRect(), k = rect.width / canvas.width;
     return [rect.left + x * k, rect.top + y * k];
   },
-  show: (i) => { S.followLatest = false; return showIndex(i); },
+  show: (i, frame = 0) => { S.followLatest = false; return showIndex(i, frame); },
+  step,
 };
