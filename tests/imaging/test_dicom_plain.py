@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import glob
 import os
+import shutil
 
 import numpy as np
 import pydicom
@@ -190,3 +191,23 @@ def test_pydicom_reads_what_the_fast_path_refuses_with_its_own_errors(tmp_path):
     with pytest.raises(CtbotError, match="PixelSpacing|malformed"):
         D.read_slices(bad)
     pydicom.dcmread(bad)  # the file itself is readable: the error is the value's
+
+
+@pytest.mark.skipif(shutil.which("dcmconv") is None, reason="dcmtk not installed")
+@pytest.mark.parametrize("option", ["+ti", "+te", "+g"])  # implicit LE, explicit LE, explicit LE with group lengths
+def test_files_rewritten_by_dcmtk_read_the_same(tmp_path, option):
+    """Another writer's encoding (dcmtk's dcmconv: its own element order, padding, group lengths)."""
+    import subprocess
+
+    from ctbot.fiducial import builtin_design
+    from ctbot.imaging.dicom_write import write_dicom
+    from ctbot.imaging.simulate import simulate_slice
+
+    ct, _ = simulate_slice(builtin_design(), seed=5, shape=(128, 128), n_blobs=2)
+    src = write_dicom(ct, tmp_path / "src.dcm", sidecar=False)
+    out = tmp_path / "dcmtk.dcm"
+    subprocess.run(["dcmconv", option, str(src), str(out)], check=True, capture_output=True)
+    data = out.read_bytes()
+    assert parse_plain(data) is not None, "the fast path deferred a plain file written by dcmtk"
+    assert_same(fast(data), general(data))
+    assert_same(fast(data), general(src.read_bytes()))  # and the pixels and geometry survived the rewrite
