@@ -12,7 +12,7 @@ from ctbot.net.brp import Code, Command, Sub
 from ctbot.net.igtl import Connection, StatusMessage, StringMessage, TransformMessage
 from ctbot.net.robot_client import RobotClient, RobotRefused, SyncRobotClient
 from ctbot.net.robot_sim import RobotSimServer
-from ctbot.robot import fk, guide_frame
+from ctbot.robot import guide_frame
 
 STOP_BUDGET_S = 0.100
 

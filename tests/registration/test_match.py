@@ -3,7 +3,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from ctbot.errors import InputError
-from ctbot.fiducial import builtin_design, design_from_dict
+from ctbot.fiducial import builtin_design
 from ctbot.fiducial.design import invert_transform
 from ctbot.registration.match import _cover, design_tables, match_spots, segment_distance_bounds
 

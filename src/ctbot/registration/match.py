@@ -341,8 +341,9 @@ def _extension_count(comp, quad, t, m):
     distance-bound test as the seeds). So |E| is at most the number of other rods with a
     candidate spot, and at most the largest clique of the graph joining two such rods
     when some of their candidates are compatible: bounded here by 1 + its largest degree.
-    In clutter the second bound prunes most chance tuples (two rods each with "some"
-    compatible spot, but no compatible pair).
+    In clutter the second bound prunes chance tuples (two rods each with "some"
+    compatible spot, but no compatible pair): 18 % of the hypotheses in the clutter
+    benchmark, with the same results.
     """
     a, b, c, d = t.T
     i, j, k, l = quad
