@@ -12,3 +12,20 @@ def servers(tmp_path_factory):
     yield info
     srv.stop()
     sim.stop()
+
+
+CHROMIUM = "/usr/bin/chromium"
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+@pytest.fixture(scope="module")
+def browser(tmp_path_factory):
+    """Debian's Chromium, headless, driven by Playwright; a fresh profile per test module."""
+    sync_api = pytest.importorskip("playwright.sync_api")
+    with sync_api.sync_playwright() as pw:
+        ctx = pw.chromium.launch_persistent_context(str(tmp_path_factory.mktemp("chromium-profile")),
+                                                    executable_path=CHROMIUM, headless=True, args=ARGS,
+                                                    viewport={"width": 1400, "height": 900})
+        yield ctx
+        ctx.close()

@@ -14,29 +14,12 @@ import pytest
 from pydicom.dataset import Dataset, FileMetaDataset
 from pydicom.sequence import Sequence
 
-from .test_gui import ARGS, CHROMIUM
+from ..imaging.test_dicom import _item
+from .conftest import CHROMIUM
 
 pytestmark = [pytest.mark.slow,
               pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="Debian chromium not installed"),
               pytest.mark.skipif(shutil.which("storescu") is None, reason="dcmtk not installed")]
-
-
-@pytest.fixture(scope="module")
-def browser(tmp_path_factory):
-    sync_api = pytest.importorskip("playwright.sync_api")
-    with sync_api.sync_playwright() as pw:
-        ctx = pw.chromium.launch_persistent_context(str(tmp_path_factory.mktemp("chromium-profile")),
-                                                    executable_path=CHROMIUM, headless=True, args=ARGS,
-                                                    viewport={"width": 1400, "height": 900})
-        yield ctx
-        ctx.close()
-
-
-def _item(**kw) -> Dataset:
-    d = Dataset()
-    for k, v in kw.items():
-        setattr(d, k, v)
-    return d
 
 
 def enhanced_ct(slices, path):
