@@ -221,11 +221,7 @@ def read_pixels(source: Source) -> np.ndarray:
         raise
     except Exception as e:  # a malformed attribute value deep in pydicom
         raise DicomError(f"{name}: malformed DICOM attributes ({type(e).__name__}: {e})") from e
-    out = np.empty(raw.shape, np.float32)
-    for i in range(out.shape[0]):
-        slope, intercept, _ = rescales[min(i, len(rescales) - 1)]
-        _rescaled(raw[i], slope, intercept, out=out[i])
-    return out
+    return _rescaled_frames(raw, rescales)
 
 
 def read_slices(
@@ -546,14 +542,20 @@ def _rescale(ds: Dataset, frame: int, name: str) -> tuple[float, float, str | No
     return slope, intercept, rtype
 
 
-def _rescaled(raw: np.ndarray, slope: float, intercept: float, out: np.ndarray) -> np.ndarray:
-    """``out`` = float32(raw) * slope + intercept, in float32 (one pass when slope is 1)."""
-    if slope != 1.0:
-        np.multiply(raw, np.float32(slope), out=out, dtype=np.float32)
-        if intercept != 0.0:
-            out += np.float32(intercept)
-    else:
-        np.add(raw, np.float32(intercept), out=out, dtype=np.float32)
+def _rescaled_frames(raw: np.ndarray, rescales) -> np.ndarray:
+    """float32(raw[i]) * slope_i + intercept_i for each frame (frames, rows, cols), in float32.
+
+    One pass per frame when the slope is 1 (the usual CT case).
+    """
+    out = np.empty(raw.shape, np.float32)
+    for i in range(raw.shape[0]):
+        slope, intercept, _ = rescales[min(i, len(rescales) - 1)]
+        if slope != 1.0:
+            np.multiply(raw[i], np.float32(slope), out=out[i], dtype=np.float32)
+            if intercept != 0.0:
+                out[i] += np.float32(intercept)
+        else:
+            np.add(raw[i], np.float32(intercept), out=out[i], dtype=np.float32)
     return out
 
 
@@ -658,9 +660,7 @@ def _build_slices(ds: Dataset, name: str, *, require_hu: bool, allow_lossy: bool
         i = next(i for i, p in enumerate(hu_problems) if p is not None)
         raise DicomError(f"{name}: frame {i}: {hu_problems[i]}")
     raw = _decode(ds, name)
-    pixels = np.empty(raw.shape, np.float32)  # the one copy: stored values -> float32, rescaled
-    for i in range(frames):
-        _rescaled(raw[i], *rescales[i][:2], out=pixels[i])
+    pixels = _rescaled_frames(raw, rescales)  # the one copy: stored values -> float32, rescaled
     series, study = str(ds.get("SeriesInstanceUID", "") or ""), str(ds.get("StudyInstanceUID", "") or "")
     sop = str(ds.get("SOPInstanceUID", "") or "")
     out = []
