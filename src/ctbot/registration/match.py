@@ -74,7 +74,7 @@ import numpy as np
 from ctbot.errors import InputError, RegistrationError
 from ctbot.fiducial.design import Design
 from ctbot.registration.linear import perpendicular_basis, solve_minimal_batch
-from ctbot.registration.refine import Refinement, predict_spots, refine_pose
+from ctbot.registration.refine import Refinement, point_covariance, predict_spots, refine_pose
 
 __all__ = ["Hypothesis", "MatchOutcome", "match_spots", "segment_distance_bounds", "design_tables"]
 
@@ -444,14 +444,11 @@ def _regate(design, xy, sig_gate, ref, gate_sigma, margin):
     new = np.full(m, -1)
     if not np.any(ok):
         return new
-    # predicted-spot covariance in the plane: the pose covariance moved to the crossing
-    # point p = (x, y, 0): ∂p/∂ξ rows x, y = [0, 0, -y, 1, 0, 0], [0, 0, x, 0, 1, 0]
+    # predicted-spot covariance in the plane: the pose covariance (slice frame) moved to the
+    # crossing points (x, y, 0), already in the slice frame
     if np.all(np.isfinite(ref.cov)):
-        px = np.nan_to_num(pxy)
-        Jp = np.zeros((m, 2, 6))
-        Jp[:, 0, 2], Jp[:, 1, 2] = -px[:, 1], px[:, 0]
-        Jp[:, 0, 3] = Jp[:, 1, 4] = 1.0
-        Cp = Jp @ ref.cov @ Jp.transpose(0, 2, 1)
+        crossings = np.column_stack([np.nan_to_num(pxy), np.zeros(m)])
+        Cp = point_covariance(ref.cov, np.eye(4), crossings)[:, :2, :2]
     else:
         Cp = np.zeros((m, 2, 2))
     diff = xy[None, :, :] - pxy[:, None, :]  # (m, n, 2)
