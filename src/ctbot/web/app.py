@@ -218,12 +218,9 @@ def create_app(nav, *, token: str, allowed_hosts=("127.0.0.1", "localhost"), scp
     def instance(sop_uid: str, frame: int = Query(default=0, ge=0, le=100000), who: str = Depends(operator)):
         uid = check_uid(sop_uid, "sop_instance_uid")
         inst = nav.store.instance(uid)
-        slices = nav.slices_of(uid)
-        if frame >= len(slices):
-            raise InputError(f"instance {uid} has {len(slices)} frame(s), frame {frame} asked")
-        slc = slices[frame]
+        slc, n_frames = nav.slice_and_frame_count(uid, frame)
         reg = nav.store.registration(uid) or {}
-        out = {"instance": inst, "frame": frame, "n_frames": len(slices), "rows": slc.shape[0], "cols": slc.shape[1],
+        out = {"instance": inst, "frame": frame, "n_frames": n_frames, "rows": slc.shape[0], "cols": slc.shape[1],
                "pixel_spacing": list(slc.pixel_spacing), "patient_T_slice": slc.patient_T_slice,
                "modality": slc.modality, "is_hu": slc.is_hu, "registration": None, "control": reg.get("control")}
         frames = reg.get("frames") or []

@@ -489,17 +489,17 @@ class Navigator:
 
     # ------------------------------------------------------------------ geometry helpers
 
-    def slices_of(self, sop_uid: str) -> list:
-        """Every frame of a stored instance, as CTSlices (one for a single-frame image)."""
+    def slice_and_frame_count(self, sop_uid: str, frame: int = 0):
+        """Frame ``frame`` of a stored instance as a CTSlice, and how many frames it has."""
         from ctbot.imaging.dicom import read_slices
 
-        return read_slices(self.store.instance_path(sop_uid))
-
-    def slice_of(self, sop_uid: str, frame: int = 0):
-        slices = self.slices_of(sop_uid)
+        slices = read_slices(self.store.instance_path(sop_uid))
         if not 0 <= int(frame) < len(slices):
             raise InputError(f"instance {sop_uid} has {len(slices)} frame(s), frame {frame} asked")
-        return slices[int(frame)]
+        return slices[int(frame)], len(slices)
+
+    def slice_of(self, sop_uid: str, frame: int = 0):
+        return self.slice_and_frame_count(sop_uid, frame)[0]
 
     def rc_to_patient(self, sop_uid: str, frame: int, row: float, col: float) -> list[float]:
         """Patient coordinates (mm) of pixel (row, col) of a stored slice."""
