@@ -498,6 +498,19 @@ def _item(**kw) -> Dataset:
     return d
 
 
+def enhanced_ct_header() -> Dataset:
+    """An Enhanced CT Image Storage dataset with its meta header and new UIDs, nothing else."""
+    ds = Dataset()
+    ds.file_meta = FileMetaDataset()
+    ds.file_meta.TransferSyntaxUID = puid.ExplicitVRLittleEndian
+    ds.file_meta.MediaStorageSOPClassUID = puid.EnhancedCTImageStorage
+    ds.SOPClassUID = puid.EnhancedCTImageStorage
+    ds.SOPInstanceUID = puid.generate_uid()
+    ds.file_meta.MediaStorageSOPInstanceUID = ds.SOPInstanceUID
+    ds.StudyInstanceUID, ds.SeriesInstanceUID = puid.generate_uid(), puid.generate_uid()
+    return ds
+
+
 def enhanced_ct(n_frames=3, *, rows=4, cols=5, seed=0):
     """An Enhanced CT Image Storage dataset with shared and per-frame functional groups."""
     rng = np.random.default_rng(seed)
@@ -509,14 +522,7 @@ def enhanced_ct(n_frames=3, *, rows=4, cols=5, seed=0):
     intercepts = [-1024.0, -1024.0, -1000.0][:n_frames] + [-1024.0] * max(0, n_frames - 3)
     stored = rng.integers(0, 4096, size=(n_frames, rows, cols))
 
-    ds = Dataset()
-    ds.file_meta = FileMetaDataset()
-    ds.file_meta.TransferSyntaxUID = puid.ExplicitVRLittleEndian
-    ds.file_meta.MediaStorageSOPClassUID = puid.EnhancedCTImageStorage
-    ds.SOPClassUID = puid.EnhancedCTImageStorage
-    ds.SOPInstanceUID = puid.generate_uid()
-    ds.file_meta.MediaStorageSOPInstanceUID = ds.SOPInstanceUID
-    ds.StudyInstanceUID, ds.SeriesInstanceUID = puid.generate_uid(), puid.generate_uid()
+    ds = enhanced_ct_header()
     ds.Modality = "CT"
     ds.NumberOfFrames = n_frames
     ds.Rows, ds.Columns = rows, cols

@@ -9,12 +9,10 @@ import os
 import shutil
 
 import numpy as np
-import pydicom.uid as puid
 import pytest
-from pydicom.dataset import Dataset, FileMetaDataset
 from pydicom.sequence import Sequence
 
-from ..imaging.test_dicom import _item
+from ..imaging.test_dicom import _item, enhanced_ct_header
 from .conftest import CHROMIUM
 
 pytestmark = [pytest.mark.slow,
@@ -25,14 +23,7 @@ pytestmark = [pytest.mark.slow,
 def enhanced_ct(slices, path):
     """Write CTSlices (same size, spacing and orientation) as one Enhanced CT Image Storage file."""
     first = slices[0]
-    ds = Dataset()
-    ds.file_meta = FileMetaDataset()
-    ds.file_meta.TransferSyntaxUID = puid.ExplicitVRLittleEndian
-    ds.file_meta.MediaStorageSOPClassUID = puid.EnhancedCTImageStorage
-    ds.SOPClassUID = puid.EnhancedCTImageStorage
-    ds.SOPInstanceUID = puid.generate_uid()
-    ds.file_meta.MediaStorageSOPInstanceUID = ds.SOPInstanceUID
-    ds.StudyInstanceUID, ds.SeriesInstanceUID = puid.generate_uid(), puid.generate_uid()
+    ds = enhanced_ct_header()
     ds.PatientID, ds.PatientName, ds.Modality, ds.InstanceNumber = "CTBOT-MF", "CTBOT^MULTIFRAME", "CT", 1
     ds.NumberOfFrames = len(slices)
     ds.Rows, ds.Columns = first.shape
