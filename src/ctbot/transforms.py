@@ -24,7 +24,13 @@ import numpy as np
 
 from ctbot.errors import InputError
 
-__all__ = ["rigid_problem", "as_rigid", "invert", "read_json", "read_pose_json"]
+__all__ = ["rigid_problem", "as_rigid", "invert", "read_json", "read_pose_json", "LPS_TO_RAS", "WIRE_FRAMES",
+           "check_wire_frame", "patient_to_wire", "wire_to_patient"]
+
+#: ``F = diag(-1, -1, 1, 1)``: ``p_ras = F @ p_lps`` (and back: F is its own inverse)
+LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
+#: the frames a transform whose target is the patient can be expressed in at an edge
+WIRE_FRAMES = ("RAS", "LPS")
 
 
 def rigid_problem(T, *, tol: float = 1e-6) -> str | None:
@@ -98,3 +104,48 @@ def read_pose_json(path, key: str = "patient_T_fid") -> np.ndarray:
             raise InputError(f"{path}: expected key '{key}' (a 4x4 matrix)")
         data = data[key]
     return as_rigid(data, key)
+
+
+def check_wire_frame(frame: str) -> str:
+    """``frame`` upper-cased if it is one of :data:`WIRE_FRAMES`, else :class:`InputError`."""
+    f = str(frame).upper()
+    if f not in WIRE_FRAMES:
+        raise InputError(f"the wire frame must be one of {', '.join(WIRE_FRAMES)}, got {frame!r}")
+    return f
+
+
+def patient_to_wire(patient_T_x, frame: str = "RAS") -> np.ndarray:
+    """A transform whose target is the (LPS) patient frame, as sent on a wire in ``frame``.
+
+    The one conversion at ctbot's edges (OpenIGTLink, 3D Slicer): ``ras_T_x = F @ lps_T_x``
+    with ``F = diag(-1, -1, 1, 1)`` (CONVENTIONS.md, "On the wire"); ``"LPS"`` returns a copy.
+
+    Parameters
+    ----------
+    patient_T_x : array_like, shape (4, 4)
+        Maps ``x`` coordinates to patient LPS coordinates (mm).
+    frame : {"RAS", "LPS"}
+        The frame of the wire.
+
+    Returns
+    -------
+    numpy.ndarray, shape (4, 4)
+        ``frame_T_x``.
+
+    Examples
+    --------
+    >>> T = np.eye(4); T[:3, 3] = [18.0, -70.0, 49.0]
+    >>> patient_to_wire(T)[:3, 3].tolist()
+    [-18.0, 70.0, 49.0]
+    >>> wire_to_patient(patient_to_wire(T))[:3, 3].tolist()
+    [18.0, -70.0, 49.0]
+    """
+    M = np.asarray(patient_T_x, float)
+    if M.shape != (4, 4):
+        raise InputError(f"`patient_T_x` must have shape (4, 4), got {M.shape}")
+    return LPS_TO_RAS @ M if check_wire_frame(frame) == "RAS" else M.copy()
+
+
+def wire_to_patient(frame_T_x, frame: str = "RAS") -> np.ndarray:
+    """Inverse of :func:`patient_to_wire`: a transform received in ``frame`` → ``lps_T_x``."""
+    return patient_to_wire(frame_T_x, frame)  # F is its own inverse

@@ -132,16 +132,22 @@ def test_position_layout_and_short_forms():
         decode(type(h)(1, "POSITION", "P", TS, 20, crc64(bad)), bad)
 
 
-def test_query_types_are_cut_to_12_characters():
+def test_transform_queries_use_the_reference_librarys_names_and_both_forms_are_read():
+    # igtl::GetTransformMessage (OpenIGTLink C++ library, hence 3D Slicer and PLUS) sends GET_TRANS
     g = encode(QueryMessage(prefix="GET_", data_type="TRANSFORM", device_name="CURRENT_POSITION", timestamp=TS))
-    assert g[2:14] == b"GET_TRANSFOR" and len(g) == HEADER_SIZE
+    assert g[2:14] == b"GET_TRANS\0\0\0" and len(g) == HEADER_SIZE
     back = decode_message(g)
     assert isinstance(back, QueryMessage) and back.data_type == "TRANSFORM" and back.device_name == "CURRENT_POSITION"
+    # the 12-character cut of "GET_TRANSFORM" is a TRANSFORM query too
+    cut = bytearray(g)
+    cut[2:14] = b"GET_TRANSFOR"
+    assert decode_message(bytes(cut)).data_type == "TRANSFORM"
     stt = decode_message(encode(QueryMessage(prefix="STT_", data_type="TRANSFORM", resolution_ms=20)))
-    assert stt.type == "STT_TRANSFOR" and stt.resolution_ms == 20
+    assert stt.type == "STT_TRANS" and stt.data_type == "TRANSFORM" and stt.resolution_ms == 20
     rts = decode_message(encode(QueryMessage(prefix="RTS_", data_type="TRANSFORM", status=1)))
-    assert rts.status == 1 and rts.type == "RTS_TRANSFOR"
+    assert rts.status == 1 and rts.type == "RTS_TRANS"
     assert decode_message(encode(QueryMessage(prefix="GET_", data_type="STATUS"))).type == "GET_STATUS"
+    assert decode_message(encode(QueryMessage(prefix="GET_", data_type="IMAGE"))).type == "GET_IMAGE"
 
 
 def test_empty_transform_means_no_data():

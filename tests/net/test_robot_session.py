@@ -51,8 +51,8 @@ def test_whole_session(patient_T_base):
             assert np.allclose(sim.robot.patient_T_base, patient_T_base, atol=1e-4)
             reach = await r.set_target(T)
             assert "insertion depth" in reach.status.status_string
-            assert np.allclose(reach.reachable_T[:3, 3], T[:3, 3], atol=1e-3)
-            assert np.allclose(reach.reachable_T[:3, 2], T[:3, 2], atol=1e-5)
+            assert np.allclose(reach.patient_T_reachable[:3, 3], T[:3, 3], atol=1e-3)
+            assert np.allclose(reach.patient_T_reachable[:3, 2], T[:3, 2], atol=1e-5)
             stream = r.subscribe()
             t0 = time.time()
             st = await r.move_to_target()
@@ -116,7 +116,7 @@ def test_commands_before_start_up_are_refused(patient_T_base):
 
 @pytest.mark.parametrize("point, direction, match", [
     ((0, 0, 60), (1.0, 0, 1.0), r"tilted 45.0 deg"),
-    ((0, 0, 400), (0, 0, 1.0), r"insertion depth of 405.0 mm; the needle driver reaches 0.0-150.0 mm"),
+    ((0, 0, 400), (0, 0, 1.0), r"insertion depth 405.0 mm is outside the needle driver.s stroke \[0, 150\] mm"),
     ((0, 0, -50), (0, 0, 1.0), r"above the guide exit plane"),
     ((95, 0, 60), (0, 0, 1.0), r"out of reach of the left arm.*nearest reachable guide pose: exit point moved"),
 ])
@@ -251,7 +251,9 @@ def test_link_loss_mid_move_halts_within_100ms_and_latches(patient_T_base):
             with pytest.raises(RobotRefused, match="latched"):
                 await r2.move_to_target()
             await r2.start_up()
-            assert (await r2.move_to_target()).code == Code.OK
+            # a new connection starts unarmed: the old calibration and target are void
+            with pytest.raises(RobotRefused, match="not calibrated"):
+                await r2.move_to_target()
         await sim.close()
     run(main())
 
@@ -401,7 +403,7 @@ def test_sync_client(patient_T_base):
             r.calibrate(patient_T_base)
             reach = r.set_target(target(patient_T_base))
             assert r.move_to_target().code == Code.OK
-            assert np.allclose(r.position[:3, 2], reach.reachable_T[:3, 2], atol=1e-5)
+            assert np.allclose(r.position[:3, 2], reach.patient_T_reachable[:3, 2], atol=1e-5)
     finally:
         sim_box["stop"] = True
         th.join(5)

@@ -47,7 +47,7 @@ def test_session_and_emergency_stop_against_a_separate_process(sim_process, pati
             await r.calibrate(patient_T_base)
             reach = await r.set_target(T)
             assert (await r.move_to_target()).code == Code.OK
-            assert np.allclose(r.position[:3, 2], reach.reachable_T[:3, 2], atol=1e-5)
+            assert np.allclose(r.position[:3, 2], reach.patient_T_reachable[:3, 2], atol=1e-5)
             # back home and, mid-move, an emergency stop
             home = patient_T_base @ guide_frame(np.array([0.0, 0.0, 60.0]), np.array([0.0, 0.0, 1.0]))
             await r.set_target(home)

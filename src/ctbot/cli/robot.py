@@ -19,6 +19,11 @@ def add_parser(subparsers) -> None:
     p.add_argument("--watchdog-ms", type=float, default=250.0,
                    help="halt and latch when navigation is silent this long while moving (default 250)")
     p.add_argument("--stream-hz", type=float, default=50.0, help="CURRENT_POSITION rate while moving (default 50)")
+    p.add_argument("--wire-frame", choices=("RAS", "LPS"), default="RAS",
+                   help="frame of the transforms on the wire (default RAS, as 3D Slicer; LPS messages say so "
+                        "in header-v2 metadata coordinate_frame)")
+    p.add_argument("--message-timeout-s", type=float, default=2.0,
+                   help="a message begun must be complete within this, or the connection is dropped (default 2)")
     p.set_defaults(func=_run_sim)
 
     q = subparsers.add_parser(
@@ -40,13 +45,14 @@ def _run_sim(args: argparse.Namespace) -> int:
 
     from ctbot.net.robot_sim import RobotSimServer
 
-    if args.watchdog_ms <= 0 or args.stream_hz <= 0:
-        print("ctbot robot-sim: error: --watchdog-ms and --stream-hz must be > 0", file=sys.stderr)
+    if args.watchdog_ms <= 0 or args.stream_hz <= 0 or args.message_timeout_s <= 0:
+        print("ctbot robot-sim: error: --watchdog-ms, --stream-hz and --message-timeout-s must be > 0", file=sys.stderr)
         return 2
 
     async def main() -> None:
         sim = RobotSimServer(args.geometry, host=args.host, port=args.port, watchdog_ms=args.watchdog_ms,
-                             stream_hz=args.stream_hz)
+                             stream_hz=args.stream_hz, wire_frame=args.wire_frame,
+                             message_timeout_s=args.message_timeout_s)
         await sim.start()
         print(f"ctbot robot-sim listening on {args.host}:{sim.port}", flush=True)
         loop = asyncio.get_running_loop()

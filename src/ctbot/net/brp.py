@@ -6,13 +6,21 @@ tables and sequence diagrams; this module holds the names, codes and message bui
 that both :mod:`ctbot.net.robot_sim` (robot side) and :mod:`ctbot.net.robot_client`
 (navigation side) use, so that the two cannot drift apart.
 
+**Frames on the wire.** Every TRANSFORM whose target is the patient (``CLB_``, ``TGT_``,
+``CURRENT_POSITION``, ``REACHABLE_TARGET``) is sent in **RAS**, as 3D Slicer's OpenIGTLinkIF
+reads it: ``ras_T_x = F @ lps_T_x``, ``F = diag(-1, -1, 1, 1)``. ctbot computes in LPS
+(the DICOM patient frame) and converts only here, in :func:`transform_message` and
+:func:`patient_transform`. ``wire_frame="LPS"`` is the documented option; such messages are
+sent with header version 2 and the metadata ``coordinate_frame: LPS``, and a received
+message carrying that key is read in the frame it names, whatever the default.
+
 Navigation -> robot:
 
 - STRING ``CMD_<id>`` with a workphase name (:class:`Command`) as the text;
 - TRANSFORM ``CLB_<id>``: the registration ``patient_T_base`` (in CALIBRATION);
 - TRANSFORM ``TGT_<id>``: the target ``patient_T_target`` (in TARGETING): origin at the
   point the needle tip must reach, z along the needle direction;
-- GET_STATUS / GET_TRANSFOR queries (device name = what is asked), STT_/STP_TRANSFOR.
+- GET_STATUS / GET_TRANS queries (device name = what is asked), STT_/STP_TRANS.
 
 Robot -> navigation:
 
@@ -40,13 +48,15 @@ from enum import Enum, IntEnum
 
 import numpy as np
 
+from ctbot.errors import InputError
 from ctbot.net.igtl import Message, QueryMessage, StatusMessage, StringMessage, TransformMessage
-from ctbot.transforms import rigid_problem
+from ctbot.transforms import check_wire_frame, patient_to_wire, rigid_problem, wire_to_patient
 
 __all__ = [
     "Command", "Code", "Sub", "CMD", "ACK", "CLB", "TGT",
     "CURRENT_POSITION", "REACHABLE_TARGET", "CURRENT_STATUS", "JOINT_STATE", "TARGET", "CALIBRATION_STATUS",
-    "command_message", "ack_message", "status_message", "transform_message", "parse_command",
+    "command_message", "ack_message", "status_message", "transform_message", "patient_transform", "no_data_status",
+    "FRAME_KEY", "parse_command",
     "prefixed_id", "rigid_error", "joint_state_message", "parse_joint_state", "get_status", "get_transform",
 ]
 
@@ -136,8 +146,42 @@ def status_message(device: str, code: int, message: str = "", *, subcode: int = 
                          status_string=message, **kw)
 
 
-def transform_message(device: str, matrix, **kw) -> TransformMessage:
-    return TransformMessage(device_name=device, matrix=None if matrix is None else np.asarray(matrix, float), **kw)
+FRAME_KEY = "coordinate_frame"  #: header-v2 metadata key naming the frame of a TRANSFORM
+
+
+def transform_message(device: str, patient_T_x, *, frame: str = "RAS", **kw) -> TransformMessage:
+    """TRANSFORM ``device`` carrying ``patient_T_x`` (LPS, mm) in the wire ``frame``.
+
+    >>> T = np.eye(4); T[:3, 3] = [18.0, -70.0, 49.0]
+    >>> transform_message(TARGET, T).matrix[:3, 3].tolist()
+    [-18.0, 70.0, 49.0]
+    >>> m = transform_message(TARGET, T, frame="LPS")
+    >>> m.matrix[:3, 3].tolist(), m.header_version, m.metadata
+    ([18.0, -70.0, 49.0], 2, {'coordinate_frame': 'LPS'})
+    """
+    if patient_T_x is None:
+        raise InputError("a TRANSFORM needs a matrix: answer 'no data' with a STATUS (code 4), not an empty body")
+    frame = check_wire_frame(frame)
+    if frame == "LPS":
+        kw["header_version"] = 2
+        kw["metadata"] = {**kw.get("metadata", {}), FRAME_KEY: "LPS"}
+    return TransformMessage(device_name=device, matrix=patient_to_wire(patient_T_x, frame), **kw)
+
+
+def patient_transform(msg: TransformMessage, frame: str = "RAS") -> np.ndarray | None:
+    """The LPS ``patient_T_x`` a TRANSFORM carries; ``frame`` unless its metadata names one.
+
+    None for an empty body (another peer's "no data").
+    """
+    if msg.matrix is None:
+        return None
+    named = (msg.metadata or {}).get(FRAME_KEY)
+    return wire_to_patient(msg.matrix, check_wire_frame(named) if named else check_wire_frame(frame))
+
+
+def no_data_status(device: str, why: str, **kw) -> StatusMessage:
+    """STATUS ``device`` code 4 (not found): the answer to a query with nothing to report."""
+    return status_message(device, Code.NOT_FOUND, why, **kw)
 
 
 def get_status(device: str = CURRENT_STATUS, **kw) -> QueryMessage:
@@ -146,7 +190,7 @@ def get_status(device: str = CURRENT_STATUS, **kw) -> QueryMessage:
 
 
 def get_transform(device: str = CURRENT_POSITION, **kw) -> QueryMessage:
-    """GET_TRANSFOR query (type field cut to 12 characters)."""
+    """GET_TRANS query (the reference library's type name for a TRANSFORM query)."""
     return QueryMessage(prefix="GET_", data_type="TRANSFORM", device_name=device, **kw)
 
 
@@ -172,11 +216,19 @@ def parse_command(msg: Message) -> tuple[str, Command | str] | None:
 
 
 def rigid_error(matrix) -> str | None:
-    """Why a 4x4 is not a usable rigid transform (float32 wire precision), or None."""
+    """Why a 4x4 is not a usable rigid transform (float32 wire precision), or None.
+
+    The answer completes a sentence about the matrix: "the target <answer>".
+
+    >>> rigid_error(np.full((4, 4), np.nan))
+    'contains NaN or infinite values'
+    """
+    if matrix is None:
+        return "is empty (no matrix)"
     why = rigid_problem(matrix, tol=1e-4)
     if why is None and np.abs(np.asarray(matrix, float)[:3, 3]).max() > 1e5:
-        return "the translation is implausibly large (> 100 m)"
-    return None if why is None else f"the matrix {why}"
+        return "has an implausibly large translation (> 100 m)"
+    return why
 
 
 def joint_state_message(q, qd, *, moving: bool, phase: str, **kw) -> StringMessage:

@@ -24,7 +24,8 @@ keys and values back to back. The CRC covers the whole body.
 Content of the types ctbot speaks:
 
 - TRANSFORM (48 bytes): 12 float32, the rotation column by column then the translation.
-  An empty body means "no data" (the answer to a GET_ query with nothing to report).
+  An empty body is read as ``matrix=None`` but never sent: the reference library unpacks
+  it as uninitialised memory (ctbot answers "no data" with a STATUS instead).
 - POSITION (28 bytes): float32 x, y, z, then quaternion ox, oy, oz, w. 12 (position only)
   and 24 (ox, oy, oz; w implied) are accepted on receive.
 - STRING: uint16 encoding (IANA MIBenum: 3 US-ASCII, 106 UTF-8), uint16 length, bytes.
@@ -32,7 +33,9 @@ Content of the types ctbot speaks:
 - POINT: N x 136 bytes: char[64] name, char[32] group, uint8 RGBA[4], float32 xyz[3],
   float32 diameter, char[20] owner.
 - Queries ``GET_``/``STT_``/``STP_``/``RTS_`` + the type, cut to 12 characters
-  (``GET_TRANSFOR``): GET_/STP_ have an empty body; STT_ may carry ``uint32 resolution
+  (``GET_STATUS``); TRANSFORM queries are sent as the reference library sends them
+  (``GET_TRANS``, ``STT_TRANS``...) and both ``GET_TRANS`` and ``GET_TRANSFOR`` are read as
+  a TRANSFORM query: GET_/STP_ have an empty body; STT_ may carry ``uint32 resolution
   (ms)``; RTS_ carries ``uint8 status`` (0 ok, 1 error).
 - Anything else is kept as a :class:`RawMessage` (type and content bytes) so that a
   receiver can skip it.
@@ -72,7 +75,7 @@ from ctbot.errors import CtbotError, InputError
 
 __all__ = [
     "HEADER_SIZE", "EXT_HEADER_SIZE", "DEFAULT_MAX_BODY_SIZE", "QUERY_PREFIXES",
-    "ProtocolError", "FatalProtocolError", "ConnectionClosed",
+    "ProtocolError", "FatalProtocolError", "ConnectionClosed", "ReadTimeout",
     "crc64", "pack_timestamp", "unpack_timestamp", "wire_type",
     "Header", "Message", "TransformMessage", "PositionMessage", "StringMessage", "StatusMessage",
     "PointElement", "PointMessage", "QueryMessage", "RawMessage",
@@ -105,6 +108,10 @@ class FatalProtocolError(ProtocolError):
 
 class ConnectionClosed(CtbotError, ConnectionError):
     """The peer closed the connection (or it was closed locally)."""
+
+
+class ReadTimeout(ConnectionClosed):
+    """A peer began a message and did not finish it in time: the connection was dropped."""
 
 
 # --------------------------------------------------------------------------- CRC, time
@@ -406,7 +413,7 @@ class QueryMessage(Message):
 
     @property
     def type(self) -> str:
-        return wire_type(self.prefix + self.data_type)
+        return wire_type(self.prefix + _QUERY_SHORT.get(self.data_type, self.data_type))
 
     def pack_content(self) -> bytes:
         if self.prefix not in QUERY_PREFIXES:
@@ -420,7 +427,7 @@ class QueryMessage(Message):
     @classmethod
     def unpack_query(cls, wtype: str, content: bytes, **common) -> "QueryMessage":
         prefix, rest = wtype[:4], wtype[4:]
-        full = next((t for t in _KNOWN_TYPES if wire_type(prefix + t) == wtype), rest)
+        full = _QUERY_LONG.get(rest) or next((t for t in _KNOWN_TYPES if wire_type(prefix + t) == wtype), rest)
         res = st = None
         if prefix == "STT_" and len(content) >= 4:
             res = struct.unpack(">I", content[:4])[0]
@@ -445,6 +452,11 @@ class RawMessage(Message):
     def pack_content(self) -> bytes:
         return bytes(self.content)
 
+
+#: query types sent in the reference library's short form: igtl::GetTransformMessage sends ``GET_TRANS``
+#: (3D Slicer and PLUS use the library); the 12-character cut ``GET_TRANSFOR`` is accepted as well
+_QUERY_SHORT = {"TRANSFORM": "TRANS"}
+_QUERY_LONG = {v: k for k, v in _QUERY_SHORT.items()}
 
 _CLASSES = {c.TYPE: c for c in (TransformMessage, PositionMessage, StringMessage, StatusMessage, PointMessage)}
 _KNOWN_TYPES = tuple(_CLASSES) + ("IMAGE", "TDATA", "QTDATA", "CAPABILITY", "NDARRAY", "TRAJ", "POLYDATA",
@@ -644,9 +656,11 @@ class Connection:
     """
 
     def __init__(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, *,
-                 max_body_size: int = DEFAULT_MAX_BODY_SIZE, check_crc: bool = True):
+                 max_body_size: int = DEFAULT_MAX_BODY_SIZE, check_crc: bool = True,
+                 message_timeout_s: float | None = None):
         self.reader, self.writer = reader, writer
         self.max_body_size, self.check_crc = max_body_size, check_crc
+        self.message_timeout_s = message_timeout_s
         self.skipped = 0
         self._closed = False
         sock = writer.get_extra_info("socket")
@@ -670,12 +684,29 @@ class Connection:
     def closed(self) -> bool:
         return self._closed or self.writer.is_closing()
 
-    async def recv(self) -> Message:
+    async def _read_within(self, n: int, what: str) -> bytes:
+        """``n`` bytes of a message already begun: within ``message_timeout_s`` or the link is dropped."""
+        try:
+            return await asyncio.wait_for(self.reader.readexactly(n), self.message_timeout_s)
+        except asyncio.TimeoutError:
+            self.abort()
+            raise ReadTimeout(f"{self.peer} sent part of {what} and then nothing for "
+                              f"{self.message_timeout_s:.1f} s; connection dropped") from None
+
+    async def recv(self, *, idle_timeout_s: float | None = None) -> Message:
+        """The next decodable message.
+
+        ``idle_timeout_s``: raise :class:`asyncio.TimeoutError` (the connection stays open)
+        when no message starts within it. Once a message has begun, the rest of it must
+        arrive within ``message_timeout_s`` (if set) or :class:`ReadTimeout` is raised and
+        the connection dropped: a peer holding half a message cannot stall the reader.
+        """
         while True:
             if self._closed:
                 raise ConnectionClosed("connection closed")
             try:
-                hb = await self.reader.readexactly(HEADER_SIZE)
+                first = await asyncio.wait_for(self.reader.readexactly(1), idle_timeout_s)
+                hb = first + await self._read_within(HEADER_SIZE - 1, "a header")
             except (asyncio.IncompleteReadError, ConnectionError) as e:
                 await self.close()
                 raise ConnectionClosed(f"connection closed by peer {self.peer}") from e
@@ -686,7 +717,7 @@ class Connection:
                 await self.close()
                 raise
             try:
-                body = await self.reader.readexactly(h.body_size) if h.body_size else b""
+                body = await self._read_within(h.body_size, f"a {h.type} body") if h.body_size else b""
             except (asyncio.IncompleteReadError, ConnectionError) as e:
                 await self.close()
                 raise ConnectionClosed(f"connection closed by peer {self.peer} inside a message") from e

@@ -8,7 +8,14 @@ message), :class:`~ctbot.errors.UnreachableError` for an unreachable target, and
 :class:`~ctbot.errors.RobotFault` when the link is lost or the robot does not answer in
 time. The client sends a keepalive (GET_STATUS ``KEEPALIVE``) every ``keepalive_s`` so
 that the robot's watchdog stays quiet while navigation is alive, and watches the
-robot's answers the same way.
+robot's answers the same way; the robot's answer to it is kept as :attr:`RobotClient.state`
+(its overall state, 20 times a second).
+
+Transforms go on the wire in RAS (``wire_frame``, see :mod:`ctbot.net.brp`); the API takes
+and returns LPS patient coordinates. A ``guard`` (see :meth:`RobotClient.guarded`) is
+called immediately before every command, calibration or target is written to the socket
+(with no suspension point in between) and may raise to stop it: the navigator uses it to
+check its emergency-stop epoch. STOP and EMERGENCY are never guarded.
 
 Typical session::
 
@@ -26,11 +33,13 @@ loop thread).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import itertools
 import logging
 import threading
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -39,6 +48,7 @@ from ctbot.net import brp
 from ctbot.net.brp import Code, Command
 from ctbot.net.igtl import (ConnectionClosed, Connection, FatalProtocolError, Message, QueryMessage, StatusMessage,
                             StringMessage, TransformMessage)
+from ctbot.transforms import invert
 
 __all__ = ["RobotRefused", "Target", "RobotClient", "SyncRobotClient"]
 
@@ -65,7 +75,7 @@ class RobotRefused(RobotFault):
 class Target:
     """A target the robot accepted."""
 
-    reachable_T: np.ndarray  #: patient_T_target as the robot will reach it (4x4)
+    patient_T_reachable: np.ndarray  #: the target as the robot will reach it (4x4, patient LPS)
     status: StatusMessage
 
 
@@ -75,7 +85,7 @@ def _check_matrix(M, name: str) -> np.ndarray:
         raise InputError(f"`{name}` must have shape (4, 4), got {A.shape}")
     why = brp.rigid_error(A)
     if why:
-        raise InputError(f"`{name}` must be a rigid transform: {why}")
+        raise InputError(f"`{name}` {why}")
     return A
 
 
@@ -83,8 +93,16 @@ class RobotClient:
     """asyncio client of a BRP robot. Create with :meth:`connect`."""
 
     def __init__(self, conn: Connection, *, timeout_s: float = 5.0, keepalive_s: float = 0.05,
-                 link_timeout_s: float = 1.0):
+                 link_timeout_s: float = 1.0, wire_frame: str = "RAS", header_version: int = 1):
+        from ctbot.transforms import check_wire_frame
+
         self.conn = conn
+        self.wire_frame = check_wire_frame(wire_frame)
+        if header_version not in (1, 2):
+            raise InputError(f"`header_version` must be 1 or 2, got {header_version!r}")
+        self.header_version = header_version
+        self.guard: Callable[[str], None] | None = None
+        self.state: StatusMessage | None = None  #: the robot's latest answer to the keepalive
         self.timeout_s = timeout_s
         self.keepalive_s = keepalive_s
         self.link_timeout_s = link_timeout_s
@@ -161,6 +179,12 @@ class RobotClient:
                 return
         if isinstance(msg, StatusMessage):
             if msg.device_name == KEEPALIVE:
+                self.state = msg
+                return
+            if msg.device_name == brp.CURRENT_POSITION:  # "no data" answer to GET_TRANS CURRENT_POSITION
+                for f in self._pos_waiters:
+                    if not f.done():
+                        f.set_result(None)
                 return
             if msg.code in (Code.TIME_OUT, Code.PANIC, Code.HARDWARE_FAILURE) and msg.device_name == brp.CURRENT_STATUS:
                 log.warning("robot: %s", msg.status_string)
@@ -168,16 +192,17 @@ class RobotClient:
             return
         if isinstance(msg, TransformMessage):
             if msg.device_name == brp.CURRENT_POSITION:
+                T = brp.patient_transform(msg, self.wire_frame)
                 for f in self._pos_waiters:
                     if not f.done():
-                        f.set_result(msg.matrix)
-                if msg.matrix is None:
+                        f.set_result(T)
+                if T is None:
                     return
-                self.position, self.position_time = msg.matrix, msg.timestamp
+                self.position, self.position_time = T, msg.timestamp
                 for q in self._subscribers:
                     if q.full():
                         q.get_nowait()
-                    q.put_nowait((msg.timestamp, msg.matrix))
+                    q.put_nowait((msg.timestamp, T))
                 return
             self._queue(self._transforms, msg.device_name).put_nowait(msg)
             return
@@ -199,7 +224,7 @@ class RobotClient:
                 self.conn.abort()
                 return
             try:
-                self.conn.send_nowait(brp.get_status(KEEPALIVE))
+                self.conn.send_nowait(self._v(brp.get_status(KEEPALIVE)))
             except ConnectionClosed:
                 return
 
@@ -223,20 +248,39 @@ class RobotClient:
     def _new_id(self) -> str:
         return f"{next(self._ids):04d}"
 
+    def _v(self, msg: Message) -> Message:
+        """``msg`` in this client's header version (v2: with a message id)."""
+        if self.header_version == 2:
+            msg.header_version = 2
+            msg.message_id = next(self._ids)
+        return msg
+
+    @contextlib.contextmanager
+    def guarded(self, guard: Callable[[str], None]):
+        """Run a block with ``guard(what)`` checked right before every guarded write."""
+        old, self.guard = self.guard, guard
+        try:
+            yield self
+        finally:
+            self.guard = old
+
     async def _send(self, msg: Message) -> None:
         if self.failure:
             raise self.failure
+        self._v(msg)
         try:
             await self.conn.send(msg)
         except ConnectionClosed as e:
             self._fail(RobotFault(f"link to the robot lost: {e}"))
             raise self.failure from None
 
-    async def _ack(self, qid: str, msg: Message) -> Message:
+    async def _ack(self, qid: str, msg: Message, *, guarded: bool = True) -> Message:
         f = asyncio.get_running_loop().create_future()
         self._acks[qid] = f
         try:
-            await self._send(msg)
+            if guarded and self.guard is not None:
+                self.guard(f"{msg.device_name} {getattr(msg, 'text', '')}".strip())  # may raise: nothing is sent
+            await self._send(msg)  # no suspension point between the guard and the write
             return await asyncio.wait_for(f, self.timeout_s)
         except asyncio.TimeoutError:
             raise RobotFault(f"no ACK_{qid} from the robot within {self.timeout_s:.1f} s") from None
@@ -253,7 +297,7 @@ class RobotClient:
     async def _command(self, c: Command, *, wait_status: bool = True, timeout: float | None = None) -> StatusMessage | None:
         qid = self._new_id()
         self._drain(c.value)
-        await self._ack(qid, brp.command_message(qid, c))
+        await self._ack(qid, brp.command_message(qid, c), guarded=c not in (Command.STOP, Command.EMERGENCY))
         if not wait_status:
             return None
         st = await self._next(self._status, c.value, timeout or self.timeout_s)
@@ -291,7 +335,7 @@ class RobotClient:
             await self._command(Command.CALIBRATION)
             qid = self._new_id()
             self._drain(brp.CALIBRATION_STATUS)
-            await self._ack(qid, brp.transform_message(brp.CLB + qid, M))
+            await self._ack(qid, brp.transform_message(brp.CLB + qid, M, frame=self.wire_frame))
             st = await self._next(self._status, brp.CALIBRATION_STATUS, self.timeout_s)
             if st.code != Code.OK:
                 raise RobotRefused(st, "CALIBRATION")
@@ -305,7 +349,7 @@ class RobotClient:
         """
         P = _check_matrix(patient_T_fid, "patient_T_fid")
         B = _check_matrix(base_T_fid, "base_T_fid")
-        return await self.calibrate(P @ np.linalg.inv(B))
+        return await self.calibrate(P @ invert(B))
 
     async def set_target(self, patient_T_target, *, enter_targeting: bool = True) -> Target:
         """TARGETING with a target: origin = where the needle tip must go, z = needle direction.
@@ -328,7 +372,7 @@ class RobotClient:
             self._queue(self._transforms, brp.REACHABLE_TARGET)
             while not self._transforms[brp.REACHABLE_TARGET].empty():
                 self._transforms[brp.REACHABLE_TARGET].get_nowait()
-            await self._ack(qid, brp.transform_message(brp.TGT + qid, M))
+            await self._ack(qid, brp.transform_message(brp.TGT + qid, M, frame=self.wire_frame))
             st = await self._next(self._status, brp.TARGET, self.timeout_s)
             if st.code == Code.OVERFLOW:
                 err = UnreachableError(st.status_string)
@@ -337,7 +381,7 @@ class RobotClient:
             if st.code != Code.OK:
                 raise RobotRefused(st, "TARGET")
             tm = await self._next(self._transforms, brp.REACHABLE_TARGET, self.timeout_s)
-            return Target(tm.matrix, st)
+            return Target(brp.patient_transform(tm, self.wire_frame), st)
 
     async def move_to_target(self, *, timeout_s: float = 60.0) -> StatusMessage:
         """MOVE_TO_TARGET and wait until the robot reports the target reached.
@@ -370,7 +414,7 @@ class RobotClient:
         return await self._next(self._status, brp.CURRENT_STATUS, self.timeout_s)
 
     async def get_position(self) -> np.ndarray | None:
-        """GET_TRANSFOR ``CURRENT_POSITION``: ``patient_T_guide`` now (None if not calibrated)."""
+        """GET_TRANS ``CURRENT_POSITION``: ``patient_T_guide`` now (None if not calibrated: STATUS 4)."""
         f = asyncio.get_running_loop().create_future()
         self._pos_waiters.append(f)
         try:
@@ -393,7 +437,7 @@ class RobotClient:
             self._subscribers.remove(q)
 
     async def start_streaming(self, resolution_ms: int = 50) -> None:
-        """STT_TRANSFOR: stream CURRENT_POSITION even when idle."""
+        """STT_TRANS: stream CURRENT_POSITION even when idle."""
         await self._send(QueryMessage(prefix="STT_", data_type="TRANSFORM", device_name=brp.CURRENT_POSITION,
                                       resolution_ms=resolution_ms))
 

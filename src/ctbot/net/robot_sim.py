@@ -14,10 +14,19 @@ It behaves like the robot's controller, not like a mock:
   (piezo motors hold their position unpowered: there is no coasting to model) and the stop
   is latched: nothing moves until a new START_UP;
 - it refuses motion unless it is started, calibrated (given ``patient_T_base``), has a
-  reachable target, the needle is retracted and no stop is latched.
+  reachable target, the needle is retracted and no stop is latched;
+- it is safe on its own, whatever the navigation does: a new connection starts unarmed
+  (not started, not calibrated, no target: no motion without its own START_UP, CLB_ and
+  TGT_); any refused CLB_ or TGT_ disarms (the previous target is void); a value that is
+  not a finite rigid transform is refused with STATUS 10, never a traceback; a message
+  begun must be complete within ``message_timeout_s`` or the connection is dropped.
 
 It binds 127.0.0.1 by default and serves one navigation connection at a time; a second
-connection gets STATUS 6 (busy) and is closed.
+connection gets STATUS 6 (busy) and is closed, unless the first one has been silent for
+``takeover_s`` while the robot is still (then the silent one is dropped and the new one
+served, unarmed). Transforms on the wire are RAS by default (``wire_frame``; see
+:mod:`ctbot.net.brp`). A peer that speaks header version 2 is answered in version 2 with
+the message id of the message answered.
 
 Examples
 --------
@@ -47,11 +56,12 @@ from ctbot.errors import UnreachableError
 from ctbot.net import brp
 from ctbot.net.brp import Code, Command, Sub
 from ctbot.net.igtl import (DEFAULT_MAX_BODY_SIZE, ConnectionClosed, Connection, FatalProtocolError, Message,
-                            QueryMessage, RawMessage, TransformMessage, wire_type)
+                            QueryMessage, StringMessage, TransformMessage)
 from ctbot.robot.geometry import RobotGeometry, load_geometry
 from ctbot.robot.kinematics import fk, guide_frame, home_joints, ik
 from ctbot.robot.motion import TrapezoidProfile, check_path, plan_trapezoid
-from ctbot.robot.workspace import nearest_reachable
+from ctbot.robot.workspace import insertion_depth_problem, nearest_reachable
+from ctbot.transforms import check_wire_frame, invert
 
 __all__ = ["HaltEvent", "SimulatedRobot", "RobotSimServer", "run_simulator"]
 
@@ -155,23 +165,27 @@ class SimulatedRobot:
             log.warning("robot halted (%s)%s", reason.name, ", latched until START_UP" if latch else "")
         return ev
 
+    def disarm(self, *, unstart: bool = False) -> None:
+        """Forget the target (and, for a new connection, the start and the calibration too)."""
+        self.target = None
+        if unstart:
+            self.started = False
+            self.patient_T_base = None
+            self.phase = "UNDEFINED"
+
     # ---------------------------------------------------------------- targets
 
     def plan_target(self, patient_T_target: np.ndarray) -> dict:
         """Guide pose and joints for a target; raises UnreachableError with the reason."""
         geom = self.geom
-        base_T_target = np.linalg.inv(self.patient_T_base) @ patient_T_target
+        base_T_target = invert(self.patient_T_base) @ patient_T_target
         t, d = base_T_target[:3, 3], base_T_target[:3, 2] / np.linalg.norm(base_T_target[:3, 2])
         if d[2] <= 1e-6:
             raise UnreachableError("the target direction does not point into the patient (base z <= 0)")
         depth = (t[2] - geom.guide_exit_z) / d[2]
-        lo, hi = geom.needle.depth_range
-        if depth <= 0:
-            raise UnreachableError(f"the target lies {-depth:.1f} mm above the guide exit plane "
-                                   f"(z = {geom.guide_exit_z:.1f} mm in base); it cannot be reached by insertion")
-        if depth > hi:
-            raise UnreachableError(f"the target needs an insertion depth of {depth:.1f} mm; the needle driver "
-                                   f"reaches {lo:.1f}-{hi:.1f} mm")
+        why = insertion_depth_problem(geom, depth)  # the planner's rule, from the same geometry file
+        if why:
+            raise UnreachableError(why)
         entry = t - depth * d
         try:
             q5 = ik(geom, entry, d)
@@ -185,15 +199,17 @@ class SimulatedRobot:
             raise UnreachableError(f"{e}{hint}") from None
         reach_T = self.patient_T_base @ guide_frame(entry + depth * d, d)
         return {"patient_T_target": patient_T_target, "q": q5, "depth": depth, "entry": entry,
-                "direction": d, "reachable_T": reach_T}
+                "direction": d, "patient_T_reachable": reach_T}
 
 
 class _Session:
     def __init__(self, conn: Connection):
         self.conn = conn
         self.last_rx = time.monotonic()
-        self.stream_period: float | None = None  # STT_TRANSFOR streaming while idle
+        self.stream_period: float | None = None  # STT_TRANS streaming while idle
         self.last_stream = 0.0
+        self.header_version = 1  #: of the peer's latest message: answers use it
+        self.answer_id = 0  #: message id of the message being answered (header version 2)
 
 
 class RobotSimServer:
@@ -206,10 +222,19 @@ class RobotSimServer:
     watchdog_ms : navigation silence while moving that halts the robot
     stream_hz : rate of CURRENT_POSITION / JOINT_STATE while moving
     tick_s : control period
+    wire_frame : {"RAS", "LPS"}
+        Frame of the transforms on the wire (default RAS, as 3D Slicer).
+    message_timeout_s : a message begun must be complete within this, or the link is dropped
+    takeover_s : a new connection replaces one silent this long while the robot is still
     """
 
     def __init__(self, geometry=None, *, host: str = "127.0.0.1", port: int = 18944, watchdog_ms: float = 250.0,
-                 stream_hz: float = 50.0, tick_s: float = 0.005, max_body_size: int = DEFAULT_MAX_BODY_SIZE):
+                 stream_hz: float = 50.0, tick_s: float = 0.005, max_body_size: int = DEFAULT_MAX_BODY_SIZE,
+                 wire_frame: str = "RAS", message_timeout_s: float = 2.0, takeover_s: float = 5.0):
+        self.wire_frame = check_wire_frame(wire_frame)
+        self.message_timeout_s = message_timeout_s
+        self.takeover_s = takeover_s
+        self._motion_answer = (1, 0)
         self.geom = load_geometry(geometry)
         self.robot = SimulatedRobot(self.geom)
         self.host, self.requested_port = host, port
@@ -253,19 +278,26 @@ class RobotSimServer:
 
     # ---------------------------------------------------------------- sending
 
-    def _send(self, msg: Message) -> None:
+    def _send(self, msg: Message, answer: tuple[int, int] | None = None) -> None:
+        """Send to navigation, in its header version; ``answer`` = (version, id) of what is answered."""
         s = self.session
         if s is None or s.conn.closed:
             return
+        version, mid = answer if answer is not None else (s.header_version, s.answer_id)
+        if version == 2 and msg.header_version == 1:
+            msg.header_version = 2
+        if msg.header_version == 2:
+            msg.message_id = mid
         try:
             s.conn.send_nowait(msg)
         except (ConnectionClosed, ConnectionError, RuntimeError):
             pass
 
-    def _status(self, device: str, code: int, message: str = "", sub: Sub = Sub.NONE) -> None:
+    def _status(self, device: str, code: int, message: str = "", sub: Sub = Sub.NONE,
+                answer: tuple[int, int] | None = None) -> None:
         if code != Code.OK:
             log.info("STATUS %s %s(%d) sub %s: %s", device, Code(code).name, code, sub.name, message)
-        self._send(brp.status_message(device, code, message, subcode=sub))
+        self._send(brp.status_message(device, code, message, subcode=sub), answer)
 
     def _stream(self, now: float) -> None:
         r = self.robot
@@ -277,8 +309,10 @@ class RobotSimServer:
             return  # a slow reader must not make the robot buffer without bound
         T = r.patient_T_guide()
         if T is not None:
-            self._send(brp.transform_message(brp.CURRENT_POSITION, T, timestamp=now))
-        self._send(brp.joint_state_message(r.q, r.qd, moving=r.moving, phase=r.phase, timestamp=now))
+            self._send(brp.transform_message(brp.CURRENT_POSITION, T, frame=self.wire_frame, timestamp=now),
+                       (s.header_version, 0))
+        self._send(brp.joint_state_message(r.q, r.qd, moving=r.moving, phase=r.phase, timestamp=now),
+                   (s.header_version, 0))
 
     # ---------------------------------------------------------------- control loop
 
@@ -310,9 +344,10 @@ class RobotSimServer:
             err = float(np.linalg.norm(entry - r.target["entry"]))
             ang = math.degrees(math.acos(min(1.0, float(d @ r.target["direction"]))))
             self._status(cmd, Code.OK, f"target reached: guide exit {err:.3f} mm and {ang:.3f} deg from the plan; "
-                                       f"insertion depth to the target {r.target['depth']:.1f} mm")
+                                       f"insertion depth to the target {r.target['depth']:.1f} mm",
+                         answer=self._motion_answer)
         else:
-            self._status(cmd, Code.OK, "done")
+            self._status(cmd, Code.OK, "done", answer=self._motion_answer)
 
     def _interrupt(self, why: Sub, now: float, text: str) -> None:
         """Halt because of an event; tell navigation (if still there)."""
@@ -324,7 +359,8 @@ class RobotSimServer:
             r.latched_message = text
         if cmd is not None:
             self._stream(now)
-            self._status(cmd, Code.UNKNOWN_ERROR, f"interrupted: {text}; halted at the current position", why)
+            self._status(cmd, Code.UNKNOWN_ERROR, f"interrupted: {text}; halted at the current position", why,
+                         answer=self._motion_answer)
         if why in (Sub.WATCHDOG, Sub.LINK_LOST):
             self._status(brp.CURRENT_STATUS, Code.TIME_OUT, f"{text}; motion halted and latched: send START_UP", why)
         return ev
@@ -332,7 +368,14 @@ class RobotSimServer:
     # ---------------------------------------------------------------- connections
 
     async def _on_connect(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        conn = Connection(reader, writer, max_body_size=self.max_body_size)
+        conn = Connection(reader, writer, max_body_size=self.max_body_size, message_timeout_s=self.message_timeout_s)
+        old = self.session
+        if (old is not None and not old.conn.closed and not self.robot.moving
+                and time.monotonic() - old.last_rx > self.takeover_s):
+            log.warning("navigation %s silent for %.1f s: dropped for the new connection from %s",
+                        old.conn.peer, time.monotonic() - old.last_rx, conn.peer)
+            old.conn.abort()
+            self.session = None
         if self.session is not None and not self.session.conn.closed:
             log.warning("refusing a second navigation connection from %s", conn.peer)
             try:
@@ -343,18 +386,23 @@ class RobotSimServer:
             await conn.close()
             return
         s = self.session = _Session(conn)
-        log.info("navigation connected from %s", conn.peer)
+        self.robot.disarm(unstart=True)  # a new navigation arms the robot itself: START_UP, CLB_, TGT_
+        log.info("navigation connected from %s (robot unarmed until START_UP, CLB_ and TGT_)", conn.peer)
         try:
             while True:
                 msg = await conn.recv()
                 s.last_rx = time.monotonic()
+                s.header_version, s.answer_id = msg.header_version, msg.message_id
                 try:
                     self._dispatch(msg)
                 except Exception:  # noqa: BLE001 - the protocol edge: log once, answer, keep running
                     log.exception("error handling %s '%s'", msg.type, msg.device_name)
                     if self.robot.moving:
                         self._interrupt(Sub.FAULT, time.time(), "internal error in the controller")
+                    self.robot.disarm()
                     self._status(brp.CURRENT_STATUS, Code.UNKNOWN_ERROR, "internal error; see the robot log")
+                finally:
+                    s.answer_id = 0
         except (ConnectionClosed, FatalProtocolError) as e:
             now = time.time()
             if self.robot.moving:
@@ -381,8 +429,15 @@ class RobotSimServer:
             for prefix, handler in ((brp.CLB, self._calibration), (brp.TGT, self._target)):
                 qid = brp.prefixed_id(msg.device_name, prefix)
                 if qid is not None:
-                    self._send(brp.transform_message(brp.ACK + qid, msg.matrix))
-                    handler(msg.matrix)
+                    why = brp.rigid_error(msg.matrix)
+                    if msg.matrix is not None and np.all(np.isfinite(msg.matrix)):
+                        self._send(TransformMessage(device_name=brp.ACK + qid, matrix=msg.matrix))  # verbatim echo
+                    else:  # nothing to echo: acknowledge the receipt, refuse the content below
+                        self._send(brp.ack_message(qid, f"{prefix} refused: the matrix {why}"))
+                    if why:
+                        handler(None, f"the matrix {why}")
+                    else:
+                        handler(brp.patient_transform(msg, self.wire_frame), None)
                     return
         if isinstance(msg, QueryMessage):
             self._query(msg)
@@ -412,6 +467,10 @@ class RobotSimServer:
             r.phase = c.value
             self._status(c.value, Code.OK, f"robot '{self.geom.name}' ready")
             return
+        if r.latched is not None and c in (Command.MOVE_TO_TARGET, Command.RETRACT_NEEDLE):
+            self._status(c.value, Code.NOT_READY, f"{r.latched_message} is latched: only START_UP (the operator's "
+                                                  "reset) releases it", Sub.LATCHED)
+            return
         if not r.started:
             self._status(c.value, Code.NOT_READY, "the robot is not started: send START_UP first", Sub.NOT_STARTED)
             return
@@ -429,6 +488,8 @@ class RobotSimServer:
             return
         if c is Command.MOVE_TO_TARGET:
             self._move_to_target(now)
+            if r.moving:
+                self._motion_answer = (self.session.header_version, self.session.answer_id) if self.session else (1, 0)
             return
         if c is Command.RETRACT_NEEDLE:
             if r.latched is not None:
@@ -441,6 +502,7 @@ class RobotSimServer:
                 self._status(c.value, Code.OK, "the needle is retracted")
                 return
             r.start_motion(goal, c.value, now)
+            self._motion_answer = (self.session.header_version, self.session.answer_id) if self.session else (1, 0)
 
     def _move_to_target(self, now: float) -> None:
         r = self.robot
@@ -467,24 +529,28 @@ class RobotSimServer:
         r.phase = name
         r.start_motion(goal, name, now)
 
-    def _calibration(self, M) -> None:
+    def _calibration(self, M, why: str | None) -> None:
+        """CLB_: ``M`` = patient_T_base (LPS) or None with ``why`` it was refused. Any refusal disarms."""
         r = self.robot
         dev = brp.CALIBRATION_STATUS
+        r.target = None  # a target planned with the old registration is void, whatever happens next
         if r.phase != Command.CALIBRATION.value:
             self._status(dev, Code.NOT_READY, f"CLB_ received in phase {r.phase}: send CMD CALIBRATION first",
                          Sub.WRONG_PHASE)
             return
-        why = brp.rigid_error(M) if M is not None else "empty transform"
         if why:
-            self._status(dev, Code.CONFIG_ERROR, f"registration refused: {why}", Sub.BAD_MATRIX)
+            r.patient_T_base = None
+            self._status(dev, Code.CONFIG_ERROR, f"registration refused: {why}; the robot is not calibrated",
+                         Sub.BAD_MATRIX)
             return
         r.patient_T_base = np.asarray(M, float).copy()
-        r.target = None  # a target planned with the old registration is void
         self._status(dev, Code.OK, "registration received (patient_T_base)")
 
-    def _target(self, M) -> None:
+    def _target(self, M, why: str | None) -> None:
+        """TGT_: ``M`` = patient_T_target (LPS) or None with ``why``. Any refusal disarms: no old target stays."""
         r = self.robot
         dev = brp.TARGET
+        r.target = None
         if r.patient_T_base is None:
             self._status(dev, Code.NOT_READY, "not calibrated: send the registration in CALIBRATION first",
                          Sub.NOT_CALIBRATED)
@@ -493,9 +559,8 @@ class RobotSimServer:
             self._status(dev, Code.NOT_READY, f"TGT_ received in phase {r.phase}: send CMD TARGETING first",
                          Sub.WRONG_PHASE)
             return
-        why = brp.rigid_error(M) if M is not None else "empty transform"
         if why:
-            self._status(dev, Code.CONFIG_ERROR, f"target refused: {why}", Sub.BAD_MATRIX)
+            self._status(dev, Code.CONFIG_ERROR, f"target refused: {why}; no target is set", Sub.BAD_MATRIX)
             return
         try:
             plan = r.plan_target(np.asarray(M, float))
@@ -505,7 +570,7 @@ class RobotSimServer:
             return
         r.target = plan
         self._status(dev, Code.OK, f"target reachable: insertion depth {plan['depth']:.1f} mm")
-        self._send(brp.transform_message(brp.REACHABLE_TARGET, plan["reachable_T"]))
+        self._send(brp.transform_message(brp.REACHABLE_TARGET, plan["patient_T_reachable"], frame=self.wire_frame))
 
     def _query(self, msg: QueryMessage) -> None:
         r = self.robot
@@ -525,10 +590,17 @@ class RobotSimServer:
                                           error_name=r.phase[:20]))
         elif msg.prefix == "GET_" and msg.data_type == "TRANSFORM":
             dev = msg.device_name or brp.CURRENT_POSITION
-            M = {brp.CURRENT_POSITION: lambda: r.patient_T_guide(r.sample(time.time())[0]),
-                 brp.REACHABLE_TARGET: lambda: r.target["reachable_T"] if r.target else None,
-                 brp.CALIBRATION_STATUS: lambda: r.patient_T_base}.get(dev, lambda: None)()
-            self._send(brp.transform_message(dev, M))
+            sources = {brp.CURRENT_POSITION: (lambda: r.patient_T_guide(r.sample(time.time())[0]),
+                                              "no position: the robot is not calibrated"),
+                       brp.REACHABLE_TARGET: (lambda: r.target["patient_T_reachable"] if r.target else None,
+                                              "no target is set"),
+                       brp.CALIBRATION_STATUS: (lambda: r.patient_T_base, "the robot is not calibrated")}
+            get, none_why = sources.get(dev, (lambda: None, f"no transform named {dev!r}; this robot has "
+                                                            f"{', '.join(sources)}"))
+            M = get()
+            # never an empty TRANSFORM: the reference library unpacks it as uninitialised memory
+            self._send(brp.transform_message(dev, M, frame=self.wire_frame) if M is not None
+                       else brp.no_data_status(dev, none_why))
         elif msg.prefix == "GET_" and msg.data_type == "STRING" and msg.device_name == brp.JOINT_STATE:
             q, qd = r.sample(time.time())
             self._send(brp.joint_state_message(q, qd, moving=r.moving, phase=r.phase))
@@ -537,7 +609,8 @@ class RobotSimServer:
                 s.stream_period = (max(msg.resolution_ms or 50, 5) / 1000.0) if msg.prefix == "STT_" else None
             self._send(QueryMessage(prefix="RTS_", data_type="TRANSFORM", device_name=msg.device_name, status=0))
         elif msg.prefix == "GET_":
-            self._send(RawMessage(raw_type=wire_type(msg.data_type), device_name=msg.device_name))
+            self._send(brp.status_message(msg.device_name, Code.UNKNOWN_INSTRUCTION,
+                                          f"GET_{msg.data_type} is not supported by this robot"))
         elif msg.prefix in ("STT_", "STP_"):
             self._send(QueryMessage(prefix="RTS_", data_type=msg.data_type, device_name=msg.device_name, status=1))
 

@@ -183,6 +183,7 @@ def line_to_guide(geometry, entry_base, direction_base) -> tuple[np.ndarray, flo
 def _evaluate_lines(geometry, target_base, dirs) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
     """For directions (K, 3) through a target: exit points, depth, ok mask, joints, reasons."""
     from ctbot.robot.kinematics import ik_batch
+    from ctbot.robot.workspace import insertion_depth_ok, insertion_depth_problem
 
     dirs = np.atleast_2d(dirs)
     dz = dirs[:, 2]
@@ -190,8 +191,7 @@ def _evaluate_lines(geometry, target_base, dirs) -> tuple[np.ndarray, np.ndarray
     t = np.where(good_dir, (geometry.guide_exit_z - target_base[2]) / np.where(good_dir, dz, 1.0), np.nan)
     exits = target_base + t[:, None] * dirs
     depth = -t
-    lo, hi = geometry.needle.depth_range
-    depth_ok = good_dir & (depth >= lo) & (depth <= hi)
+    depth_ok = good_dir & insertion_depth_ok(geometry, depth)
     q = np.full((len(dirs), 5), np.nan)
     ok = np.zeros(len(dirs), bool)
     reasons: list = [None] * len(dirs)
@@ -204,8 +204,7 @@ def _evaluate_lines(geometry, target_base, dirs) -> tuple[np.ndarray, np.ndarray
             if not res.ok[k]:
                 reasons[i] = res.reasons[k]
             elif not depth_ok[i]:
-                reasons[i] = (f"insertion depth {depth[i]:.1f} mm is outside the needle driver's stroke "
-                              f"[{lo:.0f}, {hi:.0f}] mm")
+                reasons[i] = insertion_depth_problem(geometry, float(depth[i]))
     for i in np.flatnonzero(~good_dir):
         reasons[i] = "direction does not point into the patient"
     return exits, depth, ok, q, reasons

@@ -36,6 +36,7 @@ Examples
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from dataclasses import dataclass
@@ -118,6 +119,11 @@ class RobotGeometry:
     home_entry: np.ndarray  #: (3,) base, mm
     home_direction: np.ndarray  #: (3,) base, unit
     source: str = BUILTIN_NAME
+    #: how far the robot's reachable target may lie from the plan and still be accepted
+    target_tolerance_mm: float = 0.5
+    target_tolerance_deg: float = 0.5
+    #: sha256 of the geometry file's content (canonical JSON): the version a plan is bound to
+    fingerprint: str = ""
 
     @property
     def lower(self) -> FiveBarStage:
@@ -237,9 +243,15 @@ def geometry_from_dict(data: Any, source: str = "geometry") -> RobotGeometry:
     hd = _vec(home, "direction", 3, f"{source}: home")
     if abs(np.linalg.norm(hd) - 1) > 1e-6:
         raise InputError(f"{source}: home 'direction' must be a unit vector, got norm {np.linalg.norm(hd):.6f}")
+    tol = data.get("target_tolerance", {"position_mm": 0.5, "angle_deg": 0.5})
+    if not isinstance(tol, dict):
+        raise InputError(f"{source}: 'target_tolerance' must be an object with 'position_mm' and 'angle_deg'")
+    tol_mm = _num(tol, "position_mm", f"{source}: target_tolerance", positive=True)
+    tol_deg = _num(tol, "angle_deg", f"{source}: target_tolerance", positive=True)
+    fingerprint = hashlib.sha256(json.dumps(data, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
     return RobotGeometry(
         str(data.get("name", source)), (lower, upper), ext, tilt, kmin, _num(data, "guide_exit_z_mm", source),
-        needle, vel * conv, acc * conv, he, hd, source,
+        needle, vel * conv, acc * conv, he, hd, source, tol_mm, tol_deg, fingerprint,
     )
 
 

@@ -26,7 +26,7 @@ from ctbot.errors import UnreachableError
 from ctbot.robot.geometry import RobotGeometry, builtin_geometry
 from ctbot.robot.kinematics import CHOSEN_SIGNS, _as_line, _evaluate, home_joints, ik_batch, fk
 
-__all__ = ["Reachability", "DirectionCone", "NearestPose", "reachable", "direction_cone", "nearest_reachable",
+__all__ = ["insertion_depth_ok", "insertion_depth_problem", "target_deviation", "Reachability", "DirectionCone", "NearestPose", "reachable", "direction_cone", "nearest_reachable",
            "builtin_geometry"]
 
 log = logging.getLogger(__name__)
@@ -42,6 +42,59 @@ class Reachability:
 
     def __bool__(self) -> bool:
         return self.ok
+
+
+def insertion_depth_ok(geom: RobotGeometry, depth) -> np.ndarray:
+    """Whether insertion depths (mm from the guide exit to the target) are within the driver's stroke.
+
+    The one rule for the planner and the robot: ``min <= depth <= max`` of
+    ``needle_driver.depth_mm`` in the geometry file.
+
+    >>> g = builtin_geometry()
+    >>> insertion_depth_ok(g, [-1.0, 50.0, 1e4]).tolist()
+    [False, True, False]
+    """
+    lo, hi = geom.needle.depth_range
+    d = np.asarray(depth, float)
+    return np.isfinite(d) & (d >= lo) & (d <= hi)
+
+
+def insertion_depth_problem(geom: RobotGeometry, depth: float) -> str | None:
+    """Why an insertion depth cannot be done (a sentence), or None; see :func:`insertion_depth_ok`."""
+    if bool(insertion_depth_ok(geom, depth)):
+        return None
+    lo, hi = geom.needle.depth_range
+    if depth < 0:
+        return (f"the target lies {-depth:.1f} mm above the guide exit plane (z = {geom.guide_exit_z:.1f} mm in "
+                "base): it cannot be reached by insertion")
+    return f"insertion depth {depth:.1f} mm is outside the needle driver's stroke [{lo:.0f}, {hi:.0f}] mm"
+
+
+def target_deviation(geom: RobotGeometry, planned_T, reached_T) -> tuple[float, float, str | None]:
+    """How far a target as the robot will reach it lies from the plan, and whether that is too far.
+
+    Parameters
+    ----------
+    planned_T, reached_T : array_like, shape (4, 4)
+        Target poses in one frame: origin at the needle tip's goal, z along the needle.
+
+    Returns
+    -------
+    (distance_mm, angle_deg, problem)
+        ``problem`` is None within ``geom.target_tolerance_mm`` / ``_deg``, else a sentence.
+
+    >>> T = np.eye(4); U = T.copy(); U[0, 3] = 0.7
+    >>> target_deviation(builtin_geometry(), T, U)[2]
+    'the robot would reach the target only within 0.70 mm and 0.00 deg of the plan (limits 0.5 mm, 0.5 deg)'
+    """
+    P, R = np.asarray(planned_T, float), np.asarray(reached_T, float)
+    dist = float(np.linalg.norm(R[:3, 3] - P[:3, 3]))
+    c = float(np.clip(R[:3, 2] @ P[:3, 2] / (np.linalg.norm(R[:3, 2]) * np.linalg.norm(P[:3, 2])), -1.0, 1.0))
+    ang = math.degrees(math.acos(c))
+    if dist <= geom.target_tolerance_mm and ang <= geom.target_tolerance_deg:
+        return dist, ang, None
+    return dist, ang, (f"the robot would reach the target only within {dist:.2f} mm and {ang:.2f} deg of the plan "
+                       f"(limits {geom.target_tolerance_mm:g} mm, {geom.target_tolerance_deg:g} deg)")
 
 
 def reachable(geom: RobotGeometry, entry_base, direction_base) -> Reachability:
