@@ -13,6 +13,15 @@ class InputError(CtbotError, ValueError):
     """Bad input: a file, an array or a parameter that is not what was expected."""
 
 
+class NotFoundError(InputError):
+    """The thing asked for (a case, an instance, a plan) does not exist."""
+
+
+class StateError(InputError):
+    """A well-formed request that the current state does not allow (HTTP 409): no plan yet,
+    the plan changed since it was shown, a phase that forbids it, a concurrent change."""
+
+
 class DesignError(InputError):
     """A fiducial design file or object is invalid or degenerate."""
 

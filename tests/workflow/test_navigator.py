@@ -93,7 +93,7 @@ def test_confirm_without_a_robot_is_refused_and_nothing_changes(nav, tmp_path):
     cid = nav.active_case()["id"]
     plan = nav.plan(cid, *_plan_points(sc)[:2])
     with pytest.raises(RobotFault, match="no robot is configured"):
-        nav.confirm_move(cid, plan["plan_id"])
+        nav.confirm_move(cid, plan["digest"], nav.confirm_epoch(cid))
     assert nav.store.case(cid)["phase"] == "planning"
 
 
@@ -166,20 +166,23 @@ def test_robot_unreachable_link_fails_the_move_safely(tmp_path):
         nav.wait_idle(30)
         cid = nav.active_case()["id"]
         plan = nav.plan(cid, *_plan_points(sc)[:2])
-        out = nav.confirm_move(cid, plan["plan_id"]).result(10)
-        assert not out["ok"] and "cannot connect" in out["reason"]
+        # the link is down: the robot's state is unknown, the confirmation itself is refused
+        assert nav.robot_status()["state"] == "unknown" and nav.robot_status()["moving"] is None
+        with pytest.raises(RobotFault, match="the robot link is down"):
+            nav.confirm_move(cid, plan["digest"], nav.confirm_epoch(cid))
         assert store.case(cid)["phase"] == "planning"
         kinds = [e["kind"] for e in store.events(cid)]
-        assert "alarm" in kinds and "command_sent" not in kinds
+        assert "command_sent" not in kinds
+        assert "cannot connect" in [e for e in store.events(None) if e["kind"] == "robot_link"][-1]["payload"]["error"]
     finally:
         nav.close()
         store.close()
 
 
 def test_emergency_stop_during_the_move_latches_the_simulator(tmp_path):
-    from ctbot.cli.demo import _Proc
+    from ctbot.cli.procs import ChildProcess
 
-    sim = _Proc(["robot-sim", "--port", "0"], r"listening on ([\d.]+):(\d+)")
+    sim = ChildProcess(["robot-sim", "--port", "0"], r"listening on ([\d.]+):(\d+)")
     host, port = sim.match.group(1), int(sim.match.group(2))
 
     async def connect():
@@ -195,7 +198,7 @@ def test_emergency_stop_during_the_move_latches_the_simulator(tmp_path):
         nav.wait_idle(30)
         cid = nav.active_case()["id"]
         plan = nav.plan(cid, *_plan_points(sc)[:2])
-        fut = nav.confirm_move(cid, plan["plan_id"])
+        fut = nav.confirm_move(cid, plan["digest"], nav.confirm_epoch(cid))
         end = time.monotonic() + 10
         while not any(e["payload"].get("command") == "MOVE_TO_TARGET"
                       for e in store.events(cid) if e["kind"] == "command_sent"):
@@ -207,7 +210,7 @@ def test_emergency_stop_during_the_move_latches_the_simulator(tmp_path):
         assert store.case(cid)["phase"] == "emergency_stop"  # the failed move does not overwrite it
         assert not res["ok"]
         with pytest.raises(TransitionError):
-            nav.confirm_move(cid, plan["plan_id"])
+            nav.confirm_move(cid, plan["digest"], nav.confirm_epoch(cid))
     finally:
         nav.close()
         store.close()

@@ -9,7 +9,9 @@ and ``emergency_stop``, reachable from every phase. The transition table
 anything else with the list of what the phase allows. :class:`Workflow` applies an event
 to a stored case: the new phase, the case data it changes and the audit event are
 written in one SQLite transaction, so after a crash the case is exactly in the last
-acknowledged phase.
+acknowledged phase. Every phase change goes through :meth:`Workflow.apply` or
+:meth:`Workflow.update_for` (the same rule, for a change written together with a
+registration result); the store refuses a phase that is not in :data:`PHASES`.
 
 Rules that matter for safety:
 
@@ -38,9 +40,10 @@ from __future__ import annotations
 import logging
 from typing import Any
 
-from ctbot.errors import InputError
+from ctbot.errors import InputError, StateError
 
-__all__ = ["PHASES", "EVENTS", "TRANSITIONS", "TransitionError", "next_phase", "allowed_events", "Workflow"]
+__all__ = ["PHASES", "EVENTS", "TRANSITIONS", "MAX_RETRIES", "TransitionError", "next_phase", "allowed_events",
+           "retry_on_conflict", "Workflow"]
 
 log = logging.getLogger(__name__)
 
@@ -56,6 +59,8 @@ TRANSITIONS: dict[tuple[str, str], str] = {
     ("registration_scan", "registration_failed"): "registration_scan",
     ("planning", "plan"): "planning",
     ("planning", "registered"): "planning",  # a newer registration scan replaces the pose
+    ("planning", "registration_failed"): "planning",  # ... or fails: motion blocked until acknowledged
+    ("planning", "keep_registration"): "planning",  # the operator saw the failure and keeps the pose
     ("planning", "confirm_move"): "positioning",
     ("positioning", "move_done"): "insertion",
     ("positioning", "move_failed"): "planning",
@@ -76,11 +81,33 @@ EVENTS = tuple(sorted({e for _, e in TRANSITIONS}))
 
 #: events that only an authenticated operator may apply (the web API enforces it)
 OPERATOR_EVENTS = frozenset({"begin_scan", "plan", "confirm_move", "cancel", "begin_control", "accept", "replan",
-                             "reset", "close"})
+                             "reset", "close", "keep_registration"})
+
+#: how many times a change that lost an optimistic-concurrency race is decided again
+MAX_RETRIES = 5
 
 
-class TransitionError(InputError):
+class TransitionError(StateError):
     """An event that the current phase does not allow."""
+
+
+def retry_on_conflict(fn, what: str, *, retry: bool = True):
+    """``fn()``, decided again when it loses an optimistic-concurrency race (``ConflictError``).
+
+    After :data:`MAX_RETRIES` lost races the conflict is logged and raised: a change is
+    never dropped silently.
+    """
+    from ctbot.workflow.store import ConflictError
+
+    for attempt in range(MAX_RETRIES if retry else 1):
+        try:
+            return fn()
+        except ConflictError as e:
+            if not retry:
+                raise
+            last = e
+    log.error("%s: gave up after %d concurrent changes (%s)", what, MAX_RETRIES, last)
+    raise ConflictError(f"{what}: not applied, the case changed {MAX_RETRIES} times meanwhile; retry") from last
 
 
 def allowed_events(phase: str) -> list[str]:
@@ -118,34 +145,34 @@ class Workflow:
     def __init__(self, store):
         self.store = store
 
+    @staticmethod
+    def update_for(case: dict, event: str, payload: dict | None = None, *, actor: str = "system",
+                   data: dict | None = None, expected_version: int | None = None) -> dict:
+        """The store update (keyword arguments of ``CaseStore.update_case``) that applies ``event``.
+
+        For a transition written in the same transaction as something else (a
+        registration result). Raises :class:`TransitionError` if the phase does not allow it.
+        """
+        if case["closed"] and event != "emergency_stop":
+            raise TransitionError(f"case {case['id']} is closed; it accepts no event but emergency_stop")
+        to = next_phase(case["phase"], event)
+        ev_payload = {"event": event, "from": case["phase"], "to": to, **(payload or {})}
+        return dict(expected_version=case["version"] if expected_version is None else expected_version, phase=to,
+                    data=data, closed=True if event == "close" else None, event=("transition", ev_payload, actor))
+
     def apply(self, case_id: str, event: str, payload: dict | None = None, *, actor: str = "system",
               data: dict | None = None, expected_version: int | None = None) -> tuple[dict, dict]:
         """Apply ``event`` to a case; returns ``(case, audit_event)``.
 
         The phase change, ``data`` (merged into the case's data) and the audit event
         ``transition`` (payload: from, to, event, and ``payload``) are one transaction.
-        A closed case accepts nothing but ``emergency_stop``.
+        A closed case accepts nothing but ``emergency_stop``. Without ``expected_version``
+        a lost race is decided again on the new state, up to :data:`MAX_RETRIES` times.
         """
-        payload = dict(payload or {})
-        # loop on version conflicts caused by concurrent writers when no version was given
-        for _ in range(5):
-            case = self.store.case(case_id)
-            if case["closed"] and event != "emergency_stop":
-                raise TransitionError(f"case {case_id} is closed; it accepts no event but emergency_stop")
-            to = next_phase(case["phase"], event)
-            version = case["version"] if expected_version is None else expected_version
-            ev_payload = {"event": event, "from": case["phase"], "to": to, **payload}
-            try:
-                return self.store.update_case(case_id, expected_version=version, phase=to, data=data,
-                                              closed=True if event == "close" else None,
-                                              event=("transition", ev_payload, actor))
-            except Exception as e:  # ConflictError: retry only if the caller gave no version
-                from ctbot.workflow.store import ConflictError
-
-                if isinstance(e, ConflictError) and expected_version is None:
-                    continue
-                raise
-        raise TransitionError(f"case {case_id}: too many concurrent changes, event {event!r} not applied")
+        return retry_on_conflict(
+            lambda: self.store.update_case(case_id, **self.update_for(
+                self.store.case(case_id), event, payload, actor=actor, data=data, expected_version=expected_version)),
+            f"case {case_id}: event {event!r}", retry=expected_version is None)
 
     def phase(self, case_id: str) -> str:
         return self.store.case(case_id)["phase"]

@@ -1,28 +1,34 @@
 """The navigator: what the supervising computer does between the scanner, the operator and the robot.
 
-:class:`Navigator` owns the :class:`~ctbot.workflow.store.CaseStore`, the
-:class:`~ctbot.workflow.machine.Workflow`, a registration worker thread and the robot
-link. It is driven by three kinds of callers, each on its own threads:
+:class:`Navigator` is the one object the servers talk to. It ties together three parts,
+each in its own module so that each reads in one place:
 
-- the DICOM SCP (one thread per association) calls :meth:`Navigator.receive_instance`,
-  which stores the instance durably (returns only when it is on disk: the SCP may then
-  acknowledge it) and queues it for registration;
-- the worker thread registers each queued slice (or, for a control scan, measures the
-  needle) and applies the consequence to the workflow in the *same* transaction as the
-  result. On start, every stored instance that has no result yet is queued again: an
-  acknowledged slice is never lost, even if the process was killed;
-- the web API calls the operator actions (:meth:`plan`, :meth:`confirm_move`,
-  :meth:`emergency_stop`...) and listens to live updates (:meth:`listen`).
+- :mod:`ctbot.workflow.intake` — images from the SCP, stored durably, registered by a
+  worker thread, their consequences applied through the state machine;
+- :mod:`ctbot.workflow.robot_session` — the supervised, self-reconnecting robot link on
+  its own event-loop thread (keepalive never starved);
+- :mod:`ctbot.workflow.move` — the plan's digest and the move sequence from "confirm" to
+  MOVE_TO_TARGET.
 
-The robot client runs in a dedicated asyncio loop thread so that nothing the web
-server or the SCP does can delay its keepalive (the robot halts when navigation falls
-silent). The robot object is duck-typed on :class:`ctbot.net.robot_client.RobotClient`
-(injected by ``ctbot serve``; imports point downward).
+**The safety chain** (``docs/safety.md`` has the hazard table):
 
-Routing of incoming images to cases: an image of a study already bound to an open case
-goes to that case; otherwise to the active (newest open) case if it has no study yet;
-otherwise a new case is opened. An image that arrives while its case is in
-``insertion`` or ``control_scan`` is a control scan; otherwise a registration scan.
+1. A plan is immutable and identified by its digest (:func:`~ctbot.workflow.move.plan_digest`).
+2. Each case has a *confirmation epoch*. Any change that could make a confirmation stale —
+   a new plan, an unplanned pick in any window (:meth:`Navigator.draft`), a new or failed
+   registration, the robot link lost, an emergency stop — bumps it, logs
+   ``confirmations_void`` and pushes it to every window (which unticks its confirmation).
+   The epoch starts from the server's start time: no confirmation survives a restart.
+3. :meth:`Navigator.confirm_move` carries the digest and the epoch the operator's window
+   was shown; it is refused unless both are current and nothing blocks motion
+   (:meth:`Navigator.blocked_reasons`: phase, plan reachable, no registration alert
+   pending, robot configured, connected, not latched, no e-stop latched, no move running).
+4. The move sequence checks a permit before every command leaves (same e-stop epoch,
+   case still ``positioning``, same plan).
+5. The emergency stop bumps the e-stop epoch *first*, then sends EMERGENCY (bypassing
+   every lock), then logs; it latches in the navigator as in the robot. Only the operator
+   releases it (:meth:`Navigator.release_robot`, also done by the ``reset`` event), which
+   is the only code path that sends START_UP to a robot reporting a latched stop. An
+   emergency stop the robot did not acknowledge is sent again first on the next connection.
 """
 
 from __future__ import annotations
@@ -31,159 +37,26 @@ import asyncio
 import concurrent.futures
 import logging
 import math
-import queue
 import threading
 import time
 from typing import Any, Callable
 
 import numpy as np
 
-from ctbot.errors import CtbotError, InputError, RobotFault, UnreachableError
-from ctbot.transforms import as_rigid
+from ctbot.errors import CtbotError, InputError, RobotFault, StateError, UnreachableError
+from ctbot.workflow.intake import Intake, registration_summary
 from ctbot.workflow.machine import TransitionError, Workflow, allowed_events
+from ctbot.workflow.move import MoveAborted, plan_digest, run_move
+from ctbot.workflow.robot_session import RobotLink
 from ctbot.workflow.store import CaseStore, ConflictError, check_case_id
 
 __all__ = ["Navigator", "RobotLink", "registration_summary"]
 
 log = logging.getLogger(__name__)
 
-_REG_PHASES = ("setup", "registration_scan", "planning")
-_CONTROL_PHASES = ("insertion", "control_scan")
 
-
-def registration_summary(sop_uid: str, series_uid: str | None, frame: int, result: dict) -> dict:
-    """The part of a registration result kept in the case (what planning needs)."""
-    keys = ("status", "reason", "patient_T_fid", "pose_covariance", "rms_residual_mm", "rms_residual_px",
-            "n_rods", "rods_expected", "predicted_tre_mm")
-    out = {k: result.get(k) for k in keys}
-    if out.get("patient_T_fid") is not None:
-        # the registration's JSON keeps full precision: a pose that is not rigid is an error, not rounding
-        out["patient_T_fid"] = as_rigid(out["patient_T_fid"], "patient_T_fid").tolist()
-    out.update(sop_instance_uid=sop_uid, series_instance_uid=series_uid, frame=frame)
-    return out
-
-
-def _better(new: dict, old: dict | None) -> bool:
-    """Whether registration ``new`` should replace the case's current ``old`` one."""
-    if old is None:
-        return True
-    if new.get("series_instance_uid") != old.get("series_instance_uid"):
-        return True  # a newer series (the robot or patient may have moved): the latest wins
-    kn, ko = new.get("n_rods") or 0, old.get("n_rods") or 0
-    if kn != ko:
-        return kn > ko
-    tn, to = new.get("predicted_tre_mm"), old.get("predicted_tre_mm")
-    if tn is not None and to is not None:
-        return tn < to
-    return False
-
-
-class RobotLink:
-    """The robot connection in its own asyncio loop thread (keepalive never starved).
-
-    Parameters
-    ----------
-    connect : async callable () -> robot client
-        E.g. ``lambda: RobotClient.connect(host, port)``.
-    on_event : callable(kind: str, payload: dict)
-        Receives ``connection``, ``position`` (rate-limited) and ``fault`` events.
-    """
-
-    def __init__(self, connect: Callable, on_event: Callable[[str, dict], None]):
-        self._connect = connect
-        self._on_event = on_event
-        self.client = None
-        self.loop = asyncio.new_event_loop()
-        self._thread = threading.Thread(target=self._run_loop, name="robot-link", daemon=True)
-        self._thread.start()
-        self._watch: concurrent.futures.Future | None = None
-        self.last_error: str | None = None
-
-    def _run_loop(self) -> None:
-        asyncio.set_event_loop(self.loop)
-        self.loop.run_forever()
-
-    def submit(self, coro) -> concurrent.futures.Future:
-        return asyncio.run_coroutine_threadsafe(coro, self.loop)
-
-    def call(self, coro, timeout: float | None = 30.0):
-        return self.submit(coro).result(timeout)
-
-    @property
-    def connected(self) -> bool:
-        c = self.client
-        return c is not None and c.failure is None
-
-    async def _ensure(self):
-        if self.client is not None and self.client.failure is None:
-            return self.client
-        if self.client is not None:
-            try:
-                await self.client.close()
-            except Exception:  # noqa: BLE001 - the old link is dead anyway
-                pass
-            self.client = None
-        try:
-            self.client = await self._connect()
-        except (OSError, CtbotError) as e:
-            self.last_error = f"cannot connect to the robot: {e}"
-            self._on_event("connection", {"connected": False, "error": self.last_error})
-            raise RobotFault(self.last_error) from None
-        self.last_error = None
-        self._on_event("connection", {"connected": True})
-        if self._watch is None or self._watch.done():
-            self._watch = asyncio.ensure_future(self._watch_positions(self.client))
-        return self.client
-
-    async def _watch_positions(self, client) -> None:
-        q = client.subscribe(maxsize=50)
-        last = 0.0
-        try:
-            while client.failure is None:
-                try:
-                    ts, T = await asyncio.wait_for(q.get(), 0.5)
-                except asyncio.TimeoutError:
-                    continue
-                now = time.monotonic()
-                if now - last >= 0.1:  # 10 Hz to the GUI is plenty
-                    last = now
-                    self._on_event("position", {"patient_T_guide": np.asarray(T).tolist(),
-                                                "joints": _joints_json(client.joints)})
-            self._on_event("connection", {"connected": False, "error": str(client.failure)})
-        finally:
-            client.unsubscribe(q)
-
-    async def ensure(self):
-        return await self._ensure()
-
-    def close(self) -> None:
-        async def _close():
-            if self.client is not None:
-                await self.client.close()
-            me = asyncio.current_task()
-            tasks = [t for t in asyncio.all_tasks() if t is not me]
-            for t in tasks:
-                t.cancel()
-            await asyncio.gather(*tasks, return_exceptions=True)
-
-        try:
-            self.call(_close(), timeout=5.0)
-        except Exception:  # noqa: BLE001 - best effort at shutdown
-            pass
-        self.loop.call_soon_threadsafe(self.loop.stop)
-        self._thread.join(timeout=5.0)
-        if not self._thread.is_alive():
-            self.loop.close()
-
-
-def _joints_json(j: dict | None) -> dict | None:
-    if not j:
-        return None
-    q = np.asarray(j.get("q", []), float)
-    return {"theta_deg": [round(math.degrees(float(x)), 3) for x in q[:4]],
-            "extension_mm": round(float(q[4]), 3) if len(q) > 4 else None,
-            "needle_depth_mm": round(float(q[5]), 3) if len(q) > 5 else None,
-            "moving": bool(j.get("moving")), "phase": j.get("phase")}
+def _status_json(s) -> dict:
+    return {"device": s.device_name, "code": int(s.code), "subcode": int(s.subcode), "status": s.status_string}
 
 
 class Navigator:
@@ -198,48 +71,48 @@ class Navigator:
         The positioner (default built-in).
     robot_connect : async callable, optional
         Returns a connected robot client; None: no robot (planning only).
-    register : callable(path) -> list[dict], optional
+    register : callable(path, design) -> list[dict], optional
         Registers a stored DICOM file, one result dict per frame (default
         :func:`ctbot.registration.api.register`).
     measure_control : callable(path, case) -> dict, optional
         Measures the needle in a control scan (default
         :func:`ctbot.workflow.control.measure_control`).
+    robot_backoff_s : (first, max)
+        Reconnection delays of the robot link.
     """
 
     def __init__(self, store: CaseStore, design, *, geometry=None, robot_connect: Callable | None = None,
-                 register: Callable | None = None, measure_control: Callable | None = None):
+                 register: Callable | None = None, measure_control: Callable | None = None,
+                 robot_backoff_s: tuple[float, float] = (0.25, 5.0)):
         from ctbot.robot import builtin_geometry
 
         self.store = store
         self.workflow = Workflow(store)
         self.design = design
         self.geometry = builtin_geometry() if geometry is None else geometry
-        self._register = register or self._default_register
-        self._measure = measure_control or self._default_measure
         self._listeners: list[Callable[[dict], None]] = []
         self._llock = threading.Lock()
-        self._route_lock = threading.Lock()
-        self._study_case: dict[str, str] = {}  # StudyInstanceUID -> case id (a cache of the store's binding)
-        self._queue: queue.Queue = queue.Queue()
-        self._pending = 0
-        self._pending_cv = threading.Condition()
-        self._worker: threading.Thread | None = None
-        self._stopping = False
-        self.robot = RobotLink(robot_connect, self._on_robot_event) if robot_connect else None
-        self.robot_state: dict = {"connected": False, "error": None, "patient_T_guide": None, "joints": None,
-                                  "moving": False}
+        self.intake = Intake(store, design, register=register or self._default_register,
+                             measure=measure_control or self._default_measure, emit=self._emit,
+                             on_pose_change=self.invalidate)
+        self.robot = (RobotLink(robot_connect, self._on_robot_event, on_connected=self._on_robot_connected,
+                                backoff_s=robot_backoff_s) if robot_connect else None)
+        self.robot_state: dict = {"patient_T_guide": None, "joints": None, "moving": False}
+        self._lock = threading.RLock()  # epochs, latch, move
+        self._epoch_base = int(time.time() * 1000)  # no confirmation given before a restart can match
+        self._epochs: dict[str, int] = {}
+        self._void_reason: dict[str, str] = {}
+        self.estop_epoch = 0
+        self.estop_latched = False
+        self.estop_unacknowledged = False
         self._move_future: concurrent.futures.Future | None = None
 
     # ------------------------------------------------------------------ lifecycle
 
     def start(self) -> "Navigator":
-        """Queue every stored instance without a result, start the worker; log ``server_started``."""
-        todo = self.store.unregistered()
-        self.store.append_event(None, "server_started", {"unprocessed_instances": len(todo)}, "system")
-        for inst in todo:
-            self._enqueue(inst["sop_uid"])
-        if todo:
-            log.info("resuming: %d stored instance(s) had no result yet, queued again", len(todo))
+        """Queue every stored instance without a result, start the worker and the robot link."""
+        todo = len(self.store.unregistered())
+        self.store.append_event(None, "server_started", {"unprocessed_instances": todo}, "system")
         for c in self.store.cases():
             if not c["closed"] and c["phase"] == "positioning":
                 # never re-send a motion after a restart: say so, let the operator decide (cancel / e-stop)
@@ -247,36 +120,19 @@ class Navigator:
                                                            "why": "the move's outcome is unknown; the robot is not "
                                                                   "moved again. Cancel to re-plan, or stop."},
                                         "navigator")
-        self._worker = threading.Thread(target=self._work, name="registration-worker", daemon=True)
-        self._worker.start()
-        if self.robot is not None:  # connect early so the GUI shows the link; failures are logged, not fatal
-            self.robot.submit(self._connect_quietly())
+        self.intake.start()
+        if self.robot is not None:
+            self.robot.start()
         return self
 
-    async def _connect_quietly(self) -> None:
-        try:
-            await self.robot.ensure()
-        except CtbotError as e:
-            log.warning("%s", e)
-
     def close(self) -> None:
-        self._stopping = True
-        self._queue.put(None)
-        if self._worker is not None:
-            self._worker.join(timeout=10.0)
+        self.intake.close()
         if self.robot is not None:
             self.robot.close()
 
     def wait_idle(self, timeout: float = 60.0) -> bool:
         """Block until every queued instance is processed (tests, benchmarks)."""
-        end = time.monotonic() + timeout
-        with self._pending_cv:
-            while self._pending > 0:
-                left = end - time.monotonic()
-                if left <= 0:
-                    return False
-                self._pending_cv.wait(left)
-        return True
+        return self.intake.wait_idle(timeout)
 
     # ------------------------------------------------------------------ live updates
 
@@ -302,7 +158,7 @@ class Navigator:
             except Exception:  # noqa: BLE001 - a broken listener must not break the server
                 log.exception("live-update listener failed")
 
-    # ------------------------------------------------------------------ cases
+    # ------------------------------------------------------------------ cases and images
 
     def active_case(self) -> dict | None:
         open_ = [c for c in self.store.cases() if not c["closed"]]
@@ -314,92 +170,16 @@ class Navigator:
         return case
 
     def case_view(self, case_id: str) -> dict:
-        """The case as the GUI shows it: row, phase, allowed events, instances, robot."""
+        """The case as the GUI shows it: row, phase, allowed events, instances, robot, motion."""
         case = self.store.case(case_id)
         insts = self.store.instances(case_id)
         return {"case": case, "allowed": allowed_events(case["phase"]), "instances": insts,
                 "n_instances": len(insts), "n_registered": sum(1 for i in insts if i.get("reg_status")),
-                "robot": self.robot_status()}
+                "robot": self.robot_status(), "motion": self.motion_view(case)}
 
-    def _route(self, study_uid: str | None) -> dict:
-        with self._route_lock:
-            cid = self._study_case.get(study_uid) if study_uid else None
-            if cid is not None:
-                c = self.store.case(cid)
-                if not c["closed"]:
-                    return c
-            cases = [c for c in self.store.cases() if not c["closed"]]
-            if study_uid:
-                for c in cases:
-                    if c["study_uid"] == study_uid:
-                        self._study_case[study_uid] = c["id"]
-                        return c
-            if cases and not cases[0]["study_uid"]:
-                c = cases[0]
-                if study_uid:
-                    c, _ = self.store.update_case(c["id"], expected_version=None, study_uid=study_uid,
-                                                  event=("study_bound", {"study_instance_uid": study_uid}, "scp"))
-                    self._study_case[study_uid] = c["id"]
-                return c
-            c = self.store.create_case(label=f"study {study_uid}" if study_uid else "", actor="scp")
-            if study_uid:
-                c, _ = self.store.update_case(c["id"], expected_version=None, study_uid=study_uid,
-                                              event=("study_bound", {"study_instance_uid": study_uid}, "scp"))
-                self._study_case[study_uid] = c["id"]
-            self._emit("case", case_id=c["id"], phase=c["phase"])
-            return c
-
-    # ------------------------------------------------------------------ images
-
-    def receive_instance(self, data: bytes, *, sop_uid: str, sop_class_uid: str, study_uid: str | None = None,
-                         series_uid: str | None = None, instance_number: int | None = None,
-                         calling_ae: str | None = None) -> dict:
-        """Store one received instance durably and queue it; returns the instance row.
-
-        Raises :class:`~ctbot.workflow.store.ConflictError` (same UID, other content) or
-        :class:`InputError` (bad UIDs); nothing is stored then.
-        """
-        case = self._route(study_uid)
-        role = "control" if case["phase"] in _CONTROL_PHASES else "registration"
-        inst, is_new = self.store.put_instance(case["id"], data, sop_uid=sop_uid, sop_class_uid=sop_class_uid,
-                                               study_uid=study_uid, series_uid=series_uid,
-                                               instance_number=instance_number, calling_ae=calling_ae, role=role)
-        if is_new:
-            if case["phase"] == "setup":
-                try:
-                    self.workflow.apply(case["id"], "begin_scan", {"reason": "first image received"}, actor="scp")
-                except (TransitionError, ConflictError):
-                    pass
-            self._enqueue(inst["sop_uid"])
-            self._emit("image", case_id=inst["case_id"], sop_instance_uid=inst["sop_uid"], role=role,
-                       seq=inst["seq"], series_instance_uid=series_uid)
-        return inst
-
-    def _enqueue(self, sop_uid: str) -> None:
-        with self._pending_cv:
-            self._pending += 1
-        self._queue.put(sop_uid)
-
-    def _work(self) -> None:
-        while True:
-            sop = self._queue.get()
-            if sop is None:
-                return
-            try:
-                self._process(sop)
-            except Exception as e:  # noqa: BLE001 - keep the worker alive; the instance stays queued on disk
-                log.exception("processing instance %s failed", sop)
-                try:
-                    inst = self.store.instance(sop)
-                    self.store.put_registration(sop, {"status": "failed", "reason": f"internal error: {e}",
-                                                      "frames": []})
-                    self._emit("registration", case_id=inst["case_id"], sop_instance_uid=sop, status="failed")
-                except Exception:  # noqa: BLE001
-                    log.exception("cannot record the failure of %s", sop)
-            finally:
-                with self._pending_cv:
-                    self._pending -= 1
-                    self._pending_cv.notify_all()
+    def receive_instance(self, data: bytes, **kw) -> dict:
+        """Store one received instance durably and queue it (see :meth:`ctbot.workflow.intake.Intake.receive`)."""
+        return self.intake.receive(data, **kw)
 
     @staticmethod
     def _default_register(path, design) -> list[dict]:
@@ -413,81 +193,6 @@ class Navigator:
         from ctbot.workflow.control import measure_control
 
         return measure_control(path, case, design=self.design)
-
-    def _process(self, sop_uid: str) -> None:
-        inst = self.store.instance(sop_uid)
-        path = self.store.instance_path(sop_uid)
-        if inst["role"] == "control":
-            self._process_control(inst, path)
-            return
-        try:
-            frames = self._register(path, self.design)
-        except CtbotError as e:
-            frames = [{"status": "failed", "reason": str(e)}]
-        best_i = None
-        for i, fr in enumerate(frames):
-            if fr.get("status") == "ok":
-                cand = registration_summary(sop_uid, inst["series_uid"], i, fr)
-                if best_i is None or _better(cand, registration_summary(sop_uid, inst["series_uid"], best_i,
-                                                                        frames[best_i])):
-                    best_i = i
-        status = "ok" if best_i is not None else (frames[0].get("status", "failed") if frames else "failed")
-        result = {"status": status, "frames": frames}
-        ev_summary = {"sop_instance_uid": sop_uid, "status": status,
-                      "frames": [{"status": f.get("status"), "reason": f.get("reason"), "n_rods": f.get("n_rods"),
-                                  "rms_residual_px": f.get("rms_residual_px"),
-                                  "predicted_tre_mm": f.get("predicted_tre_mm"),
-                                  "patient_T_fid": f.get("patient_T_fid")} for f in frames]}
-        for _ in range(5):
-            case = self.store.case(inst["case_id"])
-            update = None
-            applied = False
-            if best_i is not None and case["phase"] in _REG_PHASES and not case["closed"]:
-                cand = registration_summary(sop_uid, inst["series_uid"], best_i, frames[best_i])
-                if _better(cand, case["data"].get("registration")):
-                    data = {"registration": cand}
-                    plan_note = {}
-                    if case["data"].get("plan"):
-                        data["plan"] = None  # the pose changed: the operator must plan (and confirm) again
-                        plan_note = {"plan_invalidated": True}
-                    update = dict(expected_version=case["version"], phase="planning", data=data,
-                                  event=("transition", {"event": "registered", "from": case["phase"], "to": "planning",
-                                                        "sop_instance_uid": sop_uid, "frame": best_i, **plan_note},
-                                         "registration"))
-                    applied = True
-            try:
-                self.store.put_registration(sop_uid, result, summary=ev_summary, case_update=update)
-                break
-            except ConflictError:
-                continue  # the case changed meanwhile: decide again
-        self._emit("registration", case_id=inst["case_id"], sop_instance_uid=sop_uid, status=status,
-                   applied=applied, seq=inst["seq"])
-
-    def _process_control(self, inst: dict, path) -> None:
-        case = self.store.case(inst["case_id"])
-        try:
-            m = self._measure(path, case)
-        except CtbotError as e:
-            m = {"status": "failed", "reason": str(e)}
-        m = {**m, "sop_instance_uid": inst["sop_uid"]}
-        result = {"status": m.get("status", "failed"), "control": m, "frames": []}
-        for _ in range(5):
-            case = self.store.case(inst["case_id"])
-            update = None
-            if m.get("status") == "ok" and case["phase"] in _CONTROL_PHASES:
-                update = dict(expected_version=case["version"], phase="control_scan", data={"control": m},
-                              event=("transition", {"event": "control_measured", "from": case["phase"],
-                                                    "to": "control_scan", **m}, "registration"))
-            try:
-                self.store.put_registration(inst["sop_uid"], result,
-                                            summary={"sop_instance_uid": inst["sop_uid"], "status": result["status"],
-                                                     "control": m}, case_update=update)
-                break
-            except ConflictError:
-                continue
-        self._emit("control", case_id=inst["case_id"], sop_instance_uid=inst["sop_uid"], result=m)
-
-    # ------------------------------------------------------------------ geometry helpers
 
     def slice_and_frame_count(self, sop_uid: str, frame: int = 0):
         """Frame ``frame`` of a stored instance as a CTSlice, and how many frames it has."""
@@ -509,14 +214,92 @@ class Navigator:
         slc = self.slice_of(sop_uid, frame)
         return [float(x) for x in slc.rc_to_patient(np.array([[row, col]], float))[0]]
 
-    # ------------------------------------------------------------------ operator actions
+    # ------------------------------------------------------------------ confirmations
+
+    def confirm_epoch(self, case_id: str) -> int:
+        with self._lock:
+            return self._epochs.get(case_id, self._epoch_base)
+
+    def invalidate(self, case_id: str, reason: str, actor: str = "navigator") -> int:
+        """Void every outstanding confirmation of a case (every window): bump its epoch, log, push."""
+        with self._lock:
+            epoch = self._epochs.get(case_id, self._epoch_base) + 1
+            self._epochs[case_id] = epoch
+            self._void_reason[case_id] = reason
+        self.store.append_event(case_id, "confirmations_void", {"reason": reason, "epoch": epoch}, actor)
+        self._emit("confirmations_void", case_id=case_id, epoch=epoch, reason=reason)
+        return epoch
+
+    def _invalidate_open(self, reason: str) -> None:
+        for c in self.store.cases():
+            if not c["closed"] and c["phase"] in ("planning", "positioning"):
+                self.invalidate(c["id"], reason)
+
+    def blocked_reasons(self, case: dict) -> list[str]:
+        """Why a move cannot be confirmed now (empty: it can), as sentences for the operator."""
+        out = []
+        if case["phase"] != "planning":
+            out.append(f"the case is in phase {case['phase']!r} (a move is confirmed in 'planning')")
+        plan = case["data"].get("plan")
+        if not plan:
+            out.append("no plan: pick an entry point and a target, then plan")
+        elif plan.get("status") != "ok":
+            out.append(f"the plan cannot be executed: {plan.get('reason')}")
+        elif not plan.get("digest"):
+            out.append("the plan has no digest (made by an older version): plan again")
+        alert = case["data"].get("registration_alert")
+        if alert:
+            out.append(f"a newer registration scan failed ({alert.get('reason')}): keep the current registration "
+                       "or rescan")
+        if self.robot is None:
+            out.append("no robot is configured on this server (ctbot serve --robot HOST:PORT)")
+        elif not self.robot.connected:
+            out.append("the robot link is down: the robot's state is unknown (reconnecting)")
+        elif self.robot.state == "latched":
+            out.append(f"the robot reports a latched stop ({self.robot.state_text}): the operator must release it")
+        if self.estop_latched:
+            out.append("an emergency stop is latched: the operator must reset (or release the robot)")
+        if self._move_future is not None and not self._move_future.done():
+            out.append("a move is already running")
+        return out
+
+    def motion_view(self, case: dict) -> dict:
+        """What the GUI needs to offer (or refuse) a move: epoch, digest, blocked reasons."""
+        plan = case["data"].get("plan") or {}
+        blocked = self.blocked_reasons(case)
+        return {"epoch": self.confirm_epoch(case["id"]), "digest": plan.get("digest"), "plan_id": plan.get("plan_id"),
+                "blocked": blocked, "confirmable": not blocked,
+                "last_void_reason": self._void_reason.get(case["id"])}
+
+    def draft(self, case_id: str, *, actor: str = "operator") -> int:
+        """A window changed the entry or target without planning: void every confirmation of the case."""
+        self.store.case(check_case_id(case_id))
+        return self.invalidate(case_id, "the entry or target was changed in a window and is not planned yet", actor)
+
+    def keep_registration(self, case_id: str, sop_instance_uid: str, *, actor: str = "operator") -> dict:
+        """The operator saw the failed newer registration ``sop_instance_uid`` and keeps the current pose."""
+        case = self.store.case(check_case_id(case_id))
+        alert = case["data"].get("registration_alert")
+        if not alert:
+            raise StateError("no registration alert is pending in this case")
+        if alert.get("sop_instance_uid") != sop_instance_uid:
+            raise StateError(f"the pending alert is about {alert.get('sop_instance_uid')}, not {sop_instance_uid}; "
+                             "reload and look at it")
+        case, _ = self.workflow.apply(case_id, "keep_registration", {"failed_sop_instance_uid": sop_instance_uid,
+                                                                     "reason": alert.get("reason")},
+                                      actor=actor, data={"registration_alert": None}, expected_version=case["version"])
+        self.invalidate(case_id, "the operator kept the registration after a failed newer scan", actor)
+        self._emit("phase", case_id=case_id, phase=case["phase"])
+        return case
+
+    # ------------------------------------------------------------------ planning
 
     def plan(self, case_id: str, entry_patient, target_patient, *, actor: str = "operator",
              expected_version: int | None = None) -> dict:
-        """Plan a trajectory on the case's current registration; log ``plan``.
+        """Plan a trajectory on the case's current registration; log ``plan``; void confirmations.
 
         The plan (reachable or not, with its reason and nearest alternative) is stored in
-        the case; only a reachable plan can be confirmed.
+        the case with its digest; only a reachable plan can be confirmed.
         """
         from ctbot.planning.trajectory import plan_trajectory
 
@@ -525,10 +308,10 @@ class Navigator:
         if case["phase"] != "planning":
             raise TransitionError(f"planning needs phase 'planning', the case is in {case['phase']!r}")
         if not reg or reg.get("status") != "ok":
-            raise InputError("no successful registration in this case yet: send a registration scan first")
+            raise StateError("no successful registration in this case yet: send a registration scan first")
         cov = reg.get("pose_covariance")
         if cov is None:
-            raise InputError("the case's registration has no pose covariance: cannot predict the error; rescan")
+            raise StateError("the case's registration has no pose covariance: cannot predict the error; rescan")
         # the stored covariance is rounded JSON: make it exactly symmetric and PSD again
         cov = np.asarray(cov, float)
         cov = 0.5 * (cov + cov.T)
@@ -537,23 +320,40 @@ class Navigator:
         p = plan_trajectory(entry_patient, target_patient, reg["patient_T_fid"], cov,
                             base_T_fid=self.design.base_T_fid, geometry=self.geometry)
         d = p.to_dict()
-        d["plan_id"] = f"p{case['version'] + 1}-{int(time.time() * 1000) % 10**8}"
+        d["digest"] = plan_digest(registration=reg, entry_patient=d["entry_patient"],
+                                  target_patient=d["target_patient"], base_T_guide=d.get("base_T_guide"),
+                                  base_T_fid=self.design.base_T_fid, geometry_fingerprint=self.geometry.fingerprint)
+        d["plan_id"] = d["digest"][:12]
         d["registration_sop_instance_uid"] = reg["sop_instance_uid"]
-        case, ev = self.workflow.apply(case_id, "plan", {"plan_id": d["plan_id"], "status": d["status"],
-                                                         "reason": d["reason"],
+        d["geometry_fingerprint"] = self.geometry.fingerprint
+        case, ev = self.workflow.apply(case_id, "plan", {"plan_id": d["plan_id"], "digest": d["digest"],
+                                                         "status": d["status"], "reason": d["reason"],
                                                          "entry_patient": d["entry_patient"],
                                                          "target_patient": d["target_patient"],
                                                          "insertion_depth_mm": d["insertion_depth_mm"],
                                                          "predicted_error": d["predicted_error"]},
                                        actor=actor, data={"plan": d, "control": None},
                                        expected_version=expected_version)
+        self.invalidate(case_id, f"a new plan ({d['plan_id']}) was made", actor)
         self._emit("plan", case_id=case_id, plan=d)
         return d
 
+    # ------------------------------------------------------------------ robot state
+
     def robot_status(self) -> dict:
-        st = dict(self.robot_state)
-        st["configured"] = self.robot is not None
-        st["connected"] = bool(self.robot and self.robot.connected)
+        st: dict[str, Any] = {"configured": self.robot is not None, "estop_latched": self.estop_latched,
+                              "estop_unacknowledged": self.estop_unacknowledged}
+        if self.robot is None:
+            st.update(connected=False, state="none", state_text="", error=None, patient_T_guide=None, joints=None,
+                      moving=False)
+            return st
+        st.update(self.robot.status())
+        connected = st["connected"]
+        st["moving"] = bool(self.robot_state.get("moving")) if connected else None  # None: unknown
+        st["patient_T_guide"] = self.robot_state.get("patient_T_guide")
+        st["position_is_current"] = connected
+        st["joints"] = self.robot_state.get("joints") if connected else None
+        st["reconnect_attempts"] = self.robot.attempts
         return st
 
     def _on_robot_event(self, kind: str, payload: dict) -> None:
@@ -561,96 +361,106 @@ class Navigator:
             self.robot_state.update(patient_T_guide=payload["patient_T_guide"], joints=payload["joints"])
             self._emit("robot", **self.robot_status())
             return
+        if kind == "state":
+            if payload["state"] == "latched":
+                self._invalidate_open(f"the robot reports a latched stop ({payload['text']})")
+            self._emit("robot", **self.robot_status())
+            return
         if kind == "connection":
-            self.robot_state.update(error=payload.get("error"))
             case = self.active_case()
             self.store.append_event(case["id"] if case else None, "robot_link", payload, "robot")
+            if not payload.get("connected"):
+                self.robot_state["moving"] = False
+                self._invalidate_open("the robot link was lost: the robot's state is unknown")
             self._emit("robot", **self.robot_status())
 
-    def confirm_move(self, case_id: str, plan_id: str, *, actor: str = "operator") -> concurrent.futures.Future:
-        """The operator confirms the plan ``plan_id``: move the robot to it.
+    async def _on_robot_connected(self, client) -> None:
+        """First thing on every new connection: an emergency stop the robot never acknowledged is sent again."""
+        if self.estop_unacknowledged:
+            s = await client.emergency()
+            self.estop_unacknowledged = False
+            case = self.active_case()
+            self.store.append_event(case["id"] if case else None, "robot_status",
+                                    {"command": "EMERGENCY", "resent_on_reconnect": True, **_status_json(s)}, "robot")
 
-        Checks (any failure raises and nothing moves): phase ``planning``; the case's
-        current plan is ``plan_id`` (the one the operator saw) and reachable; a robot is
-        configured. Logs ``confirm_move`` (planning → positioning), then runs
-        START_UP → CALIBRATION → TARGETING → MOVE_TO_TARGET on the robot thread, logging
-        every command and answer. Returns a future resolved with the outcome.
+    # ------------------------------------------------------------------ motion
+
+    def confirm_move(self, case_id: str, digest: str, epoch: int, *, actor: str = "operator"
+                     ) -> concurrent.futures.Future:
+        """The operator confirms the plan ``digest`` as shown at confirmation ``epoch``: move the robot.
+
+        Refused (nothing moves, nothing changes) unless the case's current plan has this
+        digest, the epoch is current and :meth:`blocked_reasons` is empty. Logs
+        ``confirm_move`` (planning → positioning), then runs the move sequence
+        (:func:`ctbot.workflow.move.run_move`) on the robot thread. Returns a future
+        resolved with the outcome.
         """
         case = self.store.case(check_case_id(case_id))
-        plan = case["data"].get("plan")
+        plan = case["data"].get("plan") or {}
         if case["phase"] != "planning":
             raise TransitionError(f"a move can be confirmed in phase 'planning' only; the case is in {case['phase']!r}")
         if not plan:
-            raise InputError("no plan to confirm: pick an entry point and a target first")
-        if plan.get("plan_id") != plan_id:
-            raise ConflictError(f"the plan changed since it was shown (current {plan.get('plan_id')}, "
-                                f"confirmed {plan_id!r}); review the new plan and confirm again")
-        if plan.get("status") != "ok":
-            raise UnreachableError(f"the plan cannot be executed: {plan.get('reason')}")
-        if self.robot is None:
-            raise RobotFault("no robot is configured on this server (ctbot serve --robot HOST:PORT)")
-        if self._move_future is not None and not self._move_future.done():
-            raise RobotFault("a move is already running")
-        reg = case["data"]["registration"]
-        patient_T_target = np.eye(4)
-        patient_T_target[:3, :3] = np.asarray(plan["patient_T_guide"], float)[:3, :3]
-        patient_T_target[:3, 3] = plan["target_patient"]
-        self.workflow.apply(case_id, "confirm_move", {"plan_id": plan_id, "confirmed_by": actor},
-                            actor=actor, expected_version=case["version"])
-        self._emit("phase", case_id=case_id, phase="positioning")
-        self._move_future = self.robot.submit(self._move(case_id, plan_id, np.asarray(reg["patient_T_fid"], float),
-                                                        patient_T_target))
-        return self._move_future
+            raise StateError("no plan to confirm: pick an entry point and a target first")
+        if plan.get("digest") != digest:
+            raise StateError(f"the plan changed since it was shown (current {plan.get('plan_id')}, confirmed "
+                             f"{str(digest)[:12]!r}); review the new plan and confirm again")
+        with self._lock:
+            current = self.confirm_epoch(case_id)
+            if epoch != current:
+                raise StateError("this confirmation was given before a change "
+                                 f"({self._void_reason.get(case_id, 'server restarted')}); review the plan and "
+                                 "confirm again")
+            blocked = self.blocked_reasons(case)
+            if blocked:
+                err = (UnreachableError if plan.get("status") != "ok" else
+                       RobotFault if any("robot" in b or "emergency" in b for b in blocked) else StateError)
+                raise err("cannot move: " + "; ".join(blocked))
+            estop0 = self.estop_epoch
+            self.workflow.apply(case_id, "confirm_move", {"plan_id": plan["plan_id"], "digest": digest,
+                                                          "confirm_epoch": epoch, "confirmed_by": actor},
+                                actor=actor, expected_version=case["version"])
+            self._emit("phase", case_id=case_id, phase="positioning")
+            self._move_future = self.robot.submit(self._move(case_id, plan, np.asarray(
+                case["data"]["registration"]["patient_T_fid"], float), estop0))
+            return self._move_future
+
+    def _permit(self, case_id: str, digest: str, estop0: int) -> Callable[[str], None]:
+        """The check made immediately before each command of a move leaves (see :mod:`ctbot.workflow.move`)."""
+        def permit(what: str) -> None:
+            if self.estop_epoch != estop0 or self.estop_latched:
+                raise MoveAborted(f"an emergency stop was pressed: {what} not sent")
+            c = self.store.case(case_id)
+            if c["phase"] != "positioning":
+                raise MoveAborted(f"the case left 'positioning' (now {c['phase']!r}): {what} not sent")
+            if (c["data"].get("plan") or {}).get("digest") != digest:
+                raise MoveAborted(f"the plan changed: {what} not sent")
+        return permit
 
     def _log_robot(self, case_id: str, kind: str, payload: dict) -> None:
         self.store.append_event(case_id, kind, payload, "robot" if kind.startswith("robot_") else "navigator")
         self._emit("audit", case_id=case_id, kind=kind, payload=payload)
 
-    async def _move(self, case_id: str, plan_id: str, patient_T_fid: np.ndarray, patient_T_target: np.ndarray) -> dict:
+    async def _move(self, case_id: str, plan: dict, patient_T_fid: np.ndarray, estop0: int) -> dict:
         """Runs on the robot loop. Every command and answer goes to the audit log."""
-        def st(s) -> dict:
-            return {"device": s.device_name, "code": int(s.code), "subcode": int(s.subcode),
-                    "status": s.status_string}
+        step = ["connect"]
 
-        step = "connect"
+        def log_event(kind: str, payload: dict) -> None:
+            if kind == "command_sent":
+                step[0] = payload["command"]
+                if step[0] == "MOVE_TO_TARGET":
+                    self.robot_state["moving"] = True
+                    self._emit("robot", **self.robot_status())
+            self._log_robot(case_id, kind, payload)
+
         try:
-            robot = await self.robot.ensure()
-            for step, coro_f, args in (
-                    ("START_UP", robot.start_up, ()),
-                    ("CALIBRATION", robot.calibrate_from_registration, (patient_T_fid, self.design.base_T_fid)),
-            ):
-                self._log_robot(case_id, "command_sent", {"command": step, "plan_id": plan_id})
-                s = await coro_f(*args)
-                self._log_robot(case_id, "robot_status", {"command": step, **st(s)})
-            step = "TARGETING"
-            self._log_robot(case_id, "command_sent", {"command": step, "plan_id": plan_id,
-                                                      "patient_T_target": patient_T_target.tolist()})
-            tgt = await robot.set_target(patient_T_target)
-            self._log_robot(case_id, "robot_status", {"command": step, **st(tgt.status),
-                                                      "reachable_target": np.asarray(tgt.reachable_T).tolist()})
-            # the robot must reach the planned target itself, not a nearby one
-            RT = np.asarray(tgt.reachable_T, float)
-            dev = float(np.linalg.norm(RT[:3, 3] - patient_T_target[:3, 3]))
-            ang = float(np.degrees(np.arccos(np.clip(RT[:3, 2] @ patient_T_target[:3, 2], -1.0, 1.0))))
-            if dev > 0.5 or ang > 0.5:
-                raise UnreachableError(f"the robot would reach the target only within {dev:.2f} mm and {ang:.2f} deg "
-                                       "of the plan (limits 0.5 mm, 0.5 deg); not moving")
-            step = "MOVE_TO_TARGET"
-            self._log_robot(case_id, "command_sent", {"command": step, "plan_id": plan_id})
-            self.robot_state["moving"] = True
-            self._emit("robot", **self.robot_status())
-            s = await robot.move_to_target()
-            self.robot_state["moving"] = False
-            pos = robot.position
-            self._log_robot(case_id, "robot_status", {"command": step, **st(s),
-                                                      "patient_T_guide": None if pos is None else np.asarray(pos).tolist(),
-                                                      "joints": _joints_json(robot.joints)})
-            self.robot_state.update(patient_T_guide=None if pos is None else np.asarray(pos).tolist(),
-                                    joints=_joints_json(robot.joints))
-            out = {"ok": True, "plan_id": plan_id,
-                   "patient_T_guide": None if pos is None else np.asarray(pos).tolist()}
+            client = self.robot.client_or_raise()
+            out = await run_move(client, plan=plan, patient_T_fid=patient_T_fid, base_T_fid=self.design.base_T_fid,
+                                 geometry=self.geometry, permit=self._permit(case_id, plan["digest"], estop0),
+                                 log_event=log_event)
+            self.robot_state.update(moving=False, patient_T_guide=out["patient_T_guide"])
+            out = {"ok": True, "plan_id": plan["plan_id"], **out}
             try:
-                self.workflow.apply(case_id, "move_done", {"plan_id": plan_id}, actor="robot",
+                self.workflow.apply(case_id, "move_done", {"plan_id": plan["plan_id"]}, actor="robot",
                                     data={"position": out})
             except TransitionError as e:  # e.g. emergency stop meanwhile: leave the phase alone
                 self._log_robot(case_id, "alarm", {"what": "move finished but the case has moved on", "why": str(e)})
@@ -659,33 +469,35 @@ class Navigator:
             return out
         except (CtbotError, OSError, asyncio.TimeoutError) as e:
             self.robot_state["moving"] = False
-            why = f"{step}: {e}"
-            log.error("move failed: %s", why)
-            self._log_robot(case_id, "alarm", {"what": "move failed", "step": step, "why": str(e),
+            what = "move aborted before a command left" if isinstance(e, MoveAborted) else "move failed"
+            log.error("%s: %s: %s", what, step[0], e)
+            self._log_robot(case_id, "alarm", {"what": what, "step": step[0], "why": str(e),
                                                "code": getattr(e, "code", None), "subcode": getattr(e, "subcode", None)})
             try:
                 if self.store.case(case_id)["phase"] == "positioning":
-                    self.workflow.apply(case_id, "move_failed", {"step": step, "reason": str(e)}, actor="robot")
-            except TransitionError:
-                pass
+                    self.workflow.apply(case_id, "move_failed", {"step": step[0], "reason": str(e)}, actor="robot")
+            except (TransitionError, ConflictError) as e2:
+                log.warning("move_failed not applied: %s", e2)
             self._emit("phase", case_id=case_id, phase=self.store.case(case_id)["phase"])
             self._emit("robot", **self.robot_status())
-            return {"ok": False, "reason": why}
+            return {"ok": False, "reason": f"{step[0]}: {e}"}
 
     def emergency_stop(self, case_id: str | None = None, *, actor: str = "operator") -> dict:
         """Stop the robot now and latch it; put the case in ``emergency_stop``.
 
-        The EMERGENCY command is sent first (before anything is written), then the
-        transition and the robot's answer are logged. Works in every phase, with or
-        without a case, with or without a robot link (then it is logged as an alarm).
+        The e-stop epoch is bumped first (no further command of a running move can leave),
+        then EMERGENCY is sent, bypassing every lock; then the transition and the robot's
+        answer are logged. Works in every phase, with or without a case, with or without a
+        robot link (then it is logged as an alarm and sent again on reconnection).
         """
+        with self._lock:
+            self.estop_epoch += 1
+            self.estop_latched = True
+            self.estop_unacknowledged = self.robot is not None
         fut = None
         if self.robot is not None:
             async def _estop():
-                client = self.robot.client
-                if client is None or client.failure is not None:
-                    client = await self.robot.ensure()
-                return await client.emergency()
+                return await self.robot.client_or_raise().emergency()
 
             fut = self.robot.submit(_estop())
         case_id = case_id or (self.active_case() or {}).get("id")
@@ -697,35 +509,72 @@ class Navigator:
             self.store.append_event(None, "emergency_stop", {"by": actor}, actor)
         if fut is not None:
             try:
-                s = fut.result(timeout=5.0)
-                ans = {"device": s.device_name, "code": int(s.code), "subcode": int(s.subcode),
-                       "status": s.status_string}
+                s = fut.result(timeout=2.0)
+                self.estop_unacknowledged = False
+                ans = _status_json(s)
                 self.store.append_event(case_id, "robot_status", {"command": "EMERGENCY", **ans}, "robot")
                 out["robot"] = ans
             except Exception as e:  # noqa: BLE001 - report, never hide
                 self.store.append_event(case_id, "alarm", {"what": "emergency stop not acknowledged by the robot",
-                                                           "why": str(e)}, "navigator")
-                out["robot_error"] = str(e)
+                                                           "why": str(e) or type(e).__name__,
+                                                           "action": "sent again first on the next connection"},
+                                        "navigator")
+                out["robot_error"] = str(e) or type(e).__name__
         else:
             self.store.append_event(case_id, "alarm", {"what": "emergency stop with no robot configured"}, "navigator")
         self.robot_state["moving"] = False
+        if case_id:
+            self.invalidate(case_id, "emergency stop", actor)
         self._emit("phase", case_id=case_id, phase=out.get("phase"), emergency=True)
+        self._emit("robot", **self.robot_status())
+        return out
+
+    def release_robot(self, *, actor: str = "operator", case_id: str | None = None) -> dict:
+        """The operator releases a latched stop: START_UP, logged. The only path that sends it after a stop."""
+        if self._move_future is not None and not self._move_future.done():
+            raise StateError("a move is running: stop it first")
+        case_id = case_id or (self.active_case() or {}).get("id")
+        out: dict[str, Any] = {"case_id": case_id}
+        if self.robot is not None:
+            if self.estop_unacknowledged:
+                raise RobotFault("the robot has not acknowledged the emergency stop yet: it cannot be released")
+
+            async def _release():
+                return await self.robot.client_or_raise().start_up()
+
+            try:
+                s = self.robot.call(_release(), timeout=10.0)
+            except CtbotError as e:
+                raise RobotFault(f"the robot could not be released: {e}") from None
+            out["robot"] = _status_json(s)
+        with self._lock:
+            self.estop_latched = False
+        self.store.append_event(case_id, "robot_released", {"by": actor, **out}, actor)
         self._emit("robot", **self.robot_status())
         return out
 
     def operator_event(self, case_id: str, event: str, *, actor: str = "operator", payload: dict | None = None,
                        expected_version: int | None = None) -> dict:
-        """Apply a plain operator event (begin_scan, cancel, begin_control, accept, replan, reset, close)."""
+        """Apply a plain operator event (begin_scan, cancel, begin_control, accept, replan, reset, close).
+
+        ``reset`` (after an emergency stop) first releases the robot (:meth:`release_robot`):
+        if that fails nothing changes.
+        """
         if event not in ("begin_scan", "cancel", "begin_control", "accept", "replan", "reset", "close"):
             raise InputError(f"event {event!r} cannot be sent this way; use the dedicated endpoint")
+        case = self.store.case(check_case_id(case_id))
         data = None
         if event == "reset":
-            data = {"registration": None, "plan": None}  # a new registration scan is required
+            if case["phase"] != "emergency_stop":
+                raise TransitionError(f"reset is for a case in emergency_stop; the case is in {case['phase']!r}")
+            self.release_robot(actor=actor, case_id=case_id)
+            data = {"registration": None, "plan": None, "registration_alert": None}  # a new scan is required
         if event == "replan":
             data = {"plan": None}
-        if event == "cancel" and self.robot is not None and self.robot.client is not None:
+        if event == "cancel" and self.robot is not None and self.robot.connected:
             self.robot.submit(self.robot.client.stop())
         case, ev = self.workflow.apply(case_id, event, payload, actor=actor, data=data,
                                        expected_version=expected_version)
+        self.invalidate(case_id, f"operator event {event}", actor)
         self._emit("phase", case_id=case_id, phase=case["phase"])
         return case

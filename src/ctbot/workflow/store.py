@@ -52,7 +52,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
 
-from ctbot.errors import CtbotError, InputError
+from ctbot.errors import CtbotError, InputError, NotFoundError, StateError
 
 __all__ = ["CaseStore", "StoreError", "ConflictError", "UID_RE", "CASE_ID_RE", "check_uid", "check_case_id",
            "fsync_dir"]
@@ -112,7 +112,14 @@ class StoreError(CtbotError):
     """The case store cannot do what was asked (disk, database, integrity)."""
 
 
-class ConflictError(InputError):
+def _check_phase(phase: str) -> None:
+    from ctbot.workflow.machine import PHASES
+
+    if phase not in PHASES:
+        raise InputError(f"unknown phase {phase!r}: the store keeps only {', '.join(PHASES)}")
+
+
+class ConflictError(StateError):
     """A write conflicts with what is stored (same SOP Instance UID, other content; stale version)."""
 
 
@@ -270,6 +277,7 @@ class CaseStore:
 
     def create_case(self, label: str = "", phase: str = "setup", actor: str = "system") -> dict:
         """Create a case in ``phase`` and log ``case_created``; returns the case row."""
+        _check_phase(phase)
         label = str(label)[:200]
         now = time.time()
         cid = "c" + time.strftime("%Y%m%d-%H%M%S", time.gmtime(now)) + "-" + secrets.token_hex(3)
@@ -287,7 +295,7 @@ class CaseStore:
         with self._lock:
             row = self._db.execute("SELECT * FROM cases WHERE id=?", (case_id,)).fetchone()
         if row is None:
-            raise InputError(f"no case {case_id!r} in the store")
+            raise NotFoundError(f"no case {case_id!r} in the store")
         d = dict(row)
         d["data"] = json.loads(d["data"])
         d["closed"] = bool(d["closed"])
@@ -325,12 +333,13 @@ class CaseStore:
                         closed=None, event=None):
         row = db.execute("SELECT version, data FROM cases WHERE id=?", (case_id,)).fetchone()
         if row is None:
-            raise InputError(f"no case {case_id!r} in the store")
+            raise NotFoundError(f"no case {case_id!r} in the store")
         if expected_version is not None and int(expected_version) != row["version"]:
             raise ConflictError(f"case {case_id} changed meanwhile (version {row['version']}, "
                                 f"the request was made at version {expected_version}); reload and retry")
         sets, vals = ["version=version+1"], []
         if phase is not None:
+            _check_phase(phase)
             sets.append("phase=?")
             vals.append(phase)
         if data is not None:
@@ -428,7 +437,7 @@ class CaseStore:
         if row is None:
             if missing_ok:
                 return None
-            raise InputError(f"no instance {sop_uid} in the store")
+            raise NotFoundError(f"no instance {sop_uid} in the store")
         return dict(row)
 
     def instances(self, case_id: str) -> list[dict]:

@@ -1,0 +1,298 @@
+"""The intake: every image the scanner sends, from the SCP to a registration result in the case.
+
+:meth:`Intake.receive` (called by the DICOM SCP, one thread per association) routes the
+instance to a case, stores it durably (it returns only when the file is on disk: the SCP
+may then acknowledge it) and queues it. One worker thread registers each queued slice
+(or, for a control scan, measures the needle) and applies the consequence to the
+workflow in the *same* transaction as the result, through the state machine
+(:meth:`~ctbot.workflow.machine.Workflow.update_for`). On start every stored instance
+with no result yet is queued again: an acknowledged slice is never lost.
+
+Routing: an image of a study already bound to an open case goes to that case; otherwise
+to the active (newest open) case if it has no study yet; otherwise a new case is opened.
+An image that arrives while its case is in ``insertion`` or ``control_scan`` is a control
+scan; otherwise a registration scan.
+
+Registration consequences, in ``setup`` / ``registration_scan`` / ``planning``:
+
+- an ``ok`` slice that is better than the case's registration (another series: the
+  newer scan wins; the same series: more rods, then a smaller predicted error) becomes the
+  case's registration; a plan made on the old one is void;
+- a failed slice of a *newer series* than the registration the operator is planning on
+  raises a **registration alert** (its reason): motion is blocked until the operator has
+  seen it and chosen (keep the current registration, or rescan). Failed slices of the
+  registration's own series are normal (slices that miss the fiducial) and change nothing.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from typing import Callable
+
+from ctbot.errors import CtbotError
+from ctbot.transforms import as_rigid
+from ctbot.workflow.machine import TransitionError, Workflow, retry_on_conflict
+from ctbot.workflow.store import ConflictError
+
+__all__ = ["Intake", "registration_summary", "REG_PHASES", "CONTROL_PHASES"]
+
+log = logging.getLogger(__name__)
+
+REG_PHASES = ("setup", "registration_scan", "planning")
+CONTROL_PHASES = ("insertion", "control_scan")
+
+
+def registration_summary(sop_uid: str, series_uid: str | None, frame: int, result: dict) -> dict:
+    """The part of a registration result kept in the case (what planning needs)."""
+    keys = ("status", "reason", "patient_T_fid", "pose_covariance", "rms_residual_mm", "rms_residual_px",
+            "n_rods", "rods_expected", "predicted_tre_mm")
+    out = {k: result.get(k) for k in keys}
+    if out.get("patient_T_fid") is not None:
+        # the registration's JSON keeps full precision: a pose that is not rigid is an error, not rounding
+        out["patient_T_fid"] = as_rigid(out["patient_T_fid"], "patient_T_fid").tolist()
+    out.update(sop_instance_uid=sop_uid, series_instance_uid=series_uid, frame=frame)
+    return out
+
+
+def _better(new: dict, old: dict | None) -> bool:
+    """Whether registration ``new`` should replace the case's current ``old`` one."""
+    if old is None:
+        return True
+    if new.get("series_instance_uid") != old.get("series_instance_uid"):
+        return True  # a newer series (the robot or patient may have moved): the latest wins
+    kn, ko = new.get("n_rods") or 0, old.get("n_rods") or 0
+    if kn != ko:
+        return kn > ko
+    tn, to = new.get("predicted_tre_mm"), old.get("predicted_tre_mm")
+    if tn is not None and to is not None:
+        return tn < to
+    return False
+
+
+class Intake:
+    """Route, store, queue and register incoming instances (see the module docstring).
+
+    Parameters
+    ----------
+    store : CaseStore
+    design : Design
+    register : callable(path, design) -> list[dict]
+        One result dict per frame.
+    measure : callable(path, case) -> dict
+        The control-scan measurement.
+    emit : callable(type, **payload)
+        Live updates.
+    on_pose_change : callable(case_id, reason)
+        Called after a change that voids the operator's confirmations (a new registration,
+        a registration alert).
+    """
+
+    def __init__(self, store, design, *, register: Callable, measure: Callable, emit: Callable,
+                 on_pose_change: Callable[[str, str], None]):
+        self.store = store
+        self.workflow = Workflow(store)
+        self.design = design
+        self._register = register
+        self._measure = measure
+        self._emit = emit
+        self._on_pose_change = on_pose_change
+        self._route_lock = threading.Lock()
+        self._study_case: dict[str, str] = {}  # StudyInstanceUID -> case id (a cache of the store's binding)
+        self._queue: queue.Queue = queue.Queue()
+        self._pending = 0
+        self._pending_cv = threading.Condition()
+        self._worker: threading.Thread | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> int:
+        """Queue every stored instance without a result and start the worker; returns how many."""
+        todo = self.store.unregistered()
+        for inst in todo:
+            self._enqueue(inst["sop_uid"])
+        if todo:
+            log.info("resuming: %d stored instance(s) had no result yet, queued again", len(todo))
+        self._worker = threading.Thread(target=self._work, name="registration-worker", daemon=True)
+        self._worker.start()
+        return len(todo)
+
+    def close(self) -> None:
+        self._queue.put(None)
+        if self._worker is not None:
+            self._worker.join(timeout=10.0)
+
+    def wait_idle(self, timeout: float = 60.0) -> bool:
+        end = time.monotonic() + timeout
+        with self._pending_cv:
+            while self._pending > 0:
+                left = end - time.monotonic()
+                if left <= 0:
+                    return False
+                self._pending_cv.wait(left)
+        return True
+
+    # ------------------------------------------------------------------ routing and storage
+
+    def _route(self, study_uid: str | None) -> dict:
+        with self._route_lock:
+            cid = self._study_case.get(study_uid) if study_uid else None
+            if cid is not None:
+                c = self.store.case(cid)
+                if not c["closed"]:
+                    return c
+            cases = [c for c in self.store.cases() if not c["closed"]]
+            if study_uid:
+                for c in cases:
+                    if c["study_uid"] == study_uid:
+                        self._study_case[study_uid] = c["id"]
+                        return c
+            if cases and not cases[0]["study_uid"]:
+                c = cases[0]
+                if study_uid:
+                    c, _ = self.store.update_case(c["id"], expected_version=None, study_uid=study_uid,
+                                                  event=("study_bound", {"study_instance_uid": study_uid}, "scp"))
+                    self._study_case[study_uid] = c["id"]
+                return c
+            c = self.store.create_case(label=f"study {study_uid}" if study_uid else "", actor="scp")
+            if study_uid:
+                c, _ = self.store.update_case(c["id"], expected_version=None, study_uid=study_uid,
+                                              event=("study_bound", {"study_instance_uid": study_uid}, "scp"))
+                self._study_case[study_uid] = c["id"]
+            self._emit("case", case_id=c["id"], phase=c["phase"])
+            return c
+
+    def receive(self, data: bytes, *, sop_uid: str, sop_class_uid: str, study_uid: str | None = None,
+                series_uid: str | None = None, instance_number: int | None = None,
+                calling_ae: str | None = None) -> dict:
+        """Store one received instance durably and queue it; returns the instance row."""
+        case = self._route(study_uid)
+        role = "control" if case["phase"] in CONTROL_PHASES else "registration"
+        inst, is_new = self.store.put_instance(case["id"], data, sop_uid=sop_uid, sop_class_uid=sop_class_uid,
+                                               study_uid=study_uid, series_uid=series_uid,
+                                               instance_number=instance_number, calling_ae=calling_ae, role=role)
+        if is_new:
+            if case["phase"] == "setup":
+                try:
+                    self.workflow.apply(case["id"], "begin_scan", {"reason": "first image received"}, actor="scp")
+                except (TransitionError, ConflictError) as e:  # another image began it meanwhile
+                    log.debug("begin_scan not applied: %s", e)
+            self._enqueue(inst["sop_uid"])
+            self._emit("image", case_id=inst["case_id"], sop_instance_uid=inst["sop_uid"], role=role,
+                       seq=inst["seq"], series_instance_uid=series_uid)
+        return inst
+
+    def _enqueue(self, sop_uid: str) -> None:
+        with self._pending_cv:
+            self._pending += 1
+        self._queue.put(sop_uid)
+
+    # ------------------------------------------------------------------ the worker
+
+    def _work(self) -> None:
+        while True:
+            sop = self._queue.get()
+            if sop is None:
+                return
+            try:
+                self._process(sop)
+            except Exception as e:  # noqa: BLE001 - keep the worker alive; the instance stays queued on disk
+                log.exception("processing instance %s failed", sop)
+                try:
+                    inst = self.store.instance(sop)
+                    self.store.put_registration(sop, {"status": "failed", "reason": f"internal error: {e}",
+                                                      "frames": []})
+                    self._emit("registration", case_id=inst["case_id"], sop_instance_uid=sop, status="failed")
+                except Exception:  # noqa: BLE001
+                    log.exception("cannot record the failure of %s", sop)
+            finally:
+                with self._pending_cv:
+                    self._pending -= 1
+                    self._pending_cv.notify_all()
+
+    def _process(self, sop_uid: str) -> None:
+        inst = self.store.instance(sop_uid)
+        path = self.store.instance_path(sop_uid)
+        if inst["role"] == "control":
+            self._process_control(inst, path)
+            return
+        try:
+            frames = self._register(path, self.design)
+        except CtbotError as e:
+            frames = [{"status": "failed", "reason": str(e)}]
+        best_i = None
+        for i, fr in enumerate(frames):
+            if fr.get("status") == "ok":
+                cand = registration_summary(sop_uid, inst["series_uid"], i, fr)
+                if best_i is None or _better(cand, registration_summary(sop_uid, inst["series_uid"], best_i,
+                                                                        frames[best_i])):
+                    best_i = i
+        status = "ok" if best_i is not None else (frames[0].get("status", "failed") if frames else "failed")
+        reason = None if best_i is not None else "; ".join(sorted({str(f.get("reason")) for f in frames})) or None
+        result = {"status": status, "frames": frames}
+        ev_summary = {"sop_instance_uid": sop_uid, "status": status,
+                      "frames": [{"status": f.get("status"), "reason": f.get("reason"), "n_rods": f.get("n_rods"),
+                                  "rms_residual_px": f.get("rms_residual_px"),
+                                  "predicted_tre_mm": f.get("predicted_tre_mm"),
+                                  "patient_T_fid": f.get("patient_T_fid")} for f in frames]}
+
+        def decide_and_store() -> str | None:
+            case = self.store.case(inst["case_id"])
+            update, outcome = None, None
+            if case["phase"] in REG_PHASES and not case["closed"]:
+                cur = case["data"].get("registration")
+                if best_i is not None:
+                    cand = registration_summary(sop_uid, inst["series_uid"], best_i, frames[best_i])
+                    if _better(cand, cur):
+                        data = {"registration": cand, "registration_alert": None}
+                        note = {}
+                        if case["data"].get("plan"):
+                            data["plan"] = None  # the pose changed: the operator must plan (and confirm) again
+                            note = {"plan_invalidated": True}
+                        update = self.workflow.update_for(case, "registered", {"sop_instance_uid": sop_uid,
+                                                                               "frame": best_i, **note},
+                                                          actor="registration", data=data)
+                        outcome = "a new registration replaced the one the plan was made on"
+                elif (case["phase"] == "planning" and cur is not None
+                      and inst["series_uid"] != cur.get("series_instance_uid")
+                      and (case["data"].get("registration_alert") or {}).get("series_instance_uid")
+                      != inst["series_uid"]):
+                    alert = {"sop_instance_uid": sop_uid, "series_instance_uid": inst["series_uid"],
+                             "seq": inst["seq"], "reason": reason, "ts": time.time()}
+                    update = self.workflow.update_for(case, "registration_failed", {"sop_instance_uid": sop_uid,
+                                                                                    "reason": reason},
+                                                      actor="registration", data={"registration_alert": alert})
+                    outcome = f"a newer registration scan failed: {reason}"
+            self.store.put_registration(sop_uid, result, summary=ev_summary, case_update=update)
+            return outcome
+
+        outcome = retry_on_conflict(decide_and_store, f"registration of {sop_uid}")
+        if outcome:
+            self._on_pose_change(inst["case_id"], outcome)
+        self._emit("registration", case_id=inst["case_id"], sop_instance_uid=sop_uid, status=status,
+                   applied=bool(outcome and best_i is not None), alert=bool(outcome and best_i is None),
+                   seq=inst["seq"])
+
+    def _process_control(self, inst: dict, path) -> None:
+        case = self.store.case(inst["case_id"])
+        try:
+            m = self._measure(path, case)
+        except CtbotError as e:
+            m = {"status": "failed", "reason": str(e)}
+        m = {**m, "sop_instance_uid": inst["sop_uid"]}
+        result = {"status": m.get("status", "failed"), "control": m, "frames": []}
+
+        def decide_and_store() -> None:
+            case = self.store.case(inst["case_id"])
+            update = None
+            if m.get("status") == "ok" and case["phase"] in CONTROL_PHASES:
+                update = self.workflow.update_for(case, "control_measured", m, actor="registration",
+                                                  data={"control": m})
+            self.store.put_registration(inst["sop_uid"], result,
+                                        summary={"sop_instance_uid": inst["sop_uid"], "status": result["status"],
+                                                 "control": m}, case_update=update)
+
+        retry_on_conflict(decide_and_store, f"control measurement of {inst['sop_uid']}")
+        self._emit("control", case_id=inst["case_id"], sop_instance_uid=inst["sop_uid"], result=m)
