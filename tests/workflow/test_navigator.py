@@ -8,35 +8,11 @@ import time
 import numpy as np
 import pytest
 
-from ctbot.cli.demo import SCAN, scene
+from ctbot.cli.demo import scene
 from ctbot.errors import RobotFault
 from ctbot.workflow.machine import TransitionError
 from ctbot.workflow.navigator import Navigator
 from ctbot.workflow.store import CaseStore
-
-
-def _series(tmp_path, seed, n=3, name="s"):
-    from ctbot.imaging.dicom_write import write_series
-    from ctbot.imaging.simulate import simulate_series
-
-    sc = scene(seed)
-    vol = simulate_series(sc["design"], sc["patient_T_fid"], n_slices=n, spacing_mm=1.0, seed=seed, supersample=2,
-                          patient_T_slice=sc["patient_T_slice"], **SCAN)
-    return sc, write_series(vol, tmp_path / f"{name}{seed}", sidecar=False)
-
-
-def _receive(nav, path):
-    from pydicom import dcmread
-
-    ds = dcmread(path, stop_before_pixels=True)
-    return nav.receive_instance(path.read_bytes(), sop_uid=ds.SOPInstanceUID, sop_class_uid=ds.SOPClassUID,
-                                study_uid=ds.StudyInstanceUID, series_uid=ds.SeriesInstanceUID,
-                                instance_number=int(ds.InstanceNumber), calling_ae="TEST")
-
-
-def _plan_points(sc):
-    T = sc["patient_T_fid"] @ np.linalg.inv(sc["design"].base_T_fid)
-    return sc["entry"].tolist(), sc["target"].tolist(), T
 
 
 @pytest.fixture
@@ -49,23 +25,23 @@ def nav(tmp_path):
     store.close()
 
 
-def test_routing_by_study(nav, tmp_path):
-    _, a = _series(tmp_path, 3, n=2)
-    _, b = _series(tmp_path, 5, n=1)
-    i1 = _receive(nav, a[0])
-    i2 = _receive(nav, b[0])
-    i3 = _receive(nav, a[1])
+def test_routing_by_study(nav, tmp_path, wf):
+    _, a = wf.series(tmp_path, 3, n=2)
+    _, b = wf.series(tmp_path, 5, n=1)
+    i1 = wf.receive(nav, a[0])
+    i2 = wf.receive(nav, b[0])
+    i3 = wf.receive(nav, a[1])
     assert i1["case_id"] == i3["case_id"] != i2["case_id"]
     assert nav.wait_idle(30)
     assert nav.store.case(i1["case_id"])["phase"] == "planning"
 
 
-def test_a_new_registration_clears_the_plan(nav, tmp_path):
-    sc, a = _series(tmp_path, 3, n=2)
-    _receive(nav, a[0])
+def test_a_new_registration_clears_the_plan(nav, tmp_path, wf):
+    sc, a = wf.series(tmp_path, 3, n=2)
+    wf.receive(nav, a[0])
     nav.wait_idle(30)
     cid = nav.active_case()["id"]
-    e, t, _ = _plan_points(sc)
+    e, t, _ = wf.plan_points(sc)
     plan = nav.plan(cid, e, t)
     assert plan["status"] == "ok"
     # a rescan: a new series of the same study (the same slice, new UIDs)
@@ -77,7 +53,7 @@ def test_a_new_registration_clears_the_plan(nav, tmp_path):
     ds.file_meta.MediaStorageSOPInstanceUID = ds.SOPInstanceUID
     p = tmp_path / "rescan.dcm"
     ds.save_as(p)
-    _receive(nav, p)
+    wf.receive(nav, p)
     nav.wait_idle(30)
     case = nav.store.case(cid)
     assert case["data"]["registration"]["sop_instance_uid"] == str(ds.SOPInstanceUID)
@@ -86,18 +62,18 @@ def test_a_new_registration_clears_the_plan(nav, tmp_path):
     assert len(tr) == 1
 
 
-def test_confirm_without_a_robot_is_refused_and_nothing_changes(nav, tmp_path):
-    sc, a = _series(tmp_path, 3, n=1)
-    _receive(nav, a[0])
+def test_confirm_without_a_robot_is_refused_and_nothing_changes(nav, tmp_path, wf):
+    sc, a = wf.series(tmp_path, 3, n=1)
+    wf.receive(nav, a[0])
     nav.wait_idle(30)
     cid = nav.active_case()["id"]
-    plan = nav.plan(cid, *_plan_points(sc)[:2])
+    plan = nav.plan(cid, *wf.plan_points(sc)[:2])
     with pytest.raises(RobotFault, match="no robot is configured"):
         nav.confirm_move(cid, plan["digest"], nav.confirm_epoch(cid))
     assert nav.store.case(cid)["phase"] == "planning"
 
 
-def test_registration_crash_is_recorded_not_lost(tmp_path):
+def test_registration_crash_is_recorded_not_lost(tmp_path, wf):
     store = CaseStore(tmp_path / "st")
     calls = []
 
@@ -105,11 +81,11 @@ def test_registration_crash_is_recorded_not_lost(tmp_path):
         calls.append(path)
         raise ZeroDivisionError("boom")
 
-    sc, a = _series(tmp_path, 3, n=2)
+    sc, a = wf.series(tmp_path, 3, n=2)
     nav = Navigator(store, sc["design"], register=broken).start()
     try:
         for p in a:
-            _receive(nav, p)
+            wf.receive(nav, p)
         assert nav.wait_idle(30)
         cid = nav.active_case()["id"]
         regs = store.registrations(cid)
@@ -120,14 +96,14 @@ def test_registration_crash_is_recorded_not_lost(tmp_path):
         store.close()
 
 
-def test_restart_during_a_move_raises_an_alarm_and_does_not_move(tmp_path):
+def test_restart_during_a_move_raises_an_alarm_and_does_not_move(tmp_path, wf):
     store = CaseStore(tmp_path / "st")
-    sc, a = _series(tmp_path, 3, n=1)
+    sc, a = wf.series(tmp_path, 3, n=1)
     nav = Navigator(store, sc["design"]).start()
-    _receive(nav, a[0])
+    wf.receive(nav, a[0])
     nav.wait_idle(30)
     cid = nav.active_case()["id"]
-    nav.plan(cid, *_plan_points(sc)[:2])
+    nav.plan(cid, *wf.plan_points(sc)[:2])
     nav.workflow.apply(cid, "confirm_move", actor="operator")  # as if the process died right after
     nav.close()
     nav2 = Navigator(store, sc["design"]).start()
@@ -145,7 +121,7 @@ def test_restart_during_a_move_raises_an_alarm_and_does_not_move(tmp_path):
         store.close()
 
 
-def test_robot_unreachable_link_fails_the_move_safely(tmp_path):
+def test_robot_unreachable_link_fails_the_move_safely(tmp_path, wf):
     import socket
 
     s = socket.socket()
@@ -159,13 +135,13 @@ def test_robot_unreachable_link_fails_the_move_safely(tmp_path):
         return await RobotClient.connect("127.0.0.1", port, connect_timeout_s=1.0)
 
     store = CaseStore(tmp_path / "st")
-    sc, a = _series(tmp_path, 3, n=1)
+    sc, a = wf.series(tmp_path, 3, n=1)
     nav = Navigator(store, sc["design"], robot_connect=connect).start()
     try:
-        _receive(nav, a[0])
+        wf.receive(nav, a[0])
         nav.wait_idle(30)
         cid = nav.active_case()["id"]
-        plan = nav.plan(cid, *_plan_points(sc)[:2])
+        plan = nav.plan(cid, *wf.plan_points(sc)[:2])
         # the link is down: the robot's state is unknown, the confirmation itself is refused
         assert nav.robot_status()["state"] == "unknown" and nav.robot_status()["moving"] is None
         with pytest.raises(RobotFault, match="the robot link is down"):
@@ -179,7 +155,7 @@ def test_robot_unreachable_link_fails_the_move_safely(tmp_path):
         store.close()
 
 
-def test_emergency_stop_during_the_move_latches_the_simulator(tmp_path):
+def test_emergency_stop_during_the_move_latches_the_simulator(tmp_path, wf):
     from ctbot.cli.procs import ChildProcess
 
     sim = ChildProcess(["robot-sim", "--port", "0"], r"listening on ([\d.]+):(\d+)")
@@ -191,13 +167,13 @@ def test_emergency_stop_during_the_move_latches_the_simulator(tmp_path):
         return await RobotClient.connect(host, port)
 
     store = CaseStore(tmp_path / "st")
-    sc, a = _series(tmp_path, 3, n=1)
+    sc, a = wf.series(tmp_path, 3, n=1)
     nav = Navigator(store, sc["design"], robot_connect=connect).start()
     try:
-        _receive(nav, a[0])
+        wf.receive(nav, a[0])
         nav.wait_idle(30)
         cid = nav.active_case()["id"]
-        plan = nav.plan(cid, *_plan_points(sc)[:2])
+        plan = nav.plan(cid, *wf.plan_points(sc)[:2])
         fut = nav.confirm_move(cid, plan["digest"], nav.confirm_epoch(cid))
         end = time.monotonic() + 10
         while not any(e["payload"].get("command") == "MOVE_TO_TARGET"
