@@ -112,7 +112,17 @@ def test_igtl_over_a_real_socket(rigid):
     msgs = igtl.MessageReader().feed(bytes(got))
     names = [m.device_name for m in msgs]
     assert names == ["ctbot_Registration", "ctbot_Guide", "ctbot_Plan"]
-    np.testing.assert_allclose(msgs[0].matrix, LPS_TO_RAS @ P_F @ LPS_TO_RAS, atol=1e-4)  # float32 on the wire
+    # CONVENTIONS.md: ras_T_fid = F @ lps_T_fid (as the robot link's CLB_/TGT_): a point of the fiducial
+    # lands at the RAS of its patient position (F @ T @ F would not: it mirrors the model)
+    np.testing.assert_allclose(msgs[0].matrix, LPS_TO_RAS @ P_F, atol=1e-4)  # float32 on the wire
+    p_fid = np.array([10.0, 20.0, 30.0, 1.0])
+    np.testing.assert_allclose(msgs[0].matrix @ p_fid, LPS_TO_RAS @ (P_F @ p_fid), atol=1e-3)
+    np.testing.assert_allclose(msgs[1].matrix[:3, 3], (LPS_TO_RAS @ plan.patient_T_guide)[:3, 3], atol=1e-3)
+    # the robot link (BRP TGT_/CURRENT_POSITION) and `ctbot plan --igtl` put the same pose on the wire
+    from ctbot.net import brp
+
+    np.testing.assert_array_equal(brp.transform_message("CURRENT_POSITION", plan.patient_T_guide).matrix,
+                                  msgs[1].matrix)
     pts = {p.name: np.array(p.position) for p in msgs[2].points}
     np.testing.assert_allclose(pts["target"], [-5.0, -3.0, 80.0], atol=1e-5)  # RAS: x, y flipped
     with pytest.raises(igtl.ConnectionClosed, match="cannot send OpenIGTLink messages"):

@@ -19,10 +19,12 @@ file holds the *inverse*, ``fid_T_patient``, as an ``AffineTransform_double_3_3`
 numbers, "selected", "locked", "visibility", "positionStatus": "defined"}]}]}``. ctbot
 writes positions in LPS (``coordinateSystem: "LPS"``), which Slicer converts on load.
 
-**OpenIGTLink.** The registration as a TRANSFORM message (``patient_T_fid`` converted to
-RAS — Slicer's OpenIGTLinkIF expects RAS, the convention of the OpenIGTLink community),
-and the plan as a POINT message (entry, target; RAS too), over a real TCP socket with
-the project's codec (:mod:`ctbot.net.igtl`).
+**OpenIGTLink.** The registration as a TRANSFORM message and the plan as a POINT
+message (entry, target), in RAS — Slicer's OpenIGTLinkIF reads them so — with the one
+conversion every ctbot edge uses (:func:`ctbot.transforms.patient_to_wire`:
+``ras_T_fid = F @ lps_T_fid``, so a model in ``fid`` coordinates under the transform node
+lands on the rods, exactly as the robot link's ``CLB_``/``TGT_`` do), over a real TCP
+socket with the project's codec (:mod:`ctbot.net.igtl`).
 
 Examples
 --------
@@ -44,17 +46,15 @@ from pathlib import Path
 import numpy as np
 
 from ctbot.errors import InputError
-from ctbot.transforms import as_rigid
+from ctbot.transforms import LPS_TO_RAS, as_rigid, patient_to_wire
 
 __all__ = ["MARKUPS_SCHEMA", "LPS_TO_RAS", "write_itk_transform", "read_itk_transform", "markups_document",
-           "plan_markups", "spots_markups", "write_markups", "lps_to_ras_transform", "igtl_messages_for_plan",
-           "send_igtl"]
+           "plan_markups", "spots_markups", "write_markups", "igtl_messages_for_plan", "send_igtl"]
 
 log = logging.getLogger(__name__)
 
 MARKUPS_SCHEMA = ("https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/"
                   "Resources/Schema/markups-schema-v1.0.3.json#")
-LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
 
 
 def write_itk_transform(path, patient_T_fid) -> None:
@@ -167,11 +167,6 @@ def write_markups(path, markups: list[dict]) -> None:
     log.info("wrote markups %s", path)
 
 
-def lps_to_ras_transform(T_lps) -> np.ndarray:
-    """Express a transform between two LPS frames in RAS on both sides: ``C T C`` (C = diag(-1, -1, 1))."""
-    return LPS_TO_RAS @ np.asarray(T_lps, float) @ LPS_TO_RAS
-
-
 def igtl_messages_for_plan(patient_T_fid, plan=None, *, device_prefix: str = "ctbot") -> list:
     """OpenIGTLink messages for Slicer: the registration (TRANSFORM) and the plan (POINT), in RAS.
 
@@ -182,11 +177,11 @@ def igtl_messages_for_plan(patient_T_fid, plan=None, *, device_prefix: str = "ct
     from ctbot.net import igtl
 
     T = as_rigid(patient_T_fid, "patient_T_fid")
-    msgs = [igtl.TransformMessage(device_name=f"{device_prefix}_Registration", matrix=lps_to_ras_transform(T))]
+    msgs = [igtl.TransformMessage(device_name=f"{device_prefix}_Registration", matrix=patient_to_wire(T, "RAS"))]
     if plan is not None:
         if np.all(np.isfinite(plan.patient_T_guide)):
             msgs.append(igtl.TransformMessage(device_name=f"{device_prefix}_Guide",
-                                              matrix=lps_to_ras_transform(plan.patient_T_guide)))
+                                              matrix=patient_to_wire(plan.patient_T_guide, "RAS")))
         ras = lambda p: tuple(float(v) for v in (LPS_TO_RAS[:3, :3] @ p))  # noqa: E731
         els = [igtl.PointElement(name="entry", group="ctbot", rgba=(50, 230, 50, 255), position=ras(plan.entry_patient),
                                  diameter=3.0, owner=f"{device_prefix}_Registration"),
