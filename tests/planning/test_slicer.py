@@ -121,8 +121,10 @@ def test_igtl_over_a_real_socket(rigid):
     # the robot link (BRP TGT_/CURRENT_POSITION) and `ctbot plan --igtl` put the same pose on the wire
     from ctbot.net import brp
 
-    np.testing.assert_array_equal(brp.transform_message("CURRENT_POSITION", plan.patient_T_guide).matrix,
-                                  msgs[1].matrix)
+    same = brp.transform_message("ctbot_Guide", plan.patient_T_guide, timestamp=0.0)
+    sent = igtl_messages_for_plan(P_F, plan)[1]
+    sent.timestamp = 0.0
+    assert igtl.encode(same) == igtl.encode(sent)
     pts = {p.name: np.array(p.position) for p in msgs[2].points}
     np.testing.assert_allclose(pts["target"], [-5.0, -3.0, 80.0], atol=1e-5)  # RAS: x, y flipped
     with pytest.raises(igtl.ConnectionClosed, match="cannot send OpenIGTLink messages"):
