@@ -36,7 +36,7 @@ def case(servers):
 
 @pytest.mark.parametrize("method,path,body", [
     ("GET", "/api/cases", None), ("POST", "/api/cases", {"label": "x"}), ("GET", "/api/status", None),
-    ("POST", "/api/cases/c20240101-000000-abcdef/confirm", {"plan_id": "p1"}),
+    ("POST", "/api/cases/c20240101-000000-abcdef/confirm", {"digest": "0" * 64, "epoch": 1}),
     ("POST", "/api/cases/c20240101-000000-abcdef/plan", {"entry": {"patient": [0, 0, 0]}, "target": {"patient": [0, 0, 9]}}),
     ("POST", "/api/cases/c20240101-000000-abcdef/event/reset", None),
 ])
@@ -95,13 +95,31 @@ def test_confirm_needs_the_plan_the_operator_saw(servers, case):
     # an unreachable plan (direction 80 degrees off the base axis) is stored with its reason, cannot be confirmed
     bad = api("POST", f"/api/cases/{case}/plan", {"entry": {"patient": to_p([0, 0, 2])}, "target": {"patient": to_p([60, 0, 12])}})
     assert bad["status"] == "unreachable" and bad["reason"]
-    code, data = _req(servers["web"], "POST", f"/api/cases/{case}/confirm", {"plan_id": bad["plan_id"]}, token=t)
+    epoch = api("GET", f"/api/cases/{case}")["motion"]["epoch"]
+    code, data = _req(servers["web"], "POST", f"/api/cases/{case}/confirm", {"digest": bad["digest"], "epoch": epoch},
+                      token=t)
     assert code == 422 and b"cannot be executed" in data
     good = api("POST", f"/api/cases/{case}/plan", {"entry": {"patient": to_p([0, 0, 2])}, "target": {"patient": to_p([2, 1, 60])}})
     assert good["status"] == "ok", good["reason"]
-    code, data = _req(servers["web"], "POST", f"/api/cases/{case}/confirm", {"plan_id": bad["plan_id"]}, token=t)
+    view = api("GET", f"/api/cases/{case}")
+    assert view["motion"]["digest"] == good["digest"] and view["motion"]["epoch"] > epoch
+    # the old plan's digest, even with the current epoch: refused, 409
+    code, data = _req(servers["web"], "POST", f"/api/cases/{case}/confirm",
+                      {"digest": bad["digest"], "epoch": view["motion"]["epoch"]}, token=t)
     assert code == 409 and b"the plan changed" in data
+    # the right digest with the epoch of before the new plan: refused, 409 (a confirmation given before a change)
+    code, data = _req(servers["web"], "POST", f"/api/cases/{case}/confirm", {"digest": good["digest"], "epoch": epoch},
+                      token=t)
+    assert code == 409 and b"before a change" in data
+    # a window that changes its picks voids every confirmation
+    d = api("POST", f"/api/cases/{case}/draft")
+    assert d["epoch"] == view["motion"]["epoch"] + 1
+    code, data = _req(servers["web"], "POST", f"/api/cases/{case}/confirm",
+                      {"digest": good["digest"], "epoch": view["motion"]["epoch"]}, token=t)
+    assert code == 409 and b"not planned yet" in data
     assert api("GET", f"/api/cases/{case}")["case"]["phase"] == "planning"  # nothing moved
+    evs = [e for e in api("GET", f"/api/cases/{case}/events") if e["kind"] == "confirmations_void"]
+    assert [e["payload"]["epoch"] for e in evs[-2:]] == [view["motion"]["epoch"], d["epoch"]]
 
 
 def test_estop_needs_no_token_and_latches(servers, case):
@@ -135,7 +153,9 @@ def test_websocket_needs_token_and_pushes_updates(servers):
             hello = json.loads(await asyncio.wait_for(ws.recv(), 5))
             assert hello["type"] == "hello"
             await asyncio.to_thread(_req, servers["web"], "POST", "/api/cases", {"label": "ws"}, servers["token"])
-            msg = json.loads(await asyncio.wait_for(ws.recv(), 5))
-            assert msg["type"] == "case"
+            seen = []
+            while not seen or seen[-1]["type"] != "case":  # robot state updates may come first
+                seen.append(json.loads(await asyncio.wait_for(ws.recv(), 5)))
+            assert seen[-1]["type"] == "case" and {m["type"] for m in seen} <= {"case", "robot"}
 
     asyncio.run(go())

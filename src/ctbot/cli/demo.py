@@ -8,7 +8,10 @@ target, confirms the move, waits for the simulated robot to get there, declares 
 needle inserted, pushes a simulated control scan with the needle where the robot put it
 (the robot's own reported guide pose, needle at the planned depth), and prints the
 error the server measured in the control scan beside the simulator's ground truth.
-Without ``--headless`` the servers keep running until Ctrl+C, for the GUI.
+Without ``--headless`` the servers keep running until Ctrl+C (or SIGTERM), for the GUI.
+However the demo ends (a signal, an error), it stops its children first: SIGTERM, then
+SIGKILL after 5 s. Exit status 0 when stopped by a signal while serving, 128 + the
+signal's number when a ``--headless`` run is cut short, 1 on an error.
 
 ``ctbot demo --offline`` is the former pipeline demo: simulate → DICOM → read → detect,
 no servers.
@@ -19,12 +22,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from ctbot.cli.procs import ChildGroup, ChildProcess, Interrupted, stop_on_signals
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -116,44 +119,22 @@ def control_slice_geometry(tip, direction, shape=SCAN["shape"], spacing=SCAN["pi
 # ---------------------------------------------------------------------------- processes
 
 
-class _Proc:
-    def __init__(self, args: list[str], ready: str, env=None, timeout: float = 30.0):
-        self.p = subprocess.Popen([sys.executable, "-m", "ctbot", *args], stdout=subprocess.PIPE, text=True,
-                                  env=env, bufsize=1)
-        self.lines: list[str] = []
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            line = self.p.stdout.readline()
-            if not line:
-                raise RuntimeError(f"{' '.join(args[:1])} exited early (status {self.p.poll()})")
-            self.lines.append(line.rstrip())
-            m = re.search(ready, line)
-            if m:
-                self.match = m
-                return
-        raise RuntimeError(f"{args[0]} did not start within {timeout:.0f} s")
+def start_servers(store: Path, *, port: int = 0, token: str | None = None, group: ChildGroup | None = None):
+    """Start ``ctbot robot-sim`` and ``ctbot serve``; returns (sim, serve, info dict).
 
-    def stop(self) -> None:
-        if self.p.poll() is None:
-            self.p.terminate()
-            try:
-                self.p.wait(10)
-            except subprocess.TimeoutExpired:
-                self.p.kill()
-
-
-def start_servers(store: Path, *, port: int = 0, token: str | None = None):
-    """Start ``ctbot robot-sim`` and ``ctbot serve``; returns (sim, serve, info dict)."""
+    Both are :class:`~ctbot.cli.procs.ChildProcess` es (of ``group`` if given): ``stop()`` them.
+    """
     import secrets
 
     token = token or secrets.token_urlsafe(24)
-    sim = _Proc(["robot-sim", "--port", "0"], r"listening on ([\d.]+):(\d+)")
+    start = group.start if group is not None else ChildProcess
+    sim = start(["robot-sim", "--port", "0"], r"listening on ([\d.]+):(\d+)")
     robot = f"{sim.match.group(1)}:{sim.match.group(2)}"
     env = {**os.environ, "CTBOT_TOKEN": token}
     try:
-        srv = _Proc(["serve", "--store", str(store), "--port", str(port), "--dicom-port", "0", "--robot", robot],
+        srv = start(["serve", "--store", str(store), "--port", str(port), "--dicom-port", "0", "--robot", robot],
                     r"ready web=([\d.]+:\d+) dicom=([\d.]+):(\d+)", env=env)
-    except Exception:
+    except BaseException:
         sim.stop()
         raise
     info = {"web": f"http://{srv.match.group(1)}", "dicom_host": srv.match.group(2),
@@ -239,7 +220,11 @@ def run_through(info: dict, out_dir: Path, seed: int = 7, n_slices: int = 5, blo
         raise RuntimeError(f"the demo plan is not reachable: {plan['reason']}")
     log(f"plan {plan['plan_id']}: insertion depth {plan['insertion_depth_mm']:.1f} mm, predicted error at the target "
         f"{plan['predicted_error']['rms_mm']:.2f} mm RMS")
-    api("POST", f"/api/cases/{case_id}/confirm", {"plan_id": plan["plan_id"]})
+    # the operator confirms the plan exactly as shown: its digest and the confirmation epoch of the view
+    motion = api("GET", f"/api/cases/{case_id}")["motion"]
+    if not motion["confirmable"]:
+        raise RuntimeError(f"the move cannot be confirmed: {'; '.join(motion['blocked'])}")
+    api("POST", f"/api/cases/{case_id}/confirm", {"digest": plan["digest"], "epoch": motion["epoch"]})
     log("operator confirmed the move; robot moving...")
     view = api.wait(lambda: (lambda v: v if v["case"]["phase"] in ("insertion", "planning", "emergency_stop") else None)(
         api("GET", f"/api/cases/{case_id}")), "the robot to reach the target", timeout=60)
@@ -306,24 +291,33 @@ def run(args: argparse.Namespace) -> int:
         store = Path(tmp) / "store"
     out_dir = args.out or Path(tempfile.mkdtemp(prefix="ctbot-demo-files-"))
     out_dir.mkdir(parents=True, exist_ok=True)
-    sim, srv, info = start_servers(store, port=0 if args.headless else args.port)
     log = (lambda *a: print(*a, file=sys.stderr)) if args.json else print
-    try:
-        if args.headless:
-            res = run_through(info, out_dir, seed=args.seed, n_slices=args.slices, blobs=args.blobs, log=log)
-            if args.json:
-                print(json.dumps(res))
-            return 0
-        push_registration_scan(info, out_dir, args.seed, args.slices, args.blobs)
-        print(f"ctbot demo: registration scan sent. Open the GUI: {info['gui']}", flush=True)
-        print("ctbot demo: Ctrl+C to stop (servers: robot-sim, serve)", flush=True)
-        srv.p.wait()
-        return 0
-    except KeyboardInterrupt:
-        return 0
-    finally:
-        srv.stop()
-        sim.stop()
+    # SIGTERM, SIGINT (Ctrl+C) and SIGHUP raise Interrupted: the children are stopped
+    # (SIGTERM, then SIGKILL after a grace period) whichever way this block is left
+    with stop_on_signals():
+        try:
+            with ChildGroup() as kids:
+                sim, srv, info = start_servers(store, port=0 if args.headless else args.port, group=kids)
+                if args.headless:
+                    res = run_through(info, out_dir, seed=args.seed, n_slices=args.slices, blobs=args.blobs, log=log)
+                    if args.json:
+                        print(json.dumps(res))
+                    return 0
+                push_registration_scan(info, out_dir, args.seed, args.slices, args.blobs)
+                print(f"ctbot demo: registration scan sent. Open the GUI: {info['gui']}", flush=True)
+                print(f"ctbot demo: Ctrl+C to stop (servers: robot-sim pid {sim.pid}, serve pid {srv.pid})", flush=True)
+                gone = kids.wait_any()
+                print(f"ctbot demo: error: ctbot {gone.name} exited unexpectedly (status {gone.returncode}); "
+                      "stopping", file=sys.stderr)
+                return 1
+        except Interrupted as e:
+            # the servers were the point of the interactive demo: stopping them is its normal end;
+            # a scripted run cut short did not complete (128 + the signal's number)
+            print(f"ctbot demo: {e.name}: servers stopped", file=sys.stderr, flush=True)
+            return 0 if not args.headless else 128 + e.signum
+        except (RuntimeError, OSError) as e:
+            print(f"ctbot demo: error: {e} (servers stopped)", file=sys.stderr, flush=True)
+            return 1
 
 
 # ---------------------------------------------------------------------------- offline demo

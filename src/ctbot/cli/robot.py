@@ -54,7 +54,6 @@ def _run_sim(args: argparse.Namespace) -> int:
                              stream_hz=args.stream_hz, wire_frame=args.wire_frame,
                              message_timeout_s=args.message_timeout_s)
         await sim.start()
-        print(f"ctbot robot-sim listening on {args.host}:{sim.port}", flush=True)
         loop = asyncio.get_running_loop()
         done = asyncio.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -62,6 +61,8 @@ def _run_sim(args: argparse.Namespace) -> int:
                 loop.add_signal_handler(sig, done.set)
             except (NotImplementedError, RuntimeError):  # pragma: no cover - non-Unix
                 pass
+        # ready only once a SIGTERM would be handled (a parent may stop it right after this line)
+        print(f"ctbot robot-sim listening on {args.host}:{sim.port}", flush=True)
         try:
             await done.wait()
         finally:

@@ -134,23 +134,66 @@ def run(args: argparse.Namespace) -> int:
         print(f"ctbot serve: DICOM SCP {scp.ae_title} on {args.host}:{scp.port} "
               f"(calling AE titles accepted: {', '.join(allowed)})", flush=True)
         print(f"ctbot serve: robot {'none' if robot_connect is None else args.robot}; store {store.root}", flush=True)
-        print(f"ctbot serve ready web={shown}:{web_port} dicom={args.host}:{scp.port} store={store.root}", flush=True)
         config = uvicorn.Config(app, log_level="warning", lifespan="off", ws="websockets-sansio"
-                                if _has_ws_sansio() else "auto")
-        server = uvicorn.Server(config)
-        # uvicorn shuts down gracefully on SIGTERM, then re-raises it; with a no-op handler
-        # installed here the re-raise returns and the store is closed properly below
-        signal.signal(signal.SIGTERM, lambda signum, frame: None)
+                                if _has_ws_sansio() else "auto", timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S)
+        # set on shutdown: ends the /ws handlers (uvicorn would otherwise wait for them forever)
+        app.state.shutdown = asyncio.Event()
+
+        class Server(uvicorn.Server):
+            reason = None
+
+            def handle_exit(self, sig, frame):
+                self.reason = self.reason or signal.Signals(sig).name
+                super().handle_exit(sig, frame)
+
+            async def shutdown(self, sockets=None):
+                # in order: no more images (the SCP stops accepting and aborts open associations);
+                # no new web connections; the WebSockets closed by their handlers ("going away");
+                # uvicorn's shutdown (open requests get GRACEFUL_SHUTDOWN_S, then are cancelled);
+                # the navigator and the robot link close once serve() has returned
+                _say(f"ctbot serve: {self.reason or 'exit requested'}: shutting down (DICOM SCP, web server, "
+                     "navigator, robot link)")
+                log.info("shutting down: %s", self.reason)
+                await asyncio.to_thread(scp.close)
+                for s in getattr(self, "servers", []):
+                    s.close()
+                app.state.shutdown.set()
+                if self.server_state.tasks:
+                    await asyncio.wait(set(self.server_state.tasks), timeout=GRACEFUL_SHUTDOWN_S / 3)
+                await super().shutdown(sockets)
+
+        server = Server(config)
+        # SIGTERM before uvicorn installs its handlers (and after it restores this one): the
+        # same clean shutdown; the no-op re-raise after uvicorn's shutdown leaves the cleanup below to run
+        def early_exit(signum, frame):
+            server.reason = server.reason or signal.Signals(signum).name
+            server.should_exit = True
+
+        signal.signal(signal.SIGTERM, early_exit)
+        print(f"ctbot serve ready web={shown}:{web_port} dicom={args.host}:{scp.port} store={store.root}", flush=True)
         asyncio.run(server.serve(sockets=[sock]))
     finally:
-        log.info("shutting down")
+        log.info("closing the SCP, the navigator and the robot link, the store")
         scp.close()
         nav.close()
         store.append_event(None, "server_stopped", {}, "system")
         store.close()
         if sock is not None:
             sock.close()
+        _say("ctbot serve: stopped")
     return 0
+
+
+#: seconds open HTTP requests and WebSockets get once a shutdown begins (then they are cancelled)
+GRACEFUL_SHUTDOWN_S = 3
+
+
+def _say(msg: str) -> None:
+    """A line on stderr; never fails (the reader may be gone at shutdown)."""
+    try:
+        print(msg, file=sys.stderr, flush=True)
+    except (OSError, ValueError):
+        pass
 
 
 def _has_ws_sansio() -> bool:

@@ -139,9 +139,16 @@ class StorageSCP:
         return self
 
     def close(self) -> None:
+        """Stop accepting associations, then abort those still open (a C-STORE not answered yet
+        is not acknowledged: the scanner sends it again). Idempotent."""
         if self._server is not None:
             self._server.shutdown()
             self._server = None
+            for assoc in self._ae.active_associations:
+                try:
+                    assoc.abort()
+                except Exception:  # noqa: BLE001 - best effort at shutdown
+                    log.exception("aborting an association at shutdown")
 
     def __enter__(self) -> "StorageSCP":
         return self.start()

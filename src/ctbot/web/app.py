@@ -13,13 +13,17 @@ Security by default (see ``docs/server.md``):
 - images are addressed by SOP Instance UID (validated as a DICOM UID) and read from the
   path the store recorded, checked to lie inside the case store: no request names a file;
 - request bodies are validated (pydantic) and ctbot errors become JSON
-  ``{"error": "..."}`` with 400 (bad input), 404 (unknown), 409 (not allowed now /
-  changed meanwhile), 422 (unreachable), 503 (robot link).
+  ``{"error": "...", "kind": "..."}``, the status chosen by the error's type: 400
+  (``InputError``: bad input), 404 (``NotFoundError``), 409 (``StateError``: not allowed now,
+  changed meanwhile), 422 (``UnreachableError``), 503 (``RobotFault``: the robot or its link).
 
 API (all JSON): ``GET /api/health``, ``GET /api/status``, ``GET|POST /api/cases``,
 ``GET /api/cases/{id}``, ``GET /api/cases/{id}/events``, ``GET /api/cases/{id}/export``,
-``POST /api/cases/{id}/plan``, ``POST /api/cases/{id}/confirm``,
-``POST /api/cases/{id}/event/{event}``, ``POST /api/estop``,
+``POST /api/cases/{id}/plan``, ``POST /api/cases/{id}/draft`` (a window changed its picks:
+every confirmation of the case is void), ``POST /api/cases/{id}/confirm`` (``{"digest",
+"epoch"}``: the plan and the confirmation epoch the window was shown),
+``POST /api/cases/{id}/keep-registration`` (after a failed newer registration scan),
+``POST /api/cases/{id}/event/{event}``, ``POST /api/estop``, ``POST /api/robot/release``,
 ``GET /api/instances/{uid}`` (geometry + overlay), ``GET /api/instances/{uid}/pixels``
 (float32 little-endian, rows × cols), ``WS /ws``.
 """
@@ -39,9 +43,9 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field
 from starlette.middleware.trustedhost import TrustedHostMiddleware
 
-from ctbot.errors import CtbotError, InputError, RobotFault, UnreachableError
-from ctbot.workflow.machine import TransitionError
-from ctbot.workflow.store import ConflictError, check_case_id, check_uid
+from ctbot.transforms import check_point
+from ctbot.errors import CtbotError, InputError, NotFoundError, RobotFault, StateError, UnreachableError
+from ctbot.workflow.store import check_case_id, check_uid
 
 __all__ = ["create_app", "STATIC_DIR"]
 
@@ -79,7 +83,12 @@ class PlanBody(BaseModel):
     version: int | None = None
 
 class ConfirmBody(BaseModel):
-    plan_id: str = Field(min_length=1, max_length=64)
+    digest: str = Field(min_length=64, max_length=64, pattern="^[0-9a-f]{64}$")
+    epoch: int
+
+
+class KeepRegistrationBody(BaseModel):
+    sop_instance_uid: str = Field(min_length=1, max_length=64)
 
 class CaseBody(BaseModel):
     label: str = Field(default="", max_length=200)
@@ -110,18 +119,14 @@ def create_app(nav, *, token: str, allowed_hosts=("127.0.0.1", "localhost"), scp
 
     # ------------------------------------------------------------------ errors
 
+    status_of = ((NotFoundError, 404), (StateError, 409), (UnreachableError, 422), (RobotFault, 503),
+                 (InputError, 400))
+
     @app.exception_handler(CtbotError)
     async def _ctbot_error(request: Request, exc: CtbotError):
-        if isinstance(exc, (TransitionError, ConflictError)):
-            code = 409
-        elif isinstance(exc, UnreachableError):
-            code = 422
-        elif isinstance(exc, RobotFault):
-            code = 503
-        elif isinstance(exc, InputError) and str(exc).startswith("no "):
-            code = 404
-        else:
-            code = 400
+        code = next((c for t, c in status_of if isinstance(exc, t)), 500)
+        if code == 500:
+            log.error("unclassified ctbot error on %s: %s", request.url.path, exc)
         return JSONResponse({"error": str(exc), "kind": type(exc).__name__}, status_code=code)
 
     # ------------------------------------------------------------------ auth
@@ -139,9 +144,7 @@ def create_app(nav, *, token: str, allowed_hosts=("127.0.0.1", "localhost"), scp
 
     def to_patient(p: Point) -> list[float]:
         if p.patient is not None:
-            if not all(math.isfinite(v) for v in p.patient):
-                raise InputError(f"`patient` must be 3 finite numbers (mm), got {p.patient}")
-            return [float(v) for v in p.patient]
+            return check_point(p.patient, "`patient`", unit="mm, LPS").tolist()
         if p.sop_instance_uid is None or p.row is None or p.col is None:
             raise InputError("a point is either {'patient': [x, y, z]} or {'sop_instance_uid', 'row', 'col'}")
         return nav.rc_to_patient(check_uid(p.sop_instance_uid, "sop_instance_uid"), p.frame, p.row, p.col)
@@ -197,10 +200,24 @@ def create_app(nav, *, token: str, allowed_hosts=("127.0.0.1", "localhost"), scp
         return _jsonable(nav.plan(cid, to_patient(body.entry), to_patient(body.target), actor=who,
                                   expected_version=body.version))
 
+    @app.post("/api/cases/{case_id}/draft")
+    def draft(case_id: str, who: str = Depends(operator)):
+        return {"ok": True, "epoch": nav.draft(check_case_id(case_id), actor=who)}
+
     @app.post("/api/cases/{case_id}/confirm")
     def confirm(case_id: str, body: ConfirmBody, who: str = Depends(operator)):
-        nav.confirm_move(check_case_id(case_id), body.plan_id, actor=who)
+        nav.confirm_move(check_case_id(case_id), body.digest, body.epoch, actor=who)
         return {"ok": True, "phase": "positioning"}
+
+    @app.post("/api/cases/{case_id}/keep-registration")
+    def keep_registration(case_id: str, body: KeepRegistrationBody, who: str = Depends(operator)):
+        case = nav.keep_registration(check_case_id(case_id), check_uid(body.sop_instance_uid, "sop_instance_uid"),
+                                     actor=who)
+        return _jsonable({"ok": True, "phase": case["phase"], "version": case["version"]})
+
+    @app.post("/api/robot/release")
+    def release(case_id: str | None = Query(default=None), who: str = Depends(operator)):
+        return _jsonable(nav.release_robot(actor=who, case_id=check_case_id(case_id) if case_id else None))
 
     @app.post("/api/cases/{case_id}/event/{event}")
     def operator_event(case_id: str, event: str, body: EventBody | None = None, who: str = Depends(operator)):
@@ -222,7 +239,9 @@ def create_app(nav, *, token: str, allowed_hosts=("127.0.0.1", "localhost"), scp
         reg = nav.store.registration(uid) or {}
         out = {"instance": inst, "frame": frame, "n_frames": n_frames, "rows": slc.shape[0], "cols": slc.shape[1],
                "pixel_spacing": list(slc.pixel_spacing), "patient_T_slice": slc.patient_T_slice,
-               "modality": slc.modality, "is_hu": slc.is_hu, "registration": None, "control": reg.get("control")}
+               "modality": slc.modality, "is_hu": slc.is_hu, "registration": None, "control": reg.get("control"),
+               # the instance's processing outcome, with its reason when it has no per-frame result (internal error)
+               "processing": {"status": reg.get("status"), "reason": reg.get("reason")} if reg else None}
         frames = reg.get("frames") or []
         if frame < len(frames):
             fr = frames[frame]
@@ -266,16 +285,29 @@ def create_app(nav, *, token: str, allowed_hosts=("127.0.0.1", "localhost"), scp
             loop.call_soon_threadsafe(put)
 
         off = nav.listen(push)
+        # the server shutting down (an asyncio.Event set by `ctbot serve`) ends the loop: uvicorn
+        # waits for this handler to return before it exits
+        shutdown = getattr(app.state, "shutdown", None)
+        stopping = asyncio.ensure_future(shutdown.wait()) if shutdown is not None else None
+        get = None
         try:
             case = nav.active_case()
             await websocket.send_json(_jsonable({"type": "hello", "active_case": case["id"] if case else None,
                                                  "robot": nav.robot_status()}))
             while True:
-                msg = await q.get()
-                await websocket.send_json(_jsonable(msg))
+                get = asyncio.ensure_future(q.get())
+                if stopping is not None:
+                    await asyncio.wait({get, stopping}, return_when=asyncio.FIRST_COMPLETED)
+                    if stopping.done():
+                        await websocket.close(code=1001)  # going away
+                        break
+                await websocket.send_json(_jsonable(await get))
         except (WebSocketDisconnect, RuntimeError):
             pass
         finally:
             off()
+            for t in (get, stopping):
+                if t is not None:
+                    t.cancel()
 
     return app
