@@ -36,7 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import paper_baseline as pb  # noqa: E402
 
 from ctbot.fiducial import builtin_design, design_from_dict  # noqa: E402
-from ctbot.fiducial.design import invert_transform  # noqa: E402
+from ctbot.transforms import invert  # noqa: E402
 from ctbot.registration import register_spots  # noqa: E402
 from ctbot.registration.refine import crb, predicted_tre  # noqa: E402
 
@@ -94,7 +94,7 @@ def baseline_file(path, design, seed):
     rc = pb.detect_binary(s.pixels)
     T, matches, nh = pb.ransac_register(s.rc_to_slice(rc), design, rng=np.random.default_rng(seed))
     dt = (time.perf_counter() - t0) * 1e3
-    P = None if T is None else s.patient_T_slice @ invert_transform(T)
+    P = None if T is None else s.patient_T_slice @ invert(T)
     return P, dt, nh
 
 
@@ -135,7 +135,7 @@ def section_a(design, n, root, n_base):
     sig_rc = np.sqrt(np.mean(de**2, axis=0))  # (row, col) px
     sig_xy = np.array([sig_rc[1] * 0.5, sig_rc[0] * 0.5])
     for p, truth in files:
-        S = invert_transform(truth.patient_T_slice) @ truth.patient_T_fid
+        S = invert(truth.patient_T_slice) @ truth.patient_T_fid
         C = crb(design, S, sig_xy)
         crbs.append(predicted_tre(C, S, targets_fid(design, truth.patient_T_fid, truth.patient_T_slice)))
     for k, (p, truth) in enumerate(files[:n_base]):
@@ -249,7 +249,7 @@ def synthetic_case(design, rng, n_out, sigma_px=0.02, spacing=0.5, fov=256.0):
             out.append(q)
     allp = np.vstack([pts, np.reshape(out, (-1, 2))])
     perm = rng.permutation(len(allp))
-    return allp[perm][:, ::-1] / spacing, invert_transform(F)  # (row, col) px
+    return allp[perm][:, ::-1] / spacing, invert(F)  # (row, col) px
 
 
 def section_c(trials):

@@ -19,7 +19,7 @@ import numpy as np
 from scipy import ndimage
 
 from ctbot.fiducial import builtin_design
-from ctbot.fiducial.design import invert_transform
+from ctbot.transforms import invert
 from ctbot.imaging.dicom_write import write_dicom
 from ctbot.imaging.simulate import random_pose, simulate_slice, slice_geometry
 
@@ -39,7 +39,7 @@ def floor_baseline(rng) -> None:
 
 def naive_rods(design, T_fid, P) -> np.ndarray:
     """Every rod's occupancy over the whole image at 7 x 7 x 8 samples per pixel (one rod at a time)."""
-    S = invert_transform(P) @ T_fid  # slice_T_fid
+    S = invert(P) @ T_fid  # slice_T_fid
     off = (np.arange(7) + 0.5) / 7 - 0.5
     zs = (np.arange(8) + 0.5) / 8 - 0.5
     img = np.zeros((512, 512))

@@ -25,7 +25,7 @@ import numpy as np
 from ctbot.errors import InputError
 
 __all__ = ["rigid_problem", "as_rigid", "invert", "read_json", "read_pose_json", "LPS_TO_RAS", "WIRE_FRAMES",
-           "check_wire_frame", "patient_to_wire", "wire_to_patient"]
+           "check_wire_frame", "patient_to_wire", "wire_to_patient", "check_point"]
 
 #: ``F = diag(-1, -1, 1, 1)``: ``p_ras = F @ p_lps`` (and back: F is its own inverse)
 LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
@@ -149,3 +149,29 @@ def patient_to_wire(patient_T_x, frame: str = "RAS") -> np.ndarray:
 def wire_to_patient(frame_T_x, frame: str = "RAS") -> np.ndarray:
     """Inverse of :func:`patient_to_wire`: a transform received in ``frame`` → ``lps_T_x``."""
     return patient_to_wire(frame_T_x, frame)  # F is its own inverse
+
+
+def check_point(value, what: str, *, unit: str = "mm", error: type[Exception] = InputError) -> np.ndarray:
+    """``value`` as a float array of shape (3,), or ``error`` saying what came instead.
+
+    The one validator of "3 finite numbers" at ctbot's boundaries, in the manner of
+    scikit-image's ``check_nD``; ``what`` names the value as the message should
+    (``"`entry_patient`"``, ``"markup point 'target'"``); ``unit`` (with its frame) is shown.
+
+    Examples
+    --------
+    >>> check_point([1, 2, 3], "`target_patient`").tolist()
+    [1.0, 2.0, 3.0]
+    >>> check_point([1, float("nan"), 3], "`target_patient`", unit="mm, patient")
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.InputError: `target_patient` must be 3 finite numbers (mm, patient), got [1.0, nan, 3.0]
+    """
+    try:
+        a = np.asarray(value, float)
+    except (TypeError, ValueError):
+        raise error(f"{what} must be 3 finite numbers ({unit}), got {value!r:.80}") from None
+    a = a.reshape(-1) if a.ndim > 1 and a.size == 3 else a
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise error(f"{what} must be 3 finite numbers ({unit}), got {a.tolist()!r:.80}")
+    return a

@@ -25,7 +25,7 @@ import pytest
 from ctbot.cli import main as cli_main
 from ctbot.errors import InputError
 from ctbot.fiducial import builtin_design
-from ctbot.fiducial.design import invert_transform
+from ctbot.transforms import invert
 from ctbot.imaging.dicom_write import read_sidecar, sidecar_path, write_dicom, write_series
 from ctbot.imaging.simulate import (
     HU_MAX,
@@ -94,7 +94,7 @@ def test_partial_volume_integral_is_the_rods_cross_section():
     """Sum of (HU - background) over a spot = (rod HU - bg) * pi r^2 / cos(tilt), in px."""
     ct, truth = simulate_slice(DESIGN, seed=3, shape=(400, 400), rod_hu=2000.0, slice_thickness=2.0,
                                pose_kwargs=dict(tilt_deg_max=35.0), **CLEAN)
-    fid_T_slice = invert_transform(truth.patient_T_fid) @ truth.patient_T_slice
+    fid_T_slice = invert(truth.patient_T_fid) @ truth.patient_T_slice
     d_slice = DESIGN.directions @ fid_T_slice[:3, :3]  # rows: rod directions in the slice frame
     area_px = ct.pixel_spacing[0] * ct.pixel_spacing[1]
     tilts = []
@@ -110,7 +110,7 @@ def test_partial_volume_integral_is_the_rods_cross_section():
 def test_oblique_rods_make_elongated_spots_along_the_rod():
     ct, truth = simulate_slice(DESIGN, seed=7, slice_thickness=3.0, shape=(400, 400),
                                pose_kwargs=dict(tilt_deg_max=40.0), rod_hu=2000.0, **CLEAN)
-    fid_T_slice = invert_transform(truth.patient_T_fid) @ truth.patient_T_slice
+    fid_T_slice = invert(truth.patient_T_fid) @ truth.patient_T_slice
     d_slice = DESIGN.directions @ fid_T_slice[:3, :3]
     checked = 0
     for s, (_, cov, _) in zip(truth.spots, _spot_moments(ct, truth, bg=-1000.0)):

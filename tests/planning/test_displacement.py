@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from ctbot.errors import InputError
-from ctbot.fiducial.design import invert_transform
+from ctbot.transforms import invert
 from ctbot.imaging.simulate import slice_geometry
 from ctbot.imaging.slice import CTSlice
 from ctbot.planning.displacement import point_and_click, relative_displacement
@@ -20,7 +20,7 @@ def _slice(z, tilt=0.0, spacing=(0.5, 0.5)):
 def test_paper_example_across_two_slices_maps_through_rotation_only(rigid):
     rng = np.random.default_rng(0)
     P_F, B_F = rigid(rng), rigid(rng, 20.0)
-    B_P = B_F @ invert_transform(P_F)
+    B_P = B_F @ invert(P_F)
     # choose the move in base: the paper's [25, 3, -7] mm; find the clicks that give it
     want_b = np.array([25.0, 3.0, -7.0])
     want_p = B_P[:3, :3].T @ want_b

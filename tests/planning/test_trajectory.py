@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from ctbot.errors import InputError, UnreachableError
-from ctbot.fiducial.design import invert_transform
+from ctbot.transforms import invert
 from ctbot.planning.trajectory import plan_trajectory
 from ctbot.planning.uncertainty import RobotAccuracy, radial_quantile, registration_point_cov
 from ctbot.registration.refine import se3_exp_update
@@ -17,7 +17,7 @@ COV = np.diag([2e-6, 2e-6, 2e-6, 0.01, 0.01, 0.01])  # ~0.08 deg, 0.1 mm
 
 
 def _to_patient(P_F, B_F, p_base):
-    P_B = P_F @ invert_transform(B_F)
+    P_B = P_F @ invert(B_F)
     return P_B[:3, :3] @ np.asarray(p_base, float) + P_B[:3, 3]
 
 
@@ -110,7 +110,7 @@ def test_predicted_registration_error_matches_monte_carlo(rigid):
         assert plan, plan.reason
         exit_b, d_b = fk(G, plan.joints)
         tip_b = exit_b + plan.depth_mm * d_b
-        tip_true = P_true @ invert_transform(B_F) @ np.r_[tip_b, 1]
+        tip_true = P_true @ invert(B_F) @ np.r_[tip_b, 1]
         errs.append(tip_true[:3] - X)
     errs = np.array(errs)
     emp = np.cov(errs.T)

@@ -6,7 +6,7 @@ from scipy.spatial.transform import Rotation
 
 from ctbot.errors import InputError
 from ctbot.fiducial import builtin_design
-from ctbot.fiducial.design import invert_transform
+from ctbot.transforms import invert
 from ctbot.imaging.slice import patient_T_slice_from_dicom
 from ctbot.registration import QualityGate, load_spots_json, make_prior, register, register_spots
 
@@ -34,7 +34,7 @@ def test_oblique_anisotropic_geometry_to_patient(synth):
     rc = _rc(d, fid_T_slice, spacing, rng, sigma_px=0.02, extra=[[10.0, 12.0]])
     res = register_spots(rc, spacing, d, patient_T_slice=P, sigma_px=0.02)
     assert res.status == "ok", res.reason
-    truth = P @ invert_transform(fid_T_slice)
+    truth = P @ invert(fid_T_slice)
     c = np.append(d.centre(), 1)
     assert np.linalg.norm((res.patient_T_fid - truth) @ c) < 0.1
     assert res.n_rods == 6 and len(res.unmatched_rc) == 1
@@ -77,9 +77,9 @@ def test_zframe_ambiguous_without_prior_ok_with_prior():
     assert out["patient_T_fid"] is None and len(out["candidates"]) == 2
     ok = register_spots(rc, (0.7, 0.7), d, sigma_px=0.05, prior_z="normal", prior_z_angle_deg=90)
     assert ok.status == "ok", ok.reason
-    assert np.linalg.norm((ok.patient_T_fid - invert_transform(T))[:3, 3]) < 0.5
+    assert np.linalg.norm((ok.patient_T_fid - invert(T))[:3, 3]) < 0.5
     # an approximate pose works as prior too
-    approx = invert_transform(T).copy()
+    approx = invert(T).copy()
     approx[:3, 3] += [5.0, -5.0, 3.0]
     ok2 = register_spots(rc, (0.7, 0.7), d, sigma_px=0.05, approx_patient_T_fid=approx, prior_tol_mm=15, prior_tol_deg=15)
     assert ok2.status == "ok" and np.allclose(ok2.patient_T_fid, ok.patient_T_fid, atol=1e-6)
@@ -136,7 +136,7 @@ def test_spots_json_roundtrip_and_register(tmp_path):
     assert args["patient_T_slice"][:3, 3].tolist() == [10, 20, 30]
     res = register(p, d, sigma_px=0.05)
     assert res.status == "ok" and res.input == str(p)
-    assert np.allclose(res.patient_T_fid[:3, 3], (args["patient_T_slice"] @ invert_transform(T))[:3, 3], atol=0.5)
+    assert np.allclose(res.patient_T_fid[:3, 3], (args["patient_T_slice"] @ invert(T))[:3, 3], atol=0.5)
 
 
 @pytest.mark.parametrize(

@@ -58,11 +58,11 @@ def test_noise_degrades_gracefully(synth):
     idx = np.flatnonzero(inside)
     noisy = xy[idx] + rng.normal(0, 0.05, (len(idx), 2))
     TN = solve_linear(noisy, d.starts[idx], d.directions[idx])
-    from ctbot.fiducial.design import invert_transform
+    from ctbot.transforms import invert
 
     c = np.append(d.centre(), 1.0)
     # where the fiducial's centre lands in the slice: within a fraction of a mm
-    assert np.linalg.norm(invert_transform(TN) @ c - invert_transform(T) @ c) < 0.5
+    assert np.linalg.norm(invert(TN) @ c - invert(T) @ c) < 0.5
     assert np.allclose(TN[:3, :3].T @ TN[:3, :3], np.eye(3), atol=1e-12)
     assert np.linalg.det(TN[:3, :3]) == pytest.approx(1.0)
 

@@ -4,7 +4,7 @@ from scipy.spatial.transform import Rotation
 
 from ctbot.errors import InputError
 from ctbot.fiducial import builtin_design
-from ctbot.fiducial.design import invert_transform
+from ctbot.transforms import invert
 from ctbot.registration.match import _cover, design_tables, match_spots, segment_distance_bounds
 
 
@@ -55,7 +55,7 @@ def test_finds_true_assignment(synth, n_out, missing):
         m = match_spots(d, pts, np.full((len(pts), 2), 0.02))
         assert m.best is not None
         assert np.array_equal(m.best.assign, _truth_assign(lab, 6))
-        S = invert_transform(T)
+        S = invert(T)
         c = np.append(d.centre(), 1)
         from ctbot.registration.refine import predicted_tre
 
@@ -94,7 +94,7 @@ def test_zframe_parallel_rods_and_half_turn_ambiguity():
     # the half-turn about y: the two poses' z axes point opposite ways
     assert a.slice_T_fid[:3, 2] @ b.slice_T_fid[:3, 2] < 0
     # a prior on the z axis picks one, the true one
-    S = invert_transform(T)
+    S = invert(T)
     m2 = match_spots(d, pts, np.full((7, 2), 0.03), prior=lambda X: X[2, 2] > 0)
     assert np.abs(m2.best.slice_T_fid - S).max() < 0.05
     assert all(h.slice_T_fid[2, 2] > 0 for h in m2.hypotheses)

@@ -3,7 +3,7 @@ import pytest
 
 from ctbot.errors import InputError
 from ctbot.fiducial import builtin_design
-from ctbot.fiducial.design import invert_transform
+from ctbot.transforms import invert
 from ctbot.registration.refine import (
     adjoint,
     crb,
@@ -19,13 +19,13 @@ from ctbot.registration.refine import (
 def _pose(synth, seed, tilt=30):
     d = builtin_design()
     rng = np.random.default_rng(seed)
-    return d, invert_transform(synth.random_fid_T_slice(d, rng, max_tilt_deg=tilt)), rng
+    return d, invert(synth.random_fid_T_slice(d, rng, max_tilt_deg=tilt)), rng
 
 
 def test_predict_matches_design_intersect(synth):
     d, S, _ = _pose(synth, 0)
     xy, lam, inside = predict_spots(d, S)
-    xy2, inside2, lam2 = d.intersect_plane(invert_transform(S))
+    xy2, inside2, lam2 = d.intersect_plane(invert(S))
     assert np.allclose(xy, xy2) and np.allclose(lam, lam2) and (inside == inside2).all()
     # batched poses
     xyb, _, _ = predict_spots(d, np.stack([S, S]))
@@ -93,7 +93,7 @@ def test_extent_penalty_keeps_crossings_on_rods(synth):
     # slice at the very top: the truth crosses inside; start the refinement above the rods
     fid_T_slice = np.eye(4)
     fid_T_slice[:3, 3] = [-50.0, -50.0, 39.5]
-    S = invert_transform(fid_T_slice)
+    S = invert(fid_T_slice)
     xy, lam, inside = predict_spots(d, S)
     assert inside.all()
     r = refine_pose(d, xy, 0.05, np.arange(6), S)
@@ -101,7 +101,7 @@ def test_extent_penalty_keeps_crossings_on_rods(synth):
     # observations consistent only with a plane above the rods' ends: the penalty holds it at the ends
     fid_T_hi = fid_T_slice.copy()
     fid_T_hi[2, 3] = 45.0
-    xy_hi, _, _ = predict_spots(d, invert_transform(fid_T_hi))
+    xy_hi, _, _ = predict_spots(d, invert(fid_T_hi))
     r2 = refine_pose(d, xy_hi, 0.05, np.arange(6), S)
     assert np.all(r2.lam <= d.lengths + d.diameters / 2 + 0.05)
     assert r2.rms_mm > 0.1  # cannot fit: the gate will see it
@@ -111,7 +111,7 @@ def test_crb_infinite_when_unobservable():
     d = builtin_design()
     fid_T_slice = np.eye(4)
     fid_T_slice[:3, 3] = [0, 0, 100.0]  # above the fiducial: no rod crosses
-    assert np.isinf(crb(d, invert_transform(fid_T_slice), 0.05)).all()
+    assert np.isinf(crb(d, invert(fid_T_slice), 0.05)).all()
 
 
 def test_adjoint_moves_perturbation_between_frames(synth):

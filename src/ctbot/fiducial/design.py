@@ -37,8 +37,7 @@ from typing import Any
 import numpy as np
 
 from ctbot.errors import DesignError
-from ctbot.transforms import as_rigid, read_json
-from ctbot.transforms import invert as invert_transform  # re-exported: many modules import it from here
+from ctbot.transforms import as_rigid, invert, read_json
 
 __all__ = [
     "Rod",
@@ -203,7 +202,7 @@ class Design:
             Distance along each rod from its start to the crossing, mm.
         """
         T = as_rigid(fid_T_slice, "fid_T_slice", error=DesignError)
-        slice_T_fid = invert_transform(T)
+        slice_T_fid = invert(T)
         R, t = slice_T_fid[:3, :3], slice_T_fid[:3, 3]
         p = self.starts @ R.T + t  # rod starts in slice frame
         d = self.directions @ R.T

@@ -47,9 +47,9 @@ import numpy as np
 from scipy import ndimage
 
 from ctbot.errors import InputError
-from ctbot.fiducial.design import Design, invert_transform, load_design
+from ctbot.fiducial.design import Design, load_design
+from ctbot.transforms import as_rigid, invert
 from ctbot.imaging.slice import CTSlice
-from ctbot.transforms import as_rigid
 
 __all__ = [
     "HU_MIN",
@@ -580,7 +580,7 @@ class _Geom:
     T: float  # slab thickness
 
     def __post_init__(self) -> None:
-        self.S = invert_transform(self.P)  # slice_T_patient
+        self.S = invert(self.P)  # slice_T_patient
 
     def to_slice(self, p_patient) -> np.ndarray:
         p = np.asarray(p_patient, float)
@@ -980,7 +980,7 @@ def _shape(prim, geom: _Geom, ss: int, nd: int | None):
         ext_lo, ext_hi = cs[:, :2].min(axis=0), cs[:, :2].max(axis=0)
         if nd is None:
             nd = 4
-        B = invert_transform(F)  # box_T_slice
+        B = invert(F)  # box_T_slice
         lo, hi = prim.lo, prim.lo + prim.size
 
         def inside(x, y, z):
@@ -1173,9 +1173,9 @@ def _add_streaks(img, cuts, geom: _Geom, amp: float, srng) -> None:
 
 def _rod_status(design: Design, T_fid, geom: _Geom):
     """Per rod: (xy (2,), lam, status) with status 'full' | 'partial' | 'ends in slab' | 'not cut'."""
-    fid_T_slice = invert_transform(T_fid) @ geom.P
+    fid_T_slice = invert(T_fid) @ geom.P
     xy, inside, lam = design.intersect_plane(fid_T_slice)
-    R = invert_transform(fid_T_slice)[:3, :3]
+    R = invert(fid_T_slice)[:3, :3]
     d_slice = design.directions @ R.T
     out = []
     half = geom.T / 2
@@ -1359,7 +1359,7 @@ def _dist_points_segment_2d(xs, ys, a, b) -> np.ndarray:
 
 
 def _in_box(p_patient, box: _Box, margin: float) -> bool:
-    B = invert_transform(box.patient_T_box)
+    B = invert(box.patient_T_box)
     q = B[:3, :3] @ p_patient + B[:3, 3]
     return bool(np.all(q >= box.lo - margin) and np.all(q <= box.lo + box.size + margin))
 

@@ -53,6 +53,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
+from ctbot.transforms import check_point
 from ctbot.errors import InputError
 from ctbot.imaging.slice import CTSlice
 
@@ -136,11 +137,8 @@ class NeedleObservation:
 
 
 def _line(entry, target):
-    E = np.asarray(entry, float)
-    X = np.asarray(target, float)
-    for name, a in (("entry_patient", E), ("target_patient", X)):
-        if a.shape != (3,) or not np.all(np.isfinite(a)):
-            raise InputError(f"`{name}` must be 3 finite numbers (mm, patient), got {np.asarray(a).tolist()!r}")
+    E = check_point(entry, "`entry_patient`", unit="mm, patient")
+    X = check_point(target, "`target_patient`", unit="mm, patient")
     L = np.linalg.norm(X - E)
     if L < 1.0:
         raise InputError(f"entry and target must be at least 1 mm apart, got {L:.3f} mm")

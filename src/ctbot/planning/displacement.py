@@ -34,9 +34,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ctbot.transforms import as_rigid, check_point, invert
 from ctbot.errors import InputError
-from ctbot.fiducial.design import invert_transform
-from ctbot.transforms import as_rigid
 from ctbot.planning.uncertainty import RobotAccuracy, check_pose_cov, radial_quantile, registration_displacement_cov
 
 __all__ = ["Displacement", "point_and_click", "relative_displacement"]
@@ -107,7 +106,7 @@ def relative_displacement(tip_patient, target_patient, patient_T_fid, pose_cov, 
     B_F = as_rigid(base_T_fid, "base_T_fid")
     C = check_pose_cov(pose_cov)
     acc = RobotAccuracy() if accuracy is None else accuracy
-    R_bp = (B_F @ invert_transform(P_F))[:3, :3]
+    R_bp = (B_F @ invert(P_F))[:3, :3]
     d_p = b - a
     d_b = R_bp @ d_p
     cov_p = registration_displacement_cov(C, d_p)
@@ -156,7 +155,4 @@ def point_and_click(tip_slice, tip_rc, target_slice, target_rc, patient_T_fid, p
 
 
 def _p3(v, name):
-    a = np.asarray(v, float)
-    if a.shape != (3,) or not np.all(np.isfinite(a)):
-        raise InputError(f"`{name}` must be 3 finite numbers (mm, patient), got {np.asarray(v).tolist()!r}")
-    return a
+    return check_point(v, f"`{name}`", unit="mm, patient")

@@ -24,7 +24,7 @@ import math
 import numpy as np
 
 from ctbot.fiducial import load_design
-from ctbot.fiducial.design import invert_transform
+from ctbot.transforms import invert
 from ctbot.planning.control import NeedleNotFound, control_report, detect_needle
 from ctbot.planning.trajectory import plan_trajectory
 from ctbot.planning.uncertainty import RobotAccuracy, radial_quantile
@@ -86,7 +86,7 @@ def run_case(seed: int, *, mode: str = "series", accuracy: RobotAccuracy | None 
     perp = np.cross(dd, rng.normal(size=3))
     dd = _rot(perp, abs(rng.normal(scale=math.radians(acc.angle_sigma_deg) * math.sqrt(2)))) @ dd if np.linalg.norm(perp) > 0 else dd
     depth = plan.depth_mm + rng.normal(scale=acc.depth_sigma_mm)
-    to_true = P_F @ invert_transform(design.base_T_fid)
+    to_true = P_F @ invert(design.base_T_fid)
     tip = (to_true @ np.r_[ex + depth * dd, 1])[:3]
     guide = (to_true @ np.r_[ex, 1])[:3]
     needle = {"tip": tip, "entry": guide, "diameter_mm": 1.2, "shaft_mm": 20.0}

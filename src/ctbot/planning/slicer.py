@@ -46,7 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from ctbot.errors import InputError
-from ctbot.transforms import LPS_TO_RAS, as_rigid, patient_to_wire
+from ctbot.transforms import LPS_TO_RAS, as_rigid, check_point, patient_to_wire
 
 __all__ = ["MARKUPS_SCHEMA", "LPS_TO_RAS", "write_itk_transform", "read_itk_transform", "markups_document",
            "plan_markups", "spots_markups", "write_markups", "igtl_messages_for_plan", "send_igtl"]
@@ -113,9 +113,7 @@ def read_itk_transform(path) -> np.ndarray:
 
 
 def _point(label, p, idx, description=""):
-    p = np.asarray(p, float)
-    if p.shape != (3,) or not np.all(np.isfinite(p)):
-        raise InputError(f"markup point {label!r} must be 3 finite numbers (mm, LPS), got {p.tolist()!r}")
+    p = check_point(p, f"markup point {label!r}", unit="mm, LPS")
     return {"id": str(idx), "label": label, "description": description, "associatedNodeID": "",
             "position": [float(v) for v in p], "orientation": [-1.0, -0.0, -0.0, -0.0, -1.0, -0.0, 0.0, 0.0, 1.0],
             "selected": True, "locked": True, "visibility": True, "positionStatus": "defined"}

@@ -46,8 +46,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ctbot.errors import InputError, UnreachableError
-from ctbot.fiducial.design import invert_transform
-from ctbot.transforms import as_rigid
+from ctbot.transforms import as_rigid, check_point, invert
 from ctbot.planning.uncertainty import (ErrorPrediction, RobotAccuracy, check_pose_cov, predict_error,
                                         registration_point_cov, robot_cov, skew)
 
@@ -57,10 +56,7 @@ log = logging.getLogger(__name__)
 
 
 def _point(v, name: str) -> np.ndarray:
-    a = np.asarray(v, float)
-    if a.shape != (3,) or not np.all(np.isfinite(a)):
-        raise InputError(f"`{name}` must be 3 finite numbers (mm), got {np.asarray(v).tolist()!r}")
-    return a
+    return check_point(v, f"`{name}`")
 
 
 @dataclass
@@ -290,8 +286,8 @@ def plan_trajectory(entry_patient, target_patient, patient_T_fid, pose_cov, *, b
     P_F = as_rigid(patient_T_fid, "patient_T_fid")
     B_F = as_rigid(base_T_fid, "base_T_fid")
     C = check_pose_cov(pose_cov)
-    B_P = B_F @ invert_transform(P_F)
-    P_B = invert_transform(B_P)
+    B_P = B_F @ invert(P_F)
+    P_B = invert(B_P)
     Eb = B_P[:3, :3] @ E + B_P[:3, 3]
     Xb = B_P[:3, :3] @ X + B_P[:3, 3]
     d_b = (Xb - Eb) / np.linalg.norm(Xb - Eb)
@@ -335,7 +331,7 @@ def _make_plan(geometry, E, X, d_p, Eb, Xb, d_b, P_F, B_F, P_B, C, accuracy, pro
         B_G = guide_frame(exit_b, d_b)
     else:
         B_G = np.full((4, 4), np.nan)
-    P_G = P_F @ invert_transform(B_F) @ B_G
+    P_G = P_F @ invert(B_F) @ B_G
     # predicted error at the target
     Creg = registration_point_cov(C, X)
     Crob = robot_cov(accuracy, d_p, depth if math.isfinite(depth) else 0.0)

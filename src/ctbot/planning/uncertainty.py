@@ -33,6 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ctbot.transforms import check_point
 from ctbot.errors import InputError
 
 __all__ = [
@@ -273,10 +274,7 @@ def predict_error(cov_registration, cov_robot, direction_patient, *, prob: float
 
 
 def _vec3(v, name: str) -> np.ndarray:
-    a = np.asarray(v, float).reshape(-1) if np.ndim(v) <= 1 else np.asarray(v, float)
-    if a.shape != (3,) or not np.all(np.isfinite(a)):
-        raise InputError(f"`{name}` must be 3 finite numbers (mm), got {np.asarray(v).tolist()!r}")
-    return a
+    return check_point(v, f"`{name}`")
 
 
 def _unit(v, name: str) -> np.ndarray:

@@ -43,9 +43,9 @@ from typing import Any, Callable
 import numpy as np
 
 from ctbot.errors import InputError
-from ctbot.fiducial.design import Design, invert_transform, load_design
+from ctbot.fiducial.design import Design, load_design
+from ctbot.transforms import invert, read_json
 from ctbot.registration.match import match_spots
-from ctbot.transforms import read_json
 from ctbot.registration.refine import adjoint, predict_spots, predicted_tre
 from ctbot.registration.result import AMBIGUOUS, FAILED, OK, QualityGate, RegistrationResult
 
@@ -320,7 +320,7 @@ def _describe(res, design, hyp, rc, cand, sp, P, gate) -> None:
     res.n_rods = hyp.n_rods
     _, _, inside = predict_spots(design, S)
     res.rods_expected = int(np.sum(inside))
-    res.fid_T_slice = invert_transform(S)
+    res.fid_T_slice = invert(S)
     res.patient_T_fid = P @ S
     r = ref.residuals_mm
     res.rms_mm = ref.rms_mm

@@ -45,7 +45,8 @@ import numpy as np
 
 from ctbot.errors import InputError
 from ctbot.fiducial.analysis import coplanar_triples, parallel_pairs, symmetries
-from ctbot.fiducial.design import Design, invert_transform
+from ctbot.fiducial.design import Design
+from ctbot.transforms import invert
 from ctbot.registration.match import design_tables, match_spots
 from ctbot.registration.refine import crb, predicted_tre
 
@@ -168,7 +169,7 @@ def check_design(
     rows = []
     margin, where = np.inf, None
     for h, tilt, az, F in sample_slices(design, n_heights, tilts_deg):
-        S = invert_transform(F)
+        S = invert(F)
         xy, inside, _ = design.intersect_plane(F)
         k = int(inside.sum())
         row: dict[str, Any] = {"height_mm": round(h, 2), "tilt_deg": tilt, "azimuth_deg": az, "rods_cut": k}

@@ -30,10 +30,10 @@ Examples
 --------
 >>> import numpy as np
 >>> from ctbot.fiducial import builtin_design
->>> from ctbot.fiducial.design import invert_transform
+>>> from ctbot.transforms import invert
 >>> d = builtin_design()
 >>> fid_T_slice = np.eye(4); fid_T_slice[:3, 3] = [-20.0, -20.0, 18.0]
->>> slice_T_fid = invert_transform(fid_T_slice)
+>>> slice_T_fid = invert(fid_T_slice)
 >>> xy, lam, inside = predict_spots(d, slice_T_fid)
 >>> r = refine_pose(d, xy + 0.01, np.full((6, 2), 0.05), np.arange(6), slice_T_fid)
 >>> bool(r.converged), round(float(r.rms_mm), 3)
@@ -256,9 +256,9 @@ class Refinement:
 
     @property
     def fid_T_slice(self) -> np.ndarray:
-        from ctbot.fiducial.design import invert_transform
+        from ctbot.transforms import invert
 
-        return invert_transform(self.slice_T_fid)
+        return invert(self.slice_T_fid)
 
 
 def refine_pose(

@@ -32,7 +32,7 @@ Examples
 >>> next_phase("planning", "move_done")
 Traceback (most recent call last):
 ...
-ctbot.workflow.machine.TransitionError: event 'move_done' is not allowed in phase 'planning'; allowed: plan, registered, confirm_move, emergency_stop, close
+ctbot.workflow.machine.TransitionError: event 'move_done' is not allowed in phase 'planning'; allowed: plan, registered, registration_failed, keep_registration, confirm_move, emergency_stop, close
 """
 
 from __future__ import annotations
