@@ -157,3 +157,31 @@ def test_inputs_are_validated():
         RobotAccuracy(angle_sigma_deg=-1)
     with pytest.raises(InputError, match=r"unknown keys \['foo'\]"):
         RobotAccuracy.from_dict({"foo": 1})
+
+
+@pytest.mark.parametrize("depth, ok", [(1.5, True), (149.9, True), (150.1, False), (400.0, False)])
+def test_planner_and_robot_apply_the_same_limits(depth, ok):
+    """One rule (robot.workspace.insertion_depth_ok, from the geometry file) for the planner and the robot."""
+    from ctbot.errors import UnreachableError
+    from ctbot.net.robot_sim import SimulatedRobot
+    from ctbot.robot import builtin_geometry
+
+    g = builtin_geometry()
+    assert g.needle.depth_range.tolist() == [0.0, 150.0]
+    exit_ = np.r_[g.home_entry[:2], g.guide_exit_z]
+    target = exit_ + [0.0, 0.0, depth]
+    entry = exit_ + [0.0, 0.0, 0.4]
+    plan = plan_trajectory(entry, target, np.eye(4), np.eye(6) * 1e-8, base_T_fid=np.eye(4), geometry=g,
+                           search_alternative=False)
+    robot = SimulatedRobot(g)
+    robot.patient_T_base = np.eye(4)
+    T = np.eye(4)
+    T[:3, 3] = target
+    try:
+        robot.plan_target(T)
+        robot_ok, why = True, None
+    except UnreachableError as e:
+        robot_ok, why = False, str(e)
+    assert bool(plan) == robot_ok == ok, (plan.reason, why)
+    if not ok:
+        assert plan.reason == why  # the same sentence, from the same function

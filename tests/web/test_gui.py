@@ -84,8 +84,10 @@ def test_gui_register_plan_move_estop(servers, browser):
     assert "predicted error at target" in page.text_content("#plan-status")
     # the move needs the explicit confirmation
     assert page.is_disabled("#move-btn")
+    assert "tick" in page.text_content("#move-blocked")
+    page.wait_for_function("!document.getElementById('confirm-check').disabled")
     page.check("#confirm-check")
-    assert page.is_enabled("#move-btn")
+    page.wait_for_function("!document.getElementById('move-btn').disabled")
     page.screenshot(path=str(ARTIFACTS / "gui-plan.png"))
     page.click("#move-btn")
     page.wait_for_function("document.getElementById('robot-status').textContent.includes('MOVING')", timeout=10000)
@@ -101,6 +103,13 @@ def test_gui_register_plan_move_estop(servers, browser):
     assert page.is_enabled("#reset-btn") and page.is_disabled("#move-btn")
     page.wait_for_function("document.getElementById('history').textContent.includes('emergency_stop')")
     page.screenshot(path=str(ARTIFACTS / "gui-estop.png"))
+    # only the operator releases the latched stop: Reset (a new registration scan is then required)
+    page.click("#reset-btn")
+    page.wait_for_function("document.getElementById('phase').dataset.phase == 'registration_scan'", timeout=10000)
+    page.wait_for_function("document.getElementById('history').textContent.includes('robot released')")
+    page.wait_for_function("!window.ctbot.state.robot.estop_latched && window.ctbot.state.robot.state != 'latched'",
+                           timeout=10000)
+    assert page.is_hidden("#release-btn")
     assert errors == []
 
 

@@ -147,3 +147,23 @@ def test_the_store_refuses_an_unknown_phase_and_a_retry_that_gives_up_raises(tmp
         assert len(calls) == MAX_RETRIES
     finally:
         store.close()
+
+
+def test_no_confirmation_survives_a_restart(tmp_path, wf):
+    store = CaseStore(tmp_path / "st")
+    sc, good = wf.series(tmp_path, 3, n=1)
+    nav = Navigator(store, sc["design"]).start()
+    cid = wf.receive(nav, good[0])["case_id"]
+    assert nav.wait_idle(30)
+    plan = nav.plan(cid, *wf.plan_points(sc)[:2])
+    epoch = nav.confirm_epoch(cid)
+    nav.close()
+    time.sleep(0.01)  # the epoch base is the start time in ms
+    nav2 = Navigator(store, sc["design"]).start()
+    try:
+        assert store.case(cid)["data"]["plan"]["digest"] == plan["digest"]  # the plan is kept...
+        with pytest.raises(StateError, match="before a change"):  # ... a confirmation given before is not
+            nav2.confirm_move(cid, plan["digest"], epoch)
+    finally:
+        nav2.close()
+        store.close()
