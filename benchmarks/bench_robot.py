@@ -8,8 +8,11 @@
    process (``ctbot robot-sim``): GET_STATUS -> STATUS and a full BRP command
    (CMD_ -> ACK_ + STATUS), beside a raw TCP echo of the same bytes by a minimal asyncio
    echo server in its own process (the floor set by the OS and asyncio).
-3. Stop latency: EMERGENCY sent mid-move -> joints frozen, as recorded by the simulator
-   (in-process, same clock), over ``--stops`` moves.
+3. Stop latency: EMERGENCY sent mid-move -> joints frozen, over ``--stops`` moves, twice:
+   with the simulator in this process (its halt record, same event loop: the floor), and
+   with ``ctbot robot-sim`` in its own process (the halt instant is the time stamp of the
+   CURRENT_POSITION the robot sends as it freezes, wall clock shared by both processes;
+   and the round trip until STATUS EMERGENCY is back).
 
     .venv/bin/python benchmarks/bench_robot.py [--quick]
 """
@@ -148,12 +151,16 @@ async def _latency(port_sim: int, port_echo: int, n: int):
     return echo, status, cmd
 
 
-async def _stops(k: int):
-    sim = RobotSimServer(port=0)
-    await sim.start()
+async def _stops(k: int, port: int | None = None):
+    """Stop latencies (s): in-process (``port`` None) or against a robot-sim process on ``port``."""
+    sim = None
+    if port is None:
+        sim = RobotSimServer(port=0)
+        await sim.start()
+        port = sim.port
     P = np.eye(4)
-    lat = []
-    async with await RobotClient.connect("127.0.0.1", sim.port) as r:
+    lat, acks = [], []
+    async with await RobotClient.connect("127.0.0.1", port) as r:
         await r.start_up()
         await r.calibrate(P)
         for i in range(k):
@@ -164,14 +171,17 @@ async def _stops(k: int):
             await asyncio.sleep(0.2)
             t = time.time()
             await r.emergency()
+            acks.append(time.time() - t)
             try:
                 await move
             except Exception:  # noqa: BLE001 - interrupted, as intended
                 pass
-            lat.append(sim.robot.halts[-1].t_halted - t)
+            # the robot streams CURRENT_POSITION stamped with the instant it froze, before its STATUS
+            lat.append((sim.robot.halts[-1].t_halted if sim is not None else r.position_time) - t)
             await r.start_up()
-    await sim.close()
-    return lat
+    if sim is not None:
+        await sim.close()
+    return lat, acks
 
 
 def bench_latency(quick: bool, stops: int) -> None:
@@ -182,6 +192,7 @@ def bench_latency(quick: bool, stops: int) -> None:
         port_sim = int(re.search(r":(\d+)$", sim.stdout.readline().strip()).group(1))
         port_echo = int(echo.stdout.readline())
         e, s, c = asyncio.run(_latency(port_sim, port_echo, n))
+        lat_x, ack_x = asyncio.run(_stops(stops, port_sim))
     finally:
         for p in (sim, echo):
             p.terminate()
@@ -190,9 +201,14 @@ def bench_latency(quick: bool, stops: int) -> None:
     print(f"  baseline: raw TCP echo, asyncio server:  median {_pct(e, 50):6.3f}   p95 {_pct(e, 95):6.3f}")
     print(f"  GET_STATUS -> STATUS (codec + sim):       median {_pct(s, 50):6.3f}   p95 {_pct(s, 95):6.3f}")
     print(f"  BRP command CMD_ -> ACK_ + STATUS:        median {_pct(c, 50):6.3f}   p95 {_pct(c, 95):6.3f}")
-    lat = asyncio.run(_stops(stops))
+    lat, _ = asyncio.run(_stops(stops))
     print(f"Stop latency, EMERGENCY sent mid-move -> joints frozen ({stops} moves; ms; budget 100)")
-    print(f"  median {_pct(lat, 50):6.3f}   p95 {_pct(lat, 95):6.3f}   max {max(lat) * 1e3:6.3f}")
+    print(f"  simulator in this process (floor):        median {_pct(lat, 50):6.3f}   p95 {_pct(lat, 95):6.3f}   "
+          f"max {max(lat) * 1e3:6.3f}")
+    print(f"  ctbot robot-sim in its own process:       median {_pct(lat_x, 50):6.3f}   p95 {_pct(lat_x, 95):6.3f}   "
+          f"max {max(lat_x) * 1e3:6.3f}")
+    print(f"  ... until STATUS EMERGENCY is back:       median {_pct(ack_x, 50):6.3f}   p95 {_pct(ack_x, 95):6.3f}   "
+          f"max {max(ack_x) * 1e3:6.3f}")
 
 
 def main() -> None:

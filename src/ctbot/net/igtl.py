@@ -686,6 +686,9 @@ class Connection:
 
     async def _read_within(self, n: int, what: str) -> bytes:
         """``n`` bytes of a message already begun: within ``message_timeout_s`` or the link is dropped."""
+        buffered = getattr(self.reader, "_buffer", None)  # fast path: already here, no timer needed
+        if self.message_timeout_s is None or (buffered is not None and len(buffered) >= n):
+            return await self.reader.readexactly(n)
         try:
             return await asyncio.wait_for(self.reader.readexactly(n), self.message_timeout_s)
         except asyncio.TimeoutError:
@@ -705,7 +708,8 @@ class Connection:
             if self._closed:
                 raise ConnectionClosed("connection closed")
             try:
-                first = await asyncio.wait_for(self.reader.readexactly(1), idle_timeout_s)
+                first = (await self.reader.readexactly(1) if idle_timeout_s is None
+                         else await asyncio.wait_for(self.reader.readexactly(1), idle_timeout_s))
                 hb = first + await self._read_within(HEADER_SIZE - 1, "a header")
             except (asyncio.IncompleteReadError, ConnectionError) as e:
                 await self.close()
