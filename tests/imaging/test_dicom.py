@@ -617,3 +617,30 @@ def test_jpeg_lossless_process14_ct(tmp_path):
     # means "not HU": the HU rule must follow the file, not the modality alone.
     rtype = pydicom.dcmread(out).get("RescaleType")
     assert s.is_hu == (rtype in (None, "", "HU"))
+
+
+def test_a_malformed_attribute_is_a_dicom_error_but_ctbots_own_bugs_surface(monkeypatch):
+    """Only what pydicom raises on bad input becomes "malformed DICOM attributes"; our bugs keep their traceback."""
+    import ctbot.imaging.dicom as dicom_mod
+    from pydicom.dataelem import RawDataElement
+
+    ds = ct_dataset(np.zeros((4, 4), np.int16))
+    # a Number of Frames that is not an integer string: named, as ctbot checks it
+    ds[0x00280008] = RawDataElement(pydicom.tag.Tag(0x00280008), "IS", 2, b"ab", 0, False, True)
+    with pytest.raises(DicomError, match="NumberOfFrames must be an integer, got 'ab'"):
+        dicom_mod.read_slices(ds)
+    # an error raised inside pydicom (a function whose code lives in pydicom's package) is bad input
+    ns: dict = {}
+    exec(compile("def deep(*a):\n    raise ValueError('bad value deep in pydicom')\n",
+                 os.path.join(os.path.dirname(pydicom.__file__), "_ctbot_test_probe.py"), "exec"), ns)
+    monkeypatch.setattr(dicom_mod, "patient_T_slice_from_dicom", ns["deep"])
+    with pytest.raises(DicomError, match=r"malformed DICOM attributes \(ValueError: bad value deep in pydicom\)"):
+        dicom_mod.read_slices(ct_dataset(np.zeros((4, 4), np.int16)))
+
+    def buggy(ipp, iop):  # a bug in ctbot's geometry code, not bad input
+        raise ValueError("a bug in our own code")
+
+    monkeypatch.setattr(dicom_mod, "patient_T_slice_from_dicom", buggy)
+    with pytest.raises(ValueError, match="a bug in our own code") as info:
+        dicom_mod.read_slices(ct_dataset(np.zeros((4, 4), np.int16)))
+    assert not isinstance(info.value, DicomError)

@@ -186,6 +186,28 @@ def _dataset_from_bytes(data: bytes, source: Source) -> Dataset:
     return ds
 
 
+#: what pydicom raises on a malformed attribute value (a bad VR, an unparsable number...)
+_PYDICOM_ERRORS = (ValueError, TypeError, KeyError, AttributeError, IndexError, OverflowError, LookupError)
+_PYDICOM_DIR = os.path.dirname(pydicom.__file__)
+
+
+def _malformed(e: Exception, name: str) -> DicomError | None:
+    """A :class:`DicomError` for an exception raised inside pydicom; None if it is ctbot's own (re-raise it).
+
+    Only the malformed input is reported as "malformed DICOM attributes"; an error raised
+    in ctbot's own code keeps its type and traceback, so that it surfaces and is logged.
+    """
+    if isinstance(e, CtbotError):
+        return None
+    tb = e.__traceback__
+    while tb is not None and tb.tb_next is not None:
+        tb = tb.tb_next
+    where = tb.tb_frame.f_code.co_filename if tb is not None else ""
+    if where.startswith(_PYDICOM_DIR):
+        return DicomError(f"{name}: malformed DICOM attributes ({type(e).__name__}: {e})")
+    return None
+
+
 def read_pixels(source: Source) -> np.ndarray:
     """Decoded modality values of every frame: Rescale Slope / Intercept applied.
 
@@ -215,12 +237,12 @@ def read_pixels(source: Source) -> np.ndarray:
     ds = read_dataset(source)
     name = _source_name(source, ds)
     try:
-        rescales = [_rescale(ds, i, name) for i in range(int(ds.get("NumberOfFrames", 1) or 1))]
+        rescales = [_rescale(ds, i, name) for i in range(_int(ds, "NumberOfFrames", name, 1))]
         raw = _decode(ds, name)
-    except CtbotError:
-        raise
-    except Exception as e:  # a malformed attribute value deep in pydicom
-        raise DicomError(f"{name}: malformed DICOM attributes ({type(e).__name__}: {e})") from e
+    except _PYDICOM_ERRORS as e:
+        if (err := _malformed(e, name)) is None:
+            raise
+        raise err from e
     return _rescaled_frames(raw, rescales)
 
 
@@ -276,10 +298,10 @@ def read_slices(
     name = _source_name(source, ds)
     try:
         return _build_slices(ds, name, require_hu=require_hu, allow_lossy=allow_lossy)
-    except CtbotError:
-        raise
-    except Exception as e:  # a malformed attribute value deep in pydicom
-        raise DicomError(f"{name}: malformed DICOM attributes ({type(e).__name__}: {e})") from e
+    except _PYDICOM_ERRORS as e:
+        if (err := _malformed(e, name)) is None:
+            raise
+        raise err from e
 
 
 def read_slice(source: Source, *, require_hu: bool = False, allow_lossy: bool = False) -> CTSlice:
@@ -420,7 +442,7 @@ def _decode(ds: Dataset, name: str) -> np.ndarray:
     rows, cols, bits = _check_image(ds, name)
     if isinstance(ds, PlainHeader):  # parsed and checked by parse_plain: one frame
         return ds.pixels[None]
-    frames = int(ds.get("NumberOfFrames", 1) or 1)
+    frames = _int(ds, "NumberOfFrames", name, 1)
     if frames < 1:
         raise DicomError(f"{name}: NumberOfFrames must be at least 1, got {frames}")
     ts = _transfer_syntax(ds)
@@ -446,7 +468,7 @@ def _decode(ds: Dataset, name: str) -> np.ndarray:
     try:
         # A read-only view of the file's bytes saves a copy; pydicom must copy anyway
         # (and would warn) when it has to clear unused high bits.
-        view = decoder.is_native and int(ds.get("BitsStored", bits) or bits) == bits
+        view = decoder.is_native and _int(ds, "BitsStored", name, bits) == bits
         arr, _ = decoder.as_array(ds, view_only=view)
     except Exception as e:  # decoders raise ValueError / RuntimeError / KeyError...
         note = ""
@@ -473,7 +495,7 @@ def _check_image(ds: Dataset, name: str) -> tuple[int, int, int]:
             raise DicomError(f"{name}: has {other[0]} (a parametric map), expected integer PixelData")
         raise DicomError(f"{name}: no pixel data (no PixelData element): not an image")
     rows, cols = _int(ds, "Rows", name), _int(ds, "Columns", name)
-    spp = int(ds.get("SamplesPerPixel", 1) or 1)
+    spp = _int(ds, "SamplesPerPixel", name, 1)
     pi = str(ds.get("PhotometricInterpretation", "") or "").strip().upper()
     if spp != 1 or pi in _COLOUR_PHOTOMETRIC:
         raise DicomError(
@@ -489,9 +511,12 @@ def _check_image(ds: Dataset, name: str) -> tuple[int, int, int]:
     return rows, cols, bits
 
 
-def _int(ds: Dataset, kw: str, name: str) -> int:
+def _int(ds: Dataset, kw: str, name: str, default: int | None = None) -> int:
+    """Integer attribute ``kw``; ``default`` when absent (None: it is required)."""
     v = ds.get(kw)
     if v is None or v == "":
+        if default is not None:
+            return default
         raise DicomError(f"{name}: no {kw}: needed to decode the pixel data")
     try:
         return int(v)
@@ -628,7 +653,7 @@ def _geometry(ds: Dataset, frame: int, name: str, enhanced: bool):
 def _build_slices(ds: Dataset, name: str, *, require_hu: bool, allow_lossy: bool) -> list[CTSlice]:
     modality = str(ds.get("Modality", "") or "").strip().upper()
     enhanced = _ENHANCED_MARKER in ds
-    frames = int(ds.get("NumberOfFrames", 1) or 1)
+    frames = _int(ds, "NumberOfFrames", name, 1)
     if frames > 1 and not enhanced:
         raise DicomError(
             f"{name}: {frames} frames but no PerFrameFunctionalGroupsSequence: a classic "
