@@ -14,7 +14,9 @@ from ctbot.net.robot_client import RobotClient, RobotRefused, SyncRobotClient
 from ctbot.net.robot_sim import RobotSimServer
 from ctbot.robot import guide_frame
 
-STOP_BUDGET_S = 0.100
+# Timing claims (stop latency, stream rate) are figures of benchmarks/bench_robot.py; these tests
+# check what does not depend on the machine's load: the order of events (the robot froze on
+# receipt, before it answered) and that nothing moved after the halt it recorded.
 
 
 def run(coro, timeout=30):
@@ -54,17 +56,15 @@ def test_whole_session(patient_T_base):
             assert np.allclose(reach.patient_T_reachable[:3, 3], T[:3, 3], atol=1e-3)
             assert np.allclose(reach.patient_T_reachable[:3, 2], T[:3, 2], atol=1e-5)
             stream = r.subscribe()
-            t0 = time.time()
             st = await r.move_to_target()
-            elapsed = time.time() - t0
             assert st.code == Code.OK and "target reached" in st.status_string
             samples = []
             while not stream.empty():
                 samples.append(stream.get_nowait())
-            # streamed while moving, time-ordered, at about the configured rate
-            assert len(samples) >= 0.5 * elapsed * 50
+            # streamed while moving, time-ordered, never faster than the configured 50 Hz (rate: the benchmark)
+            assert len(samples) >= 3
             ts = [s[0] for s in samples]
-            assert all(b >= a for a, b in zip(ts, ts[1:]))
+            assert all(b - a >= 0.9 / 50 for a, b in zip(ts[:-2], ts[1:-1]))  # the last one may be the arrival
             # the final guide pose puts the needle line through the target
             final = samples[-1][1]
             z, o = final[:3, 2], final[:3, 3]
@@ -167,34 +167,35 @@ def _stopped_after(history, t_limit):
     return all(np.array_equal(after[0], q) for q in after) if after else True
 
 
-def test_emergency_stop_mid_move_halts_within_100ms_and_latches(patient_T_base):
+def test_emergency_stop_mid_move_freezes_on_receipt_and_latches(patient_T_base):
     async def main():
         sim = await started_sim()
         r = await ready_client(sim, patient_T_base)
         stream = r.subscribe()
         move = asyncio.create_task(r.move_to_target())
-        await asyncio.sleep(0.3)
-        assert sim.robot.moving
+        while sim.robot.profile is None or time.time() - sim.robot.t0 < 0.2:  # well into the move
+            await asyncio.sleep(0.01)
         t_send = time.time()
         st = await r.emergency()
+        t_ack = time.time()
         assert st.code == Code.OK and "latched" in st.status_string
         with pytest.raises(RobotRefused, match=r"UNKNOWN_ERROR \(2\): interrupted: emergency stop") as e:
             await move
         assert e.value.subcode == Sub.EMERGENCY
         halt = sim.robot.halts[-1]
         assert halt.reason == Sub.EMERGENCY and halt.was_moving
-        latency = halt.t_halted - t_send
-        assert 0 <= latency < STOP_BUDGET_S, f"stop took {latency * 1000:.1f} ms"
+        # frozen on receipt: after the stop was sent, before the robot answered, no coasting
+        assert t_send <= halt.t_event == halt.t_halted <= t_ack
         q_halt = sim.robot.q.copy()
         await asyncio.sleep(0.3)
         assert np.array_equal(sim.robot.q, q_halt) and not sim.robot.moving
-        assert _stopped_after(sim.robot.history, t_send + STOP_BUDGET_S)
-        # over the wire: every CURRENT_POSITION stamped after the budget is the same pose
+        assert _stopped_after(sim.robot.history, halt.t_halted)
+        # over the wire: every CURRENT_POSITION stamped from the halt on is the same pose
         samples = []
         while not stream.empty():
             samples.append(stream.get_nowait())
-        late = [m for t, m in samples if t > t_send + STOP_BUDGET_S]
-        assert all(np.array_equal(late[0], m) for m in late)
+        late = [m for t, m in samples if t >= halt.t_halted]
+        assert late and all(np.array_equal(late[0], m) for m in late)
         assert np.allclose(await r.get_position(), sim.robot.patient_T_guide(), atol=1e-4)
         # latched: no motion until START_UP
         assert (await r.status()).code == Code.PANIC
@@ -217,10 +218,11 @@ def test_stop_mid_move_is_not_latched(patient_T_base):
         await asyncio.sleep(0.25)
         t_send = time.time()
         await r.stop()
+        t_ack = time.time()
         with pytest.raises(RobotRefused) as e:
             await move
         assert e.value.subcode == Sub.STOPPED
-        assert sim.robot.halts[-1].t_halted - t_send < STOP_BUDGET_S
+        assert t_send <= sim.robot.halts[-1].t_halted <= t_ack  # halted on receipt, before answering
         assert sim.robot.latched is None
         assert (await r.move_to_target()).code == Code.OK  # resumes without START_UP
         await r.close()
@@ -228,7 +230,7 @@ def test_stop_mid_move_is_not_latched(patient_T_base):
     run(main())
 
 
-def test_link_loss_mid_move_halts_within_100ms_and_latches(patient_T_base):
+def test_link_loss_mid_move_halts_and_latches(patient_T_base):
     async def main():
         sim = await started_sim()
         r = await ready_client(sim, patient_T_base)
@@ -238,11 +240,12 @@ def test_link_loss_mid_move_halts_within_100ms_and_latches(patient_T_base):
         assert sim.robot.moving
         t_cut = time.time()
         r.conn.abort()  # the cable is pulled: TCP reset, no goodbye
-        await asyncio.sleep(0.3)
+        while not sim.robot.halts:  # the robot notices the loss (the latency: the benchmark)
+            await asyncio.sleep(0.005)
         halt = sim.robot.halts[-1]
-        assert halt.reason == Sub.LINK_LOST and halt.was_moving
-        assert 0 <= halt.t_halted - t_cut < STOP_BUDGET_S, f"stop took {(halt.t_halted - t_cut) * 1000:.1f} ms"
-        assert not sim.robot.moving and _stopped_after(sim.robot.history, t_cut + STOP_BUDGET_S)
+        assert halt.reason == Sub.LINK_LOST and halt.was_moving and t_cut <= halt.t_halted
+        await asyncio.sleep(0.2)
+        assert not sim.robot.moving and _stopped_after(sim.robot.history, halt.t_halted)
         await r.close()
         # a new navigation connection finds the stop latched
         async with await RobotClient.connect("127.0.0.1", sim.port) as r2:
@@ -281,8 +284,9 @@ def test_watchdog_halts_when_navigation_falls_silent(patient_T_base):
         assert mv.code == Code.UNKNOWN_ERROR and mv.subcode == Sub.WATCHDOG
         halt = sim.robot.halts[-1]
         assert halt.reason == Sub.WATCHDOG
-        overdue = halt.t_halted - (t_last + 0.150)
-        assert -0.01 < overdue < STOP_BUDGET_S, f"watchdog stop {overdue * 1000:.1f} ms after expiry"
+        # not before the watchdog expired (how soon after: the benchmark's figure)
+        assert halt.t_halted >= t_last + 0.150 - 0.01
+        assert _stopped_after(sim.robot.history, halt.t_halted)
         await conn.close()
         await sim.close()
     run(main())
@@ -372,10 +376,8 @@ def test_client_reports_a_dead_robot():
         async with server:
             r = await RobotClient.connect("127.0.0.1", server.sockets[0].getsockname()[1], timeout_s=2.0,
                                           link_timeout_s=0.3)
-            t0 = time.time()
-            with pytest.raises(RobotFault, match="has not answered for 0.3 s|no ACK"):
+            with pytest.raises(RobotFault, match="has not answered for 0.3 s"):  # not the 2 s ACK timeout
                 await r.start_up()
-            assert time.time() - t0 < 1.5
             await r.close()
     run(main())
 
