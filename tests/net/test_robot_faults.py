@@ -134,7 +134,8 @@ class Nav:
         return self.got[self.index(msg)][0]
 
     def _summary(self, i: int) -> str:
-        return ", ".join(f"{m.type} {m.device_name}" + (f" {m.code}/{m.subcode}" if isinstance(m, StatusMessage) else "")
+        return ", ".join(f"{m.type} {m.device_name}"
+                         + (f" {m.code}/{m.subcode}" if isinstance(m, StatusMessage) else "")
                          for m in self.since(i)[-12:])
 
     async def wait(self, pred, since: int = 0, timeout: float = 3.0):
@@ -197,7 +198,8 @@ class Nav:
         """GET_TRANS: a TRANSFORM, or a STATUS of the same name (no data)."""
         i = self.mark()
         await self.send(brp.get_transform(device))
-        return await self.wait(lambda m: isinstance(m, (TransformMessage, StatusMessage)) and m.device_name == device, i)
+        return await self.wait(lambda m: isinstance(m, (TransformMessage, StatusMessage)) and m.device_name == device,
+                               i)
 
     async def joints(self) -> np.ndarray:
         i = self.mark()
@@ -231,9 +233,9 @@ class Keepalive:
         self._task = None
 
     async def _loop(self) -> None:
-        last = time.monotonic()
-        while True:
-            await asyncio.sleep(self.period)
+        start = last = time.monotonic()
+        for k in itertools.count(1):  # on a fixed schedule: a late send does not delay the next ones
+            await asyncio.sleep(max(0.0, start + k * self.period - time.monotonic()))
             await self.nav.send(self.make())
             now = time.monotonic()
             self.max_gap, last = max(self.max_gap, now - last), now
@@ -555,9 +557,11 @@ def test_watchdog_spares_a_navigation_talking_every_100ms(robot_sim, patient_T_b
             t0 = time.monotonic()
             mv = await nav.command(Command.MOVE_TO_TARGET, timeout=5.0)
             took = time.monotonic() - t0
+        # the premise first (this host kept the pace), then the property
+        assert ka.max_gap < WATCHDOG_S - 0.03, f"the test's own keepalive gap was {ka.max_gap * 1000:.0f} ms " \
+                                                "(host overloaded): the premise does not hold"
         expect(mv, "MOVE_TO_TARGET", Code.OK)
         assert took > 2 * WATCHDOG_S, f"a {took:.2f} s move does not test the watchdog"
-        assert ka.max_gap < WATCHDOG_S - 0.05, f"keepalive gap {ka.max_gap * 1000:.0f} ms: the test is invalid"
         assert not [m for m in nav.since(i) if isinstance(m, StatusMessage) and m.subcode == Sub.WATCHDOG]
         expect(await nav.get_status(), brp.CURRENT_STATUS, Code.OK)
         await nav.close()
