@@ -615,10 +615,13 @@ class RobotSimServer:
             self._send(QueryMessage(prefix="RTS_", data_type=msg.data_type, device_name=msg.device_name, status=1))
 
 
-async def run_simulator(geometry=None, *, host: str = "127.0.0.1", port: int = 18944, watchdog_ms: float = 250.0,
-                        stream_hz: float = 50.0, ready=None) -> None:
-    """Run a simulator until cancelled; ``ready(server)`` is called once it listens."""
-    sim = RobotSimServer(geometry, host=host, port=port, watchdog_ms=watchdog_ms, stream_hz=stream_hz)
+async def run_simulator(geometry=None, *, ready=None, **kw) -> None:
+    """Run a simulator until cancelled; ``ready(server)`` is called once it listens.
+
+    ``kw``: the keyword arguments of :class:`RobotSimServer` (host, port, watchdog_ms,
+    stream_hz, wire_frame, message_timeout_s, takeover_s...).
+    """
+    sim = RobotSimServer(geometry, **kw)
     await sim.start()
     if ready is not None:
         ready(sim)
