@@ -167,3 +167,33 @@ def test_no_confirmation_survives_a_restart(tmp_path, wf):
     finally:
         nav2.close()
         store.close()
+
+
+def test_a_plan_made_for_another_robot_geometry_cannot_be_confirmed(tmp_path, wf):
+    import json
+    from importlib import resources
+
+    from ctbot.robot.geometry import geometry_from_dict
+
+    store = CaseStore(tmp_path / "st")
+    sc, good = wf.series(tmp_path, 3, n=1)
+    nav = Navigator(store, sc["design"]).start()
+    cid = wf.receive(nav, good[0])["case_id"]
+    assert nav.wait_idle(30)
+    plan = nav.plan(cid, *wf.plan_points(sc)[:2])
+    assert not any("no longer matches" in b for b in nav.case_view(cid)["motion"]["blocked"])
+    nav.close()
+    # the server restarts with another geometry file (a recalibrated robot: a tighter tolerance)
+    data = json.loads(resources.files("ctbot.robot").joinpath("ctbot-5dof.json").read_text())
+    data["target_tolerance"] = {"position_mm": 0.3, "angle_deg": 0.3}
+    nav2 = Navigator(store, sc["design"], geometry=geometry_from_dict(data, "recalibrated")).start()
+    try:
+        view = nav2.case_view(cid)["motion"]
+        assert view["digest"] == plan["digest"]
+        assert any("no longer matches the current registration, fiducial mounting or robot geometry" in b
+                   for b in view["blocked"])
+        with pytest.raises(StateError, match="no longer matches"):
+            nav2.confirm_move(cid, plan["digest"], view["epoch"])
+    finally:
+        nav2.close()
+        store.close()

@@ -237,31 +237,48 @@ class Navigator:
 
     def blocked_reasons(self, case: dict) -> list[str]:
         """Why a move cannot be confirmed now (empty: it can), as sentences for the operator."""
-        out = []
+        return [text for _, text in self._blocked(case)]
+
+    def _blocked(self, case: dict) -> list[tuple[type, str]]:
+        """``(error type, sentence)`` per reason: StateError, UnreachableError or RobotFault."""
+        out: list[tuple[type, str]] = []
         if case["phase"] != "planning":
-            out.append(f"the case is in phase {case['phase']!r} (a move is confirmed in 'planning')")
+            out.append((StateError, f"the case is in phase {case['phase']!r} (a move is confirmed in 'planning')"))
         plan = case["data"].get("plan")
         if not plan:
-            out.append("no plan: pick an entry point and a target, then plan")
+            out.append((StateError, "no plan: pick an entry point and a target, then plan"))
         elif plan.get("status") != "ok":
-            out.append(f"the plan cannot be executed: {plan.get('reason')}")
+            out.append((UnreachableError, f"the plan cannot be executed: {plan.get('reason')}"))
         elif not plan.get("digest"):
-            out.append("the plan has no digest (made by an older version): plan again")
+            out.append((StateError, "the plan has no digest (made by an older version): plan again"))
+        elif plan["digest"] != self._digest_now(case, plan):
+            out.append((StateError, "the plan no longer matches the current registration, fiducial mounting or "
+                                    "robot geometry: plan again"))
         alert = case["data"].get("registration_alert")
         if alert:
-            out.append(f"a newer registration scan failed ({alert.get('reason')}): keep the current registration "
-                       "or rescan")
+            out.append((StateError, f"a newer registration scan failed ({alert.get('reason')}): keep the current "
+                                    "registration or rescan"))
         if self.robot is None:
-            out.append("no robot is configured on this server (ctbot serve --robot HOST:PORT)")
+            out.append((RobotFault, "no robot is configured on this server (ctbot serve --robot HOST:PORT)"))
         elif not self.robot.connected:
-            out.append("the robot link is down: the robot's state is unknown (reconnecting)")
+            out.append((RobotFault, "the robot link is down: the robot's state is unknown (reconnecting)"))
         elif self.robot.state == "latched":
-            out.append(f"the robot reports a latched stop ({self.robot.state_text}): the operator must release it")
+            out.append((RobotFault, f"the robot reports a latched stop ({self.robot.state_text}): the operator must "
+                                    "release it"))
         if self.estop_latched:
-            out.append("an emergency stop is latched: the operator must reset (or release the robot)")
+            out.append((RobotFault, "an emergency stop is latched: the operator must reset (or release the robot)"))
         if self._move_future is not None and not self._move_future.done():
-            out.append("a move is already running")
+            out.append((StateError, "a move is already running"))
         return out
+
+    def _digest_now(self, case: dict, plan: dict) -> str | None:
+        """The digest the stored plan would have with today's registration, design and geometry."""
+        reg = case["data"].get("registration")
+        if not reg:
+            return None
+        return plan_digest(registration=reg, entry_patient=plan["entry_patient"], target_patient=plan["target_patient"],
+                           base_T_guide=plan.get("base_T_guide"), base_T_fid=self.design.base_T_fid,
+                           geometry_fingerprint=self.geometry.fingerprint)
 
     def motion_view(self, case: dict) -> dict:
         """What the GUI needs to offer (or refuse) a move: epoch, digest, blocked reasons."""
@@ -410,11 +427,9 @@ class Navigator:
                 raise StateError("this confirmation was given before a change "
                                  f"({self._void_reason.get(case_id, 'server restarted')}); review the plan and "
                                  "confirm again")
-            blocked = self.blocked_reasons(case)
-            if blocked:
-                err = (UnreachableError if plan.get("status") != "ok" else
-                       RobotFault if any("robot" in b or "emergency" in b for b in blocked) else StateError)
-                raise err("cannot move: " + "; ".join(blocked))
+            blocked = self._blocked(case)
+            if blocked:  # the first reason's kind decides the answer (409 / 422 / 503); all are said
+                raise blocked[0][0]("cannot move: " + "; ".join(text for _, text in blocked))
             estop0 = self.estop_epoch
             self.workflow.apply(case_id, "confirm_move", {"plan_id": plan["plan_id"], "digest": digest,
                                                           "confirm_epoch": epoch, "confirmed_by": actor},
