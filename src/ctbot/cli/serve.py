@@ -34,6 +34,8 @@ def add_parser(sub) -> None:
                    help="calling AE title allowed to send images (repeat; default SCANNER)")
     p.add_argument("--robot", default="127.0.0.1:18944", metavar="HOST:PORT",
                    help="BRP robot (ctbot robot-sim or a real one), default 127.0.0.1:18944; 'none' for no robot")
+    p.add_argument("--robot-wire-frame", choices=("RAS", "LPS"), default="RAS",
+                   help="frame of the robot link's transforms (default RAS, as 3D Slicer; see docs/robot-protocol.md)")
     p.add_argument("--fiducial", default="ctbot-cube", help="fiducial design (built-in name or JSON; default ctbot-cube)")
     p.add_argument("--geometry", default=None, help="robot geometry JSON (default built-in ctbot-5dof)")
     p.add_argument("--token-file", type=Path, default=None,
@@ -103,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
         async def robot_connect():
             from ctbot.net.robot_client import RobotClient
 
-            return await RobotClient.connect(rhost, rport, connect_timeout_s=3.0)
+            return await RobotClient.connect(rhost, rport, connect_timeout_s=3.0, wire_frame=args.robot_wire_frame)
 
     store = CaseStore(args.store)
     nav = Navigator(store, design, geometry=geometry, robot_connect=robot_connect).start()
