@@ -30,7 +30,6 @@ import time
 import numpy as np
 import pytest
 
-from ctbot.cli.procs import ChildProcess
 from ctbot.net import brp
 from ctbot.net.brp import Code, Command, Sub
 from ctbot.net.igtl import (ConnectionClosed, Connection, FatalProtocolError, QueryMessage, RawMessage, StatusMessage,
@@ -40,28 +39,12 @@ from ctbot.net.robot_sim import RobotSimServer
 from ctbot.robot import guide_frame
 
 HOST = "127.0.0.1"
-READY = r"ctbot robot-sim listening on ([\d.]+):(\d+)"
 WATCHDOG_S = 0.250  # robot-sim's default --watchdog-ms
 TAKEOVER_DEFAULT_S = 5.0  # RobotSimServer's default takeover_s (no CLI flag)
 
 
 def run(coro, timeout=20.0):
     return asyncio.run(asyncio.wait_for(coro, timeout))
-
-
-@pytest.fixture
-def robot_sim(capfd):
-    """``start(*flags) -> (ChildProcess, port)``; the children's stderr goes to ``capfd``."""
-    kids: list[ChildProcess] = []
-
-    def start(*flags):
-        sim = ChildProcess(["robot-sim", "--port", "0", *flags], READY)
-        kids.append(sim)
-        return sim, int(sim.match.group(2))
-
-    yield start
-    for k in kids:
-        k.stop()
 
 
 def target(P, point=(6.0, -4.0, 60.0), direction=(0.25, -0.15, 1.0)):

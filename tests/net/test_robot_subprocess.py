@@ -1,9 +1,6 @@
 """The simulator as a real separate process (``python -m ctbot robot-sim --port 0``)."""
 
 import asyncio
-import os
-import re
-import signal
 import subprocess
 import sys
 import time
@@ -17,26 +14,8 @@ from ctbot.robot import guide_frame
 
 
 
-@pytest.fixture
-def sim_process():
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    p = subprocess.Popen([sys.executable, "-m", "ctbot", "robot-sim", "--port", "0", "--watchdog-ms", "200"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    line = p.stdout.readline()
-    m = re.match(r"ctbot robot-sim listening on 127\.0\.0\.1:(\d+)", line)
-    assert m, f"unexpected first line {line!r}; stderr: {p.stderr.read() if p.poll() is not None else ''}"
-    yield p, int(m.group(1))
-    if p.poll() is None:
-        p.send_signal(signal.SIGTERM)
-        try:
-            p.wait(5)
-        except subprocess.TimeoutExpired:  # pragma: no cover
-            p.kill()
-            p.wait()
-
-
-def test_session_and_emergency_stop_against_a_separate_process(sim_process, patient_T_base):
-    proc, port = sim_process
+def test_session_and_emergency_stop_against_a_separate_process(robot_sim, patient_T_base):
+    proc, port = robot_sim("--watchdog-ms", "200")
     d = np.array([-0.2, 0.1, 1.0])
     T = patient_T_base @ guide_frame(np.array([-5.0, 8.0, 70.0]), d / np.linalg.norm(d))
 
@@ -75,12 +54,11 @@ def test_session_and_emergency_stop_against_a_separate_process(sim_process, pati
             assert np.allclose(now, samples[-1][1], atol=1e-4)
             assert (await r.status()).code == Code.PANIC
     asyncio.run(asyncio.wait_for(main(), 30))
-    proc.send_signal(signal.SIGTERM)
-    assert proc.wait(5) == 0
+    assert proc.stop() == 0  # SIGTERM: a clean exit
 
 
-def test_cli_refuses_a_taken_port(sim_process):
-    _, port = sim_process
+def test_cli_refuses_a_taken_port(robot_sim):
+    _, port = robot_sim()
     p = subprocess.run([sys.executable, "-m", "ctbot", "robot-sim", "--port", str(port)], capture_output=True,
                        text=True, timeout=20)
     assert p.returncode == 2 and f"cannot listen on 127.0.0.1:{port}" in p.stderr
