@@ -106,6 +106,7 @@ class Navigator:
         self.estop_latched = False
         self.estop_unacknowledged = False
         self._move_future: concurrent.futures.Future | None = None
+        self._link_up = False
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -386,7 +387,8 @@ class Navigator:
         if kind == "connection":
             case = self.active_case()
             self.store.append_event(case["id"] if case else None, "robot_link", payload, "robot")
-            if not payload.get("connected"):
+            was_up, self._link_up = self._link_up, bool(payload.get("connected"))
+            if was_up and not self._link_up:  # once per loss, not per failed reconnection attempt
                 self.robot_state["moving"] = False
                 self._invalidate_open("the robot link was lost: the robot's state is unknown")
             self._emit("robot", **self.robot_status())

@@ -1,12 +1,32 @@
 // ctbot navigation GUI: a 2-D canvas slice viewer with overlays, the workflow panels and live updates.
 // No build step, no dependency: see docs/server.md for why a plain canvas viewer was chosen.
+//
+// The safety chain, as the window keeps it (the server's half: ctbot.workflow.navigator):
+// - the viewer draws exactly the server's current plan, or the operator's picks marked
+//   "not planned" (grey, dashed); a pick made after a plan tells the server (POST /draft),
+//   which voids every confirmation of the case in every window;
+// - ticking "I have checked the plan" records the digest of the plan shown and the
+//   confirmation epoch of the view; Move sends both back, and is enabled only when the
+//   server says a move is confirmable (motion.confirmable), the tick is for the plan shown
+//   and no pick is unplanned. Why Move is disabled is listed under it;
+// - a "confirmations_void" message for the case unticks the box and says why, and the
+//   view reloads; a view whose epoch differs from the tick's withdraws it too;
+// - the robot's state is shown as unknown while its link is down (nothing shown as current);
+// - the emergency stop needs no token and no state: it is never disabled.
 "use strict";
 
 const $ = (id) => document.getElementById(id);
 const S = {
-  token: null, caseId: null, view: null, series: [], idx: 0, frame: 0, cache: new Map(),
-  ww: 2000, wl: 300, zoom: 1, panX: 0, panY: 0, picks: { entry: null, target: null },
-  plan: null, robot: {}, ws: null, refreshTimer: null, followLatest: true, lastRegUid: null,
+  token: null, caseId: null, view: null, series: [], idx: 0, frame: 0, cache: new Map(), metas: new Map(),
+  ww: 2000, wl: 300, zoom: 1, panX: 0, panY: 0,
+  picks: { entry: null, target: null },
+  picksDirty: false, // the picks are the operator's edits, not planned yet
+  plan: null, robot: {}, robotKey: "", ws: null, wsOpen: false, refreshTimer: null, followLatest: true,
+  lastRegUid: null, lastAlertUid: null, caseSeq: 0,
+  tick: null, // the operator's confirmation: {digest, epoch} of the plan shown and of the view, when ticked
+  voidEpoch: 0, // the highest confirmation epoch announced for the case: a view older than that is stale
+  voidNote: null, // {withdrawn, reasons}: why the confirmation was withdrawn (shown until ticked again)
+  moveInFlight: false, drawn: { mode: null }, regFailure: null, ctlFailure: null,
 };
 
 // ------------------------------------------------------------------ token and API
@@ -32,10 +52,12 @@ async function api(method, path, body) {
   if (r.status === 401) { sessionStorage.removeItem("ctbot-token"); $("token-dialog").hidden = false; throw new Error("token refused"); }
   const ct = r.headers.get("content-type") || "";
   const data = ct.includes("json") ? await r.json() : await r.arrayBuffer();
-  if (!r.ok) throw new Error((data && (data.error || JSON.stringify(data.detail))) || r.statusText);
+  if (!r.ok) {
+    const e = new Error((data && (data.error || JSON.stringify(data.detail))) || r.statusText);
+    e.status = r.status; throw e;
+  }
   return data;
 }
-
 // ------------------------------------------------------------------ geometry
 
 function inv4(T) { // rigid inverse
@@ -54,6 +76,7 @@ function patientToRc(meta, p) { // returns [row, col, z_mm]
   return [s[1] / meta.pixel_spacing[0], s[0] / meta.pixel_spacing[1], s[2]];
 }
 
+
 // ------------------------------------------------------------------ image loading and drawing
 
 const canvas = $("view"), ctx = canvas.getContext("2d");
@@ -71,6 +94,21 @@ async function loadImage(uid, frame = 0) {
   if (S.cache.size > 400) S.cache.delete(S.cache.keys().next().value);
   return item;
 }
+// The instance's metadata only (its registration or control result), for the panels.
+async function loadMeta(uid) {
+  const it = S.cache.get(key(uid, 0));
+  if (it) return it.meta;
+  if (S.metas.has(uid)) return S.metas.get(uid);
+  const m = await api("GET", `/api/instances/${uid}?frame=0`);
+  if (m.registration || m.control || m.processing) S.metas.set(uid, m);
+  return m;
+}
+// Every reason the API gives for a failure of this instance
+function failureReason(meta) {
+  const reg = meta && meta.registration, ctl = meta && meta.control, proc = meta && meta.processing;
+  return (reg && reg.status !== "ok" && reg.reason) || (ctl && ctl.status !== "ok" && ctl.reason) ||
+    (proc && proc.status !== "ok" && proc.reason) || "no reason given";
+}
 
 function current() { return S.series[S.idx] ? S.cache.get(key(S.series[S.idx].sop_uid, S.frame)) : null; }
 
@@ -87,6 +125,7 @@ function fromCanvas(x, y, meta) {
 
 function draw() {
   ctx.fillStyle = "#000"; ctx.fillRect(0, 0, canvas.width, canvas.height);
+  S.drawn = { mode: null };
   const it = current();
   if (!it) return;
   const { meta, px } = it;
@@ -107,11 +146,28 @@ function draw() {
 function circle(x, y, r, color, width = 1.5) { ctx.beginPath(); ctx.arc(x, y, r, 0, 2 * Math.PI); ctx.strokeStyle = color; ctx.lineWidth = width; ctx.stroke(); }
 function cross(x, y, r, color) { ctx.beginPath(); ctx.moveTo(x - r, y); ctx.lineTo(x + r, y); ctx.moveTo(x, y - r); ctx.lineTo(x, y + r); ctx.strokeStyle = color; ctx.lineWidth = 1.5; ctx.stroke(); }
 function label(x, y, text, color) { ctx.font = "12px monospace"; ctx.fillStyle = "#000"; ctx.fillText(text, x + 1, y + 1); ctx.fillStyle = color; ctx.fillText(text, x, y); }
+function banner(lines, color) { // text on a dark band at the top of the image
+  ctx.font = "13px sans-serif";
+  const out = [];
+  for (const line of lines) { // wrap to the canvas width
+    let cur = "";
+    for (const w of line.split(" ")) {
+      if (cur && ctx.measureText(cur + " " + w).width > canvas.width - 16) { out.push(cur); cur = w; } else cur = cur ? cur + " " + w : w;
+    }
+    out.push(cur);
+  }
+  ctx.fillStyle = "rgba(0,0,0,.75)"; ctx.fillRect(0, 0, canvas.width, 8 + 17 * out.length);
+  ctx.fillStyle = color; out.forEach((t, i) => ctx.fillText(t, 8, 20 + 17 * i));
+}
+
+const UNPLANNED = "#b8b8b8";
+// The operator's picks, when they are not the plan (edited since, or never planned)
+function unplanned() { return !!(S.picks.entry || S.picks.target) && (S.picksDirty || !S.plan); }
 
 function drawOverlay(meta, s) {
   const reg = meta.registration;
   const R = Math.max(6, 2.5 * s);
-  if (reg) {
+  if (reg) { // this slice's own result, and nothing of another slice's registration
     for (const u of reg.unmatched_spots || []) { const [x, y] = toCanvas(u.row, u.col, meta); circle(x, y, R, "#ffd000"); }
     for (const p of reg.predicted || []) { if (!p.inside) continue; const [x, y] = toCanvas(p.row, p.col, meta); cross(x, y, R * 0.8, "#00e5ff"); }
     for (const m of reg.matches || []) {
@@ -119,25 +175,44 @@ function drawOverlay(meta, s) {
       label(x + R + 2, y - 2, `${m.rod} ${(m.residual_mm * 1000).toFixed(0)}µm`, "#39ff6a");
     }
   }
-  // planned line and picks, projected on this slice
-  const plan = S.plan;
-  const pts = [];
-  if (plan && plan.entry_patient && !S.picksDirty) pts.push(["entry", plan.entry_patient, "#4da3ff"], ["target", plan.target_patient, "#ff4d4d"]);
-  else for (const k of ["entry", "target"]) if (S.picks[k]) pts.push([k, S.picks[k].patient, k === "entry" ? "#4da3ff" : "#ff4d4d"]);
+  // the trajectory: exactly the server's plan, or the unplanned picks, marked as such
+  const plan = S.plan, pts = [];
+  let mode = null;
+  if (unplanned()) {
+    mode = "unplanned";
+    for (const k of ["entry", "target"]) if (S.picks[k]) pts.push([k, S.picks[k].patient, UNPLANNED]);
+  } else if (plan && plan.entry_patient) {
+    mode = "plan";
+    pts.push(["entry", plan.entry_patient, "#4da3ff"], ["target", plan.target_patient, "#ff4d4d"]);
+  }
+  const at = (k) => (pts.find((p) => p[0] === k) || [])[1] || null;
+  S.drawn = { mode, digest: mode === "plan" ? plan.digest : null, entry: at("entry"), target: at("target") };
   const proj = pts.map(([k, p, col]) => [k, patientToRc(meta, p), col]);
   if (proj.length === 2) {
     const [a, b] = [toCanvas(proj[0][1][0], proj[0][1][1], meta), toCanvas(proj[1][1][0], proj[1][1][1], meta)];
     ctx.beginPath(); ctx.moveTo(a[0], a[1]); ctx.lineTo(b[0], b[1]);
-    ctx.setLineDash(Math.abs(proj[0][1][2]) > 1 || Math.abs(proj[1][1][2]) > 1 ? [6, 4] : []);
-    ctx.strokeStyle = plan && plan.status === "ok" ? "#ff9d00" : "#ff4d4d"; ctx.lineWidth = 2; ctx.stroke(); ctx.setLineDash([]);
+    if (mode === "unplanned") { ctx.setLineDash([3, 7]); ctx.strokeStyle = UNPLANNED; }
+    else {
+      ctx.setLineDash(Math.abs(proj[0][1][2]) > 1 || Math.abs(proj[1][1][2]) > 1 ? [6, 4] : []);
+      ctx.strokeStyle = plan.status === "ok" ? "#ff9d00" : "#ff4d4d";
+    }
+    ctx.lineWidth = 2; ctx.stroke(); ctx.setLineDash([]);
+    if (mode === "unplanned") label((a[0] + b[0]) / 2 + 8, (a[1] + b[1]) / 2, "not planned", UNPLANNED);
   }
   for (const [k, rc, col] of proj) {
     const [x, y] = toCanvas(rc[0], rc[1], meta);
-    circle(x, y, 7, col, 2.5); label(x + 9, y + 12, `${k}${Math.abs(rc[2]) > 1 ? ` (${rc[2].toFixed(1)} mm off slice)` : ""}`, col);
+    circle(x, y, 7, col, 2.5);
+    label(x + 9, y + 12, `${k}${mode === "unplanned" ? " (not planned)" : ""}${Math.abs(rc[2]) > 1 ? ` (${rc[2].toFixed(1)} mm off slice)` : ""}`, col);
   }
   if (S.manualTip && S.manualTip.uid === S.series[S.idx].sop_uid && S.manualTip.frame === S.frame) { const [x, y] = toCanvas(S.manualTip.row, S.manualTip.col, meta); circle(x, y, 6, "#ffffff", 2); label(x + 8, y + 14, "your tip", "#ffffff"); }
   const ctl = meta.control;
   if (ctl && ctl.tip_rc && (ctl.frame ?? 0) === S.frame) { const [x, y] = toCanvas(ctl.tip_rc[0], ctl.tip_rc[1], meta); cross(x, y, 10, "#ff00ff"); label(x + 10, y - 8, "needle tip", "#ff00ff"); }
+  // a failure is said on the image itself
+  const alert = S.view && S.view.case.data.registration_alert;
+  const isAlert = alert && S.series[S.idx] && alert.sop_instance_uid === S.series[S.idx].sop_uid;
+  if (reg && reg.status !== "ok") banner([`${isAlert ? "NEWER REGISTRATION SCAN FAILED" : "Registration failed on this slice"}: ${reg.reason || "no reason given"}`], "#ff8080");
+  else if (ctl && ctl.status !== "ok") banner([`Needle not measured: ${ctl.reason || "no reason given"}`], "#ff8080");
+  else if (!reg && !ctl && meta.processing && meta.processing.status !== "ok") banner([`Not processed: ${failureReason(meta)}`], "#ff8080");
 }
 
 // Show instance i at frame f (f < 0: its last frame; clamped to the frames it has).
@@ -155,10 +230,14 @@ async function showIndex(i, f = 0) {
   } catch (e) { $("slice-info").textContent = "cannot load: " + e.message; return; }
   if (seq !== S.showSeq) return; // a later request to show something else has been made meanwhile
   S.frame = f;
-  const reg = it.meta.registration, n = it.meta.n_frames || 1;
+  const m = it.meta, reg = m.registration, ctl = m.control, n = m.n_frames || 1;
+  let what = "";
+  if (reg) what = reg.status === "ok" ? ` · ${reg.status}${reg.n_rods ? ` (${reg.n_rods} rods)` : ""}` : ` · ${reg.status}: ${reg.reason || "no reason given"}`;
+  else if (ctl) what = ctl.status === "ok" ? " · needle measured" : ` · needle not measured: ${ctl.reason || "no reason given"}`;
+  else if (m.processing && m.processing.status !== "ok") what = ` · ${m.processing.status}: ${failureReason(m)}`;
+  else if (!inst.reg_status) what = " · registering…";
   $("slice-info").textContent = `${S.idx + 1}/${S.series.length} · #${inst.instance_number ?? "?"}` +
-    (n > 1 ? ` · frame ${f + 1}/${n}` : "") + ` · ${inst.role}` +
-    (reg ? ` · ${reg.status}${reg.n_rods ? ` (${reg.n_rods} rods)` : ""}` : inst.reg_status ? "" : " · registering…");
+    (n > 1 ? ` · frame ${f + 1}/${n}` : "") + ` · ${inst.role}` + what;
   draw();
 }
 
@@ -174,39 +253,79 @@ function step(d) {
 
 // ------------------------------------------------------------------ panels
 
+const instNo = (uid) => (S.series.find((i) => i.sop_uid === uid) || {}).instance_number ?? "?";
 function words(reg) {
-  if (!reg) return ["No registration scan yet. Send one from the scanner.", ""];
+  if (!reg) {
+    const f = S.regFailure;
+    if (f) return [`No usable registration yet: image #${f.inst.instance_number ?? "?"} failed: ${sentence(f.reason)} ` +
+      "Send a registration scan with the fiducial in the field of view.", "bad"];
+    return ["No registration scan yet. Send one from the scanner.", ""];
+  }
   if (reg.status !== "ok") return [`Registration failed: ${reg.reason || "unknown reason"}`, "bad"];
   const tre = reg.predicted_tre_mm;
   const q = tre == null ? "" : tre < 0.5 ? "excellent" : tre < 1.0 ? "good" : tre < 1.5 ? "acceptable" : "poor";
   return [`Robot registered: ${reg.n_rods} of ${reg.rods_expected ?? "?"} rods matched, residual ${(reg.rms_residual_mm ?? 0).toFixed(3)} mm ` +
     `(${(reg.rms_residual_px ?? 0).toFixed(2)} px). Predicted error 80 mm from the fiducial: ${tre?.toFixed(2)} mm — ${q} quality. ` +
-    `From image #${(S.series.find((i) => i.sop_uid === reg.sop_instance_uid) || {}).instance_number ?? "?"}${reg.frame ? ` frame ${reg.frame}` : ""}.`, tre != null && tre < 1.5 ? "good" : "warn"];
+    `From image #${instNo(reg.sop_instance_uid)}${reg.frame ? ` frame ${reg.frame}` : ""}.`, tre != null && tre < 1.5 ? "good" : "warn"];
 }
+const sentence = (t) => /[.?!]$/.test(t) ? t : t + "."; // a reason ends a sentence once
 function setBox(id, text, cls) { const b = $(id); b.textContent = text; b.className = "status-box " + (cls || ""); }
+function setMsg(id, text, cls) { const b = $(id); b.textContent = text || ""; b.hidden = !text; b.className = "msg " + (cls || ""); }
+const fmtP = (p) => p.map((v) => v.toFixed(1)).join(", ") + " mm";
+
+// What makes a reachable plan not executable now (the robot, a registration alert), in words
+function planProblems(data) {
+  const r = S.robot || {}, out = [];
+  if (data.registration_alert) out.push("a newer registration scan failed (see Registration)");
+  if (r.configured === false) out.push("no robot is configured on this server");
+  else if (r.configured && !r.connected) out.push("the robot link is down (the robot's state is unknown)");
+  else if (r.state === "latched") out.push("the robot reports a latched stop");
+  else if (r.state === "fault") out.push(`the robot reports a fault${r.state_text ? ` (${r.state_text})` : ""}`);
+  if (r.estop_latched) out.push("an emergency stop is latched");
+  return out;
+}
 
 function renderCase() {
-  const v = S.view; if (!v) return;
+  const v = S.view;
+  if (!v) { paintRobot(); renderMotion(); return; }
   const c = v.case, data = c.data || {};
+  S.plan = data.plan || null;
   $("case-title").textContent = `${c.label || c.id} · ${v.n_registered}/${v.n_instances} images processed`;
   $("phase").textContent = c.phase.replace("_", " "); $("phase").dataset.phase = c.phase;
+  // registration, and a failed newer registration scan
   const [t, cls] = words(data.registration); setBox("reg-status", t, cls);
   const reg = data.registration;
   $("reg-table").innerHTML = reg && reg.status === "ok" ? `<tr><th>predicted error at 80 mm</th><td>${reg.predicted_tre_mm} mm</td></tr>` : "";
-  S.plan = data.plan || null;
-  if (S.plan && !S.picksDirty) {
-    $("entry-txt").textContent = S.plan.entry_patient.map((v) => v.toFixed(1)).join(", ") + " mm (planned)";
-    $("target-txt").textContent = S.plan.target_patient.map((v) => v.toFixed(1)).join(", ") + " mm (planned)";
+  const alert = data.registration_alert;
+  $("reg-alert").hidden = !alert;
+  if (alert) {
+    $("reg-alert-text").textContent = `A NEWER REGISTRATION SCAN FAILED (image #${instNo(alert.sop_instance_uid)}` +
+      `${alert.ts ? `, ${new Date(alert.ts * 1000).toLocaleTimeString()}` : ""}): ${sentence(alert.reason || "no reason given")} ` +
+      "Motion is blocked. The plan still uses the current registration above: keep it if neither the robot nor the " +
+      "patient has moved, or send a new registration scan instead.";
   }
-  if (S.plan) {
-    const e = S.plan.predicted_error || {};
-    if (S.plan.status === "ok") setBox("plan-status", `Reachable. Insertion depth ${S.plan.insertion_depth_mm.toFixed(1)} mm; ` +
-      `predicted error at target ${e.rms_mm?.toFixed(2)} mm RMS (95 %: ${e.bound_mm?.toFixed(2)} mm).`, "good");
-    else setBox("plan-status", `Not reachable: ${S.plan.reason}` + (S.plan.alternative ? ` — nearest reachable direction turns ${S.plan.alternative.angle_from_requested_deg.toFixed(1)}°` : ""), "bad");
+  // the picks and the plan
+  const un = unplanned();
+  for (const k of ["entry", "target"]) {
+    $(`${k}-txt`).textContent = un ? (S.picks[k] ? fmtP(S.picks[k].patient) + " (not planned)" : "—")
+      : S.plan ? fmtP(S.plan[`${k}_patient`]) + " (planned)" : "—";
+  }
+  $("discard-picks").hidden = !(S.plan && un);
+  $("plan-btn").disabled = !(c.phase === "planning" && S.picks.entry && S.picks.target);
+  if (un) {
+    setBox("plan-status", S.plan ? `The entry/target picks are not planned: press “Plan trajectory”. Plan ${S.plan.plan_id || ""} ` +
+      "is not shown and will not be executed; Move is disabled." : S.picks.entry && S.picks.target
+      ? "The picks are not planned yet: press “Plan trajectory”." : `Not planned: pick the ${S.picks.entry ? "target" : "entry point"} on the image.`, "warn");
+  } else if (S.plan) {
+    const p = S.plan, e = p.predicted_error || {};
+    if (p.status === "ok") {
+      const probs = planProblems(data);
+      const txt = `Insertion depth ${p.insertion_depth_mm.toFixed(1)} mm; predicted error at target ${e.rms_mm?.toFixed(2)} mm RMS ` +
+        `(95 %: ${e.bound_mm?.toFixed(2)} mm). Plan ${p.plan_id || "?"}.`;
+      setBox("plan-status", probs.length ? `Reachable, but ${probs.join("; ")}. ${txt}` : `Reachable. ${txt}`, probs.length ? "warn" : "good");
+    } else setBox("plan-status", `Not reachable: ${p.reason}` + (p.alternative ? ` — nearest reachable direction turns ${p.alternative.angle_from_requested_deg.toFixed(1)}°` : ""), "bad");
   } else setBox("plan-status", c.phase === "planning" ? "Click an entry point and a target on the image." : "—", "");
   const al = new Set(v.allowed);
-  $("plan-btn").disabled = !(c.phase === "planning" && S.picks.entry && S.picks.target);
-  $("move-btn").disabled = !(al.has("confirm_move") && S.plan && S.plan.status === "ok" && $("confirm-check").checked);
   $("needle-in-btn").disabled = !al.has("begin_control");
   $("accept-btn").disabled = !al.has("accept");
   $("replan-btn").disabled = !al.has("replan");
@@ -216,29 +335,130 @@ function renderCase() {
     ? `Needle tip ${ctl.tip_error_mm.toFixed(2)} mm from the target (lateral ${ctl.lateral_error_mm.toFixed(2)} mm, depth ${ctl.depth_error_mm >= 0 ? "+" : ""}${ctl.depth_error_mm.toFixed(2)} mm, angle ${ctl.angle_deg.toFixed(1)}°).`
     : `Needle seen across the slice, ${ctl.lateral_error_mm.toFixed(2)} mm from the planned line (tip not visible).`) : `Needle not measured: ${ctl.reason}`,
     ctl.status === "ok" ? (ctl.tip_error_mm != null && ctl.tip_error_mm < 2 ? "good" : "warn") : "bad");
-  else setBox("control-status", c.phase === "insertion" ? "Waiting for the control scan…" : "—", "");
+  else if (S.ctlFailure) setBox("control-status", `Control image #${S.ctlFailure.inst.instance_number ?? "?"}: needle not measured: ${S.ctlFailure.reason}`, "bad");
+  else setBox("control-status", c.phase === "insertion" || c.phase === "control_scan" ? "Waiting for the control scan…" : "—", "");
   const done = v.n_registered, n = v.n_instances;
   $("progress").style.width = n ? `${(100 * done / n).toFixed(1)}%` : "0"; $("progress-text").textContent = n ? `${done}/${n} images registered` : "";
-  renderRobot(v.robot);
+  paintRobot();
+  renderMotion();
 }
 
-function renderRobot(r) {
-  S.robot = r || S.robot;
-  const st = S.robot;
-  $("link").textContent = st.connected ? "robot connected" : st.configured ? "robot not connected" : "no robot";
-  $("link").className = "link" + (st.connected ? " ok" : "");
+function paintRobot() {
+  const st = S.robot || {};
   const ph = S.view ? S.view.case.phase : "";
+  const down = st.configured && !st.connected;
+  const attempts = st.reconnect_attempts != null ? ` (attempt ${st.reconnect_attempts})` : "";
+  $("link").textContent = st.connected ? "robot connected" : down ? `robot link LOST — reconnecting${attempts}` : st.configured === false ? "no robot" : "robot: ?";
+  $("link").className = "link" + (st.connected ? " ok" : down ? " lost" : "");
+  document.body.dataset.robot = st.connected ? "connected" : down ? "lost" : "none";
   if (ph === "emergency_stop") {
-    setBox("robot-status", "EMERGENCY STOP: robot halted and latched" + (S.estopMsg || "") +
-      ". Check the patient; Reset requires a new registration scan.", "bad");
-  } else setBox("robot-status", `${st.moving ? "MOVING" : "idle"} · ${st.connected ? "connected" : "not connected"}` + (st.error ? ` · ${st.error}` : "") +
-    (S.plan ? ` · plan ${S.plan.status === "ok" ? "reachable" : "NOT reachable"}` : "") + (ph === "positioning" ? " · positioning…" : ""),
-    st.moving ? "warn" : st.error ? "bad" : "");
-  const j = st.joints;
+    setBox("robot-status", (st.estop_unacknowledged
+      ? "EMERGENCY STOP pressed, NOT ACKNOWLEDGED by the robot: use the hardware stop. It is sent again first when the link is back."
+      : "EMERGENCY STOP: robot halted and latched" + (S.estopMsg || "") + ".") +
+      " Check the patient; Reset requires a new registration scan." +
+      (down ? ` The robot link is lost: its state is unknown (reconnecting${attempts}).` : ""), "bad");
+  } else if (st.configured === false) setBox("robot-status", "No robot is configured on this server (planning only).", "");
+  else if (down) {
+    setBox("robot-status", `Robot state UNKNOWN: the link to the robot is lost; the server reconnects by itself${attempts}. ` +
+      "Its position and motion are not known." + (st.error ? ` (${st.error})` : ""), "bad");
+  } else if (st.connected) {
+    const state = st.state || "unknown", moving = st.moving === true || state === "moving";
+    const latched = state === "latched" || st.estop_latched;
+    const text = st.state_text || "", said = text.startsWith(state) ? text : text ? `${state} (${text})` : state;
+    setBox("robot-status", `${moving ? "MOVING" : said} · connected` +
+      (st.estop_latched ? " · emergency stop latched: release the robot" : state === "latched" ? " · latched stop: release the robot" : "") +
+      (st.error ? ` · ${st.error}` : "") + (ph === "positioning" ? " · positioning…" : ""),
+      latched || state === "fault" ? "bad" : moving ? "warn" : "");
+  } else setBox("robot-status", "robot state not known yet", "");
+  const j = st.connected && st.position_is_current !== false ? st.joints : null; // nothing shown as current while the link is down
   $("joints").innerHTML = j ? `<tr><th>joint</th><th>value</th></tr>` + j.theta_deg.map((t, i) => `<tr><td>θ${i + 1}</td><td>${t.toFixed(2)}°</td></tr>`).join("") +
     `<tr><td>extension</td><td>${j.extension_mm?.toFixed(2)} mm</td></tr><tr><td>needle depth</td><td>${j.needle_depth_mm?.toFixed(2)} mm</td></tr>` : "";
+  $("release-btn").hidden = !(st.configured && (st.state === "latched" || st.estop_latched) && ph !== "emergency_stop");
 }
 
+// ------------------------------------------------------------------ the confirmation and Move
+
+const stale = () => !!S.view && (S.view.motion?.epoch ?? 0) < S.voidEpoch; // a change was announced, the view is not reloaded yet
+
+// Whether "I have checked the plan" can be ticked now: a reachable plan, drawn as it is on the server, in a fresh view
+function tickable() {
+  const v = S.view;
+  return !!(v && v.case.phase === "planning" && S.plan && S.plan.status === "ok" && S.plan.digest &&
+    v.motion && S.plan.digest === v.motion.digest && !unplanned() && !stale());
+}
+
+// Every reason why Move is disabled (empty: it can be pressed)
+function moveBlockers() {
+  const v = S.view;
+  if (!v) return ["no case is open"];
+  const m = v.motion || {}, out = [], r = S.robot || {};
+  if (unplanned()) out.push("the entry/target picks are not planned: press “Plan trajectory” (or show the plan again)");
+  if (!S.wsOpen) out.push("live updates are disconnected (reconnecting): this window may not show the latest state");
+  if (stale()) out.push("the view is reloading after a change");
+  for (const b of m.blocked || []) out.push(b);
+  // the robot's own pushes come faster than the view reloads
+  if (r.configured && !r.connected && !out.some((b) => b.includes("link is down"))) out.push("the robot link is down: the robot's state is unknown (reconnecting)");
+  if (r.connected && r.state === "latched" && !out.some((b) => b.includes("latched stop"))) out.push(`the robot reports a latched stop${r.state_text ? ` (${r.state_text})` : ""}: release the robot`);
+  if (r.estop_latched && !out.some((b) => b.includes("emergency stop is latched"))) out.push("an emergency stop is latched: reset (or release the robot)");
+  if (!S.tick) out.push("tick “I have checked the plan on the images” first");
+  else if (!S.plan || S.tick.digest !== S.plan.digest || S.tick.digest !== m.digest) out.push("the confirmation was given on another plan: check the plan and tick again");
+  else if (S.tick.epoch !== m.epoch) out.push("the confirmation was given before a change: tick again");
+  if (!m.confirmable && !out.length) out.push("the server does not allow a move now");
+  return out;
+}
+
+function renderMotion() {
+  const cb = $("confirm-check"), ok = tickable();
+  if (!ok && (cb.checked || S.tick)) { S.tick = null; cb.checked = false; }
+  cb.disabled = !ok || S.moveInFlight;
+  cb.checked = !!S.tick;
+  const blockers = moveBlockers();
+  $("move-btn").disabled = blockers.length > 0 || S.moveInFlight || !(S.view && S.view.motion && S.view.motion.confirmable);
+  const ul = $("move-blocked"); ul.innerHTML = "";
+  for (const b of blockers) { const li = document.createElement("li"); li.textContent = b; ul.appendChild(li); }
+  $("move-blocked-title").textContent = blockers.length ? "Move is disabled because:" :
+    `Move sends the robot to plan ${S.plan ? S.plan.plan_id : "?"}.`;
+  const n = S.voidNote;
+  $("confirm-note").hidden = !n;
+  if (n) $("confirm-note").textContent = `${n.withdrawn ? "Confirmation withdrawn" : "Changed"}: ${sentence(n.reasons.join("; then: "))}` +
+    (n.withdrawn ? " Check the plan and tick again." : "");
+}
+
+// Untick: the confirmation no longer holds (why: `reason`)
+function withdraw(reason) {
+  const had = !!S.tick || $("confirm-check").checked;
+  S.tick = null; $("confirm-check").checked = false;
+  if (had || !S.voidNote) S.voidNote = { withdrawn: had, reasons: [reason] };
+  else if (S.voidNote.reasons[S.voidNote.reasons.length - 1] !== reason) S.voidNote.reasons = [...S.voidNote.reasons, reason].slice(-3);
+}
+
+// "confirmations_void" for this case (any window, any cause): untick, say why, reload
+function onVoid(msg) {
+  S.voidEpoch = Math.max(S.voidEpoch, msg.epoch || 0);
+  withdraw(msg.reason || "the case changed");
+  renderCase(); scheduleRefresh();
+}
+
+// ------------------------------------------------------------------ history, refresh
+
+function eventText(e) {
+  const p = e.payload || {};
+  switch (e.kind) {
+    case "transition": return `${p.event}: ${p.from} → ${p.to}`;
+    case "image_received": return `image #${p.instance_number ?? "?"}`;
+    case "registration": {
+      const why = p.status !== "ok" ? [...new Set((p.frames || []).map((f) => f.reason).filter(Boolean))].join("; ") : "";
+      return `registration ${p.status}${why ? `: ${why}` : ""}`;
+    }
+    case "command_sent": return `→ robot ${p.command}`;
+    case "robot_status": return `← robot ${p.command}: ${p.status}`;
+    case "alarm": return `ALARM ${p.what}: ${p.why || ""}`;
+    case "confirmations_void": return `confirmations void: ${p.reason}`;
+    case "robot_link": return p.connected ? "robot link up" : `robot link down: ${p.error || ""}`;
+    case "robot_released": return `robot released by ${p.by || "?"}`;
+    default: return e.kind;
+  }
+}
 async function refreshHistory() {
   if (!S.caseId) return;
   const evs = await api("GET", `/api/cases/${S.caseId}/events`);
@@ -246,40 +466,71 @@ async function refreshHistory() {
   for (const e of evs.slice(-200).reverse()) {
     const li = document.createElement("li");
     const p = e.payload || {};
-    const what = e.kind === "transition" ? `${p.event}: ${p.from} → ${p.to}` : e.kind === "image_received" ? `image #${p.instance_number ?? "?"}` :
-      e.kind === "registration" ? `registration ${p.status}` : e.kind === "command_sent" ? `→ robot ${p.command}` :
-      e.kind === "robot_status" ? `← robot ${p.command}: ${p.status}` : e.kind === "alarm" ? `ALARM ${p.what}: ${p.why || ""}` : e.kind;
-    li.textContent = `${new Date(e.ts * 1000).toLocaleTimeString()} ${what}`; li.className = e.kind === "transition" ? p.event : e.kind;
+    li.textContent = `${new Date(e.ts * 1000).toLocaleTimeString()} ${eventText(e)}`; li.className = e.kind === "transition" ? p.event : e.kind;
     ol.appendChild(li);
   }
 }
 
+const robotKey = (r) => r ? [r.configured, r.connected, r.state, r.estop_latched, r.estop_unacknowledged].join("|") : "";
+
 async function refreshCase(jump) {
   if (!S.caseId) {
     const st = await api("GET", "/api/status");
-    S.caseId = st.active_case; renderRobot(st.robot);
-    if (!S.caseId) { await refreshCases(); return; }
+    S.robot = st.robot || S.robot; S.robotKey = robotKey(S.robot);
+    S.caseId = S.caseId || st.active_case;
+    if (!S.caseId) { renderCase(); await refreshCases(); return; }
   }
-  S.view = await api("GET", `/api/cases/${S.caseId}`);
-  const reg = S.view.case.data.registration;
+  const cid = S.caseId, seq = ++S.caseSeq;
+  const v = await api("GET", `/api/cases/${cid}`);
+  if (seq !== S.caseSeq || cid !== S.caseId) return; // overtaken by a later refresh, or another case is open now
+  S.view = v; S.robot = v.robot || S.robot; S.robotKey = robotKey(S.robot);
+  const m = v.motion || {}, data = v.case.data || {};
+  // a confirmation holds for one plan and one epoch: a change this window was not told about withdraws it too
+  if (S.tick && (S.tick.epoch !== m.epoch || S.tick.digest !== m.digest)) withdraw(m.last_void_reason || "the plan or the case changed");
+  const plan = data.plan || null;
+  if (!S.picksDirty && plan) S.picks = { entry: { patient: plan.entry_patient }, target: { patient: plan.target_patient } };
+  const reg = data.registration, alert = data.registration_alert;
   const prevLen = S.series.length, prevUid = S.series[S.idx]?.sop_uid;
-  S.series = S.view.instances;
+  S.series = v.instances;
   let idx = S.series.findIndex((i) => i.sop_uid === prevUid), frame = S.wantFrame ?? S.frame;
   if (reg && reg.sop_instance_uid !== S.lastRegUid) { // a new registration: show its slice
     S.lastRegUid = reg.sop_instance_uid; idx = S.series.findIndex((i) => i.sop_uid === reg.sop_instance_uid);
     frame = reg.frame || 0;
-  } else if (S.followLatest && S.series.length > prevLen && (!reg || S.view.case.phase !== "planning")) { idx = S.series.length - 1; frame = 0; }
-  const ctl = S.view.case.data.control;
+  } else if (S.followLatest && S.series.length > prevLen && (!reg || v.case.phase !== "planning")) { idx = S.series.length - 1; frame = 0; }
+  if (alert && alert.sop_instance_uid !== S.lastAlertUid) { // a newer registration scan failed: show that slice, with its own overlay
+    S.lastAlertUid = alert.sop_instance_uid; idx = S.series.findIndex((i) => i.sop_uid === alert.sop_instance_uid); frame = 0;
+  }
+  const ctl = data.control;
   if (jump === "control" && ctl) { idx = S.series.findIndex((i) => i.sop_uid === ctl.sop_instance_uid); frame = ctl.frame || 0; }
   // images loaded before their registration (or control measurement) was done: fetch them again
   const processed = new Set(S.series.filter((i) => i.reg_status).map((i) => i.sop_uid));
-  for (const [k, v] of [...S.cache]) if (processed.has(k.split("#")[0]) && !v.meta.registration && !v.meta.control) S.cache.delete(k);
+  for (const [k, it] of [...S.cache]) if (processed.has(k.split("#")[0]) && !it.meta.registration && !it.meta.control && !it.meta.processing) S.cache.delete(k);
   renderCase();
   await showIndex(idx < 0 ? S.series.length - 1 : idx, idx < 0 ? 0 : frame);
-  refreshHistory();
-  refreshCases();
+  refreshFailures(v).catch(console.error);
+  refreshHistory().catch(console.error);
+  refreshCases().catch(console.error);
 }
 function scheduleRefresh(jump) { clearTimeout(S.refreshTimer); S.refreshTimer = setTimeout(() => refreshCase(jump).catch(showErr), 150); }
+
+// The reasons of the latest failures the panels mention (no usable registration yet, a control scan not measured)
+async function refreshFailures(v) {
+  const data = v.case.data || {}, last = (pred) => [...v.instances].reverse().find(pred);
+  let rf = null, cf = null;
+  if (!data.registration) {
+    const i = last((i) => i.role === "registration" && i.reg_status);
+    if (i && i.reg_status !== "ok") rf = { inst: i, reason: failureReason(await loadMeta(i.sop_uid)) };
+  }
+  if (!data.control && (v.case.phase === "insertion" || v.case.phase === "control_scan")) {
+    const i = last((i) => i.role === "control" && i.reg_status);
+    if (i) { const mt = await loadMeta(i.sop_uid); if (!mt.control || mt.control.status !== "ok") cf = { inst: i, reason: failureReason(mt) }; }
+  }
+  if (v !== S.view) return;
+  const changed = JSON.stringify([rf, cf].map((f) => f && [f.inst.sop_uid, f.reason])) !==
+    JSON.stringify([S.regFailure, S.ctlFailure].map((f) => f && [f.inst.sop_uid, f.reason]));
+  S.regFailure = rf; S.ctlFailure = cf;
+  if (changed) renderCase();
+}
 
 async function refreshCases() {
   const cs = await api("GET", "/api/cases");
@@ -288,25 +539,40 @@ async function refreshCases() {
   if (cur) sel.value = cur;
 }
 
-function showErr(e) { console.error(e); const b = $("plan-status"); b.textContent = "Error: " + e.message; b.className = "status-box bad"; }
+function showErr(e, where = "plan-msg") { console.error(e); setMsg(where, "Error: " + e.message, "bad"); }
 
 // ------------------------------------------------------------------ live updates
+
+function renderRobot(r) {
+  if (r) S.robot = r;
+  const k = robotKey(S.robot);
+  renderCase();
+  if (k !== S.robotKey) { S.robotKey = k; if (S.caseId) scheduleRefresh(); } // what blocks motion may have changed
+}
 
 function connectWs() {
   const proto = location.protocol === "https:" ? "wss" : "ws";
   const ws = new WebSocket(`${proto}://${location.host}/ws?token=${encodeURIComponent(S.token)}`);
   S.ws = ws;
-  ws.onopen = () => { document.body.dataset.ws = "open"; };
-  ws.onclose = () => { document.body.dataset.ws = "closed"; setTimeout(connectWs, 1000); };
+  ws.onopen = () => { S.wsOpen = true; document.body.dataset.ws = "open"; renderCase(); scheduleRefresh(); }; // whatever was missed meanwhile
+  ws.onclose = () => { S.wsOpen = false; document.body.dataset.ws = "closed"; renderCase(); setTimeout(connectWs, 1000); };
   ws.onmessage = (m) => {
     const msg = JSON.parse(m.data);
+    if (msg.type === "hello") { renderRobot(msg.robot); return; }
     if (msg.type === "robot") { renderRobot(msg); return; }
     if (msg.type === "case" && !S.caseId) S.caseId = msg.case_id;
     if (msg.case_id && msg.case_id !== S.caseId && msg.type !== "case") return;
     if (msg.type === "case" && msg.case_id !== S.caseId) { refreshCases(); return; }
+    if (msg.type === "confirmations_void") { onVoid(msg); return; }
     scheduleRefresh(msg.type === "control" ? "control" : undefined);
   };
 }
+// while the robot link is down, the server retries with backoff: show the attempts as they go
+setInterval(async () => {
+  const r = S.robot;
+  if (!S.token || !r || !r.configured || r.connected) return;
+  try { renderRobot((await api("GET", "/api/status")).robot); } catch (e) { /* the server itself may be down: the WebSocket says so */ }
+}, 1500);
 
 // ------------------------------------------------------------------ interaction
 
@@ -359,9 +625,16 @@ function pick(e) {
     draw(); return;
   }
   S.picks[which] = { sop_instance_uid: S.series[S.idx].sop_uid, frame: it.meta.frame, row: r, col: c, patient: rcToPatient(it.meta, r, c) };
-  $(which + "-txt").textContent = S.picks[which].patient.map((v) => v.toFixed(1)).join(", ") + " mm";
   if (which === "entry") document.querySelector("input[name=pick][value=target]").checked = true;
-  S.picksDirty = true; // show the picks, not the stored plan, until planned again
+  // the picks are now unplanned: Move is impossible until planned again, in this window and (POST /draft) in every other
+  S.picksDirty = true;
+  if (S.tick) withdraw("the entry or target was changed in a window and is not planned yet"); // the server's words for the draft
+  if (S.plan && S.view && S.view.case.phase === "planning") {
+    api("POST", `/api/cases/${S.caseId}/draft`)
+      .then((d) => { S.voidEpoch = Math.max(S.voidEpoch, d.epoch || 0); renderCase(); })
+      .catch((err) => showErr(err));
+  }
+  setMsg("plan-msg", "");
   renderCase(); draw();
 }
 
@@ -373,9 +646,21 @@ $("slice").addEventListener("input", () => { S.followLatest = false; showIndex(+
 $("prev").addEventListener("click", () => step(-1));
 $("next").addEventListener("click", () => step(1));
 $("show-overlay").addEventListener("change", draw);
-$("confirm-check").addEventListener("change", renderCase);
-$("case-select").addEventListener("change", () => { S.caseId = $("case-select").value; S.series = []; S.lastRegUid = null; S.picks = { entry: null, target: null }; scheduleRefresh(); });
-$("new-case").addEventListener("click", async () => { const c = await api("POST", "/api/cases", { label: "" }); S.caseId = c.id; S.series = []; scheduleRefresh(); });
+$("confirm-check").addEventListener("change", () => {
+  // the tick is bound to the plan shown and to the view's confirmation epoch
+  if ($("confirm-check").checked && tickable()) {
+    S.tick = { digest: S.plan.digest, epoch: S.view.motion.epoch }; S.voidNote = null; setMsg("move-msg", "");
+  } else S.tick = null;
+  renderMotion();
+});
+function resetCaseState() {
+  S.series = []; S.lastRegUid = null; S.lastAlertUid = null; S.picks = { entry: null, target: null }; S.picksDirty = false;
+  S.tick = null; S.voidEpoch = 0; S.voidNote = null; S.view = null; S.regFailure = S.ctlFailure = null;
+}
+$("case-select").addEventListener("change", () => { S.caseId = $("case-select").value; resetCaseState(); scheduleRefresh(); });
+$("new-case").addEventListener("click", async () => {
+  try { const c = await api("POST", "/api/cases", { label: "" }); S.caseId = c.id; resetCaseState(); scheduleRefresh(); } catch (e) { showErr(e); }
+});
 $("export").addEventListener("click", async (e) => {
   e.preventDefault(); if (!S.caseId) return;
   const data = await api("GET", `/api/cases/${S.caseId}/export`);
@@ -384,23 +669,55 @@ $("export").addEventListener("click", async (e) => {
 });
 
 $("plan-btn").addEventListener("click", async () => {
-  const strip = (p) => ({ sop_instance_uid: p.sop_instance_uid, frame: p.frame, row: p.row, col: p.col });
+  const point = (p) => p.sop_instance_uid ? { sop_instance_uid: p.sop_instance_uid, frame: p.frame, row: p.row, col: p.col } : { patient: p.patient };
+  setMsg("plan-msg", "");
   try {
-    await api("POST", `/api/cases/${S.caseId}/plan`, { entry: strip(S.picks.entry), target: strip(S.picks.target) });
-    S.picksDirty = false; $("confirm-check").checked = false; await refreshCase();
+    const p = await api("POST", `/api/cases/${S.caseId}/plan`, { entry: point(S.picks.entry), target: point(S.picks.target) });
+    S.picksDirty = false;
+    if (S.view) S.view.case.data.plan = p; // the server's plan now; the view (its epoch, what blocks) reloads
+    renderCase(); draw();
+    await refreshCase();
   } catch (e) { showErr(e); }
 });
+$("discard-picks").addEventListener("click", () => { S.picksDirty = false; scheduleRefresh(); renderCase(); draw(); });
 $("move-btn").addEventListener("click", async () => {
-  if (!S.plan) return;
-  $("move-btn").disabled = true;
-  try { await api("POST", `/api/cases/${S.caseId}/confirm`, { plan_id: S.plan.plan_id }); $("confirm-check").checked = false; await refreshCase(); }
-  catch (e) { showErr(e); }
+  const t = S.tick;
+  if (!t || moveBlockers().length) return;
+  S.moveInFlight = true; renderMotion();
+  try {
+    await api("POST", `/api/cases/${S.caseId}/confirm`, { digest: t.digest, epoch: t.epoch });
+    S.tick = null; setMsg("move-msg", "");
+  } catch (e) {
+    withdraw(`the server refused the move: ${e.message}`);
+    setMsg("move-msg", `Move refused${e.status ? ` (${e.status})` : ""}: ${e.message}`, "bad");
+  } finally { S.moveInFlight = false; }
+  await refreshCase().catch(showErr);
+});
+$("keep-reg-btn").addEventListener("click", async () => {
+  const al = S.view && S.view.case.data.registration_alert;
+  if (!al) return;
+  setMsg("reg-msg", "");
+  try { await api("POST", `/api/cases/${S.caseId}/keep-registration`, { sop_instance_uid: al.sop_instance_uid }); }
+  catch (e) { showErr(e, "reg-msg"); }
+  await refreshCase().catch(showErr);
+});
+$("release-btn").addEventListener("click", async () => {
+  setMsg("move-msg", "");
+  try {
+    const d = await api("POST", `/api/robot/release${S.caseId ? `?case_id=${S.caseId}` : ""}`);
+    setMsg("move-msg", `Robot released${d.robot ? ` (robot answered: ${d.robot.status})` : ""}.`, "");
+  } catch (e) { showErr(e, "move-msg"); }
+  await refreshCase().catch(showErr);
 });
 for (const [btn, ev] of [["needle-in-btn", "begin_control"], ["accept-btn", "accept"], ["replan-btn", "replan"], ["reset-btn", "reset"]]) {
-  $(btn).addEventListener("click", async () => { try { await api("POST", `/api/cases/${S.caseId}/event/${ev}`); await refreshCase(); } catch (e) { showErr(e); } });
+  $(btn).addEventListener("click", async () => {
+    setMsg("move-msg", "");
+    try { await api("POST", `/api/cases/${S.caseId}/event/${ev}`); } catch (e) { showErr(e, "move-msg"); }
+    await refreshCase().catch(showErr);
+  });
 }
 $("estop").addEventListener("click", async () => {
-  // no confirmation, no token needed: stop first, explain after
+  // no confirmation, no token needed, never disabled: stop first, explain after
   try {
     const r = await fetch(`/api/estop${S.caseId ? `?case_id=${S.caseId}` : ""}`, { method: "POST", headers: S.token ? { "Authorization": "Bearer " + S.token } : {} });
     const d = await r.json();
@@ -427,4 +744,5 @@ window.ctbot = {
   },
   show: (i, frame = 0) => { S.followLatest = false; return showIndex(i, frame); },
   step,
+  moveBlockers,
 };
