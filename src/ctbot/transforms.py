@@ -25,7 +25,7 @@ import numpy as np
 from ctbot.errors import InputError
 
 __all__ = ["rigid_problem", "as_rigid", "invert", "read_json", "read_pose_json", "LPS_TO_RAS", "WIRE_FRAMES",
-           "check_wire_frame", "patient_to_wire", "wire_to_patient", "check_point"]
+           "check_wire_frame", "patient_to_wire", "wire_to_patient", "check_point", "skew"]
 
 #: ``F = diag(-1, -1, 1, 1)``: ``p_ras = F @ p_lps`` (and back: F is its own inverse)
 LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
@@ -175,3 +175,31 @@ def check_point(value, what: str, *, unit: str = "mm", error: type[Exception] = 
     if a.shape != (3,) or not np.all(np.isfinite(a)):
         raise error(f"{what} must be 3 finite numbers ({unit}), got {a.tolist()!r:.80}")
     return a
+
+
+def skew(v) -> np.ndarray:
+    """The cross-product matrix ``[v]×`` (``[v]× u = v × u``), for one vector or a stack.
+
+    Parameters
+    ----------
+    v : array_like, shape (..., 3)
+
+    Returns
+    -------
+    numpy.ndarray, shape (..., 3, 3)
+
+    Examples
+    --------
+    >>> skew([1.0, 2.0, 3.0]) @ np.array([4.0, 5.0, 6.0])
+    array([-3.,  6., -3.])
+    >>> skew(np.zeros((5, 3))).shape
+    (5, 3, 3)
+    """
+    v = np.asarray(v, float)
+    if v.shape[-1:] != (3,):
+        raise InputError(f"`v` must have shape (..., 3), got {v.shape}")
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
+    return out

@@ -46,9 +46,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ctbot.errors import InputError, UnreachableError
-from ctbot.transforms import as_rigid, check_point, invert
+from ctbot.transforms import as_rigid, check_point, invert, skew
 from ctbot.planning.uncertainty import (ErrorPrediction, RobotAccuracy, check_pose_cov, predict_error,
-                                        registration_point_cov, robot_cov, skew)
+                                        registration_point_cov, robot_cov)
 
 __all__ = ["Plan", "plan_trajectory", "line_to_guide"]
 

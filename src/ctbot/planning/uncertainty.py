@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ctbot.transforms import check_point
+from ctbot.transforms import check_point, skew
 from ctbot.errors import InputError
 
 __all__ = [
@@ -45,16 +45,9 @@ __all__ = [
     "radial_quantile",
     "predict_error",
     "check_pose_cov",
-    "skew",
 ]
 
 log = logging.getLogger(__name__)
-
-
-def skew(v) -> np.ndarray:
-    """The 3x3 cross-product matrix ``[v]×`` (``[v]× u = v × u``)."""
-    x, y, z = np.asarray(v, float).reshape(3)
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
 def check_pose_cov(pose_cov, name: str = "pose_cov") -> np.ndarray:
@@ -88,10 +81,9 @@ def registration_point_cov(pose_cov, p_patient) -> np.ndarray:
     >>> registration_point_cov(C, [10.0, 0, 0]).diagonal().round(4).tolist()
     [0.01, 0.01, 0.01]
     """
-    C = check_pose_cov(pose_cov)
-    p = _vec3(p_patient, "p_patient")
-    J = np.hstack([-skew(p), np.eye(3)])
-    return J @ C @ J.T
+    from ctbot.registration.refine import point_covariance  # the one propagation of a pose covariance to points
+
+    return point_covariance(check_pose_cov(pose_cov), np.eye(4), _vec3(p_patient, "p_patient")[None])[0]
 
 
 def registration_displacement_cov(pose_cov, delta_patient) -> np.ndarray:

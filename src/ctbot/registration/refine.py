@@ -52,6 +52,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ctbot.errors import InputError, RegistrationError
+from ctbot.transforms import skew
 
 __all__ = [
     "predict_spots",
@@ -72,18 +73,6 @@ _MIN_DZ = 1e-6  # |d_z| below this: the rod lies in the slice plane
 # the pose then moves by ~1e-4 of its own standard deviation or less (statistically
 # nothing), and one more iteration would only confirm it.
 _CONVERGED = 1e-9
-
-
-def _skew(v):
-    v = np.asarray(v, float)
-    out = np.zeros(v.shape[:-1] + (3, 3))
-    out[..., 0, 1] = -v[..., 2]
-    out[..., 0, 2] = v[..., 1]
-    out[..., 1, 0] = v[..., 2]
-    out[..., 1, 2] = -v[..., 0]
-    out[..., 2, 0] = -v[..., 1]
-    out[..., 2, 1] = v[..., 0]
-    return out
 
 
 def _exp_so3(w):
@@ -121,7 +110,7 @@ def adjoint(T) -> np.ndarray:
     Ad = np.zeros((6, 6))
     Ad[:3, :3] = R
     Ad[3:, 3:] = R
-    Ad[3:, :3] = _skew(t) @ R
+    Ad[3:, :3] = skew(t) @ R
     return Ad
 
 
@@ -436,9 +425,7 @@ def point_covariance(cov, slice_T_fid, points_fid) -> np.ndarray:
     T = np.asarray(slice_T_fid, float)
     p = pts @ T[:3, :3].T + T[:3, 3]
     Jp = np.zeros((len(p), 3, 6))  # ∂p/∂ξ = [-[p]x, I]
-    Jp[:, 0, 1], Jp[:, 0, 2] = p[:, 2], -p[:, 1]
-    Jp[:, 1, 0], Jp[:, 1, 2] = -p[:, 2], p[:, 0]
-    Jp[:, 2, 0], Jp[:, 2, 1] = p[:, 1], -p[:, 0]
+    Jp[:, :, :3] = -skew(p)
     Jp[:, 0, 3] = Jp[:, 1, 4] = Jp[:, 2, 5] = 1.0
     return Jp @ np.asarray(cov, float) @ Jp.transpose(0, 2, 1)
 
