@@ -161,9 +161,9 @@ async def _stops(k: int, port: int | None = None):
     P = np.eye(4)
     lat, acks = [], []
     async with await RobotClient.connect("127.0.0.1", port) as r:
-        await r.start_up()
-        await r.calibrate(P)
         for i in range(k):
+            await r.start_up()  # also releases the previous stop; nothing armed before survives it
+            await r.calibrate(P)
             x = 8.0 if i % 2 == 0 else -8.0
             d = np.array([0.3 * np.sign(x), 0.1, 1.0])
             await r.set_target(P @ guide_frame(np.array([x, 0.0, 60.0]), d / np.linalg.norm(d)))
@@ -178,7 +178,6 @@ async def _stops(k: int, port: int | None = None):
                 pass
             # the robot streams CURRENT_POSITION stamped with the instant it froze, before its STATUS
             lat.append((sim.robot.halts[-1].t_halted if sim is not None else r.position_time) - t)
-            await r.start_up()
     if sim is not None:
         await sim.close()
     return lat, acks

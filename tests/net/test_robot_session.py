@@ -204,6 +204,11 @@ def test_emergency_stop_mid_move_freezes_on_receipt_and_latches(patient_T_base):
         assert e.value.subcode == Sub.LATCHED
         assert np.array_equal(sim.robot.q, q_halt)
         await r.start_up()
+        # START_UP releases the latch and starts afresh: nothing armed before the stop survives it
+        with pytest.raises(RobotRefused, match="not calibrated"):
+            await r.move_to_target()
+        await r.calibrate(patient_T_base)
+        await r.set_target(target(patient_T_base))
         assert (await r.move_to_target()).code == Code.OK
         await r.close()
         await sim.close()

@@ -137,6 +137,12 @@ def test_estop_needs_no_token_and_latches(servers, case):
     api("POST", f"/api/cases/{case}/event/reset")
     view = api("GET", f"/api/cases/{case}")
     assert view["case"]["phase"] == "registration_scan" and view["case"]["data"]["registration"] is None
+    # nothing about the request can refuse the stop: a malformed case id is reported, the robot stopped
+    for bad in ("garbage", "..%2F..%2Fx", "c20240101-000000-abcdef"):
+        code, data = _req(servers["web"], "POST", f"/api/estop?case_id={bad}")
+        out = json.loads(data)
+        assert code == 200 and out["robot"]["code"] == 1 and out["case_error"], (bad, out)
+    api("POST", f"/api/cases/{case}/event/reset")
 
 
 def test_websocket_needs_token_and_pushes_updates(servers):

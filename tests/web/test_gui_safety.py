@@ -393,3 +393,20 @@ def test_robot_link_lost_and_back(browser, tmp_path):
         assert page.evaluate("window.__not_reloaded") is True
         assert page.errors == []
         page.close()
+
+
+@pytest.mark.parametrize("size", [(1400, 900), (900, 600), (500, 400)])
+def test_the_emergency_stop_stays_whole_on_screen_in_a_narrow_window(servers, browser, size):
+    """A long case title must never push the emergency stop off the screen (found at 900 x 600 and 500 x 400)."""
+    page = browser.new_page()
+    page.set_viewport_size({"width": size[0], "height": size[1]})
+    try:
+        page.goto(servers["gui"])
+        page.wait_for_function("window.ctbot && document.body.dataset.ws == 'open'")
+        page.evaluate("document.getElementById('case-title').textContent = 'study ' + '1.2.840.113619.2.55.3.'.repeat(6)")
+        box = page.locator("#estop").bounding_box()
+        assert box is not None and box["x"] >= 0 and box["y"] >= 0
+        assert box["x"] + box["width"] <= size[0] and box["y"] + box["height"] <= size[1], (size, box)
+        assert page.locator("#estop").is_enabled()
+    finally:
+        page.close()

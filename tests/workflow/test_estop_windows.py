@@ -232,3 +232,25 @@ def test_estop_not_acknowledged_is_sent_again_first_and_nothing_restarts_the_rob
     assert "START_UP" not in [x for (c, _, _, x) in proxy.sent if c == new]
     # motion stays blocked until the operator resets
     assert any("latched" in b for b in nav.motion_view(nav.store.case(cid))["blocked"])
+
+
+def test_an_estop_from_another_window_or_with_a_bad_case_id_stops_the_moving_case(rig):
+    """Whatever case the window names (another one, a malformed or unknown id), the moving case is stopped."""
+    nav, proxy, cid, plan = rig
+    proxy.pause_on = lambda m: isinstance(m, StringMessage) and m.text == "TARGETING"
+    fut = nav.confirm_move(cid, plan["digest"], nav.confirm_epoch(cid))
+    assert proxy.paused.wait(5)
+    other = nav.new_case("opened in another window during the move")["id"]
+    t, out = _estop_in_thread(nav, other)
+    _wait(lambda: proxy.index_of("EMERGENCY") is not None, what="EMERGENCY on the wire")
+    proxy.resume()
+    t.join(10)
+    assert not fut.result(10)["ok"]
+    assert out["cases"] == {other: "emergency_stop", cid: "emergency_stop"}
+    assert nav.store.case(cid)["phase"] == "emergency_stop"  # not back to planning: a new scan is required
+    # a malformed and an unknown case id: the stop is sent and acknowledged, the id problem reported
+    nav.operator_event(cid, "reset")
+    for bad in ("../../etc", "c20240101-000000-abcdef"):
+        out = nav.emergency_stop(bad)
+        assert out["robot"]["code"] == 1 and "case_error" in out, out
+        assert not nav.robot_status()["estop_unacknowledged"]

@@ -109,7 +109,7 @@ def test_link_loss_voids_confirmations_state_unknown_and_reconnects_with_backoff
         _wait(lambda: nav.confirm_epoch(cid) > e0, what="the link loss to void the confirmations")
         st = nav.robot_status()
         assert not st["connected"] and st["state"] == "unknown" and st["moving"] is None
-        assert not st["position_is_current"]
+        assert not st["position_is_current"] and st["joints"] is None and st["patient_T_guide"] is None
         voids = [e["payload"]["reason"] for e in store.events(cid) if e["kind"] == "confirmations_void"]
         assert any("robot link was lost" in r for r in voids)
         with pytest.raises(RobotFault, match="the robot link is down"):

@@ -462,7 +462,8 @@ class RobotSimServer:
         if r.moving:
             self._status(c.value, Code.BUSY, f"the robot is executing {r.motion_command}: send STOP first")
             return
-        if c is Command.START_UP:
+        if c is Command.START_UP:  # a fresh start: releases a latched stop, and nothing armed before survives it
+            r.disarm(unstart=True)
             r.started, r.latched, r.latched_message = True, None, ""
             r.phase = c.value
             self._status(c.value, Code.OK, f"robot '{self.geom.name}' ready")

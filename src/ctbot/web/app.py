@@ -228,8 +228,9 @@ def create_app(nav, *, token: str, allowed_hosts=("127.0.0.1", "localhost"), scp
 
     @app.post("/api/estop")
     def estop(request: Request, case_id: str | None = Query(default=None)):
+        # nothing about the request may prevent the stop: a bad case id is reported in the answer, not refused
         host = request.client.host if request.client else "?"
-        return _jsonable(nav.emergency_stop(check_case_id(case_id) if case_id else None, actor=f"estop@{host}"))
+        return _jsonable(nav.emergency_stop(case_id or None, actor=f"estop@{host}"))
 
     @app.get("/api/instances/{sop_uid}")
     def instance(sop_uid: str, frame: int = Query(default=0, ge=0, le=100000), who: str = Depends(operator)):

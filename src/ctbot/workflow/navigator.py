@@ -389,7 +389,8 @@ class Navigator:
             self.store.append_event(case["id"] if case else None, "robot_link", payload, "robot")
             was_up, self._link_up = self._link_up, bool(payload.get("connected"))
             if was_up and not self._link_up:  # once per loss, not per failed reconnection attempt
-                self.robot_state["moving"] = False
+                # what the old link said is no longer known: no pose or joints shown as current
+                self.robot_state.update(moving=False, patient_T_guide=None, joints=None)
                 self._invalidate_open("the robot link was lost: the robot's state is unknown")
             self._emit("robot", **self.robot_status())
 
@@ -500,12 +501,17 @@ class Navigator:
             return {"ok": False, "reason": f"{step[0]}: {e}"}
 
     def emergency_stop(self, case_id: str | None = None, *, actor: str = "operator") -> dict:
-        """Stop the robot now and latch it; put the case in ``emergency_stop``.
+        """Stop the robot now and latch it; put the cases it may be moving for in ``emergency_stop``.
 
         The e-stop epoch is bumped first (no further command of a running move can leave),
-        then EMERGENCY is sent, bypassing every lock; then the transition and the robot's
+        then EMERGENCY is sent, bypassing every lock; then the transitions and the robot's
         answer are logged. Works in every phase, with or without a case, with or without a
         robot link (then it is logged as an alarm and sent again on reconnection).
+
+        Nothing about the request can prevent the stop: a malformed or unknown ``case_id``
+        is reported (``case_error``), never refused. The cases put in ``emergency_stop`` are
+        every open case in ``positioning`` (the robot may be moving for it, whatever window
+        pressed the stop) and the named case — or, with neither, the active case.
         """
         with self._lock:
             self.estop_epoch += 1
@@ -517,32 +523,53 @@ class Navigator:
                 return await self.robot.client_or_raise().emergency()
 
             fut = self.robot.submit(_estop())
-        case_id = case_id or (self.active_case() or {}).get("id")
-        out: dict[str, Any] = {"case_id": case_id}
-        if case_id:
-            case, _ = self.workflow.apply(case_id, "emergency_stop", {"by": actor}, actor=actor)
-            out["phase"] = case["phase"]
-        else:
-            self.store.append_event(None, "emergency_stop", {"by": actor}, actor)
+        out: dict[str, Any] = {}
+        targets: list[str] = []
+        if case_id is not None:
+            try:
+                targets.append(self.store.case(check_case_id(str(case_id)))["id"])
+            except CtbotError as e:  # the stop is sent anyway; say what was wrong with the request
+                out["case_error"] = str(e)
+        targets += [c["id"] for c in self.store.cases() if not c["closed"] and c["phase"] == "positioning"]
+        if not targets and (active := self.active_case()):
+            targets.append(active["id"])
+        targets = list(dict.fromkeys(targets))
+        out["case_id"] = targets[0] if targets else None
+        out["cases"] = {}
+        for cid in targets:
+            try:
+                case, _ = self.workflow.apply(cid, "emergency_stop", {"by": actor}, actor=actor)
+                out["cases"][cid] = case["phase"]
+            except CtbotError as e:
+                log.error("emergency stop: case %s not updated: %s", cid, e)
+                out["cases"][cid] = f"not updated: {e}"
+        if out["case_id"]:
+            out["phase"] = out["cases"][out["case_id"]]
+        if not targets or "case_error" in out:
+            self.store.append_event(None, "emergency_stop", {"by": actor, "case_id": case_id,
+                                                            "case_error": out.get("case_error")}, actor)
+        log_case = out["case_id"]
         if fut is not None:
             try:
                 s = fut.result(timeout=2.0)
                 self.estop_unacknowledged = False
                 ans = _status_json(s)
-                self.store.append_event(case_id, "robot_status", {"command": "EMERGENCY", **ans}, "robot")
+                self.store.append_event(log_case, "robot_status", {"command": "EMERGENCY", **ans}, "robot")
                 out["robot"] = ans
             except Exception as e:  # noqa: BLE001 - report, never hide
-                self.store.append_event(case_id, "alarm", {"what": "emergency stop not acknowledged by the robot",
-                                                           "why": str(e) or type(e).__name__,
-                                                           "action": "sent again first on the next connection"},
+                self.store.append_event(log_case, "alarm", {"what": "emergency stop not acknowledged by the robot",
+                                                            "why": str(e) or type(e).__name__,
+                                                            "action": "sent again first on the next connection"},
                                         "navigator")
                 out["robot_error"] = str(e) or type(e).__name__
         else:
-            self.store.append_event(case_id, "alarm", {"what": "emergency stop with no robot configured"}, "navigator")
+            self.store.append_event(log_case, "alarm", {"what": "emergency stop with no robot configured"}, "navigator")
         self.robot_state["moving"] = False
-        if case_id:
-            self.invalidate(case_id, "emergency stop", actor)
-        self._emit("phase", case_id=case_id, phase=out.get("phase"), emergency=True)
+        for cid in targets:
+            self.invalidate(cid, "emergency stop", actor)
+            self._emit("phase", case_id=cid, phase=out["cases"][cid], emergency=True)
+        if not targets:
+            self._emit("phase", case_id=None, phase=None, emergency=True)
         self._emit("robot", **self.robot_status())
         return out
 

@@ -351,6 +351,8 @@ function paintRobot() {
   $("link").textContent = st.connected ? "robot connected" : down ? `robot link LOST — reconnecting${attempts}` : st.configured === false ? "no robot" : "robot: ?";
   $("link").className = "link" + (st.connected ? " ok" : down ? " lost" : "");
   document.body.dataset.robot = st.connected ? "connected" : down ? "lost" : "none";
+  if (!st.estop_unacknowledged && S.estopMsg && S.estopMsg.includes("DID NOT ANSWER"))
+    S.estopMsg = " (acknowledged by the robot when the link came back)"; // the warning was true then, not now
   if (ph === "emergency_stop") {
     setBox("robot-status", (st.estop_unacknowledged
       ? "EMERGENCY STOP pressed, NOT ACKNOWLEDGED by the robot: use the hardware stop. It is sent again first when the link is back."
@@ -625,6 +627,7 @@ function pick(e) {
     draw(); return;
   }
   S.picks[which] = { sop_instance_uid: S.series[S.idx].sop_uid, frame: it.meta.frame, row: r, col: c, patient: rcToPatient(it.meta, r, c) };
+  S.pickSeq = (S.pickSeq || 0) + 1; // a plan request in flight knows whether it still plans what is shown
   if (which === "entry") document.querySelector("input[name=pick][value=target]").checked = true;
   // the picks are now unplanned: Move is impossible until planned again, in this window and (POST /draft) in every other
   S.picksDirty = true;
@@ -671,9 +674,11 @@ $("export").addEventListener("click", async (e) => {
 $("plan-btn").addEventListener("click", async () => {
   const point = (p) => p.sop_instance_uid ? { sop_instance_uid: p.sop_instance_uid, frame: p.frame, row: p.row, col: p.col } : { patient: p.patient };
   setMsg("plan-msg", "");
+  const seq = S.pickSeq || 0;
   try {
     const p = await api("POST", `/api/cases/${S.caseId}/plan`, { entry: point(S.picks.entry), target: point(S.picks.target) });
-    S.picksDirty = false;
+    // a pick made while the request was in flight is not in this plan: it stays shown, unplanned
+    S.picksDirty = (S.pickSeq || 0) !== seq;
     if (S.view) S.view.case.data.plan = p; // the server's plan now; the view (its epoch, what blocks) reloads
     renderCase(); draw();
     await refreshCase();
