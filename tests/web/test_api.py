@@ -8,14 +8,15 @@ import urllib.request
 import pytest
 
 
-def _req(base, method, path, body=None, token=None, headers=None):
+def _req(base, method, path, body=None, token=None, headers=None, raw: bytes | None = None):
+    """HTTP request; ``raw``: send these bytes as the JSON body as they are (malformed on purpose)."""
     h = dict(headers or {})
     if token:
         h["Authorization"] = f"Bearer {token}"
-    if body is not None:
+    if body is not None or raw is not None:
         h["Content-Type"] = "application/json"
-    req = urllib.request.Request(base + path, method=method, headers=h,
-                                 data=None if body is None else json.dumps(body).encode())
+    data = raw if raw is not None else None if body is None else json.dumps(body).encode()
+    req = urllib.request.Request(base + path, method=method, headers=h, data=data)
     try:
         with urllib.request.urlopen(req, timeout=10) as r:
             return r.status, r.read()
@@ -70,6 +71,14 @@ def test_no_path_reaches_outside_the_store(servers):
 
 def test_inputs_are_validated(servers, case):
     t = servers["token"]
+    # values JSON cannot carry back (1e400, NaN, Infinity) are refused with 422, never a 500
+    for body in (b'{"digest": "' + b"0" * 64 + b'", "epoch": 1e400}', b'{"digest": "' + b"0" * 64 + b'", "epoch": NaN}',
+                 b'{"sop_instance_uid": Infinity}', b"{", b"[]"):
+        for route in ("confirm", "keep-registration"):
+            code, data = _req(servers["web"], "POST", f"/api/cases/{case}/{route}", raw=body, token=t)
+            assert code == 422 and b"invalid request" in data, (route, body, code, data[:200])
+    code, data = _req(servers["web"], "POST", "/api/robot/release?case_id=c20240101-000000-abcdef", token=t)
+    assert code == 404 and b"no case" in data  # an unknown case: nothing sent
     code, data = _req(servers["web"], "POST", f"/api/cases/{case}/plan", {"entry": {"patient": [0, 0]}}, token=t)
     assert code == 422
     code, data = _req(servers["web"], "POST", f"/api/cases/{case}/plan",

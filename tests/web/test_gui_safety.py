@@ -404,9 +404,14 @@ def test_the_emergency_stop_stays_whole_on_screen_in_a_narrow_window(servers, br
         page.goto(servers["gui"])
         page.wait_for_function("window.ctbot && document.body.dataset.ws == 'open'")
         page.evaluate("document.getElementById('case-title').textContent = 'study ' + '1.2.840.113619.2.55.3.'.repeat(6)")
-        box = page.locator("#estop").bounding_box()
-        assert box is not None and box["x"] >= 0 and box["y"] >= 0
-        assert box["x"] + box["width"] <= size[0] and box["y"] + box["height"] <= size[1], (size, box)
+        for scroll in ((0, 0), (10000, 0), (10000, 10000)):  # however the page is scrolled
+            page.evaluate(f"window.scrollTo({scroll[0]}, {scroll[1]})")
+            box = page.evaluate("(() => { const r = document.getElementById('estop').getBoundingClientRect(); "
+                                "return {x: r.x, y: r.y, width: r.width, height: r.height}; })()")
+            assert box["x"] >= 0 and box["y"] >= 0, (size, scroll, box)
+            assert box["x"] + box["width"] <= size[0] and box["y"] + box["height"] <= size[1], (size, scroll, box)
+            assert page.evaluate("document.elementFromPoint(%f, %f).id" % (box["x"] + box["width"] / 2,
+                                                                           box["y"] + box["height"] / 2)) == "estop"
         assert page.locator("#estop").is_enabled()
     finally:
         page.close()

@@ -254,3 +254,27 @@ def test_an_estop_from_another_window_or_with_a_bad_case_id_stops_the_moving_cas
         out = nav.emergency_stop(bad)
         assert out["robot"]["code"] == 1 and "case_error" in out, out
         assert not nav.robot_status()["estop_unacknowledged"]
+
+
+def test_release_is_refused_during_an_emergency_stop_and_voids_every_confirmation(rig):
+    nav, proxy, cid, plan = rig
+    from ctbot.errors import NotFoundError, StateError
+
+    nav.emergency_stop(cid)
+    with pytest.raises(StateError, match="is in emergency stop: Reset it"):
+        nav.release_robot(case_id=cid)  # there the release is the case's reset (a new scan is required)
+    nav.operator_event(cid, "reset")
+    with pytest.raises(NotFoundError):
+        nav.release_robot(case_id="c20240101-000000-abcdef")  # an unknown case: refused, nothing sent
+    # a latched robot outside an emergency stop (the hardware stop, a watchdog halt): release voids confirmations
+    other = nav.new_case("planning")["id"]
+    e0 = nav.confirm_epoch(other)
+    nav.workflow.apply(other, "registered", actor="test")  # -> planning, to hold a confirmation epoch
+    before = nav.confirm_epoch(other)
+    n_start = sum(1 for (_, _, _, x) in proxy.sent if x == "START_UP")
+    out = nav.release_robot(case_id=other)
+    assert out["robot"]["code"] == 1 and nav.confirm_epoch(other) > max(e0, before)
+    assert sum(1 for (_, _, _, x) in proxy.sent if x == "START_UP") == n_start + 1
+    # the joints shown are what the robot said last on this link, not a stale moving sample
+    st = nav.robot_status()
+    assert st["joints"] is None or st["joints"]["moving"] is False

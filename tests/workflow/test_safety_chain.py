@@ -197,3 +197,28 @@ def test_a_plan_made_for_another_robot_geometry_cannot_be_confirmed(tmp_path, wf
     finally:
         nav2.close()
         store.close()
+
+
+def test_unplanned_picks_in_one_window_block_motion_in_every_window(tmp_path, wf):
+    """A window that changed its picks blocks the case until they are planned or discarded (the intent changed)."""
+    store = CaseStore(tmp_path / "st")
+    sc, good = wf.series(tmp_path, 3, n=1)
+    nav = Navigator(store, sc["design"]).start()
+    try:
+        cid = wf.receive(nav, good[0])["case_id"]
+        assert nav.wait_idle(30)
+        entry, target, _ = wf.plan_points(sc)
+        plan = nav.plan(cid, entry, target)
+        nav.draft(cid, actor="operator@window-A")
+        view = nav.case_view(cid)["motion"]  # what window B is shown, with the epoch of after the draft
+        assert any("being changed in a window (operator@window-A)" in b for b in view["blocked"])
+        with pytest.raises(StateError, match="being changed in a window"):
+            nav.confirm_move(cid, plan["digest"], view["epoch"])
+        nav.draft(cid, actor="operator@window-A", discard=True)  # window A shows the plan again
+        assert not any("being changed" in b for b in nav.case_view(cid)["motion"]["blocked"])
+        nav.draft(cid)
+        nav.plan(cid, entry, [t + 1.0 for t in target])  # ... or plans its picks
+        assert not any("being changed" in b for b in nav.case_view(cid)["motion"]["blocked"])
+    finally:
+        nav.close()
+        store.close()

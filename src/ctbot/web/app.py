@@ -29,6 +29,7 @@ every confirmation of the case is void), ``POST /api/cases/{id}/confirm`` (``{"d
 """
 
 import asyncio
+import json
 import logging
 import math
 import secrets
@@ -38,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from fastapi import Depends, FastAPI, Header, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field
@@ -122,6 +124,14 @@ def create_app(nav, *, token: str, allowed_hosts=("127.0.0.1", "localhost"), scp
     status_of = ((NotFoundError, 404), (StateError, 409), (UnreachableError, 422), (RobotFault, 503),
                  (InputError, 400))
 
+    @app.exception_handler(RequestValidationError)
+    async def _invalid_request(request: Request, exc: RequestValidationError):
+        # the default answer echoes the input, which may hold values JSON cannot carry (1e400, NaN): never a 500
+        detail = json.loads(json.dumps(_jsonable(exc.errors()), default=str))
+        return JSONResponse({"error": "invalid request: " + "; ".join(
+            f"{'.'.join(str(x) for x in e.get('loc', ()))}: {e.get('msg')}" for e in detail), "detail": detail},
+            status_code=422)
+
     @app.exception_handler(CtbotError)
     async def _ctbot_error(request: Request, exc: CtbotError):
         code = next((c for t, c in status_of if isinstance(exc, t)), 500)
@@ -201,8 +211,8 @@ def create_app(nav, *, token: str, allowed_hosts=("127.0.0.1", "localhost"), scp
                                   expected_version=body.version))
 
     @app.post("/api/cases/{case_id}/draft")
-    def draft(case_id: str, who: str = Depends(operator)):
-        return {"ok": True, "epoch": nav.draft(check_case_id(case_id), actor=who)}
+    def draft(case_id: str, discard: bool = Query(default=False), who: str = Depends(operator)):
+        return {"ok": True, "epoch": nav.draft(check_case_id(case_id), actor=who, discard=discard)}
 
     @app.post("/api/cases/{case_id}/confirm")
     def confirm(case_id: str, body: ConfirmBody, who: str = Depends(operator)):

@@ -47,7 +47,7 @@ from ctbot.errors import CtbotError, InputError, RobotFault, StateError, Unreach
 from ctbot.workflow.intake import Intake, registration_summary
 from ctbot.workflow.machine import TransitionError, Workflow, allowed_events
 from ctbot.workflow.move import MoveAborted, plan_digest, run_move
-from ctbot.workflow.robot_session import RobotLink
+from ctbot.workflow.robot_session import RobotLink, joints_json
 from ctbot.workflow.store import CaseStore, ConflictError, check_case_id
 
 __all__ = ["Navigator", "RobotLink", "registration_summary"]
@@ -101,6 +101,7 @@ class Navigator:
         self._lock = threading.RLock()  # epochs, latch, move
         self._epoch_base = int(time.time() * 1000)  # no confirmation given before a restart can match
         self._epochs: dict[str, int] = {}
+        self._drafts: dict[str, str] = {}  # case id -> who has unplanned picks (motion blocked meanwhile)
         self._void_reason: dict[str, str] = {}
         self.estop_epoch = 0
         self.estop_latched = False
@@ -255,6 +256,9 @@ class Navigator:
         elif plan["digest"] != self._digest_now(case, plan):
             out.append((StateError, "the plan no longer matches the current registration, fiducial mounting or "
                                     "robot geometry: plan again"))
+        if case["id"] in self._drafts:
+            out.append((StateError, f"the entry or target is being changed in a window ({self._drafts[case['id']]}) "
+                                    "and is not planned yet: plan it, or discard the picks in that window"))
         alert = case["data"].get("registration_alert")
         if alert:
             out.append((StateError, f"a newer registration scan failed ({alert.get('reason')}): keep the current "
@@ -289,10 +293,22 @@ class Navigator:
                 "blocked": blocked, "confirmable": not blocked,
                 "last_void_reason": self._void_reason.get(case["id"])}
 
-    def draft(self, case_id: str, *, actor: str = "operator") -> int:
-        """A window changed the entry or target without planning: void every confirmation of the case."""
+    def draft(self, case_id: str, *, actor: str = "operator", discard: bool = False) -> int:
+        """A window changed the entry or target without planning: void every confirmation of the case.
+
+        Until the picks are planned (:meth:`plan`) or that window discards them
+        (``discard=True``), motion is blocked in every window: the operator's intent has
+        changed, the current plan may no longer be wanted. Returns the new epoch.
+        """
         self.store.case(check_case_id(case_id))
-        return self.invalidate(case_id, "the entry or target was changed in a window and is not planned yet", actor)
+        with self._lock:
+            if discard:
+                self._drafts.pop(case_id, None)
+            else:
+                self._drafts[case_id] = actor
+        reason = ("the unplanned picks were discarded: the current plan is shown again" if discard else
+                  "the entry or target was changed in a window and is not planned yet")
+        return self.invalidate(case_id, reason, actor)
 
     def keep_registration(self, case_id: str, sop_instance_uid: str, *, actor: str = "operator") -> dict:
         """The operator saw the failed newer registration ``sop_instance_uid`` and keeps the current pose."""
@@ -352,6 +368,8 @@ class Navigator:
                                                          "predicted_error": d["predicted_error"]},
                                        actor=actor, data={"plan": d, "control": None},
                                        expected_version=expected_version)
+        with self._lock:
+            self._drafts.pop(case_id, None)  # the picks are planned now
         self.invalidate(case_id, f"a new plan ({d['plan_id']}) was made", actor)
         self._emit("plan", case_id=case_id, plan=d)
         return d
@@ -368,9 +386,12 @@ class Navigator:
         st.update(self.robot.status())
         connected = st["connected"]
         st["moving"] = bool(self.robot_state.get("moving")) if connected else None  # None: unknown
-        st["patient_T_guide"] = self.robot_state.get("patient_T_guide")
-        st["position_is_current"] = connected
-        st["joints"] = self.robot_state.get("joints") if connected else None
+        client = self.robot.client if connected else None
+        # what the robot said last on this link (the 10 Hz events are only for pushing to the GUI)
+        pose = None if client is None or client.position is None else np.asarray(client.position).tolist()
+        st["patient_T_guide"] = pose
+        st["position_is_current"] = pose is not None
+        st["joints"] = joints_json(client.joints) if client is not None else None
         st["reconnect_attempts"] = self.robot.attempts
         return st
 
@@ -573,16 +594,26 @@ class Navigator:
         self._emit("robot", **self.robot_status())
         return out
 
-    def release_robot(self, *, actor: str = "operator", case_id: str | None = None) -> dict:
-        """The operator releases a latched stop: START_UP, logged. The only path that sends it after a stop."""
+    def release_robot(self, *, actor: str = "operator", case_id: str | None = None, _reset: bool = False) -> dict:
+        """The operator releases a latched stop: START_UP, logged. The only path that sends it after a stop.
+
+        Refused while a move runs, and while a case is in ``emergency_stop`` (there the
+        release is the case's ``reset``, which also requires a new registration scan).
+        Every confirmation of every open case is void afterwards: the robot starts afresh.
+        """
         if self._move_future is not None and not self._move_future.done():
             raise StateError("a move is running: stop it first")
+        if case_id is not None:
+            case_id = self.store.case(check_case_id(case_id))["id"]  # unknown: NotFoundError, nothing sent
+        if self.robot is not None and self.estop_unacknowledged:
+            raise RobotFault("the robot has not acknowledged the emergency stop yet: it cannot be released")
+        stopped = [c["id"] for c in self.store.cases() if not c["closed"] and c["phase"] == "emergency_stop"]
+        if not _reset and stopped:
+            raise StateError(f"case {stopped[0]} is in emergency stop: Reset it to release the robot "
+                             "(a new registration scan is then required)")
         case_id = case_id or (self.active_case() or {}).get("id")
         out: dict[str, Any] = {"case_id": case_id}
         if self.robot is not None:
-            if self.estop_unacknowledged:
-                raise RobotFault("the robot has not acknowledged the emergency stop yet: it cannot be released")
-
             async def _release():
                 return await self.robot.client_or_raise().start_up()
 
@@ -594,6 +625,9 @@ class Navigator:
         with self._lock:
             self.estop_latched = False
         self.store.append_event(case_id, "robot_released", {"by": actor, **out}, actor)
+        for c in self.store.cases():
+            if not c["closed"] and c["phase"] in ("planning", "positioning"):
+                self.invalidate(c["id"], "the robot was released: it starts afresh", actor)
         self._emit("robot", **self.robot_status())
         return out
 
@@ -611,7 +645,7 @@ class Navigator:
         if event == "reset":
             if case["phase"] != "emergency_stop":
                 raise TransitionError(f"reset is for a case in emergency_stop; the case is in {case['phase']!r}")
-            self.release_robot(actor=actor, case_id=case_id)
+            self.release_robot(actor=actor, case_id=case_id, _reset=True)
             data = {"registration": None, "plan": None, "registration_alert": None}  # a new scan is required
         if event == "replan":
             data = {"plan": None}

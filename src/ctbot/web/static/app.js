@@ -684,7 +684,12 @@ $("plan-btn").addEventListener("click", async () => {
     await refreshCase();
   } catch (e) { showErr(e); }
 });
-$("discard-picks").addEventListener("click", () => { S.picksDirty = false; scheduleRefresh(); renderCase(); draw(); });
+$("discard-picks").addEventListener("click", async () => {
+  // the picks are gone: the server lifts the case-wide block they put on motion (every window re-ticks)
+  S.picksDirty = false;
+  try { await api("POST", `/api/cases/${S.caseId}/draft?discard=true`); } catch (e) { showErr(e); }
+  scheduleRefresh(); renderCase(); draw();
+});
 $("move-btn").addEventListener("click", async () => {
   const t = S.tick;
   if (!t || moveBlockers().length) return;
