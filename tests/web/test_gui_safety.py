@@ -259,6 +259,19 @@ def test_two_windows_a_replan_in_one_withdraws_the_confirmation_in_the_other(ser
     assert status == 409, body
     assert api("GET", f"/api/cases/{cid}")["case"]["phase"] == "planning"
     assert not [e for e in api("GET", f"/api/cases/{cid}/events") if e["kind"] == "command_sent"]
+    # A picks a new target without planning: B cannot move to the plan A's screen calls dead (tick again or not)
+    _click(a, kt, rct + np.array([8.0, -4.0]), "target")
+    b.wait_for_function(f"{_js_text('move-blocked')}.includes('being changed in a window')", timeout=5000)
+    assert b.is_disabled("#move-btn")
+    b.wait_for_function("!document.getElementById('discard-picks').hidden")
+    # B keeps the current plan (the other window's picks are discarded): B may tick and move again
+    b.click("#discard-picks")
+    b.wait_for_function(f"!{_js_text('move-blocked')}.includes('being changed in a window')", timeout=5000)
+    # ... and A's unplanned picks are gone too: no window says the plan that may now run is dead
+    a.wait_for_function("window.ctbot.state.drawn.mode == 'plan'", timeout=5000)
+    assert "discarded in another window" in a.text_content("#plan-msg")
+    assert "not planned" not in a.text_content("#target-txt")
+    _tick(b)
     assert a.errors == [] and b.errors == []
     a.close()
     b.close()

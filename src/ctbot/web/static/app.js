@@ -310,7 +310,11 @@ function renderCase() {
     $(`${k}-txt`).textContent = un ? (S.picks[k] ? fmtP(S.picks[k].patient) + " (not planned)" : "—")
       : S.plan ? fmtP(S.plan[`${k}_patient`]) + " (planned)" : "—";
   }
-  $("discard-picks").hidden = !(S.plan && un);
+  // another window's unplanned picks block motion here too: this window can show the plan again and lift the block
+  const elsewhere = !un && (v.motion?.blocked || []).some((b) => b.includes("being changed in a window"));
+  $("discard-picks").hidden = !(S.plan && (un || elsewhere));
+  $("discard-picks").textContent = elsewhere ? "Keep the current plan (discard the unplanned picks of the other window)"
+    : "Show the plan (discard picks)";
   $("plan-btn").disabled = !(c.phase === "planning" && S.picks.entry && S.picks.target);
   if (un) {
     setBox("plan-status", S.plan ? `The entry/target picks are not planned: press “Plan trajectory”. Plan ${S.plan.plan_id || ""} ` +
@@ -438,6 +442,14 @@ function withdraw(reason) {
 function onVoid(msg) {
   S.voidEpoch = Math.max(S.voidEpoch, msg.epoch || 0);
   withdraw(msg.reason || "the case changed");
+  // a window kept the current plan: unplanned picks here are discarded too, so that no screen calls dead a plan
+  // that may now be executed
+  if ((msg.reason || "").includes("unplanned picks were discarded") && unplanned() && !S.ownDiscard) {
+    S.picksDirty = false;
+    setMsg("plan-msg", "Your unplanned picks were discarded in another window, which kept the current plan.", "warn");
+    draw();
+  }
+  S.ownDiscard = false;
   renderCase(); scheduleRefresh();
 }
 
@@ -686,7 +698,7 @@ $("plan-btn").addEventListener("click", async () => {
 });
 $("discard-picks").addEventListener("click", async () => {
   // the picks are gone: the server lifts the case-wide block they put on motion (every window re-ticks)
-  S.picksDirty = false;
+  S.picksDirty = false; S.ownDiscard = true;
   try { await api("POST", `/api/cases/${S.caseId}/draft?discard=true`); } catch (e) { showErr(e); }
   scheduleRefresh(); renderCase(); draw();
 });
