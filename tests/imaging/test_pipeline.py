@@ -30,7 +30,8 @@ def test_roundtrip_detects_every_rod(tmp_path, tilt, spacing):
     spots = detect_spots(slc, design)
     full = [i for i, s in enumerate(truth.spots) if not s.get("partial")]
     err = nearest_errors(spots.rc_img, truth.spots_rc[full])
-    assert len(full) >= 5 and np.all(err < 0.15), err
+    # measured: max 0.023 px (axial, 0.5 mm) and 0.065 px (15 deg tilt, 0.7 x 0.45 mm); 1.5x the worst allowed
+    assert len(full) >= 5 and np.all(err < 0.10), err
     # true spots in patient coordinates agree with the sidecar's patient_T_fid
     side = read_sidecar(path)
     assert np.allclose(side["patient_T_fid"], truth.patient_T_fid)
@@ -44,7 +45,7 @@ def test_accuracy_on_simulated_paper_setting():
         full = [i for i, s in enumerate(truth.spots) if not s.get("partial")]
         errs.extend(nearest_errors(detect_spots(ct, design).rc_img, truth.spots_rc[full]))
     rms = float(np.sqrt(np.mean(np.square(errs))))
-    assert rms <= 0.05, rms
+    assert rms <= 0.025, rms  # measured 0.017 px (the README's figure) over these 36 spots; 1.5x allowed
 
 
 def test_dcmdump_reads_simulated_file(tmp_path):

@@ -136,7 +136,8 @@ def test_spots_json_roundtrip_and_register(tmp_path):
     assert args["patient_T_slice"][:3, 3].tolist() == [10, 20, 30]
     res = register(p, d, sigma_px=0.05)
     assert res.status == "ok" and res.input == str(p)
-    assert np.allclose(res.patient_T_fid[:3, 3], (args["patient_T_slice"] @ invert(T))[:3, 3], atol=0.5)
+    # 0.05 px of noise on 0.5 mm pixels: the fiducial origin comes out 0.08 mm off here; 3x that is allowed
+    assert np.allclose(res.patient_T_fid[:3, 3], (args["patient_T_slice"] @ invert(T))[:3, 3], atol=0.25)
 
 
 @pytest.mark.parametrize(

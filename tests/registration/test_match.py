@@ -100,12 +100,23 @@ def test_zframe_parallel_rods_and_half_turn_ambiguity():
     assert all(h.slice_T_fid[2, 2] > 0 for h in m2.hypotheses)
 
 
-def test_no_match_in_pure_clutter():
+@pytest.mark.parametrize("seed", range(3, 13))
+def test_no_match_in_pure_clutter(seed):
+    """30 random spots: no assignment of 5 or more rods fits, and the registration fails.
+
+    A 4-rod assignment can fit random points (4 spots determine a pose exactly: no
+    redundancy, no evidence), which is why the quality gate asks for 5 of the 6 rods;
+    seeds 4 and 5 give such a 4-rod fit here. The gate is what must refuse it.
+    """
+    from ctbot.registration.api import register_spots
+
     d = builtin_design()
-    rng = np.random.default_rng(3)
+    rng = np.random.default_rng(seed)
     pts = rng.uniform(0, 250, (30, 2))
     m = match_spots(d, pts, np.full((30, 2), 0.02))
-    assert m.best is None or m.best.n_rods <= 4
+    assert m.best is None or m.best.n_rods == 4  # never 5 or 6 rods in clutter
+    res = register_spots(pts, (1.0, 1.0), d, sigma_px=0.02)
+    assert res.status == "failed" and res.patient_T_fid is None, res.reason
 
 
 def test_validation():

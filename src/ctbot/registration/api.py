@@ -283,6 +283,11 @@ def register_spots(
 
     # the chosen interpretation, described
     _describe(res, design, best, rc, cand, sp, P, gate)
+    if best.n_rods < need:  # too few rods is the reason, whether or not other too-few-rod fits tie with it
+        res.reason = (f"Only {best.n_rods} of the fiducial's {m_rods} rods were found in the slice; at least "
+                      f"{need} are required for a reliable pose. Rescan through the middle of the fiducial.")
+        res.patient_T_fid = None
+        return finish(res)
     rivals = [h for h in outcome.hypotheses[1:]
               if h.n_rods == best.n_rods and h.chi2 <= best.chi2 + ambiguity_delta_chi2
               and h.refinement.rms_mm <= gate.max_rms_mm]
@@ -295,10 +300,7 @@ def register_spots(
         res.patient_T_fid = None
         return finish(res)
     # quality gate
-    if best.n_rods < need:
-        res.reason = (f"Only {best.n_rods} of the fiducial's {m_rods} rods were found in the slice; at least "
-                      f"{need} are required for a reliable pose. Rescan through the middle of the fiducial.")
-    elif res.rms_mm > gate.max_rms_mm or res.rms_px > gate.max_rms_px:
+    if res.rms_mm > gate.max_rms_mm or res.rms_px > gate.max_rms_px:
         res.reason = (f"The rods' spots do not sit where the fitted fiducial puts them (RMS misfit "
                       f"{res.rms_mm:.2f} mm = {res.rms_px:.2f} px, limit {gate.max_rms_mm} mm / "
                       f"{gate.max_rms_px} px): a bent rod, patient motion or a wrong design file.")
