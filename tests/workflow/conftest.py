@@ -1,5 +1,6 @@
 """Shared helpers of the workflow tests: simulated scans as real DICOM files, received as the SCP would."""
 
+import contextlib
 from types import SimpleNamespace
 
 import numpy as np
@@ -36,7 +37,26 @@ def _plan_points(sc):
     return sc["entry"].tolist(), sc["target"].tolist(), T
 
 
+@contextlib.contextmanager
+def _registered(tmp_path, seed=3, **nav_kw):
+    """A store and a started navigator with one registered case: ``r.store, r.nav, r.sc, r.first, r.cid``."""
+    from ctbot.workflow.navigator import Navigator
+    from ctbot.workflow.store import CaseStore
+
+    store = CaseStore(tmp_path / "st")
+    sc, files = _series(tmp_path, seed, n=1)
+    nav = Navigator(store, sc["design"], **nav_kw).start()
+    try:
+        first = _receive(nav, files[0])
+        assert nav.wait_idle(30)
+        yield SimpleNamespace(store=store, nav=nav, sc=sc, first=first, cid=first["case_id"])
+    finally:
+        nav.close()
+        store.close()
+
+
 @pytest.fixture
 def wf():
-    """``wf.series(tmp_path, seed, n)``, ``wf.receive(nav, path)``, ``wf.plan_points(scene)``."""
-    return SimpleNamespace(series=_series, receive=_receive, plan_points=_plan_points)
+    """``wf.series(tmp_path, seed, n)``, ``wf.receive(nav, path)``, ``wf.plan_points(scene)``,
+    ``with wf.registered(tmp_path) as r:`` (a navigator with one registered case)."""
+    return SimpleNamespace(series=_series, receive=_receive, plan_points=_plan_points, registered=_registered)

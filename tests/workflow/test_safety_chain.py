@@ -32,14 +32,9 @@ def _free_port() -> int:
 
 
 def test_a_failed_newer_registration_blocks_motion_until_the_operator_has_seen_it(tmp_path, wf):
-    store = CaseStore(tmp_path / "st")
-    sc, good = wf.series(tmp_path, 3, n=1)
-    nav = Navigator(store, sc["design"]).start()
-    try:
-        first = wf.receive(nav, good[0])
-        assert nav.wait_idle(30)
-        cid = first["case_id"]
-        plan = nav.plan(cid, *wf.plan_points(sc)[:2])
+    with wf.registered(tmp_path) as r:
+        nav, store, first, cid = r.nav, r.store, r.first, r.cid
+        plan = nav.plan(cid, *wf.plan_points(r.sc)[:2])
         e0 = nav.confirm_epoch(cid)
         # a newer scan of the same study, 150 mm away from the fiducial: no rods, registration fails
         _, far = wf.series(tmp_path, 4, n=1, name="far", offset_mm=150.0)
@@ -65,25 +60,14 @@ def test_a_failed_newer_registration_blocks_motion_until_the_operator_has_seen_i
         assert view["blocked"] == ["no robot is configured on this server (ctbot serve --robot HOST:PORT)"]
         with pytest.raises(StateError, match="no registration alert"):
             nav.keep_registration(cid, bad["sop_uid"])
-    finally:
-        nav.close()
-        store.close()
 
 
 def test_failed_slices_of_the_registrations_own_series_raise_no_alert(tmp_path, wf):
-    store = CaseStore(tmp_path / "st")
-    sc, good = wf.series(tmp_path, 3, n=1)
-    nav = Navigator(store, sc["design"]).start()
-    try:
-        first = wf.receive(nav, good[0])
-        assert nav.wait_idle(30)
+    with wf.registered(tmp_path) as r:
         _, far = wf.series(tmp_path, 4, n=1, name="far", offset_mm=150.0)
-        wf.receive(nav, far[0], study_uid=first["study_uid"], series_uid=first["series_uid"])
-        assert nav.wait_idle(30)
-        assert not store.case(first["case_id"])["data"].get("registration_alert")
-    finally:
-        nav.close()
-        store.close()
+        wf.receive(r.nav, far[0], study_uid=r.first["study_uid"], series_uid=r.first["series_uid"])
+        assert r.nav.wait_idle(30)
+        assert not r.store.case(r.cid)["data"].get("registration_alert")
 
 
 def test_link_loss_voids_confirmations_state_unknown_and_reconnects_with_backoff(tmp_path, wf):
@@ -201,13 +185,9 @@ def test_a_plan_made_for_another_robot_geometry_cannot_be_confirmed(tmp_path, wf
 
 def test_unplanned_picks_in_one_window_block_motion_in_every_window(tmp_path, wf):
     """A window that changed its picks blocks the case until they are planned or discarded (the intent changed)."""
-    store = CaseStore(tmp_path / "st")
-    sc, good = wf.series(tmp_path, 3, n=1)
-    nav = Navigator(store, sc["design"]).start()
-    try:
-        cid = wf.receive(nav, good[0])["case_id"]
-        assert nav.wait_idle(30)
-        entry, target, _ = wf.plan_points(sc)
+    with wf.registered(tmp_path) as r:
+        nav, cid = r.nav, r.cid
+        entry, target, _ = wf.plan_points(r.sc)
         plan = nav.plan(cid, entry, target)
         nav.draft(cid, actor="operator@window-A")
         view = nav.case_view(cid)["motion"]  # what window B is shown, with the epoch of after the draft
@@ -219,6 +199,3 @@ def test_unplanned_picks_in_one_window_block_motion_in_every_window(tmp_path, wf
         nav.draft(cid)
         nav.plan(cid, entry, [t + 1.0 for t in target])  # ... or plans its picks
         assert not any("being changed" in b for b in nav.case_view(cid)["motion"]["blocked"])
-    finally:
-        nav.close()
-        store.close()
