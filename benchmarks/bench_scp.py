@@ -62,14 +62,10 @@ def baseline(paths, out: Path) -> float:
 
 def ctbot(paths, root: Path, register: bool) -> tuple[float, float, int]:
     from ctbot.fiducial import builtin_design
-    from ctbot.net.dicom_scp import StorageSCP
-    from ctbot.workflow.navigator import Navigator
-    from ctbot.workflow.store import CaseStore
+    from ctbot.web.stack import NavigationStack
 
-    store = CaseStore(root)
-    nav = Navigator(store, builtin_design())
-    if register:
-        nav.start()
+    stack = NavigationStack.open(root, builtin_design(), scp={"port": 0}, start=register)
+    store, nav, scp = stack.store, stack.nav, stack.scp
     done = threading.Event()
     last = [0.0]
     n_reg = [0]
@@ -82,7 +78,6 @@ def ctbot(paths, root: Path, register: bool) -> tuple[float, float, int]:
                 done.set()
 
     nav.listen(on_msg)
-    scp = StorageSCP(nav.receive_instance, port=0, allowed_calling_aets=["SCANNER"]).start()
     try:
         t0 = time.perf_counter()
         dt = _storescu(scp.port, paths)
@@ -94,9 +89,7 @@ def ctbot(paths, root: Path, register: bool) -> tuple[float, float, int]:
         assert scp.n_stored == len(paths), (scp.n_stored, len(paths))
         n_ok = sum(s == "ok" for s in store.registrations(nav.active_case()["id"]).values()) if register else 0
     finally:
-        scp.close()
-        nav.close()
-        store.close()
+        stack.close()
     return dt, t_reg, n_ok
 
 

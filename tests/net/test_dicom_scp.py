@@ -11,9 +11,7 @@ import subprocess
 import pytest
 
 from ctbot.fiducial import builtin_design
-from ctbot.net.dicom_scp import StorageSCP, send_files
-from ctbot.workflow.navigator import Navigator
-from ctbot.workflow.store import CaseStore
+from ctbot.net.dicom_scp import send_files
 
 pytestmark = pytest.mark.skipif(shutil.which("storescu") is None, reason="dcmtk (storescu) not installed")
 
@@ -32,14 +30,10 @@ def series300(tmp_path_factory):
 
 @pytest.fixture
 def server(tmp_path):
-    store = CaseStore(tmp_path / "store")
-    nav = Navigator(store, builtin_design()).start()
-    scp = StorageSCP(nav.receive_instance, port=0, allowed_calling_aets=["SCANNER"],
-                     on_event=lambda k, p: store.append_event(None, k, p, "scp")).start()
-    yield store, nav, scp
-    scp.close()
-    nav.close()
-    store.close()
+    from ctbot.web.stack import NavigationStack
+
+    with NavigationStack.open(tmp_path / "store", builtin_design(), scp={"port": 0}) as s:
+        yield s.store, s.nav, s.scp
 
 
 def _storescu(port, paths, aet="SCANNER"):

@@ -88,11 +88,9 @@ def run(args: argparse.Namespace) -> int:
     import uvicorn
 
     from ctbot.fiducial import load_design
-    from ctbot.net.dicom_scp import StorageSCP
     from ctbot.robot import builtin_geometry, load_geometry
     from ctbot.web.app import create_app
-    from ctbot.workflow.navigator import Navigator
-    from ctbot.workflow.store import CaseStore
+    from ctbot.web.stack import NavigationStack
 
     log = logging.getLogger("ctbot.serve")
     design = load_design(args.fiducial)
@@ -107,15 +105,13 @@ def run(args: argparse.Namespace) -> int:
 
             return await RobotClient.connect(rhost, rport, connect_timeout_s=3.0, wire_frame=args.robot_wire_frame)
 
-    store = CaseStore(args.store)
-    nav = Navigator(store, design, geometry=geometry, robot_connect=robot_connect).start()
     allowed = args.allow_aet or ["SCANNER"]
-    scp = StorageSCP(nav.receive_instance, ae_title=args.ae_title, allowed_calling_aets=allowed, host=args.host,
-                     port=args.dicom_port,
-                     on_event=lambda kind, payload: store.append_event(None, kind, payload, "scp"))
+    stack = NavigationStack.open(args.store, design, geometry=geometry, robot_connect=robot_connect,
+                                 scp=dict(ae_title=args.ae_title, allowed_calling_aets=allowed, host=args.host,
+                                          port=args.dicom_port))
+    store, nav, scp = stack.store, stack.nav, stack.scp
     sock = None
     try:
-        scp.start()
         sock = socket.socket(socket.AF_INET6 if ":" in args.host else socket.AF_INET, socket.SOCK_STREAM)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         sock.bind((args.host, args.port))
@@ -176,10 +172,7 @@ def run(args: argparse.Namespace) -> int:
         asyncio.run(server.serve(sockets=[sock]))
     finally:
         log.info("closing the SCP, the navigator and the robot link, the store")
-        scp.close()
-        nav.close()
-        store.append_event(None, "server_stopped", {}, "system")
-        store.close()
+        stack.close(note="server_stopped")
         if sock is not None:
             sock.close()
         _say("ctbot serve: stopped")
