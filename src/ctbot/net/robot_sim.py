@@ -489,28 +489,19 @@ class RobotSimServer:
             return
         if c is Command.MOVE_TO_TARGET:
             self._move_to_target(now)
-            if r.moving:
-                self._motion_answer = (self.session.header_version, self.session.answer_id) if self.session else (1, 0)
             return
-        if c is Command.RETRACT_NEEDLE:
-            if r.latched is not None:
-                self._status(c.value, Code.NOT_READY, f"{r.latched_message} is latched: send START_UP", Sub.LATCHED)
-                return
+        if c is Command.RETRACT_NEEDLE:  # (a latched stop was refused above)
             r.phase = c.value
             goal = r.q.copy()
             goal[5] = max(0.0, self.geom.needle.depth_range[0])
             if abs(goal[5] - r.q[5]) < 1e-9:
                 self._status(c.value, Code.OK, "the needle is retracted")
                 return
-            r.start_motion(goal, c.value, now)
-            self._motion_answer = (self.session.header_version, self.session.answer_id) if self.session else (1, 0)
+            self._start_motion(goal, c.value, now)
 
     def _move_to_target(self, now: float) -> None:
         r = self.robot
-        name = Command.MOVE_TO_TARGET.value
-        if r.latched is not None:
-            self._status(name, Code.NOT_READY, f"{r.latched_message} is latched: send START_UP to reset", Sub.LATCHED)
-            return
+        name = Command.MOVE_TO_TARGET.value  # (a latched stop was refused in _command)
         if r.patient_T_base is None:
             self._status(name, Code.NOT_READY, "not calibrated", Sub.NOT_CALIBRATED)
             return
@@ -528,7 +519,13 @@ class RobotSimServer:
             self._status(name, Code.OVERFLOW, f"refused: {why}", Sub.PATH)
             return
         r.phase = name
-        r.start_motion(goal, name, now)
+        self._start_motion(goal, name, now)
+
+    def _start_motion(self, goal: np.ndarray, command: str, now: float) -> None:
+        """Start a motion; its final STATUS will answer the message that commanded it (version, id)."""
+        self.robot.start_motion(goal, command, now)
+        s = self.session
+        self._motion_answer = (s.header_version, s.answer_id) if s is not None else (1, 0)
 
     def _calibration(self, M, why: str | None) -> None:
         """CLB_: ``M`` = patient_T_base (LPS) or None with ``why`` it was refused. Any refusal disarms."""

@@ -34,8 +34,9 @@ import numpy as np
 
 from ctbot.errors import RobotFault, UnreachableError
 from ctbot.robot.workspace import target_deviation
+from ctbot.workflow.robot_session import robot_state_of
 
-__all__ = ["MoveAborted", "plan_digest", "plan_target_pose", "run_move"]
+__all__ = ["MoveAborted", "plan_digest", "plan_target_pose", "run_move", "status_json"]
 
 log = logging.getLogger(__name__)
 
@@ -97,7 +98,8 @@ def plan_target_pose(plan: dict) -> np.ndarray:
     return T
 
 
-def _st(s) -> dict:
+def status_json(s) -> dict:
+    """A robot STATUS as the audit log keeps it."""
     return {"device": s.device_name, "code": int(s.code), "subcode": int(s.subcode), "status": s.status_string}
 
 
@@ -123,19 +125,19 @@ async def run_move(client, *, plan: dict, patient_T_fid, base_T_fid, geometry,
     with client.guarded(permit):
         permit("GET_STATUS")
         st = await client.status()
-        log_event("robot_status", {"command": "GET_STATUS", **_st(st)})
-        if st.code in (3, 7, 18):
+        log_event("robot_status", {"command": "GET_STATUS", **status_json(st)})
+        if robot_state_of(st)[0] == "latched":
             raise RobotFault(f"the robot reports a latched stop ({st.status_string}); the move does not release "
                              "it: the operator must release the robot first (Reset / Release robot)")
         if st.code != 1:  # not started (a new connection starts unarmed)
             sent("START_UP")
-            log_event("robot_status", {"command": "START_UP", **_st(await client.start_up())})
+            log_event("robot_status", {"command": "START_UP", **status_json(await client.start_up())})
         sent("CALIBRATION")
         log_event("robot_status", {"command": "CALIBRATION",
-                                   **_st(await client.calibrate_from_registration(patient_T_fid, base_T_fid))})
+                                   **status_json(await client.calibrate_from_registration(patient_T_fid, base_T_fid))})
         sent("TARGETING", patient_T_target=patient_T_target.tolist())
         tgt = await client.set_target(patient_T_target)
-        log_event("robot_status", {"command": "TARGETING", **_st(tgt.status),
+        log_event("robot_status", {"command": "TARGETING", **status_json(tgt.status),
                                    "reachable_target": np.asarray(tgt.patient_T_reachable).tolist()})
         # the robot must reach the planned target itself, not a nearby one
         _, _, why = target_deviation(geometry, patient_T_target, tgt.patient_T_reachable)
@@ -145,5 +147,5 @@ async def run_move(client, *, plan: dict, patient_T_fid, base_T_fid, geometry,
         s = await client.move_to_target()
     pos = client.position
     out = {"patient_T_guide": None if pos is None else np.asarray(pos).tolist()}
-    log_event("robot_status", {"command": "MOVE_TO_TARGET", **_st(s), **out})
+    log_event("robot_status", {"command": "MOVE_TO_TARGET", **status_json(s), **out})
     return out

@@ -46,17 +46,13 @@ import numpy as np
 from ctbot.errors import CtbotError, InputError, RobotFault, StateError, UnreachableError
 from ctbot.workflow.intake import Intake, registration_summary
 from ctbot.workflow.machine import TransitionError, Workflow, allowed_events
-from ctbot.workflow.move import MoveAborted, plan_digest, run_move
+from ctbot.workflow.move import MoveAborted, plan_digest, run_move, status_json
 from ctbot.workflow.robot_session import RobotLink, joints_json
 from ctbot.workflow.store import CaseStore, ConflictError, check_case_id
 
 __all__ = ["Navigator", "RobotLink", "registration_summary"]
 
 log = logging.getLogger(__name__)
-
-
-def _status_json(s) -> dict:
-    return {"device": s.device_name, "code": int(s.code), "subcode": int(s.subcode), "status": s.status_string}
 
 
 class Navigator:
@@ -97,7 +93,6 @@ class Navigator:
                              on_pose_change=self.invalidate)
         self.robot = (RobotLink(robot_connect, self._on_robot_event, on_connected=self._on_robot_connected,
                                 backoff_s=robot_backoff_s) if robot_connect else None)
-        self.robot_state: dict = {"patient_T_guide": None, "joints": None, "moving": False}
         self._lock = threading.RLock()  # epochs, latch, move
         self._epoch_base = int(time.time() * 1000)  # no confirmation given before a restart can match
         self._epochs: dict[str, int] = {}
@@ -385,7 +380,7 @@ class Navigator:
             return st
         st.update(self.robot.status())
         connected = st["connected"]
-        st["moving"] = bool(self.robot_state.get("moving")) if connected else None  # None: unknown
+        st["moving"] = st["state"] == "moving" if connected else None  # as the robot says; None: unknown
         client = self.robot.client if connected else None
         # what the robot said last on this link (the 10 Hz events are only for pushing to the GUI)
         pose = None if client is None or client.position is None else np.asarray(client.position).tolist()
@@ -397,7 +392,6 @@ class Navigator:
 
     def _on_robot_event(self, kind: str, payload: dict) -> None:
         if kind == "position":
-            self.robot_state.update(patient_T_guide=payload["patient_T_guide"], joints=payload["joints"])
             self._emit("robot", **self.robot_status())
             return
         if kind == "state":
@@ -410,8 +404,6 @@ class Navigator:
             self.store.append_event(case["id"] if case else None, "robot_link", payload, "robot")
             was_up, self._link_up = self._link_up, bool(payload.get("connected"))
             if was_up and not self._link_up:  # once per loss, not per failed reconnection attempt
-                # what the old link said is no longer known: no pose or joints shown as current
-                self.robot_state.update(moving=False, patient_T_guide=None, joints=None)
                 self._invalidate_open("the robot link was lost: the robot's state is unknown")
             self._emit("robot", **self.robot_status())
 
@@ -422,7 +414,7 @@ class Navigator:
             self.estop_unacknowledged = False
             case = self.active_case()
             self.store.append_event(case["id"] if case else None, "robot_status",
-                                    {"command": "EMERGENCY", "resent_on_reconnect": True, **_status_json(s)}, "robot")
+                                    {"command": "EMERGENCY", "resent_on_reconnect": True, **status_json(s)}, "robot")
 
     # ------------------------------------------------------------------ motion
 
@@ -486,9 +478,6 @@ class Navigator:
         def log_event(kind: str, payload: dict) -> None:
             if kind == "command_sent":
                 step[0] = payload["command"]
-                if step[0] == "MOVE_TO_TARGET":
-                    self.robot_state["moving"] = True
-                    self._emit("robot", **self.robot_status())
             self._log_robot(case_id, kind, payload)
 
         try:
@@ -496,7 +485,6 @@ class Navigator:
             out = await run_move(client, plan=plan, patient_T_fid=patient_T_fid, base_T_fid=self.design.base_T_fid,
                                  geometry=self.geometry, permit=self._permit(case_id, plan["digest"], estop0),
                                  log_event=log_event)
-            self.robot_state.update(moving=False, patient_T_guide=out["patient_T_guide"])
             out = {"ok": True, "plan_id": plan["plan_id"], **out}
             try:
                 self.workflow.apply(case_id, "move_done", {"plan_id": plan["plan_id"]}, actor="robot",
@@ -507,7 +495,6 @@ class Navigator:
             self._emit("robot", **self.robot_status())
             return out
         except (CtbotError, OSError, asyncio.TimeoutError) as e:
-            self.robot_state["moving"] = False
             what = "move aborted before a command left" if isinstance(e, MoveAborted) else "move failed"
             log.error("%s: %s: %s", what, step[0], e)
             self._log_robot(case_id, "alarm", {"what": what, "step": step[0], "why": str(e),
@@ -574,7 +561,7 @@ class Navigator:
             try:
                 s = fut.result(timeout=2.0)
                 self.estop_unacknowledged = False
-                ans = _status_json(s)
+                ans = status_json(s)
                 self.store.append_event(log_case, "robot_status", {"command": "EMERGENCY", **ans}, "robot")
                 out["robot"] = ans
             except Exception as e:  # noqa: BLE001 - report, never hide
@@ -585,7 +572,6 @@ class Navigator:
                 out["robot_error"] = str(e) or type(e).__name__
         else:
             self.store.append_event(log_case, "alarm", {"what": "emergency stop with no robot configured"}, "navigator")
-        self.robot_state["moving"] = False
         for cid in targets:
             self.invalidate(cid, "emergency stop", actor)
             self._emit("phase", case_id=cid, phase=out["cases"][cid], emergency=True)
@@ -621,7 +607,7 @@ class Navigator:
                 s = self.robot.call(_release(), timeout=10.0)
             except CtbotError as e:
                 raise RobotFault(f"the robot could not be released: {e}") from None
-            out["robot"] = _status_json(s)
+            out["robot"] = status_json(s)
         with self._lock:
             self.estop_latched = False
         self.store.append_event(case_id, "robot_released", {"by": actor, **out}, actor)

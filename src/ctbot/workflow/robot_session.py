@@ -85,8 +85,8 @@ class RobotLink:
         E.g. ``lambda: RobotClient.connect(host, port)``.
     on_event : callable(kind: str, payload: dict)
         ``connection`` (``connected``, ``error``), ``state`` (``state``, ``text``) and
-        ``position`` (``patient_T_guide``, ``joints``; at most 10 per second) events,
-        called on the link's thread.
+        ``position`` (no payload: the client holds the pose and joints; at most 10 per
+        second) events, called on the link's thread.
     on_connected : async callable (client), optional
         Runs on every new connection before it is reported up.
     backoff_s : (first, max)
@@ -195,14 +195,13 @@ class RobotLink:
             while client.failure is None and not self._closing:
                 self._set_state(*robot_state_of(client.state))
                 try:
-                    ts, T = await asyncio.wait_for(q.get(), 0.1)
+                    await asyncio.wait_for(q.get(), 0.1)
                 except asyncio.TimeoutError:
                     continue
                 now = time.monotonic()
                 if now - last >= 0.1:  # 10 Hz to the GUI is plenty
                     last = now
-                    self._on_event("position", {"patient_T_guide": np.asarray(T).tolist(),
-                                                "joints": joints_json(client.joints)})
+                    self._on_event("position", {})
         finally:
             client.unsubscribe(q)
 
