@@ -60,6 +60,7 @@ __all__ = [
     "random_pose",
     "simulate_slice",
     "simulate_series",
+    "fiducial_truth",
 ]
 
 log = logging.getLogger(__name__)
@@ -1231,6 +1232,29 @@ def _truth(design, T_fid, geom: _Geom, scene: _Scene, missing, ndl, params) -> S
     needle_truth = _needle_truth(ndl, geom) if ndl is not None else None
     return SliceTruth(design.name, np.array(T_fid, float), np.array(geom.P, float), geom.spacing, geom.T,
                       spots, outliers, list(missing), other, needle_truth, dict(params))
+
+
+def fiducial_truth(design: Design | str | None, patient_T_fid, patient_T_slice, *, shape, pixel_spacing,
+                   slice_thickness: float, missing_rods: Iterable[str] = (), params: dict | None = None) -> SliceTruth:
+    """The truth of the fiducial's rods in a slab, whatever rendered the image.
+
+    One definition for every image chain: a rod's truth spot is where its centre line
+    crosses the slab's mid-plane, inside the rod and the image (see :class:`SliceTruth`).
+
+    Examples
+    --------
+    >>> from ctbot.fiducial import builtin_design
+    >>> d = builtin_design()
+    >>> P = slice_geometry((128, 128), (0.5, 0.5))
+    >>> T = random_pose(d, 3, patient_T_slice=P, shape=(128, 128))
+    >>> len(fiducial_truth(d, T, P, shape=(128, 128), pixel_spacing=(0.5, 0.5), slice_thickness=1.0).spots)
+    6
+    """
+    design = load_design(design)
+    geom = _Geom(as_rigid(patient_T_slice, "patient_T_slice"), _check_shape(shape), _check_spacing(pixel_spacing),
+                 _check_positive(slice_thickness, "slice_thickness"))
+    return _truth(design, as_rigid(patient_T_fid, "patient_T_fid"), geom, _Scene(None, None, [], [], None, 0),
+                  set(missing_rods), None, params or {})
 
 
 def _clutter_truth(cl: _Clutter, geom: _Geom) -> dict | None:
