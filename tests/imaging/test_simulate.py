@@ -13,6 +13,8 @@ Tolerances (stated once, used below):
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
 import math
 import shutil
@@ -31,6 +33,7 @@ from ctbot.imaging.simulate import (
     HU_MAX,
     HU_MIN,
     Needle,
+    SliceParams,
     SliceTruth,
     random_pose,
     simulate_series,
@@ -378,6 +381,70 @@ def test_bad_pose_and_impossible_requests():
         simulate_slice(DESIGN, np.eye(4), pose_kwargs=dict(min_rods=3))
     with pytest.raises(InputError, match=r"`n_slices` must be between 1"):
         simulate_series(DESIGN, n_slices=0, spacing_mm=1.0)
+
+
+# --------------------------------------------------------------------------- parameters
+
+
+def test_params_object_and_keyword_overrides_render_the_same():
+    kw = dict(seed=3, shape=(128, 128))
+    by_kw = simulate_slice(DESIGN, **kw, noise_hu=5.0, n_blobs=3, streaks=False)
+    by_params = simulate_slice(DESIGN, **kw, params=SliceParams(noise_hu=5.0, n_blobs=3, streaks=False))
+    mixed = simulate_slice(DESIGN, **kw, params=SliceParams(noise_hu=5.0, n_blobs=1, streaks=False), n_blobs=3)
+    for ct, truth in (by_params, mixed):
+        assert np.array_equal(ct.pixels, by_kw[0].pixels)
+        assert json.dumps(truth.to_dict()) == json.dumps(by_kw[1].to_dict())
+    vol_kw = simulate_series(DESIGN, n_slices=2, spacing_mm=1.0, seed=4, shape=(96, 96), n_regions=1)
+    vol_p = simulate_series(DESIGN, n_slices=2, spacing_mm=1.0, seed=4, shape=(96, 96), params=SliceParams(n_regions=1))
+    assert all(np.array_equal(a.pixels, b.pixels) for (a, _), (b, _) in zip(vol_kw, vol_p))
+    p = SliceParams(n_blobs=3, missing_rods=["b"], supersample=4)
+    assert {k: by_kw[1].params[k] for k in p.names()} == SliceParams(noise_hu=5, n_blobs=3, streaks=False).to_dict()
+    assert p.missing_rods == ("b",) and p.supersample == 5 and p.to_dict()["missing_rods"] == ["b"]
+    assert dataclasses.replace(p, n_blobs=1) == p.replace(n_blobs=1) and p.replace(n_blobs=1).n_blobs == 1
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        p.n_blobs = 4  # type: ignore[misc]
+
+
+@pytest.mark.parametrize("call, match", [
+    (lambda: simulate_slice(DESIGN, n_blob=2),
+     r"unknown simulator parameter\(s\) \['n_blob'\]; SliceParams fields: noise_hu, .*, n_blobs, "),
+    (lambda: simulate_slice(DESIGN, n_slices=3), r"unknown simulator parameter\(s\) \['n_slices'\]"),
+    (lambda: simulate_series(DESIGN, n_slices=2, spacing_mm=1.0, nois_hu=1.0), r"\['nois_hu'\]"),
+    (lambda: simulate_slice(DESIGN, params={"noise_hu": 0.0}), r"`params` must be a SliceParams, got dict"),
+    (lambda: SliceParams(supersample=0), r"`supersample` must be between 1 and 31, got 0"),
+    (lambda: SliceParams(clutter_radius_mm=0), r"`clutter_radius_mm` must be > 0, got 0"),
+    (lambda: SliceParams(rod_hu=float("inf")), r"`rod_hu` must be finite"),
+    (lambda: SliceParams(missing_rods=5), r"`missing_rods` must be rod ids"),
+    (lambda: SliceParams().replace(streak_hu=-2), r"`streak_hu` must be >= 0, got -2"),
+])
+def test_bad_params_and_unknown_keywords_are_refused_by_name(call, match):
+    with pytest.raises(InputError, match=match):
+        call()
+
+
+# Digests of pixels + truth of small renders, recorded with the single-module simulator
+# before it became a package (identical after). They pin the fast renderer bit for bit:
+# a change here means the output changed; if on purpose, record the new digests.
+GOLDEN = {
+    "clutter": ("slice", dict(seed=11, shape=(160, 160), n_blobs=3, n_needles=2, n_regions=1), "c7a0b00dff8fe473"),
+    "tilt-aniso": ("slice", dict(seed=12, shape=(96, 128), gantry_tilt_deg=-18.0, pixel_spacing=(0.7, 0.45),
+                                 slice_thickness=2.0, noise_corr_mm=1.0, supersample=4), "223ea9605af9d9b9"),
+    "needle": ("slice", dict(seed=9, shape=(128, 128), needle={"tip": [5.0, 10.0, 0.3], "entry": [-25.0, -30.0, 8.0]}),
+               "17f3064230629367"),
+    "series": ("series", dict(seed=4, shape=(96, 96), n_slices=3, spacing_mm=1.5, gantry_tilt_deg=10.0, n_blobs=4,
+                              missing_rods=["c"]), "202050cf0c5565da"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(GOLDEN))
+def test_renders_are_bit_identical_to_the_recorded_ones(name):
+    kind, kw, expected = GOLDEN[name]
+    res = [simulate_slice(DESIGN, **kw)] if kind == "slice" else simulate_series(DESIGN, **kw)
+    h = hashlib.sha256()
+    for ct, truth in res:
+        h.update(ct.pixels.tobytes())
+        h.update(json.dumps(truth.to_dict(), sort_keys=True).encode())
+    assert h.hexdigest()[:16] == expected
 
 
 # --------------------------------------------------------------------------- DICOM
