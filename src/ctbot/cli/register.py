@@ -54,6 +54,8 @@ def add_parser(subparsers) -> None:
     g.add_argument("--max-rms-px", type=float, default=1.5, help="largest RMS residual, px")
     g.add_argument("--max-tre-mm", type=float, default=1.5,
                    help="largest predicted RMS error of a target --tre-distance-mm from the fiducial")
+    g.add_argument("--max-tre99-mm", type=float, default=2.0,
+                   help="largest 99 %% bound of the error of a target --tre-distance-mm from the fiducial")
     g.add_argument("--tre-distance-mm", type=float, default=80.0, help="distance of the reference target, mm")
     g.add_argument("--sigma-px", type=float, default=None,
                    help="centroid noise, px (default: the detector's estimate; 0.15 for spot files without it)")
@@ -155,7 +157,8 @@ def run(args) -> int:
     try:
         design = load_design(args.fiducial)
         gate = QualityGate(min_rods=args.min_rods, max_rms_mm=args.max_rms_mm, max_rms_px=args.max_rms_px,
-                           max_tre_mm=args.max_tre_mm, tre_distance_mm=args.tre_distance_mm)
+                           max_tre_mm=args.max_tre_mm, tre_distance_mm=args.tre_distance_mm,
+                           max_tre99_mm=args.max_tre99_mm)
         prior_pose = read_pose_json(args.prior_pose) if args.prior_pose else None
         kw = dict(gate=gate, sigma_px=args.sigma_px, gate_sigma=args.gate_sigma, prior_z=_prior_z(args.prior_z),
                   prior_z_angle_deg=args.prior_z_angle, approx_patient_T_fid=prior_pose,

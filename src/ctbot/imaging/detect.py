@@ -2,8 +2,10 @@
 
 Pipeline (paper §3.1, made sub-pixel and robust):
 
-1. **Threshold**: +2000 HU by default for CT; for images that are not in HU an
-   explicit value or a percentile is required.
+1. **Threshold**: for CT, +2000 HU or, where the slab is thick enough to dilute a tilted
+   rod, half the partial-volume peak the design's faintest rod should produce
+   (:func:`rod_peak_fraction`, :func:`design_threshold`), never below a noise-aware
+   floor; for images that are not in HU an explicit value or a percentile is required.
 2. **Connected components** (8-connected) of the pixels above threshold, labelled on a
    compact grid of only the rows and columns the bright pixels use (a 512 × 512 slice
    has a few hundred), several times faster than labelling the whole image.
@@ -53,7 +55,8 @@ from scipy import ndimage
 from ctbot.errors import InputError
 from ctbot.imaging.slice import CTSlice
 
-__all__ = ["Spots", "DetectionParams", "detect_spots", "resolve_threshold", "DEFAULT_HU_THRESHOLD"]
+__all__ = ["Spots", "DetectionParams", "detect_spots", "resolve_threshold", "design_threshold",
+           "rod_peak_fraction", "DEFAULT_HU_THRESHOLD"]
 
 log = logging.getLogger(__name__)
 
@@ -83,6 +86,17 @@ class DetectionParams:
         Extra pixels around a spot in its centroid window.
     max_split_spots : int
         A component is tried as touching spots only if it could hold at most this many.
+    rod_contrast_hu : float
+        The least attenuation (HU above tissue) a rod's material is assumed to have, for the
+        thick-slab threshold: steel and tungsten exceed it at every CT energy; rods of
+        aluminium or titanium need an explicit threshold.
+    fiducial_tilt_deg : float
+        How far the fiducial's z axis may be from the slice normal when the threshold is
+        derived: the design's most oblique rod plus this is the tilt the faintest rod has.
+    min_threshold_hu : float
+        The derived threshold never goes below this (cortical bone reaches +1500 HU) ...
+    min_threshold_sigma : float
+        ... nor below this many noise standard deviations above the image's soft tissue.
     sigma_floor_px : float
         Added in quadrature to each spot's noise-propagated ``sigma_px``: the error floor
         of a centroid from pixel sampling and 12-bit saturation of the spot's top, measured
@@ -105,6 +119,10 @@ class DetectionParams:
     sigma_floor_px: float = 0.01
     undersampled_floor_px: float = 0.04
     max_split_spots: int = 3
+    rod_contrast_hu: float = 8000.0
+    fiducial_tilt_deg: float = 20.0
+    min_threshold_hu: float = 900.0
+    min_threshold_sigma: float = 12.0
 
 
 _DEFAULT_PARAMS = DetectionParams()
@@ -131,6 +149,8 @@ class Spots:
     rejected_rc : ndarray, shape (K, 2)
         Centres of components rejected by the shape gate.
     rejected_reason : list of str, length K
+    note : str or None
+        Why some rods may have been missed (a thick slab diluting tilted rods), if so.
     """
 
     rc_img: np.ndarray
@@ -142,6 +162,7 @@ class Spots:
     threshold: float
     rejected_rc: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     rejected_reason: list[str] = field(default_factory=list)
+    note: str | None = None
 
     def __len__(self) -> int:
         return len(self.rc_img)
@@ -181,6 +202,83 @@ def resolve_threshold(slc: CTSlice, threshold: float | None = None, percentile: 
             "give an explicit threshold (a pixel value) or a percentile for the rod spots"
         )
     return DEFAULT_HU_THRESHOLD
+
+
+@functools.lru_cache(maxsize=256)
+def rod_peak_fraction(diameter_mm: float, slab_mm: float, tilt_deg: float, pixel_mm: float,
+                      blur_mm: float = 0.75) -> float:
+    """Peak of a rod's spot as a fraction of its material's contrast (partial volume).
+
+    A rod of diameter *d* at *θ* from the slice normal, cut by a slab of thickness *T*
+    (rectangular profile), seen through pixels of size *p* and a Gaussian PSF of FWHM
+    *b*: its cross-section (an ellipse of axes *d* and *d/cos θ*) slides by *T tan θ*
+    across the slab, the image averages it over the slab, the pixel and the PSF. The
+    fraction is the maximum of that average (1 for a thick upright rod, about
+    ``d / (T tan θ)`` once the slide exceeds the rod), computed on a 0.05 mm grid.
+
+    Examples
+    --------
+    >>> round(rod_peak_fraction(1.0, 1.0, 0.0, 0.5), 2)
+    0.64
+    >>> bool(rod_peak_fraction(1.0, 5.0, 40.0, 0.5) < 0.35)
+    True
+    """
+    h = 0.05
+    th = math.radians(min(abs(tilt_deg), 85.0))
+    a, slide = diameter_mm / math.cos(th), slab_mm * math.tan(th)
+    sg = blur_mm / 2.3548
+    ext_x = a / 2 + slide / 2 + pixel_mm / 2 + 3 * sg + h
+    ext_y = diameter_mm / 2 + pixel_mm / 2 + 3 * sg + h
+    x = np.arange(-ext_x, ext_x + h / 2, h)
+    y = np.arange(-ext_y, ext_y + h / 2, h)
+    X, Y = np.meshgrid(x, y)
+    inside = ((X / (a / 2)) ** 2 + (Y / (diameter_mm / 2)) ** 2 <= 1).astype(float)
+    n_slide = max(1, int(round(slide / h)))
+    prof = ndimage.uniform_filter1d(inside, n_slide, axis=1, mode="constant") if n_slide > 1 else inside
+    n_pix = max(1, int(round(pixel_mm / h)))
+    prof = ndimage.uniform_filter(prof, n_pix, mode="constant")
+    if sg > 0:
+        prof = ndimage.gaussian_filter(prof, sg / h, mode="constant")
+    return float(min(1.0, prof.max()))
+
+
+def design_threshold(slc: CTSlice, design=None, params: DetectionParams | None = None) -> tuple[float, str | None]:
+    """The spot threshold for a CT slice of a design, and a note when rods may be missed.
+
+    +2000 HU unless the design's faintest rod (its most oblique, tilted a further
+    ``fiducial_tilt_deg``, in this slice's slab and pixels) peaks lower: then half that
+    peak, floored at ``min_threshold_hu`` and ``min_threshold_sigma`` noise standard
+    deviations above the image's median. Where even the floor is above the expected peak,
+    the note says that tilted rods may be lost.
+
+    Returns
+    -------
+    threshold : float, HU
+    note : str or None
+    """
+    params = params or _DEFAULT_PARAMS
+    thick = slc.slice_thickness if math.isfinite(slc.slice_thickness) and slc.slice_thickness > 0 else 1.0
+    if design is not None:
+        dirs = np.asarray(design.directions, float)
+        rod_tilt = float(np.degrees(np.arccos(np.clip(np.abs(dirs[:, 2]), 0, 1))).max())
+        diam = float(np.min(design.diameters))
+    else:
+        rod_tilt, diam = 25.0, 1.0
+    tilt = min(params.max_tilt_deg, rod_tilt + params.fiducial_tilt_deg)
+    f = rod_peak_fraction(round(diam, 3), round(thick, 3), round(tilt, 1), round(max(slc.pixel_spacing), 3),
+                          round(params.blur_mm, 3))
+    peak = f * params.rod_contrast_hu
+    want = 0.5 * peak
+    if want >= DEFAULT_HU_THRESHOLD:
+        return DEFAULT_HU_THRESHOLD, None
+    pix = slc.pixels
+    floor = max(params.min_threshold_hu, float(np.median(pix[::8, ::8])) + params.min_threshold_sigma * _noise_sigma(pix))
+    thr = max(want, floor)
+    note = None
+    if thr > 0.8 * peak:
+        note = (f"rods tilted {tilt:.0f} deg in this {thick:g} mm slab peak near {peak:.0f} HU, close to the image's "
+                f"noise-aware floor {floor:.0f} HU: some may be missed; a thinner slab (<= 2 mm) is safer")
+    return float(min(thr, DEFAULT_HU_THRESHOLD)), note
 
 
 def _compress_axis(v: np.ndarray) -> np.ndarray:
@@ -518,7 +616,8 @@ def detect_spots(
     design : Design, optional
         Gives the rod diameters for the shape gate (1 mm when omitted).
     threshold : float, optional
-        Pixel value above which a pixel may belong to a rod (default +2000 HU for CT).
+        Pixel value above which a pixel may belong to a rod (default for CT:
+        :func:`design_threshold`, +2000 HU unless the slab is thick).
     percentile : float, optional
         Instead of ``threshold``: the image percentile to use (non-HU images).
     method : {"weighted", "binary", "fit"}
@@ -541,7 +640,11 @@ def detect_spots(
     if method not in ("weighted", "binary", "fit"):
         raise InputError(f"`method` must be 'weighted', 'binary' or 'fit', got {method!r}")
     params = params or _DEFAULT_PARAMS
-    thr = resolve_threshold(slc, threshold, percentile)
+    note = None
+    if threshold is None and percentile is None and slc.is_hu:
+        thr, note = design_threshold(slc, design, params)
+    else:
+        thr = resolve_threshold(slc, threshold, percentile)
     pix = slc.pixels
     H, W = pix.shape
     idx = np.flatnonzero(pix > thr)
@@ -585,7 +688,7 @@ def detect_spots(
     if k == 0:
         return Spots(
             np.zeros((0, 2)), np.zeros(0), np.zeros(0, int), np.zeros(0), np.zeros(0), np.zeros(0), thr,
-            np.array(rej_rc, float).reshape(-1, 2), rej_reason,
+            np.array(rej_rc, float).reshape(-1, 2), rej_reason, note,
         )
     glab = np.repeat(np.arange(k), [len(m) for m in groups])
     gidx = np.concatenate(groups)
@@ -625,5 +728,5 @@ def detect_spots(
     srt = np.lexsort((rc[:, 1], rc[:, 0]))
     return Spots(
         rc[srt], sigma[srt], gc.n[srt].astype(int), gc.peak[srt], gc.length_mm[srt], gc.width_mm[srt], thr,
-        np.array(rej_rc, float).reshape(-1, 2), rej_reason,
+        np.array(rej_rc, float).reshape(-1, 2), rej_reason, note,
     )

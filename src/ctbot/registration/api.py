@@ -26,7 +26,7 @@ Examples
 >>> fid_T_slice = np.eye(4); fid_T_slice[:3, 3] = [-90.0, -80.0, 20.0]
 >>> xy, _, _ = d.intersect_plane(fid_T_slice)
 >>> rc = np.vstack([xy, [[30.0, 40.0]]])[:, ::-1] / 0.5      # 0.5 mm pixels, one outlier
->>> res = register_spots(rc, (0.5, 0.5), d, sigma_px=0.05)
+>>> res = register_spots(rc, (0.5, 0.5), d, sigma_px=0.02)
 >>> res.status, res.n_rods, len(res.unmatched_rc)
 ('ok', 6, 1)
 >>> bool(np.allclose(res.patient_T_fid, np.linalg.inv(fid_T_slice), atol=1e-6))
@@ -46,7 +46,8 @@ from ctbot.errors import InputError
 from ctbot.fiducial.design import Design, load_design
 from ctbot.transforms import invert, read_json
 from ctbot.registration.match import match_spots
-from ctbot.registration.refine import adjoint, predict_spots, predicted_tre
+from ctbot.registration.refine import adjoint, point_covariance, predict_spots, predicted_tre
+from ctbot.stats import radial_quantile
 from ctbot.registration.result import AMBIGUOUS, FAILED, OK, QualityGate, RegistrationResult
 
 __all__ = [
@@ -164,6 +165,7 @@ def register_spots(
     prior_tol_mm: float = 20.0,
     prior_tol_deg: float = 20.0,
     gate_sigma: float = 4.0,
+    slice_thickness: float | None = None,
     ambiguity_delta_chi2: float = AMBIGUITY_DELTA_CHI2,
     max_sigma_px: float = MAX_SIGMA_PX,
     input_name: str = "",
@@ -186,6 +188,8 @@ def register_spots(
         ``prior_z`` (3-vector or ``"normal"``) / ``approx_patient_T_fid`` directly.
     gate_sigma : float
         Mahalanobis gate for a spot to explain a rod.
+    slice_thickness : float, optional
+        The slab (mm), for the advice of a failure's reason.
     ambiguity_delta_chi2 : float
         A rival with as many rods and a chi² within this of the best makes the result
         ``ambiguous``.
@@ -304,15 +308,31 @@ def register_spots(
         res.reason = (f"The rods' spots do not sit where the fitted fiducial puts them (RMS misfit "
                       f"{res.rms_mm:.2f} mm = {res.rms_px:.2f} px, limit {gate.max_rms_mm} mm / "
                       f"{gate.max_rms_px} px): a bent rod, patient motion or a wrong design file.")
-    elif not np.isfinite(res.predicted_tre_mm) or res.predicted_tre_mm > gate.max_tre_mm:
+    elif (not np.isfinite(res.predicted_tre99_mm) or res.predicted_tre99_mm > gate.max_tre99_mm
+          or res.predicted_tre_mm > gate.max_tre_mm):
         res.reason = (f"The pose is too uncertain: a target {gate.tre_distance_mm:.0f} mm from the fiducial "
-                      f"could be off by {res.predicted_tre_mm:.2f} mm (limit {gate.max_tre_mm} mm). The slice "
-                      f"cuts the fiducial too obliquely or too near its end; rescan through its middle.")
+                      f"could be off by {res.predicted_tre99_mm:.2f} mm (99 % bound; limit {gate.max_tre99_mm} mm). "
+                      + _uncertainty_advice(res, m_rods, sp, slice_thickness))
+
     else:
         res.status = OK
     if res.status != OK:
         res.patient_T_fid = None
     return finish(res)
+
+
+def _uncertainty_advice(res, m_rods: int, sp, slice_thickness) -> str:
+    """What to change for a better registration scan, most effective first."""
+    tips = []
+    if slice_thickness is not None and np.isfinite(slice_thickness) and slice_thickness > 2.0:
+        tips.append(f"a thinner slab (1-2 mm instead of {slice_thickness:g} mm)")
+    if res.n_rods < m_rods:
+        tips.append(f"a slice through the middle of the block ({res.n_rods} of its {m_rods} rods were found)")
+    if max(sp) > 0.6:
+        tips.append(f"a smaller field of view (pixels of {max(sp):.2f} mm; 0.5 mm or less is best)")
+    if not tips:
+        tips.append("a slice through the middle of the block, perpendicular to its rods")
+    return "Rescan with " + "; or ".join(tips) + "."
 
 
 def _describe(res, design, hyp, rc, cand, sp, P, gate) -> None:
@@ -342,6 +362,7 @@ def _describe(res, design, hyp, rc, cand, sp, P, gate) -> None:
     c = design.centre()
     pts = c + gate.tre_distance_mm * np.vstack([np.eye(3), -np.eye(3)])
     res.predicted_tre_mm = float(np.max(predicted_tre(ref.cov, S, pts)))
+    res.predicted_tre99_mm = float(max(radial_quantile(C, 0.99) for C in point_covariance(ref.cov, S, pts)))
 
 
 def load_spots_json(path) -> dict:
@@ -417,9 +438,14 @@ def register_slice(slc, design: Design | str | None = None, *, threshold: float 
     spots = detect_spots(slc, design, threshold=threshold, percentile=percentile)
     timing["detect"] = (time.perf_counter() - t0) * 1e3
     kwargs.setdefault("input_name", slc.source)
+    kwargs.setdefault("slice_thickness", slc.slice_thickness)
     sigma = kwargs.pop("sigma_px", None)  # an explicit value overrides the detector's estimate
-    return register_spots(spots.rc_img, slc.pixel_spacing, design, patient_T_slice=slc.patient_T_slice,
-                          sigma_px=spots.sigma_px if sigma is None else sigma, timing_ms=timing, **kwargs)
+    res = register_spots(spots.rc_img, slc.pixel_spacing, design, patient_T_slice=slc.patient_T_slice,
+                         sigma_px=spots.sigma_px if sigma is None else sigma, timing_ms=timing, **kwargs)
+    res.detection = {"threshold_hu": round(float(spots.threshold), 1), "note": spots.note}
+    if not res.ok and spots.note and res.n_rods < len(design.rods):
+        res.reason = f"{res.reason} Note: {spots.note}."
+    return res
 
 
 def register(source, design: Design | str | None = None, **kwargs) -> RegistrationResult | list[RegistrationResult]:

@@ -18,8 +18,11 @@ Quality gate defaults (``QualityGate``):
   is missing can lower it to 4.
 - ``max_rms_mm`` 0.5 and ``max_rms_px`` 1.5: residuals of a good registration are
   ~0.1 px; larger means a bent or mismatched rod, or a slice with motion.
-- ``max_tre_mm`` 1.5 at ``tre_distance_mm`` 80: the predicted (1σ RMS) error of a
-  target 80 mm from the fiducial; a needle placement needs ~1-2 mm overall.
+- ``max_tre99_mm`` 2.0 at ``tre_distance_mm`` 80: the 99 % quantile of the error of a
+  target 80 mm from the fiducial (worst of ±x, ±y, ±z), from the pose covariance with
+  the calibrated centroid model (docs/registration.md, "Centroid model"); a needle
+  placement needs ~1-2 mm overall. ``max_tre_mm`` (1.5, on the RMS prediction
+  ``predicted_tre_mm``) is kept as a second, looser limit.
 """
 
 from __future__ import annotations
@@ -44,13 +47,14 @@ class QualityGate:
     max_rms_px: float = 1.5
     max_tre_mm: float = 1.5
     tre_distance_mm: float = 80.0
+    max_tre99_mm: float = 2.0
 
     def __post_init__(self) -> None:
         from ctbot.errors import InputError
 
         if self.min_rods is not None and (int(self.min_rods) != self.min_rods or self.min_rods < 4):
             raise InputError(f"`min_rods` must be an integer >= 4 (a pose needs 4 rods), got {self.min_rods}")
-        for name in ("max_rms_mm", "max_rms_px", "max_tre_mm", "tre_distance_mm"):
+        for name in ("max_rms_mm", "max_rms_px", "max_tre_mm", "tre_distance_mm", "max_tre99_mm"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 raise InputError(f"`{name}` must be a positive number, got {v!r}")
@@ -90,6 +94,11 @@ class RegistrationResult:
     rms_mm, rms_px : float
     pose_cov_patient : ndarray (6, 6) or None
     predicted_tre_mm : float
+        RMS error predicted at ``gate.tre_distance_mm`` (worst of ±x, ±y, ±z).
+    predicted_tre99_mm : float
+        The 99 % quantile of that error (what the gate checks).
+    detection : dict
+        ``threshold_hu`` used and a ``note`` when rods may have been missed.
     candidates : list of (4, 4) poses when ambiguous.
     timing_ms : dict
     """
@@ -107,6 +116,8 @@ class RegistrationResult:
     rods_expected: int = 0
     pose_cov_patient: np.ndarray | None = None
     predicted_tre_mm: float = float("nan")
+    predicted_tre99_mm: float = float("nan")
+    detection: dict[str, Any] = field(default_factory=dict)
     candidates: list[np.ndarray] = field(default_factory=list)
     timing_ms: dict[str, float] = field(default_factory=dict)
     sigma_px: float = float("nan")
@@ -144,6 +155,9 @@ class RegistrationResult:
         d["rods_expected"] = int(self.rods_expected)
         d["fid_T_slice"] = _mat(self.fid_T_slice) if self.status == OK else None
         d["predicted_tre_mm"] = _r(self.predicted_tre_mm)
+        d["predicted_tre99_mm"] = _r(self.predicted_tre99_mm)
+        if self.detection:
+            d["detection"] = dict(self.detection)
         d["pose_covariance"] = (
             None if self.pose_cov_patient is None or self.status != OK
             else _mat(self.pose_cov_patient)

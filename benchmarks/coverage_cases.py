@@ -1,0 +1,200 @@
+"""Cases for the coverage benchmark: one seeded slice of a fiducial from one of three image
+chains, registered by ctbot, scored against its truth.
+
+Chains:
+
+- ``fast``: ctbot's own renderer (``ctbot.imaging.simulate.simulate_slice``);
+- ``physics``: the independent physics chain (polychromatic forward projection, Poisson
+  noise, water precorrection, FBP: ``ctbot.imaging.simulate.physics``), slices cached
+  on disk between runs (``--cache``);
+- ``real``: rods rendered (by the fast renderer, no body, no noise) into real scanner CT
+  slices shipped with pydicom and pydicom-data: real anatomy, noise and texture around
+  the rods.
+
+A case's score: the status; the error of a target 80 mm from the fiducial's centre in a
+random direction against the plan's 95 % / 99 % bounds computed from the result's
+``pose_covariance`` (``radial_quantile``); the largest error over the six points
+``predicted_tre_mm`` is predicted at (±x, ±y, ±z at 80 mm) and that prediction; and,
+per matched spot, the centroid's error against the true crossing with the spot's
+features (for the centroid model).
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+TARGET_MM = 80.0
+
+# Real CT slices (pydicom test data and pydicom-data): name -> (file, frame or None)
+REAL_BACKGROUNDS = {
+    "head-512-0.48mm": "693_UNCR.dcm",
+    "ct-128-0.66mm": "CT_small.dcm",
+    "ct-512-0.86mm": "explicit_VR-UN.dcm",
+    "ct-512-0.43mm": "J2K_pixelrep_mismatch.dcm",
+}
+
+
+@dataclass(frozen=True)
+class Setting:
+    chain: str  # fast | physics | real
+    design: str
+    pixel_mm: float
+    slab_mm: float
+    tilt_deg: float  # gantry tilt (fast, physics); 0 for real backgrounds
+    seed: int
+    background: str | None = None  # real chain only
+    shape: int = 256
+
+    def key(self) -> str:
+        return hashlib.sha1(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]
+
+
+@functools.cache
+def _background(name: str):
+    from pydicom.data import get_testdata_file
+
+    from ctbot.imaging.dicom import read_slice
+
+    path = get_testdata_file(REAL_BACKGROUNDS[name])
+    if path is None:
+        raise FileNotFoundError(f"pydicom test file {REAL_BACKGROUNDS[name]} not found (install pydicom-data)")
+    return read_slice(path)
+
+
+def available_backgrounds() -> list[str]:
+    out = []
+    for name in REAL_BACKGROUNDS:
+        try:
+            _background(name)
+            out.append(name)
+        except Exception:  # noqa: BLE001 - a background that cannot be read is left out, and said
+            pass
+    return out
+
+
+def rods_into(bg, design, patient_T_fid, slab_mm: float, seed: int):
+    """The fiducial's rods rendered into a real slice ``bg`` (a CTSlice in HU): the rods
+    alone (fast renderer, no body, no block, no noise) are added to the real pixels, then
+    clipped to 12 bits; the slab thickness of the result is ``slab_mm``."""
+    from dataclasses import replace
+
+    from ctbot.imaging.simulate import HU_MAX, HU_MIN, simulate_slice
+
+    rods, truth = simulate_slice(design, patient_T_fid, seed=seed, shape=bg.pixels.shape,
+                                 pixel_spacing=bg.pixel_spacing, slice_thickness=slab_mm,
+                                 patient_T_slice=bg.patient_T_slice, noise_hu=0.0, body=False,
+                                 fiducial_body=False, streaks=False, quantize=False)
+    air = -1000.0
+    px = np.clip(bg.pixels.astype(np.float32) + (rods.pixels - air), HU_MIN, HU_MAX)
+    return replace(bg, pixels=np.round(px).astype(np.float32), slice_thickness=float(slab_mm)), truth
+
+
+def render(s: Setting, cache: Path | None = None):
+    """(CTSlice, SliceTruth) of a setting; physics slices are cached under ``cache``."""
+    from ctbot.fiducial import load_design
+    from ctbot.imaging.simulate import random_pose, slice_geometry, simulate_slice
+
+    d = load_design(s.design)
+    rng = np.random.default_rng(s.seed)
+    if s.chain == "real":
+        bg = _background(s.background)
+        T = random_pose(d, rng, patient_T_slice=bg.patient_T_slice, shape=bg.pixels.shape,
+                        pixel_spacing=bg.pixel_spacing, slice_thickness=s.slab_mm)
+        return rods_into(bg, d, T, s.slab_mm, s.seed)
+    shape = (s.shape, s.shape)
+    P = slice_geometry(shape, (s.pixel_mm, s.pixel_mm), gantry_tilt_deg=s.tilt_deg)
+    T = random_pose(d, rng, patient_T_slice=P, shape=shape, pixel_spacing=(s.pixel_mm, s.pixel_mm),
+                    slice_thickness=s.slab_mm)
+    if s.chain == "fast":
+        return simulate_slice(d, T, seed=s.seed, shape=shape, pixel_spacing=(s.pixel_mm, s.pixel_mm),
+                              slice_thickness=s.slab_mm, patient_T_slice=P)
+    if s.chain != "physics":
+        raise ValueError(f"unknown chain {s.chain!r}")
+    from ctbot.imaging.simulate import SliceTruth
+    from ctbot.imaging.simulate.physics import physics_slice
+
+    f = None if cache is None else Path(cache) / f"{s.key()}.npz"
+    if f is not None and f.exists():
+        z = np.load(f, allow_pickle=False)
+        from dataclasses import replace
+
+        ct, _ = simulate_slice(d, T, seed=s.seed, shape=(8, 8), pixel_spacing=(s.pixel_mm, s.pixel_mm),
+                               slice_thickness=s.slab_mm, patient_T_slice=P, noise_hu=0.0)
+        ct = replace(ct, pixels=z["pixels"], patient_T_slice=P)
+        return ct, SliceTruth.from_dict(json.loads(str(z["truth"])))
+    ct, truth = physics_slice(d, T, seed=s.seed, patient_T_slice=P, shape=shape,
+                              pixel_spacing=(s.pixel_mm, s.pixel_mm), slice_thickness=s.slab_mm)
+    if f is not None:
+        f.parent.mkdir(parents=True, exist_ok=True)
+        tmp = f.with_suffix(".tmp.npz")
+        np.savez_compressed(tmp, pixels=ct.pixels, truth=json.dumps(truth.to_dict()))
+        tmp.replace(f)
+    return ct, truth
+
+
+def _random_unit(rng) -> np.ndarray:
+    v = rng.normal(size=3)
+    return v / np.linalg.norm(v)
+
+
+def score(s: Setting, cache: Path | None = None) -> dict:
+    """Register the case's slice and score it against the truth (a JSON-ready dict)."""
+    from ctbot.fiducial import load_design
+    from ctbot.imaging.detect import detect_spots
+    from ctbot.planning.uncertainty import radial_quantile, registration_point_cov
+    from ctbot.registration import register_spots
+
+    d = load_design(s.design)
+    ct, truth = render(s, cache)
+    spots = detect_spots(ct, d)
+    # the Z-frame is symmetric under a half-turn: its users give the prior its docs ask for
+    prior = {"prior_z": "normal"} if s.design == "zframe" else {}
+    r = register_spots(spots.rc_img, ct.pixel_spacing, d, patient_T_slice=ct.patient_T_slice,
+                       sigma_px=spots.sigma_px, **prior)
+    out = dict(setting=asdict(s), status=r.status, reason=r.reason, n_rods=r.n_rods,
+               n_truth=len(truth.spots), sigma_px=r.sigma_px, predicted_tre_mm=r.predicted_tre_mm,
+               noise_scale=r.stats.get("noise_scale") if r.stats else None)
+    # the spots: every detected centre within 1.5 px of a true crossing, with its features
+    trc = truth.spots_rc
+    spacing_xy = np.array(ct.pixel_spacing)[::-1]
+    truth_xy = trc[:, ::-1] * spacing_xy
+    sp_list = []
+    for k, t in enumerate(truth.spots):
+        if not len(spots) or t.get("partial"):
+            continue
+        dd = np.linalg.norm(spots.rc_img - trc[k], axis=1)
+        i = int(np.argmin(dd))
+        if dd[i] > 1.5:
+            continue
+        others = np.delete(truth_xy, k, axis=0)
+        near = float(np.min(np.linalg.norm(others - truth_xy[k], axis=1))) if len(others) else float("inf")
+        sp_list.append(dict(rod=t["rod"], d_row=float(spots.rc_img[i, 0] - trc[k, 0]),
+                            d_col=float(spots.rc_img[i, 1] - trc[k, 1]), sigma_px=float(spots.sigma_px[i]),
+                            width_mm=float(spots.width_mm[i]), length_mm=float(spots.length_mm[i]),
+                            peak=float(spots.peak[i]), neighbour_mm=near))
+    out["spots"] = sp_list
+    # the pose against the truth
+    if r.patient_T_fid is not None:
+        rng = np.random.default_rng(s.seed + 7919)
+        c = d.centre()
+        Tt, Te = truth.patient_T_fid, r.patient_T_fid
+        u = _random_unit(rng)
+        p_fid = np.append(c + TARGET_MM * u, 1.0)
+        e = (Te - Tt) @ p_fid
+        C = registration_point_cov(r.pose_cov_patient, (Te @ p_fid)[:3])
+        out.update(err_mm=float(np.linalg.norm(e[:3])), bound95_mm=radial_quantile(C, 0.95),
+                   bound99_mm=radial_quantile(C, 0.99))
+        six = np.column_stack([c + TARGET_MM * np.vstack([np.eye(3), -np.eye(3)]), np.ones(6)])
+        E6 = np.linalg.norm(((Te - Tt) @ six.T)[:3], axis=0)
+        out["err6_max_mm"] = float(E6.max())
+        # the error at the point predicted_tre_mm refers to: worst predicted of the six
+        pred6 = [math.sqrt(np.trace(registration_point_cov(r.pose_cov_patient, (Te @ q)[:3]))) for q in six]
+        out["err_at_pred_mm"] = float(E6[int(np.argmax(pred6))])
+    return out
