@@ -149,15 +149,14 @@ def score(s: Setting, cache: Path | None = None) -> dict:
     from ctbot.fiducial import load_design
     from ctbot.imaging.detect import detect_spots
     from ctbot.planning.uncertainty import radial_quantile, registration_point_cov
-    from ctbot.registration import register_spots
+    from ctbot.registration import register_slice
 
     d = load_design(s.design)
     ct, truth = render(s, cache)
     spots = detect_spots(ct, d)
     # the Z-frame is symmetric under a half-turn: its users give the prior its docs ask for
     prior = {"prior_z": "normal"} if s.design == "zframe" else {}
-    r = register_spots(spots.rc_img, ct.pixel_spacing, d, patient_T_slice=ct.patient_T_slice,
-                       sigma_px=spots.sigma_px, **prior)
+    r = register_slice(ct, d, **prior)
     out = dict(setting=asdict(s), status=r.status, reason=r.reason, n_rods=r.n_rods,
                n_truth=len(truth.spots), sigma_px=r.sigma_px, predicted_tre_mm=r.predicted_tre_mm,
                noise_scale=r.stats.get("noise_scale") if r.stats else None)

@@ -47,6 +47,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -518,6 +519,88 @@ def _weighted_centroids(pix, rc0, half, owner_img, own_label, params):
     return est, sig
 
 
+_TEXTURE_ANGLES = np.radians(np.arange(0, 360, 30))
+
+
+@functools.lru_cache(maxsize=16)
+def _trim_factor_one(n: int) -> float:
+    """E[mean of the n-2 smallest of n chi-square(1) values] (1 for n < 4)."""
+    if n < 4:
+        return 1.0
+    z = np.random.default_rng(12345).normal(size=(40000, n)) ** 2
+    return float(np.sort(z, axis=1)[:, : n - 2].mean())
+
+
+def _trim_factor(cnt: np.ndarray) -> np.ndarray:
+    return np.array([_trim_factor_one(int(c)) for c in cnt])
+
+
+def _clip_centroid(patch: np.ndarray, params) -> np.ndarray:
+    """Clip-level centroids (K, 2) of patches (K, n, n), relative to the patch centre, px."""
+    n = patch.shape[-1]
+    d = np.arange(n) - (n - 1) / 2
+    ring = np.concatenate([patch[:, 0, :], patch[:, -1, :], patch[:, 1:-1, 0], patch[:, 1:-1, -1]], axis=1)
+    bg = _row_median(ring)
+    noise = np.maximum(1.4826 * _row_median(np.abs(ring - bg[:, None])), 1e-6)
+    peak = patch.max(axis=(1, 2))
+    t = bg + np.maximum(params.clip_sigma * noise, params.clip_frac * (peak - bg))
+    w = np.clip(patch - t[:, None, None], 0, None)
+    tot = np.maximum(w.sum(axis=(1, 2)), 1e-12)
+    return np.stack([(w.sum(axis=2) * d).sum(axis=1) / tot, (w.sum(axis=1) * d).sum(axis=1) / tot], axis=1)
+
+
+def _texture_sigma(pix, rc, half, thr, params) -> np.ndarray:
+    """Each spot's centroid standard deviation measured on the image's own background.
+
+    The centroid's error comes from whatever lies under the spot: noise (correlated by
+    the reconstruction kernel), anatomy, streaks of nearby metal. The image shows such
+    backgrounds right next to the spot: windows of the spot's size at 12 positions around
+    it (free of other bright objects). Each is added (its median removed) to the spot's own
+    window and the centroid recomputed; the RMS shift is the estimate, per axis (the
+    larger is returned). The centroid is nearly linear in a small background, so adding a
+    second realisation shifts it as much as the first one did. NaN where fewer than 4
+    clean windows exist (the caller falls back to the propagated noise).
+    """
+    H, W = pix.shape
+    k = len(rc)
+    out = np.full(k, np.nan)
+    for h in np.unique(half):
+        sel = np.flatnonzero(half == h)
+        n = 2 * int(h) + 1
+        d = np.arange(-int(h), int(h) + 1)
+        c0 = np.rint(rc[sel]).astype(int)
+        dist = n + 1
+        offs = np.rint(np.stack([np.sin(_TEXTURE_ANGLES), np.cos(_TEXTURE_ANGLES)], 1) * dist).astype(int)
+        cen = c0[:, None, :] + offs[None]  # (S, 12, 2)
+        okpos = ((cen[..., 0] - h >= 0) & (cen[..., 0] + h < H) & (cen[..., 1] - h >= 0) & (cen[..., 1] + h < W))
+        cen = np.where(okpos[..., None], cen, c0[:, None, :])
+        rr = np.clip(cen[..., 0, None, None] + d[None, None, :, None], 0, H - 1)
+        cc = np.clip(cen[..., 1, None, None] + d[None, None, None, :], 0, W - 1)
+        bgw = pix[rr, cc].astype(np.float64)  # (S, 12, n, n)
+        clean = okpos & (bgw.max(axis=(2, 3)) < thr)
+        r0 = np.clip(c0[:, 0, None, None] + d[None, :, None], 0, H - 1)
+        q0 = np.clip(c0[:, 1, None, None] + d[None, None, :], 0, W - 1)
+        own = pix[r0, q0].astype(np.float64)  # (S, n, n)
+        base = _clip_centroid(own, params)
+        flat = bgw.reshape(len(sel) * 12, n * n)
+        med = np.median(flat, axis=1).reshape(len(sel), 12, 1, 1)
+        trial = (own[:, None] + bgw - med).reshape(-1, n, n)
+        shift = _clip_centroid(trial, params).reshape(len(sel), 12, 2) - base[:, None, :]
+        shift = np.where(clean[..., None], shift, np.nan)
+        cnt = clean.sum(axis=1)
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            # trimmed: the two largest of the windows (an edge the spot does not sit on) are
+            # left out, the mean of the rest rescaled to an unbiased variance for Gaussian shifts
+            sq = np.sort(np.where(np.isfinite(shift), shift**2, np.inf), axis=1)
+            keep = np.maximum(cnt - 2, 1)[:, None]
+            rank = np.arange(12)[None, :, None]
+            var = np.where(rank < keep[..., None], sq, 0.0).sum(axis=1) / keep / _trim_factor(cnt)[:, None]
+        est = np.sqrt(np.max(var, axis=1))
+        out[sel] = np.where(cnt >= 4, est, np.nan)
+    return out
+
+
 def _refine_crowded(pix, rc, sigma, half, params) -> None:
     """Re-centre spots whose window holds another spot, splitting pixels by the bisector.
 
@@ -613,8 +696,9 @@ def detect_spots(
     Parameters
     ----------
     slc : CTSlice
-    design : Design, optional
-        Gives the rod diameters for the shape gate (1 mm when omitted).
+    design : Design, path or built-in name, optional
+        Gives the rod diameters for the shape gate and the thick-slab threshold (1 mm
+        rods when omitted).
     threshold : float, optional
         Pixel value above which a pixel may belong to a rod (default for CT:
         :func:`design_threshold`, +2000 HU unless the slab is thick).
@@ -640,6 +724,10 @@ def detect_spots(
     if method not in ("weighted", "binary", "fit"):
         raise InputError(f"`method` must be 'weighted', 'binary' or 'fit', got {method!r}")
     params = params or _DEFAULT_PARAMS
+    if design is not None:
+        from ctbot.fiducial.design import load_design
+
+        design = load_design(design)
     note = None
     if threshold is None and percentile is None and slc.is_hu:
         thr, note = design_threshold(slc, design, params)
@@ -720,6 +808,9 @@ def detect_spots(
                 )
             else:
                 rc[sel], sigma[sel] = _gauss_fit(pix, rc_bin[sel], int(h), clip_value)
+        if method == "weighted":
+            tex = _texture_sigma(pix, rc, half, thr, params)
+            sigma = np.where(np.isfinite(tex), np.maximum(sigma, tex), sigma)
         if method == "weighted" and k > 1:
             _refine_crowded(pix, rc, sigma, half, params)
     width_px = gc.width_mm / max(sp)

@@ -36,6 +36,7 @@ True
 from __future__ import annotations
 
 import logging
+import math
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -166,6 +167,7 @@ def register_spots(
     prior_tol_deg: float = 20.0,
     gate_sigma: float = 4.0,
     slice_thickness: float | None = None,
+    spot_extent_mm=None,
     ambiguity_delta_chi2: float = AMBIGUITY_DELTA_CHI2,
     max_sigma_px: float = MAX_SIGMA_PX,
     input_name: str = "",
@@ -189,7 +191,11 @@ def register_spots(
     gate_sigma : float
         Mahalanobis gate for a spot to explain a rod.
     slice_thickness : float, optional
-        The slab (mm), for the advice of a failure's reason.
+        The slab (mm): the footprint check and the advice of a failure's reason.
+    spot_extent_mm : array_like (N, 2), optional
+        Each spot's measured length and width (mm, as the detector gives them): a matched
+        spot much larger than its rod's predicted footprint (merged with a blob or with
+        another rod) is left out.
     ambiguity_delta_chi2 : float
         A rival with as many rods and a chi² within this of the best makes the result
         ``ambiguous``.
@@ -248,7 +254,29 @@ def register_spots(
     # slice: a wrong hypothesis cannot widen its own gate.
     scale = 1.0
     b = outcome.best
-    if b is not None and b.refinement.dof >= 4 and b.chi2 / b.refinement.dof > NOISE_RESCALE_CHI2:
+    ext = None
+    if spot_extent_mm is not None:
+        ext = np.asarray(spot_extent_mm, float).reshape(-1, 2)
+        if ext.shape != (n, 2):
+            raise InputError(f"`spot_extent_mm` must have shape ({n}, 2), got {ext.shape}")
+        ext = ext[cand]
+
+    def robust(h, s):
+        """The hypothesis without the spots its other rods disagree with, and those spots."""
+        dropped = []
+        if ext is not None:
+            h, dropped = _drop_misshapen(design, h, ext, xy, sig_xy * s, slice_thickness, sp, need)
+        if h.n_rods >= need:
+            h, more = _drop_inconsistent(design, h, xy, sig_xy * s, need)
+            dropped += more
+        return h, dropped
+
+    def misfit(h):
+        return h.refinement.dof >= 4 and h.chi2 / h.refinement.dof > NOISE_RESCALE_CHI2
+
+    # One bad spot (merged with a blob, on a streak) must not inflate every other spot's
+    # noise: the data-driven rescale is only for a misfit the robust step cannot explain.
+    if b is not None and misfit(b) and not (lambda h: h.n_rods >= need and not misfit(h))(robust(b, 1.0)[0]):
         scale = float(min(np.sqrt(b.chi2 / b.refinement.dof), NOISE_RESCALE_MAX))
         log.info("centroid noise rescaled x%.1f from the data (reduced chi2 %.1f)", scale, b.chi2 / b.refinement.dof)
         rescaled = match_spots(design, xy, sig_xy * scale, min_rods=4, gate_sigma=gate_sigma, prior=prior)
@@ -292,9 +320,16 @@ def register_spots(
                       f"{need} are required for a reliable pose. Rescan through the middle of the fiducial.")
         res.patient_T_fid = None
         return finish(res)
+    # a spot the other rods disagree with (merged with a blob or another rod, biased by a
+    # streak) is left out and the pose refitted from the rest
+    hyp, dropped = robust(best, scale)
     rivals = [h for h in outcome.hypotheses[1:]
               if h.n_rods == best.n_rods and h.chi2 <= best.chi2 + ambiguity_delta_chi2
               and h.refinement.rms_mm <= gate.max_rms_mm]
+    if rivals and dropped:  # judged again as the winner was: each without its inconsistent spots
+        rivals = [r for r in (robust(h, scale)[0] for h in rivals)
+                  if r.n_rods >= hyp.n_rods and r.chi2 <= hyp.chi2 + ambiguity_delta_chi2
+                  and r.refinement.rms_mm <= gate.max_rms_mm]
     if rivals:
         res.status = AMBIGUOUS
         res.candidates = [P @ h.slice_T_fid for h in [best] + rivals]
@@ -303,6 +338,16 @@ def register_spots(
                       f"the fiducial's z axis, or an approximate pose) to choose.")
         res.patient_T_fid = None
         return finish(res)
+    if dropped:
+        res.stats["dropped_spots"] = dropped
+        _describe(res, design, hyp, rc, cand, sp, P, gate)
+        left = "; ".join(f"rod {d['rod']} ({d['why']})" for d in dropped)
+        if hyp.n_rods < need:
+            res.reason = (f"Only {hyp.n_rods} of the fiducial's {m_rods} rods have spots consistent with one pose; "
+                          f"left out: {left}, probably touching another bright object. At least {need} are "
+                          f"required. Rescan through the middle of the fiducial, away from other metal.")
+            res.patient_T_fid = None
+            return finish(res)
     # quality gate
     if res.rms_mm > gate.max_rms_mm or res.rms_px > gate.max_rms_px:
         res.reason = (f"The rods' spots do not sit where the fitted fiducial puts them (RMS misfit "
@@ -313,12 +358,80 @@ def register_spots(
         res.reason = (f"The pose is too uncertain: a target {gate.tre_distance_mm:.0f} mm from the fiducial "
                       f"could be off by {res.predicted_tre99_mm:.2f} mm (99 % bound; limit {gate.max_tre99_mm} mm). "
                       + _uncertainty_advice(res, m_rods, sp, slice_thickness))
-
     else:
         res.status = OK
     if res.status != OK:
         res.patient_T_fid = None
     return finish(res)
+
+
+DROP_ALPHA = 1e-3  # false-alarm rate per slice of the leave-one-out test
+
+
+def _drop_inconsistent(design, hyp, xy, sig_xy, need: int):
+    """Leave out, one at a time, matched spots whose deleted residual fails a χ²₂ test at
+    ``DROP_ALPHA`` (Bonferroni over the spots), refitting after each; stops below
+    ``need`` rods. Returns (hypothesis, [{"rod", "sigmas"}...])."""
+    from ctbot.registration.match import Hypothesis
+    from ctbot.registration.refine import deleted_residuals, refine_pose
+
+    dropped = []
+    while hyp.n_rods > 4 and hyp.refinement.dof > 2:
+        rods, spots = hyp.rods, hyp.spots
+        t = deleted_residuals(design, hyp.refinement.slice_T_fid, rods, xy[spots], sig_xy[spots])
+        limit = 2.0 * math.log(len(rods) / DROP_ALPHA)  # χ²₂ quantile at 1 - alpha/K
+        i = int(np.argmax(np.where(np.isfinite(t), t, -1.0)))
+        if not np.isfinite(t[i]) or t[i] <= limit:
+            break
+        keep = np.delete(np.arange(len(rods)), i)
+        dropped.append({"rod": design.rods[rods[i]].id, "why": f"{math.sqrt(t[i]):.0f} sigma from where the other rods put it"})
+        assign = hyp.assign.copy()
+        assign[rods[i]] = -1
+        try:
+            ref = refine_pose(design, xy[spots[keep]], sig_xy[spots[keep]], rods[keep], hyp.refinement.slice_T_fid)
+        except Exception:  # noqa: BLE001 - a refit that cannot be done leaves the spot out, no pose
+            ref = None
+        if ref is None:
+            break
+        hyp = Hypothesis(assign, ref)
+        if hyp.n_rods < need:
+            break
+    return hyp, dropped
+
+
+FOOTPRINT_SLACK_MM = 1.5  # blur and threshold allowance on each of a spot's two extents
+
+
+def _drop_misshapen(design, hyp, ext, xy, sig_xy, slice_thickness, sp, need: int):
+    """Leave out matched spots much larger than the footprint their rod makes at the fitted
+    pose (an ellipse of axes d and d/cos θ, smeared by T tan θ across the slab), refit.
+    Returns (hypothesis, [{"rod", "why"}...])."""
+    from ctbot.registration.match import Hypothesis
+    from ctbot.registration.refine import refine_pose
+
+    T = float(slice_thickness) if slice_thickness is not None and np.isfinite(slice_thickness) else 1.0
+    S = hyp.refinement.slice_T_fid
+    rods, spots = hyp.rods, hyp.spots
+    d_s = design.directions[rods] @ S[:3, :3].T
+    cz = np.clip(np.abs(d_s[:, 2]), 1e-3, 1.0)
+    tan = np.sqrt(1 - cz**2) / cz
+    diam = design.diameters[rods]
+    slack = FOOTPRINT_SLACK_MM + 1.5 * max(sp)
+    length_max = diam / cz + T * tan + slack
+    width_max = diam + slack
+    bad = (ext[spots, 0] > length_max) | (ext[spots, 1] > width_max)
+    if not bad.any():
+        return hyp, []
+    dropped = [{"rod": design.rods[rods[i]].id,
+                "why": f"its spot is {ext[spots[i], 0]:.1f} x {ext[spots[i], 1]:.1f} mm, the rod makes at most "
+                       f"{length_max[i]:.1f} x {width_max[i]:.1f} mm"} for i in np.flatnonzero(bad)]
+    assign = hyp.assign.copy()
+    assign[rods[bad]] = -1
+    keep = ~bad
+    if keep.sum() < max(need, 4):
+        return Hypothesis(assign, hyp.refinement), dropped
+    ref = refine_pose(design, xy[spots[keep]], sig_xy[spots[keep]], rods[keep], S)
+    return Hypothesis(assign, ref), dropped
 
 
 def _uncertainty_advice(res, m_rods: int, sp, slice_thickness) -> str:
@@ -440,6 +553,7 @@ def register_slice(slc, design: Design | str | None = None, *, threshold: float 
     kwargs.setdefault("input_name", slc.source)
     kwargs.setdefault("slice_thickness", slc.slice_thickness)
     sigma = kwargs.pop("sigma_px", None)  # an explicit value overrides the detector's estimate
+    kwargs.setdefault("spot_extent_mm", np.column_stack([spots.length_mm, spots.width_mm]))
     res = register_spots(spots.rc_img, slc.pixel_spacing, design, patient_T_slice=slc.patient_T_slice,
                          sigma_px=spots.sigma_px if sigma is None else sigma, timing_ms=timing, **kwargs)
     res.detection = {"threshold_hu": round(float(spots.threshold), 1), "note": spots.note}

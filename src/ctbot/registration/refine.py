@@ -408,6 +408,45 @@ def refine_pose(
     )
 
 
+def deleted_residuals(design, slice_T_fid, rods, xy_obs, sigma_xy) -> np.ndarray:
+    """Each matched spot's squared deleted (leave-one-out) residual, in units of its noise.
+
+    For the weighted least-squares fit linearised at ``slice_T_fid`` (whitened Jacobian
+    A, hat matrix ``H = A (AᵀA)⁻¹ Aᵀ``), spot i's residual had it been left out of the
+    fit is ``(I - H_ii)⁻¹ e_i`` and ``t_i = e_iᵀ (I - H_ii)⁻¹ e_i`` follows χ² with 2
+    degrees of freedom when the spot is where the noise model says. A spot biased by a
+    merged neighbour or a streak pulls the fit towards itself and hides in its ordinary
+    residual, not in this one.
+
+    Parameters
+    ----------
+    rods : (K,) int; xy_obs : (K, 2) slice mm; sigma_xy : (K, 2) or (K,) mm.
+
+    Returns
+    -------
+    ndarray, shape (K,)
+        ``t_i`` (inf where a spot is needed to determine the pose at all: H_ii ≈ I).
+    """
+    rods = np.asarray(rods, int)
+    K = len(rods)
+    sig = np.broadcast_to(np.asarray(sigma_xy, float).reshape(-1, 1) if np.ndim(sigma_xy) == 1 else np.asarray(sigma_xy, float), (K, 2))
+    r, J, _, _ = residuals_and_jacobian(design, slice_T_fid, rods, xy_obs)
+    e = r / sig
+    A = (J / sig[:, :, None]).reshape(-1, 6)
+    try:
+        G = np.linalg.inv(A.T @ A)
+    except np.linalg.LinAlgError:
+        return np.full(K, np.inf)
+    Ab = A.reshape(K, 2, 6)
+    Hii = Ab @ G @ Ab.transpose(0, 2, 1)  # (K, 2, 2) diagonal blocks of the hat matrix
+    M = np.eye(2)[None] - Hii
+    out = np.full(K, np.inf)
+    for i in range(K):
+        if np.linalg.cond(M[i]) < 1e8:
+            out[i] = float(e[i] @ np.linalg.solve(M[i], e[i]))
+    return out
+
+
 def point_covariance(cov, slice_T_fid, points_fid) -> np.ndarray:
     """3x3 covariance (slice frame, mm²) of fid points mapped by the estimated pose.
 
