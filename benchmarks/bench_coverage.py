@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from coverage_cases import Setting, available_backgrounds, score  # noqa: E402
+from coverage_cases import Setting, available_backgrounds, score, thick_slab  # noqa: E402
 
 DESIGNS = ("ctbot-cube", "zframe")
 PIXELS = (0.5, 0.8)
@@ -56,18 +56,43 @@ def settings(chain: str, n: int, seed0: int, designs=DESIGNS, backgrounds=()) ->
     return out
 
 
-def _run(s: Setting) -> dict:
+def _run(s: Setting, fn=None) -> dict:
     try:
-        return score(s, _CACHE)
+        return (fn or score)(s, _CACHE)
     except Exception as e:  # noqa: BLE001 - a case that cannot be rendered is counted and said
         return {"setting": s.__dict__, "status": "error", "reason": f"{type(e).__name__}: {e}"}
 
 
-def run(cases: list[Setting], workers: int) -> list[dict]:
+def _run_thick(s: Setting) -> dict:
+    return _run(s, thick_slab)
+
+
+def run(cases: list[Setting], workers: int, fn=_run) -> list[dict]:
     if workers <= 1:
-        return [_run(s) for s in cases]
+        return [fn(s) for s in cases]
     with ProcessPoolExecutor(max_workers=workers) as ex:
-        return list(ex.map(_run, cases, chunksize=4))
+        return list(ex.map(fn, cases, chunksize=4))
+
+
+def thick_table(res: list[dict]) -> None:
+    print("\n### Thick slabs: rod crossings found, fixed +2000 HU vs the design-derived threshold\n")
+    print("| chain | design | slab | cases | crossings | found (fixed) | found (derived) | median threshold | "
+          "false spots per slice (fixed / derived) | registered ok (fixed / derived) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    groups = defaultdict(list)
+    for r in res:
+        if "fixed" in r:
+            groups[(r["setting"]["chain"], r["setting"]["design"], r["setting"]["slab_mm"])].append(r)
+    for key in sorted(groups):
+        g = groups[key]
+        n = sum(r["n_truth"] for r in g)
+        f = sum(r["fixed"]["found"] for r in g)
+        dd = sum(r["derived"]["found"] for r in g)
+        thr = np.median([r["derived"]["threshold"] for r in g])
+        fs = np.mean([r["fixed"]["false_spots"] for r in g]), np.mean([r["derived"]["false_spots"] for r in g])
+        ok = sum(r["fixed"]["status"] == "ok" for r in g), sum(r["derived"]["status"] == "ok" for r in g)
+        print(f"| {key[0]} | {key[1]} | {key[2]:g} mm | {len(g)} | {n} | {_pct(f, n)} | {_pct(dd, n)} | {thr:.0f} HU | "
+              f"{fs[0]:.1f} / {fs[1]:.1f} | {ok[0]} / {ok[1]} |")
 
 
 def _pct(a, b):
@@ -174,6 +199,7 @@ def main(argv=None) -> int:
     ap.add_argument("--fast", type=int, default=2000)
     ap.add_argument("--physics", type=int, default=500)
     ap.add_argument("--real", type=int, default=400)
+    ap.add_argument("--thick", type=int, default=0, help="cases per chain for the thick-slab detection table")
     ap.add_argument("--wrong", type=int, default=0, help="extra fast + real cases for the silent-wrong count")
     ap.add_argument("--quick", action="store_true", help="200 fast, 32 physics, 80 real")
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
@@ -200,6 +226,10 @@ def main(argv=None) -> int:
     coverage_table(res, "Coverage by setting")
     failure_table(res)
     centroid_table(res)
+    if a.thick:
+        tc = settings("fast", a.thick, 600_000) + (settings("real", a.thick, 700_000, backgrounds=bgs) if bgs else [])
+        tc += settings("physics", max(a.thick // 4, 8), 200_000)  # the coverage run's physics slices (cached)
+        thick_table(run(tc, a.workers, _run_thick))
     if a.wrong:
         w = settings("fast", a.wrong // 2, 400_000) + (settings("real", a.wrong - a.wrong // 2, 500_000, backgrounds=bgs) if bgs else [])
         t0 = time.perf_counter()

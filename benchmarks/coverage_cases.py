@@ -197,3 +197,28 @@ def score(s: Setting, cache: Path | None = None) -> dict:
         pred6 = [math.sqrt(np.trace(registration_point_cov(r.pose_cov_patient, (Te @ q)[:3]))) for q in six]
         out["err_at_pred_mm"] = float(E6[int(np.argmax(pred6))])
     return out
+
+
+def thick_slab(s: Setting, cache: Path | None = None) -> dict:
+    """Share of the true rod crossings found (a detected spot within 1 px) with the fixed
+    +2000 HU threshold and with the design-derived one, and the slice's registration
+    status with each."""
+    from ctbot.fiducial import load_design
+    from ctbot.imaging.detect import detect_spots
+    from ctbot.registration import register_slice
+
+    d = load_design(s.design)
+    ct, truth = render(s, cache)
+    trc = truth.spots_rc
+    prior = {"prior_z": "normal"} if s.design == "zframe" else {}
+    out = {"setting": asdict(s), "n_truth": len(trc)}
+    for name, thr in (("fixed", 2000.0), ("derived", None)):
+        sp = detect_spots(ct, d, threshold=thr)
+        found = 0
+        if len(sp) and len(trc):
+            D = np.linalg.norm(trc[:, None] - sp.rc_img[None], axis=2)
+            found = int((D.min(axis=1) < 1.0).sum())
+        r = register_slice(ct, d, threshold=thr, **prior)
+        out[name] = {"found": found, "threshold": float(sp.threshold), "status": r.status,
+                     "false_spots": int(len(sp) - found)}
+    return out

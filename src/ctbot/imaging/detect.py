@@ -747,6 +747,14 @@ def detect_spots(
     vals = pix.ravel()[idx]
     lab, ncomp = _components(idx, W)
     comp = _moments(rows, cols, vals, lab, ncomp, *sp)
+    if thr < DEFAULT_HU_THRESHOLD and slc.is_hu and ncomp:
+        # Below +2000 HU (a thick slab), a bright rod's blur tail would make its spot look
+        # wider than at +2000: the shape is measured at min(+2000, half-way to its peak),
+        # where it is at the usual threshold and a faint (diluted) rod still shows.
+        lev = np.minimum(DEFAULT_HU_THRESHOLD, 0.5 * (thr + comp.peak))
+        m = vals >= lev[lab]
+        shape = _moments(rows[m], cols[m], vals[m], lab[m], ncomp, *sp)
+        comp = _Comp(shape.n, comp.r, comp.c, comp.peak, shape.length_mm, shape.width_mm)
 
     groups: list[np.ndarray] = []  # indices into idx, one array per accepted spot
     whole: list[int] = []  # the components accepted as they are

@@ -166,9 +166,10 @@ class PhysicsParams:
     body_semi_axes_mm : (float, float)
         Semi-axes of the body along patient x (left-right) and y (anterior-posterior).
     body_centre_mm : (float, float) or None
-        Patient (x, y) of the body's axis. None: under the fiducial block, centred on the
-        block in x, its anterior surface ``body_gap_mm`` posterior of the block (the
-        fiducial lies on the skin); for a phantom, the image centre.
+        Patient (x, y) of the body's axis. None: at the image centre's patient x, and as
+        far posterior as it takes for its anterior skin to pass ``body_gap_mm`` behind the
+        fiducial block (the fiducial lies on the patient, the body never overlaps it); for
+        a phantom, the image centre.
     body_gap_mm : float
         Gap between block and skin for the automatic placement.
     bone : bool
@@ -581,11 +582,10 @@ def _box_edge_points_patient(design: Design, T_fid: np.ndarray, n: int = 41) -> 
     return box @ T_fid[:3, :3].T + T_fid[:3, 3]
 
 
-def _auto_body_centre(pts_patient: np.ndarray, semi, gap: float) -> tuple[float, float]:
-    """Body centre under the block: centred on it in x, anterior surface ``gap`` behind it."""
+def _auto_body_centre(pts_patient: np.ndarray, semi, gap: float, cx: float) -> tuple[float, float]:
+    """Body axis at patient x = ``cx``, its anterior skin ``gap`` posterior of the block's points."""
     x, y = pts_patient[:, 0], pts_patient[:, 1]
     a, b = semi
-    cx = 0.5 * (x.min() + x.max())
     u = np.clip((x - cx) / a, -1.0, 1.0)
     cy = float(np.max(y + b * np.sqrt(1.0 - u * u))) + gap
     return float(cx), cy
@@ -1166,7 +1166,7 @@ def physics_slice(design: Design | str | None = None, patient_T_fid=None, *, see
         patient_T_fid = random_pose(design, gen, patient_T_slice=P, shape=shape, pixel_spacing=spacing,
                                     slice_thickness=T)
     T_fid = as_rigid(patient_T_fid, "patient_T_fid")
-    scene, centre = _fiducial_scene(design, T_fid, P, prm)
+    scene, centre = _fiducial_scene(design, T_fid, P, prm, shape, spacing)
     salt = int(gen.integers(0, 2**62))
     pixels, info = _chain(scene, prm, P, shape, spacing, T, gen)
     pdict = dict(prm.to_dict(), **info, shape=list(shape), pixel_spacing=list(spacing), slice_thickness=T,
@@ -1181,13 +1181,19 @@ def physics_slice(design: Design | str | None = None, patient_T_fid=None, *, see
     return ct, truth
 
 
-def _fiducial_scene(design: Design, T_fid: np.ndarray, P: np.ndarray, prm: PhysicsParams):
+def _image_centre_patient(P: np.ndarray, shape, spacing) -> np.ndarray:
+    rows, cols = shape
+    return P[:3, :3] @ np.array([(cols - 1) * spacing[1] / 2, (rows - 1) * spacing[0] / 2, 0.0]) + P[:3, 3]
+
+
+def _fiducial_scene(design: Design, T_fid: np.ndarray, P: np.ndarray, prm: PhysicsParams, shape, spacing):
     ellipses, centre = [], None
     if prm.body:
         pts = _box_edge_points_patient(design, T_fid)
         semi = prm.body_semi_axes_mm
         if prm.body_centre_mm is None:
-            centre = _auto_body_centre(pts, semi, prm.body_gap_mm)
+            cx = float(_image_centre_patient(P, shape, spacing)[0])
+            centre = _auto_body_centre(pts, semi, prm.body_gap_mm, cx)
         else:
             centre = prm.body_centre_mm
             if _overlaps(pts, centre, semi):
@@ -1256,8 +1262,7 @@ def physics_phantom_slice(*, rods: Sequence = (), seed=0, patient_T_slice=None, 
     ellipses = []
     if prm.body:
         if prm.body_centre_mm is None:
-            rows, cols = shape
-            c = P[:3, :3] @ np.array([(cols - 1) * spacing[1] / 2, (rows - 1) * spacing[0] / 2, 0.0]) + P[:3, 3]
+            c = _image_centre_patient(P, shape, spacing)
             centre = (float(c[0]), float(c[1]))
         else:
             centre = prm.body_centre_mm
