@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from coverage_cases import Setting, available_backgrounds, score, thick_slab  # noqa: E402
+from coverage_cases import Setting, available_backgrounds, score, thick_slab, touching  # noqa: E402
 
 DESIGNS = ("ctbot-cube", "zframe")
 PIXELS = (0.5, 0.8)
@@ -65,6 +65,27 @@ def _run(s: Setting, fn=None) -> dict:
 
 def _run_thick(s: Setting) -> dict:
     return _run(s, thick_slab)
+
+
+def _run_touching(s: Setting) -> dict:
+    return _run(s, touching)
+
+
+def touching_table(res: list[dict]) -> None:
+    print("\n### Touching spots: a blob 1-2 mm from one rod's spot, 30 blobs and 3 needle-like objects around\n")
+    print("| design | slices | ok | failed | ambiguous | ok with err80 > 2 mm | err80 median / max (ok) | touched spot left out (ok) |")
+    print("|---|---|---|---|---|---|---|---|")
+    groups = defaultdict(list)
+    for r in res:
+        groups[r["setting"]["design"]].append(r)
+    for dname in sorted(groups):
+        g = groups[dname]
+        ok = [r for r in g if r["status"] == "ok"]
+        e = [r["err6_max_mm"] for r in ok]
+        left = sum(not r.get("touched_matched", True) for r in ok)
+        print(f"| {dname} | {len(g)} | {len(ok)} | {sum(r['status'] == 'failed' for r in g)} | "
+              f"{sum(r['status'] == 'ambiguous' for r in g)} | **{sum(x > 2.0 for x in e)}** | "
+              + (f"{np.median(e):.2f} / {max(e):.2f}" if e else "-") + f" | {left} |")
 
 
 def run(cases: list[Setting], workers: int, fn=_run) -> list[dict]:
@@ -200,6 +221,7 @@ def main(argv=None) -> int:
     ap.add_argument("--physics", type=int, default=500)
     ap.add_argument("--real", type=int, default=400)
     ap.add_argument("--thick", type=int, default=0, help="cases per chain for the thick-slab detection table")
+    ap.add_argument("--touching", type=int, default=0, help="fast-chain cases with a blob touching a rod's spot")
     ap.add_argument("--wrong", type=int, default=0, help="extra fast + real cases for the silent-wrong count")
     ap.add_argument("--quick", action="store_true", help="200 fast, 32 physics, 80 real")
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
@@ -230,6 +252,9 @@ def main(argv=None) -> int:
         tc = settings("fast", a.thick, 600_000) + (settings("real", a.thick, 700_000, backgrounds=bgs) if bgs else [])
         tc += settings("physics", max(a.thick // 4, 8), 200_000)  # the coverage run's physics slices (cached)
         thick_table(run(tc, a.workers, _run_thick))
+    if a.touching:
+        tc = settings("fast", a.touching, 800_000)
+        touching_table(run(tc, a.workers, _run_touching))
     if a.wrong:
         w = settings("fast", a.wrong // 2, 400_000) + (settings("real", a.wrong - a.wrong // 2, 500_000, backgrounds=bgs) if bgs else [])
         t0 = time.perf_counter()

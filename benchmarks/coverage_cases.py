@@ -222,3 +222,41 @@ def thick_slab(s: Setting, cache: Path | None = None) -> dict:
         out[name] = {"found": found, "threshold": float(sp.threshold), "status": r.status,
                      "false_spots": int(len(sp) - found)}
     return out
+
+
+def touching(s: Setting, cache: Path | None = None) -> dict:
+    """A bright blob (1.2 mm FWHM-ish, +6000 HU) rendered 1-2 mm from one rod's spot, plus
+    ``clutter`` 30 blobs and 3 needle-like objects around the fiducial (fast chain): the
+    robust fit should leave the merged spot out and still give the pose from the others."""
+    from dataclasses import replace
+
+    from ctbot.fiducial import load_design
+    from ctbot.imaging.simulate import HU_MAX, HU_MIN, random_pose, slice_geometry, simulate_slice
+    from ctbot.registration import register_slice
+
+    d = load_design(s.design)
+    rng = np.random.default_rng(s.seed)
+    shape = (s.shape, s.shape)
+    sp = (s.pixel_mm, s.pixel_mm)
+    P = slice_geometry(shape, sp, gantry_tilt_deg=s.tilt_deg)
+    T = random_pose(d, rng, patient_T_slice=P, shape=shape, pixel_spacing=sp, slice_thickness=s.slab_mm)
+    ct, truth = simulate_slice(d, T, seed=s.seed, shape=shape, pixel_spacing=sp, slice_thickness=s.slab_mm,
+                               patient_T_slice=P, n_blobs=30, n_needles=3, clutter_radius_mm=40.0)
+    rc = truth.spots_rc
+    k = int(rng.integers(len(rc)))
+    ang = rng.uniform(0, 2 * np.pi)
+    dist = rng.uniform(1.0, 2.0) + float(d.diameters[k]) / 2
+    c = rc[k] + dist / s.pixel_mm * np.array([np.sin(ang), np.cos(ang)])
+    yy, xx = np.mgrid[: shape[0], : shape[1]]
+    blob = 6000.0 * np.exp(-((yy - c[0]) ** 2 + (xx - c[1]) ** 2) / (2 * (0.5 / s.pixel_mm) ** 2))
+    ct = replace(ct, pixels=np.round(np.clip(ct.pixels + blob, HU_MIN, HU_MAX)).astype(np.float32))
+    prior = {"prior_z": "normal"} if s.design == "zframe" else {}
+    r = register_slice(ct, d, **prior)
+    out = {"setting": asdict(s), "status": r.status, "reason": r.reason, "touched_rod": truth.spots[k]["rod"],
+           "dropped": (r.stats or {}).get("dropped_spots", []), "gap_mm": dist - float(d.diameters[k]) / 2}
+    if r.patient_T_fid is not None:
+        c0 = d.centre()
+        six = np.column_stack([c0 + TARGET_MM * np.vstack([np.eye(3), -np.eye(3)]), np.ones(6)])
+        out["err6_max_mm"] = float(np.linalg.norm(((r.patient_T_fid - truth.patient_T_fid) @ six.T)[:3], axis=0).max())
+        out["touched_matched"] = any(m["rod"] == truth.spots[k]["rod"] for m in r.matches)
+    return out

@@ -557,9 +557,44 @@ def register_slice(slc, design: Design | str | None = None, *, threshold: float 
     res = register_spots(spots.rc_img, slc.pixel_spacing, design, patient_T_slice=slc.patient_T_slice,
                          sigma_px=spots.sigma_px if sigma is None else sigma, timing_ms=timing, **kwargs)
     res.detection = {"threshold_hu": round(float(spots.threshold), 1), "note": spots.note}
+    if res.ok:
+        _check_unseen_rods(slc, design, res, float(spots.threshold))
     if not res.ok and spots.note and res.n_rods < len(design.rods):
         res.reason = f"{res.reason} Note: {spots.note}."
     return res
+
+
+def _check_unseen_rods(slc, design: Design, res: RegistrationResult, thr: float) -> None:
+    """Fail an ``ok`` result whose pose puts a rod across the slab, well inside the image,
+    where the image shows nothing bright: a wrong match of clutter that fits (several
+    rods' worth of rod-like blobs near the fiducial), or a broken or missing rod. Either way
+    the pose is not trusted."""
+    S = invert(res.fid_T_slice)
+    xy, lam, _ = predict_spots(design, S)
+    matched = {m["rod"] for m in res.matches}
+    d_s = design.directions @ S[:3, :3].T
+    cz = np.clip(np.abs(d_s[:, 2]), 1e-6, 1.0)
+    T = slc.slice_thickness if np.isfinite(slc.slice_thickness) and slc.slice_thickness > 0 else 1.0
+    reach = T / 2 / cz + design.diameters / 2 * np.sqrt(1 - cz**2) / cz
+    sr, sc = slc.pixel_spacing
+    H, W = slc.pixels.shape
+    unseen = []
+    for i, rod in enumerate(design.rods):
+        if rod.id in matched or not np.isfinite(lam[i]) or lam[i] - reach[i] < 0 or lam[i] + reach[i] > rod.length:
+            continue
+        r, c = xy[i, 1] / sr, xy[i, 0] / sc
+        rad = rod.diameter / 2 / min(sr, sc) + 2
+        if not (rad <= r < H - rad and rad <= c < W - rad):
+            continue
+        r0, r1, c0, c1 = int(r - rad), int(r + rad) + 1, int(c - rad), int(c + rad) + 1
+        if float(slc.pixels[r0:r1, c0:c1].max()) < 0.5 * thr:
+            unseen.append(f"{rod.id} (row {r:.0f}, col {c:.0f})")
+    if unseen:
+        res.status = FAILED
+        res.patient_T_fid = None
+        res.reason = (f"The fitted pose puts rod(s) {', '.join(unseen)} across the slice where the image shows "
+                      f"nothing bright: the {res.n_rods} matched spots are probably not all the fiducial's (rod-like "
+                      f"objects nearby), or a rod is broken. No pose is given; check the fiducial and rescan.")
 
 
 def register(source, design: Design | str | None = None, **kwargs) -> RegistrationResult | list[RegistrationResult]:
