@@ -32,27 +32,32 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from coverage_cases import Setting, available_backgrounds, score, thick_slab, touching  # noqa: E402
 
-DESIGNS = ("ctbot-cube", "zframe")
+DESIGNS = ("ctbot-facecube", "ctbot-cube", "zframe")
+_DESIGN_BLOCK = {"ctbot-cube": 0, "zframe": 1, "ctbot-facecube": 2}
 PIXELS = (0.5, 0.8)
 SLABS = (1.0, 2.0, 3.0, 5.0)
 _CACHE = None
 
 
 def settings(chain: str, n: int, seed0: int, designs=DESIGNS, backgrounds=()) -> list[Setting]:
-    rng = np.random.default_rng(seed0)
+    """``n`` cases per chain, split evenly over the designs; each design draws from its own
+    seed block, so adding a design leaves the others' cases (and cached slices) as they were."""
     out = []
-    for k in range(n):
-        d = designs[k % len(designs)]
-        slab = float(SLABS[rng.integers(len(SLABS))])
-        if chain == "real":
-            bg = backgrounds[k % len(backgrounds)]
-            out.append(Setting("real", d, 0.0, slab, 0.0, seed0 + k, background=bg))
-            continue
-        px = float(PIXELS[rng.integers(len(PIXELS))])
-        tilt = float(np.round(rng.uniform(0, 25), 1))
-        # physics: 320 px at 0.5 mm = 160 mm field (a zoomed reconstruction), 200 at 0.8 mm
-        shape = 256 if chain == "fast" else (320 if px <= 0.5 else 200)
-        out.append(Setting(chain, d, px, slab, tilt, seed0 + k, shape=shape))
+    per = [n // len(designs) + (i < n % len(designs)) for i in range(len(designs))]
+    for i, (d, m) in enumerate(zip(designs, per)):
+        base = seed0 + 10_000 * _DESIGN_BLOCK.get(d, 9)
+        rng = np.random.default_rng(base)
+        for k in range(m):
+            slab = float(SLABS[rng.integers(len(SLABS))])
+            if chain == "real":
+                bg = backgrounds[k % len(backgrounds)]
+                out.append(Setting("real", d, 0.0, slab, 0.0, base + k, background=bg))
+                continue
+            px = float(PIXELS[rng.integers(len(PIXELS))])
+            tilt = float(np.round(rng.uniform(0, 25), 1))
+            # physics: 320 px at 0.5 mm = 160 mm field (a zoomed reconstruction), 200 at 0.8 mm
+            shape = 256 if chain == "fast" else (320 if px <= 0.5 else 200)
+            out.append(Setting(chain, d, px, slab, tilt, base + k, shape=shape))
     return out
 
 

@@ -16,7 +16,7 @@ The pipeline, one subpackage per step (imports point downward only):
 
 >>> import ctbot
 >>> from ctbot.imaging.simulate import simulate_slice
->>> ct, truth = simulate_slice(seed=3)            # the built-in ctbot-cube, 512 x 512
+>>> ct, truth = simulate_slice(seed=3)            # the default fiducial, 512 x 512
 >>> result = ctbot.register(ct)
 >>> result.status, result.n_rods
 ('ok', 6)

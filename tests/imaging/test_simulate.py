@@ -42,7 +42,7 @@ from ctbot.imaging.simulate import (
 )
 from ctbot.imaging.slice import CTSlice
 
-DESIGN = builtin_design()
+DESIGN = builtin_design("ctbot-cube")  # the golden digests and pinned figures below were recorded with it
 CLEAN = dict(noise_hu=0.0, body=False, fiducial_body=False, streaks=False, quantize=False)
 
 

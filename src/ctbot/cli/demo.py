@@ -1,7 +1,7 @@
 """``ctbot demo``: a whole simulated intervention on embedded defaults.
 
 Starts ``ctbot robot-sim`` and ``ctbot serve`` (free ports, a temporary case store),
-then a simulated scanner pushes a registration scan of the built-in ``ctbot-cube``
+then a simulated scanner pushes a registration scan of the default fiducial (``ctbot-facecube``)
 fiducial over DICOM C-STORE; the server registers it on arrival. The GUI URL is
 printed. With ``--headless`` a script then does what the radiologist would: plans a
 target, confirms the move, waits for the simulated robot to get there, declares the

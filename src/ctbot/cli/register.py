@@ -39,7 +39,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("images", nargs="*", metavar="IMAGE", help="DICOM file(s) (or .nrrd volumes)")
     p.add_argument("--spots", nargs="+", default=[], metavar="SPOTS.json", help="spot file(s) instead of images")
     p.add_argument("--fiducial", metavar="DESIGN", default=None,
-                   help="design JSON file or built-in name (default: built-in ctbot-cube)")
+                   help="design JSON file or built-in name (default: built-in ctbot-facecube)")
     p.add_argument("--json", action="store_true", help="one JSON object per input on stdout (JSON Lines)")
     g = p.add_argument_group("detection")
     g.add_argument("--threshold", type=float, default=None,

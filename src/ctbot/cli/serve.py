@@ -20,6 +20,8 @@ import os
 import sys
 from pathlib import Path
 
+from ctbot.fiducial.design import DEFAULT_DESIGN
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser("serve", help="run the navigation server (DICOM SCP, workflow, robot link, web GUI)",
@@ -36,7 +38,7 @@ def add_parser(sub) -> None:
                    help="BRP robot (ctbot robot-sim or a real one), default 127.0.0.1:18944; 'none' for no robot")
     p.add_argument("--robot-wire-frame", choices=("RAS", "LPS"), default="RAS",
                    help="frame of the robot link's transforms (default RAS, as 3D Slicer; see docs/robot-protocol.md)")
-    p.add_argument("--fiducial", default="ctbot-cube", help="fiducial design (built-in name or JSON; default ctbot-cube)")
+    p.add_argument("--fiducial", default=DEFAULT_DESIGN, help=f"fiducial design (built-in name or JSON; default {DEFAULT_DESIGN})")
     p.add_argument("--geometry", default=None, help="robot geometry JSON (default built-in ctbot-5dof)")
     p.add_argument("--token-file", type=Path, default=None,
                    help="file holding the operator token (else $CTBOT_TOKEN, else a new one is generated)")

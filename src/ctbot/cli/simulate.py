@@ -29,7 +29,7 @@ def add_parser(subparsers) -> None:
     )
     p.add_argument("out", metavar="OUT", help="output DICOM file (with --series: output directory)")
     p.add_argument("--fiducial", metavar="DESIGN", default=None,
-                   help="design JSON file or built-in name (default: built-in ctbot-cube)")
+                   help="design JSON file or built-in name (default: built-in ctbot-facecube)")
     p.add_argument("--seed", type=int, default=0, help="random seed (pose, clutter, noise, UIDs)")
     p.add_argument("--pose", metavar="POSE.json", default=None,
                    help="JSON file with patient_T_fid (a 4x4 list, or an object with key 'patient_T_fid'); "

@@ -40,6 +40,7 @@ from ctbot.errors import DesignError
 from ctbot.transforms import as_rigid, invert, read_json
 
 __all__ = [
+    "DEFAULT_DESIGN",
     "Rod",
     "Design",
     "load_design",
@@ -299,14 +300,22 @@ def design_from_dict(data: Any, source: str = "design") -> Design:
     return Design(name, tuple(rods), base_T_fid, body_size, body_origin)
 
 
+#: The fiducial used when none is named: six 1 mm rods over the faces of a 30 x 30 x 40 mm
+#: block, its worst-case Cramér-Rao error 80 mm away 3.2x smaller (median 1.7x) than the
+#: hyperboloid ``ctbot-cube`` it replaced, spots >= 8.3 mm apart instead of 4.4 mm
+#: (docs/registration.md, "Why the default fiducial changed"); ``ctbot-cube`` stays built in.
+DEFAULT_DESIGN = "ctbot-facecube"
+
+
 def builtin_names() -> list[str]:
     """Names of the designs shipped with ctbot."""
     root = resources.files("ctbot.fiducial") / "builtin"
     return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".json"))
 
 
-def builtin_design(name: str = "ctbot-cube") -> Design:
-    """A design shipped with ctbot, by name (default ``ctbot-cube``)."""
+def builtin_design(name: str | None = None) -> Design:
+    """A design shipped with ctbot, by name (default :data:`DEFAULT_DESIGN`)."""
+    name = DEFAULT_DESIGN if name is None else name
     if name not in builtin_names():
         raise DesignError(f"no built-in design {name!r}; built-in designs: {', '.join(builtin_names())}")
     text = (resources.files("ctbot.fiducial") / "builtin" / f"{name}.json").read_text()
@@ -316,7 +325,7 @@ def builtin_design(name: str = "ctbot-cube") -> Design:
 def load_design(source: str | Path | Design | None = None) -> Design:
     """Load a design from a JSON file path, a built-in name, or pass a Design through.
 
-    ``None`` gives the built-in ``ctbot-cube``.
+    ``None`` gives the built-in default, :data:`DEFAULT_DESIGN`.
 
     Raises
     ------

@@ -476,6 +476,15 @@ def _lookup(keys_sorted: np.ndarray, values: np.ndarray):
     return get
 
 
+def _ring_noise(patch: np.ndarray) -> np.ndarray:
+    """Noise standard deviation on the border of each patch (K, n, n), from differences of
+    adjacent border pixels: an edge crossing the border (a rod near the block's face) is
+    one difference among many, where it would dominate a spread about the median."""
+    d = np.concatenate([np.diff(patch[:, 0, :], axis=1), np.diff(patch[:, -1, :], axis=1),
+                        np.diff(patch[:, :, 0], axis=1), np.diff(patch[:, :, -1], axis=1)], axis=1)
+    return np.maximum(1.4826 * _row_median(np.abs(d)) / math.sqrt(2), 1e-6)
+
+
 def _weighted_centroids(pix, rc0, half, owner_img, own_label, params):
     """Clip-level weighted centroids in windows of half-size ``half`` around rc0 (K, 2)."""
     H, W = pix.shape
@@ -494,8 +503,7 @@ def _weighted_centroids(pix, rc0, half, owner_img, own_label, params):
             [patch[:, 0, :], patch[:, -1, :], patch[:, 1:-1, 0], patch[:, 1:-1, -1]], axis=1
         )
         bg = _row_median(ring)
-        noise = 1.4826 * _row_median(np.abs(ring - bg[:, None]))
-        noise = np.maximum(noise, 1e-6)
+        noise = _ring_noise(patch)
         peak = patch.max(axis=(1, 2))
         t = bg + np.maximum(params.clip_sigma * noise, params.clip_frac * (peak - bg))
         w = np.clip(patch - t[:, None, None], 0, None)
@@ -541,7 +549,7 @@ def _clip_centroid(patch: np.ndarray, params) -> np.ndarray:
     d = np.arange(n) - (n - 1) / 2
     ring = np.concatenate([patch[:, 0, :], patch[:, -1, :], patch[:, 1:-1, 0], patch[:, 1:-1, -1]], axis=1)
     bg = _row_median(ring)
-    noise = np.maximum(1.4826 * _row_median(np.abs(ring - bg[:, None])), 1e-6)
+    noise = _ring_noise(patch)
     peak = patch.max(axis=(1, 2))
     t = bg + np.maximum(params.clip_sigma * noise, params.clip_frac * (peak - bg))
     w = np.clip(patch - t[:, None, None], 0, None)
@@ -578,6 +586,12 @@ def _texture_sigma(pix, rc, half, thr, params) -> np.ndarray:
         cc = np.clip(cen[..., 1, None, None] + d[None, None, None, :], 0, W - 1)
         bgw = pix[rr, cc].astype(np.float64)  # (S, 12, n, n)
         clean = okpos & (bgw.max(axis=(2, 3)) < thr)
+        # a window with a pixel far beyond its pixel-to-pixel noise holds an edge (the block's
+        # face or corner, the skin), not the texture the spot sits on: left out
+        flatw = bgw.reshape(len(sel), 12, n * n)
+        dev = np.abs(flatw - np.median(flatw, axis=2, keepdims=True)).max(axis=2)
+        dnoise = 1.4826 * np.median(np.abs(np.diff(bgw, axis=3)).reshape(len(sel), 12, -1), axis=2) / math.sqrt(2)
+        clean &= dev <= 8.0 * dnoise + 30.0
         r0 = np.clip(c0[:, 0, None, None] + d[None, :, None], 0, H - 1)
         q0 = np.clip(c0[:, 1, None, None] + d[None, None, :], 0, W - 1)
         own = pix[r0, q0].astype(np.float64)  # (S, n, n)

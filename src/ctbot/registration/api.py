@@ -180,7 +180,7 @@ def register_spots(
     rc_img : array_like, shape (N, 2)
         Spot centres (row, col), px, ``img`` frame.
     pixel_spacing : (row_mm, col_mm)
-    design : Design, path, built-in name or None (``ctbot-cube``)
+    design : Design, path, built-in name or None (the default, ``ctbot-facecube``)
     patient_T_slice : (4, 4), optional (identity: results in the slice frame)
     sigma_px : float or array_like (N,), optional
         Centroid standard deviation per spot, px (default ``DEFAULT_SIGMA_PX``).

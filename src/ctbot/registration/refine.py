@@ -40,7 +40,7 @@ Examples
 (True, 0.0)
 >>> # RMS error 82 mm above an axial slice for 0.05 mm centroid noise (tilt dominates)
 >>> round(float(predicted_tre(r.cov, r.slice_T_fid, [[15.0, 15.0, 100.0]])[0]), 1)
-1.8
+0.9
 """
 
 from __future__ import annotations

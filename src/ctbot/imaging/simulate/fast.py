@@ -58,7 +58,7 @@ def simulate_slice(design: Design | str | None = None, patient_T_fid=None, *, se
 
     Parameters
     ----------
-    design : Design, path, built-in name or None (``ctbot-cube``)
+    design : Design, path, built-in name or None (the default, ``ctbot-facecube``)
     patient_T_fid : array_like (4, 4), optional
         Pose of the fiducial; default :func:`random_pose` (all rods cut, ``pose_kwargs``
         passed on).

@@ -1123,7 +1123,7 @@ def physics_slice(design: Design | str | None = None, patient_T_fid=None, *, see
 
     Parameters
     ----------
-    design : Design, path, built-in name or None (``ctbot-cube``)
+    design : Design, path, built-in name or None (the default, ``ctbot-facecube``)
     patient_T_fid : array_like (4, 4), optional
         Pose of the fiducial (``fid`` → patient LPS, mm). Default:
         :func:`ctbot.imaging.simulate.random_pose` on this slice (all rods cut).

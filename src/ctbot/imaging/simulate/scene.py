@@ -160,7 +160,7 @@ def random_pose(design: Design | str | None = None, rng=0, *, patient_T_slice=No
 
     Parameters
     ----------
-    design : Design, path, built-in name or None (``ctbot-cube``)
+    design : Design, path, built-in name or None (the default, ``ctbot-facecube``)
     rng : int or numpy.random.Generator
     patient_T_slice : array_like (4, 4), optional
         The slice plane; default :func:`slice_geometry` of ``shape``, ``pixel_spacing``.
