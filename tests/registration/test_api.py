@@ -99,12 +99,16 @@ def test_gate_min_rods_and_reasons():
     assert res.status == "failed" and "Only 4 of the fiducial's 6 rods" in res.reason
     assert res.to_dict()["patient_T_fid"] is None
     rc5 = xy[:5, ::-1] / 0.5 + rng.normal(0, 0.02, (5, 2))
+    # five spots: the pose puts the sixth rod across the slice where no spot was given
     res5 = register_spots(rc5, (0.5, 0.5), d, sigma_px=0.02)
+    assert res5.status == "failed" and "where no spot was found" in res5.reason
+    # ... unless the caller says a missing rod is expected (spots from elsewhere, a broken rod)
+    res5 = register_spots(rc5, (0.5, 0.5), d, sigma_px=0.02, check_unseen=False)
     assert res5.status == "ok" and res5.n_rods == 5
     # the same spots with a noisier detector: the predicted error at 80 mm exceeds the gate
-    loose = register_spots(rc5, (0.5, 0.5), d, sigma_px=0.1)
+    loose = register_spots(rc5, (0.5, 0.5), d, sigma_px=0.1, check_unseen=False)
     assert loose.status == "failed" and "too uncertain" in loose.reason
-    tight = register_spots(rc5, (0.5, 0.5), d, sigma_px=0.02, gate=QualityGate(max_tre_mm=1e-3))
+    tight = register_spots(rc5, (0.5, 0.5), d, sigma_px=0.02, gate=QualityGate(max_tre_mm=1e-3), check_unseen=False)
     assert tight.status == "failed" and "too uncertain" in tight.reason
     none = register_spots(rc[:2], (0.5, 0.5), d)
     assert none.status == "failed" and "Only 2 bright spot" in none.reason
@@ -136,8 +140,9 @@ def test_spots_json_roundtrip_and_register(tmp_path):
     assert args["patient_T_slice"][:3, 3].tolist() == [10, 20, 30]
     res = register(p, d, sigma_px=0.05)
     assert res.status == "ok" and res.input == str(p)
-    # 0.05 px of noise on 0.5 mm pixels: the fiducial origin comes out 0.08 mm off here; 3x that is allowed
-    assert np.allclose(res.patient_T_fid[:3, 3], (args["patient_T_slice"] @ invert(T))[:3, 3], atol=0.25)
+    # 0.05 px of noise on 0.5 mm pixels: the block's centre comes out ~0.05 mm off here; 5x that is allowed
+    c = np.append(d.centre(), 1.0)
+    assert np.allclose(res.patient_T_fid @ c, args["patient_T_slice"] @ invert(T) @ c, atol=0.25)
 
 
 @pytest.mark.parametrize(
@@ -192,3 +197,29 @@ def test_register_simulated_slice_end_to_end():
     c = np.append(d.centre() + [0, 0, 80.0], 1)
     assert np.linalg.norm((res.patient_T_fid - truth.patient_T_fid) @ c) < 1.0
     assert res.timing_ms["detect"] > 0 and res.timing_ms["total"] >= res.timing_ms["match"]
+
+
+def test_a_chance_fit_of_clutter_with_rods_unseen_is_refused(synth):
+    """4 true rods and 12 rod-like outliers: 5 spots can fit some pose by chance, which the
+    matcher prefers by its contract (more rods). Such a pose puts the remaining rods across
+    the slice where no spot is, and is refused; no `ok` result comes out of these slices."""
+    from ctbot.registration.match import match_spots
+
+    d = builtin_design()
+    rng = np.random.default_rng(1)
+    chance = 0
+    for _ in range(60):
+        T = synth.random_fid_T_slice(d, rng)
+        pts, lab = synth.make_spots(d, T, rng, sigma_mm=0.02, n_out=12, missing=("a", "e"), spread_mm=50)
+        if np.sum(lab >= 0) < 4:
+            continue
+        best = match_spots(d, pts, np.full((len(pts), 2), 0.02)).best
+        res = register_spots(pts[:, ::-1] / 0.5, (0.5, 0.5), d, sigma_px=0.04)
+        assert res.status != "ok", res.matches
+        if best is not None and best.n_rods > np.sum(lab >= 0):
+            chance += 1
+            # without the check, such a chance fit would pass the other gates
+            bare = register_spots(pts[:, ::-1] / 0.5, (0.5, 0.5), d, sigma_px=0.04, check_unseen=False)
+            if bare.ok:
+                assert "across the slice where no spot was found" in res.reason
+    assert chance >= 3  # the case occurred (about 1 in 6 here)

@@ -39,7 +39,7 @@ def test_parallel_rods_degenerate_and_inaccurate():
 
 
 def test_sample_slices_cut_the_body():
-    d = builtin_design()
+    d = builtin_design("ctbot-cube")  # checks the slice sampler on a design that cuts >= 5 rods at 30 deg
     sl = sample_slices(d, n_heights=3, tilts_deg=(0, 30))
     assert len(sl) == 3 * (1 + 4)
     for h, tilt, az, F in sl:

@@ -168,6 +168,7 @@ def register_spots(
     gate_sigma: float = 4.0,
     slice_thickness: float | None = None,
     spot_extent_mm=None,
+    check_unseen: bool = True,
     ambiguity_delta_chi2: float = AMBIGUITY_DELTA_CHI2,
     max_sigma_px: float = MAX_SIGMA_PX,
     input_name: str = "",
@@ -196,6 +197,10 @@ def register_spots(
         Each spot's measured length and width (mm, as the detector gives them): a matched
         spot much larger than its rod's predicted footprint (merged with a blob or with
         another rod) is left out.
+    check_unseen : bool
+        Refuse an ``ok`` pose that puts a rod across the slice, inside the spots' area, where
+        no spot was given (a chance fit of clutter, or a broken rod). ``register_slice``
+        makes this check on the image instead.
     ambiguity_delta_chi2 : float
         A rival with as many rods and a chi² within this of the best makes the result
         ``ambiguous``.
@@ -360,6 +365,8 @@ def register_spots(
                       + _uncertainty_advice(res, m_rods, sp, slice_thickness))
     else:
         res.status = OK
+        if check_unseen:
+            _check_unseen_spots(design, res, rc, sp, sig_px, slice_thickness)
     if res.status != OK:
         res.patient_T_fid = None
     return finish(res)
@@ -554,6 +561,7 @@ def register_slice(slc, design: Design | str | None = None, *, threshold: float 
     kwargs.setdefault("slice_thickness", slc.slice_thickness)
     sigma = kwargs.pop("sigma_px", None)  # an explicit value overrides the detector's estimate
     kwargs.setdefault("spot_extent_mm", np.column_stack([spots.length_mm, spots.width_mm]))
+    kwargs.setdefault("check_unseen", False)  # checked on the image below
     res = register_spots(spots.rc_img, slc.pixel_spacing, design, patient_T_slice=slc.patient_T_slice,
                          sigma_px=spots.sigma_px if sigma is None else sigma, timing_ms=timing, **kwargs)
     res.detection = {"threshold_hu": round(float(spots.threshold), 1), "note": spots.note}
@@ -564,25 +572,57 @@ def register_slice(slc, design: Design | str | None = None, *, threshold: float 
     return res
 
 
-def _check_unseen_rods(slc, design: Design, res: RegistrationResult, thr: float) -> None:
-    """Fail an ``ok`` result whose pose puts a rod across the slab, well inside the image,
-    where the image shows nothing bright: a wrong match of clutter that fits (several
-    rods' worth of rod-like blobs near the fiducial), or a broken or missing rod. Either way
-    the pose is not trusted."""
+def _expected_unmatched(design: Design, res: RegistrationResult, slice_thickness):
+    """(rod index, slice xy mm) of every unmatched rod the result's pose puts wholly across
+    the slab (its whole cylinder, not only its axis, away from the rod's ends)."""
     S = invert(res.fid_T_slice)
     xy, lam, _ = predict_spots(design, S)
     matched = {m["rod"] for m in res.matches}
     d_s = design.directions @ S[:3, :3].T
     cz = np.clip(np.abs(d_s[:, 2]), 1e-6, 1.0)
-    T = slc.slice_thickness if np.isfinite(slc.slice_thickness) and slc.slice_thickness > 0 else 1.0
+    T = slice_thickness if slice_thickness is not None and np.isfinite(slice_thickness) and slice_thickness > 0 else 1.0
     reach = T / 2 / cz + design.diameters / 2 * np.sqrt(1 - cz**2) / cz
+    return [(i, xy[i]) for i, rod in enumerate(design.rods)
+            if rod.id not in matched and np.isfinite(lam[i]) and lam[i] - reach[i] >= 0
+            and lam[i] + reach[i] <= rod.length]
+
+
+def _refuse_unseen(res: RegistrationResult, unseen: list[str], where: str) -> None:
+    res.status = FAILED
+    res.patient_T_fid = None
+    res.reason = (f"The fitted pose puts rod(s) {', '.join(unseen)} across the slice where {where}: the "
+                  f"{res.n_rods} matched spots are probably not all the fiducial's (rod-like objects nearby), "
+                  f"or a rod is broken. No pose is given; check the fiducial and rescan.")
+
+
+def _check_unseen_spots(design: Design, res: RegistrationResult, rc, sp, sig_px, slice_thickness) -> None:
+    """Spots only: an expected rod inside the area the spots cover with no spot near it."""
+    if not len(rc):
+        return
+    lo, hi = rc.min(axis=0) - 2.0, rc.max(axis=0) + 2.0
+    unseen = []
+    for i, xy in _expected_unmatched(design, res, slice_thickness):
+        q = np.array([xy[1] / sp[0], xy[0] / sp[1]])
+        if np.any(q < lo) or np.any(q > hi):
+            continue
+        near = np.linalg.norm(rc - q, axis=1) <= design.rods[i].diameter / min(sp) + 4 * np.max(sig_px) + 1.0
+        if not near.any():
+            unseen.append(f"{design.rods[i].id} (row {q[0]:.0f}, col {q[1]:.0f})")
+    if unseen:
+        _refuse_unseen(res, unseen, "no spot was found")
+
+
+def _check_unseen_rods(slc, design: Design, res: RegistrationResult, thr: float) -> None:
+    """Fail an ``ok`` result whose pose puts a rod across the slab, well inside the image,
+    where the image shows nothing bright: a wrong match of clutter that fits (several
+    rods' worth of rod-like blobs near the fiducial), or a broken or missing rod. Either way
+    the pose is not trusted."""
     sr, sc = slc.pixel_spacing
     H, W = slc.pixels.shape
     unseen = []
-    for i, rod in enumerate(design.rods):
-        if rod.id in matched or not np.isfinite(lam[i]) or lam[i] - reach[i] < 0 or lam[i] + reach[i] > rod.length:
-            continue
-        r, c = xy[i, 1] / sr, xy[i, 0] / sc
+    for i, xy in _expected_unmatched(design, res, slc.slice_thickness):
+        rod = design.rods[i]
+        r, c = xy[1] / sr, xy[0] / sc
         rad = rod.diameter / 2 / min(sr, sc) + 2
         if not (rad <= r < H - rad and rad <= c < W - rad):
             continue
@@ -590,11 +630,7 @@ def _check_unseen_rods(slc, design: Design, res: RegistrationResult, thr: float)
         if float(slc.pixels[r0:r1, c0:c1].max()) < 0.5 * thr:
             unseen.append(f"{rod.id} (row {r:.0f}, col {c:.0f})")
     if unseen:
-        res.status = FAILED
-        res.patient_T_fid = None
-        res.reason = (f"The fitted pose puts rod(s) {', '.join(unseen)} across the slice where the image shows "
-                      f"nothing bright: the {res.n_rods} matched spots are probably not all the fiducial's (rod-like "
-                      f"objects nearby), or a rod is broken. No pose is given; check the fiducial and rescan.")
+        _refuse_unseen(res, unseen, "the image shows nothing bright")
 
 
 def register(source, design: Design | str | None = None, **kwargs) -> RegistrationResult | list[RegistrationResult]:
