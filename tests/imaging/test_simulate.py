@@ -564,7 +564,7 @@ def test_cli_writes_slice_and_sidecar(tmp_path, capsys):
                    "--spacing", "0.6", "0.5", "--tilt", "8"])
     cap = capsys.readouterr()
     assert rc == 0 and cap.out.strip() == str(out)
-    assert "wrote 1 slice(s) of ctbot-cube" in cap.err and "outliers 5" in cap.err
+    assert "wrote 1 slice(s) of ctbot-facecube" in cap.err and "outliers 5" in cap.err  # the default design
     ds = pydicom.dcmread(out)
     assert (ds.Rows, ds.Columns) == (200, 256) and [float(v) for v in ds.PixelSpacing] == [0.6, 0.5]
     side = read_sidecar(out)

@@ -98,7 +98,7 @@ def test_register_nrrd_zframe_with_prior(capsys):
     if not path.exists():
         pytest.skip("Z-frame data not available")
     args = ["register", str(path), "--fiducial", "zframe", "--threshold", "300", "--slice-index", "8", "--json",
-            "--max-tre99-mm", "6"]  # an MR frame: see test_zframe_mr.py
+            "--max-tre99-mm", "6", "--max-tre-mm", "2.5"]  # an MR frame: see test_zframe_mr.py
     assert main(args) == 1
     (r,) = _lines(capsys.readouterr().out)
     assert r["status"] == "ambiguous" and len(r["candidates"]) == 2

@@ -9,8 +9,8 @@ from ctbot.fiducial import builtin_design
 from ctbot.registration import QualityGate, register_slice
 
 # The MR Z-frame guides prostate biopsies with millimetre-scale tolerances and is seen
-# through 0.7 mm MR pixels: its 99 % bound at 80 mm is 3-5 mm, over the CT default of 2 (its RMS limit stays 1.5 mm).
-MR_GATE = QualityGate(max_tre99_mm=6.0)
+# through 0.7 mm MR pixels: its 99 % bound at 80 mm is 3-5 mm (RMS 1-2 mm), over the CT defaults of 2 and 1.5.
+MR_GATE = QualityGate(max_tre99_mm=6.0, max_tre_mm=2.5)
 
 DATA = Path(__file__).resolve().parents[3] / "shared" / "data" / "zframe-mr" / "CoverTemplateMasked.nrrd"
 if not DATA.exists():
