@@ -40,9 +40,9 @@ def test_series_across_needle_tip_and_report():
         t, az = np.radians(rng.uniform(0, 25)), rng.uniform(0, 2 * np.pi)
         d = np.array([np.sin(t) * np.cos(az), np.sin(t) * np.sin(az), np.cos(t)])
         entry = tip - 70 * d
-        # the fiducial pinned to the scenes these seeds were chosen on: with the default design,
-        # seed 100's random pose puts a rod beside the needle's tip and the detector follows it
-        # (a known weakness of detect_needle, noted for issue 13)
+        # the fiducial pinned to the scenes these seeds were chosen on: with the default design
+        # one of them reads the tip 0.9 mm off along the needle (the fiducial's metal lies
+        # elsewhere in each scene; not investigated here, noted for issue 13)
         vol = simulate_series("ctbot-cube", seed=100 + s, n_slices=13, spacing_mm=1.0, shape=SHAPE,
                               needle={"tip": tip, "entry": entry})
         obs = detect_needle([c for c, _ in vol][::-1], entry, tip)  # order must not matter
