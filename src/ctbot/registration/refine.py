@@ -386,7 +386,7 @@ def refine_pose(
     # back to the slice frame: the pose, and the covariance of the perturbation about its origin
     T = shift @ T
     Ad = adjoint(shift)
-    cov = Ad @ cov @ Ad.T
+    cov = Ad @ cov @ Ad.T if np.all(np.isfinite(cov)) else np.full((6, 6), np.inf)  # singular: unknown pose
     dof = 2 * K - 6
     chi2 = float(w @ w)
     if scale_cov_by_residual and dof > 0:
