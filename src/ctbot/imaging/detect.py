@@ -62,6 +62,7 @@ __all__ = ["Spots", "DetectionParams", "detect_spots", "resolve_threshold", "des
 log = logging.getLogger(__name__)
 
 DEFAULT_HU_THRESHOLD = 2000.0
+UNMEASURED_SIGMA_PX = 0.1  # centroid sigma of a spot whose background cannot be sampled
 _EIGHT = np.ones((3, 3), bool)  # 8-connectivity
 
 
@@ -104,10 +105,10 @@ class DetectionParams:
         on simulated rods (~0.01 px RMS per axis for spots >= 2.5 px wide).
     undersampled_floor_px : float
         Extra floor for spots the pixels undersample: it ramps from 0 for spots 2.5 px
-        wide to this value at 1.5 px and below (a 1 mm rod at 0.8 mm pixels). Measured on
-        the simulator: centroid errors of 0.05 px for spots under 2 px wide, 0.023 px at
-        2-2.5 px, 0.015 px above. Without it the registration trusts such spots 3x too
-        much and predicts target errors 3x too small.
+        wide to this value at 1.25 px and below, the width taken as at most the rod's
+        diameter in pixels plus one (a bloomed spot's measured width hides undersampling).
+        Measured: a 1 mm rod at 0.8 mm pixels is centroided to 0.03-0.05 px on the fast
+        simulator and 0.03-0.11 px on the physics chain, against 0.012 px at 0.5 mm.
     """
 
     max_tilt_deg: float = 60.0
@@ -118,7 +119,7 @@ class DetectionParams:
     max_bright_frac: float = 0.10
     margin_px: int = 2
     sigma_floor_px: float = 0.01
-    undersampled_floor_px: float = 0.04
+    undersampled_floor_px: float = 0.06
     max_split_spots: int = 3
     rod_contrast_hu: float = 8000.0
     fiducial_tilt_deg: float = 20.0
@@ -832,11 +833,17 @@ def detect_spots(
                 rc[sel], sigma[sel] = _gauss_fit(pix, rc_bin[sel], int(h), clip_value)
         if method == "weighted":
             tex = _texture_sigma(pix, rc, half, thr, params)
-            sigma = np.where(np.isfinite(tex), np.maximum(sigma, tex), sigma)
+            # a spot whose surroundings cannot be sampled (on a face or corner of the block,
+            # among other metal) is trusted no better than the worst centroid measured on
+            # independent images for clean spots (0.1 px: physics chain, 0.8 mm pixels)
+            sigma = np.where(np.isfinite(tex), np.maximum(sigma, tex), np.maximum(sigma, UNMEASURED_SIGMA_PX))
         if method == "weighted" and k > 1:
             _refine_crowded(pix, rc, sigma, half, params)
-    width_px = gc.width_mm / max(sp)
-    undersampled = np.clip(2.5 - width_px, 0.0, 1.0) * params.undersampled_floor_px
+    # sampling floor: from the rod's own diameter in pixels (a bloomed spot's measured width
+    # hides that 1 mm at 0.8 mm pixels is undersampled: physics chain, 0.03-0.11 px there)
+    d_px = (float(np.min(design.diameters)) if design is not None else 1.0) / max(sp)
+    width_px = np.minimum(gc.width_mm / max(sp), d_px + 1.0)
+    undersampled = np.clip((2.5 - width_px) / 1.25, 0.0, 1.0) * params.undersampled_floor_px
     sigma = np.sqrt(sigma**2 + params.sigma_floor_px**2 + undersampled**2)
     srt = np.lexsort((rc[:, 1], rc[:, 0]))
     return Spots(
