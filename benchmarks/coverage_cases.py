@@ -154,8 +154,10 @@ def score(s: Setting, cache: Path | None = None) -> dict:
     d = load_design(s.design)
     ct, truth = render(s, cache)
     spots = detect_spots(ct, d)
-    # the Z-frame is symmetric under a half-turn: its users give the prior its docs ask for
-    prior = {"prior_z": "normal"} if s.design == "zframe" else {}
+    # the Z-frame is symmetric under a half-turn: its users give the prior its docs ask for, the
+    # direction its +z points to (random_pose: within 30 deg of patient +z; "normal" would be
+    # wrong for a real slice whose normal points to -z)
+    prior = {"prior_z": [0.0, 0.0, 1.0]} if s.design == "zframe" else {}
     r = register_slice(ct, d, **prior)
     out = dict(setting=asdict(s), status=r.status, reason=r.reason, n_rods=r.n_rods,
                n_truth=len(truth.spots), sigma_px=r.sigma_px, predicted_tre_mm=r.predicted_tre_mm,
@@ -210,7 +212,10 @@ def thick_slab(s: Setting, cache: Path | None = None) -> dict:
     d = load_design(s.design)
     ct, truth = render(s, cache)
     trc = truth.spots_rc
-    prior = {"prior_z": "normal"} if s.design == "zframe" else {}
+    # the Z-frame is symmetric under a half-turn: its users give the prior its docs ask for, the
+    # direction its +z points to (random_pose: within 30 deg of patient +z; "normal" would be
+    # wrong for a real slice whose normal points to -z)
+    prior = {"prior_z": [0.0, 0.0, 1.0]} if s.design == "zframe" else {}
     out = {"setting": asdict(s), "n_truth": len(trc)}
     for name, thr in (("fixed", 2000.0), ("derived", None)):
         sp = detect_spots(ct, d, threshold=thr)
@@ -250,7 +255,10 @@ def touching(s: Setting, cache: Path | None = None) -> dict:
     yy, xx = np.mgrid[: shape[0], : shape[1]]
     blob = 6000.0 * np.exp(-((yy - c[0]) ** 2 + (xx - c[1]) ** 2) / (2 * (0.5 / s.pixel_mm) ** 2))
     ct = replace(ct, pixels=np.round(np.clip(ct.pixels + blob, HU_MIN, HU_MAX)).astype(np.float32))
-    prior = {"prior_z": "normal"} if s.design == "zframe" else {}
+    # the Z-frame is symmetric under a half-turn: its users give the prior its docs ask for, the
+    # direction its +z points to (random_pose: within 30 deg of patient +z; "normal" would be
+    # wrong for a real slice whose normal points to -z)
+    prior = {"prior_z": [0.0, 0.0, 1.0]} if s.design == "zframe" else {}
     r = register_slice(ct, d, **prior)
     out = {"setting": asdict(s), "status": r.status, "reason": r.reason, "touched_rod": truth.spots[k]["rod"],
            "dropped": (r.stats or {}).get("dropped_spots", []), "gap_mm": dist - float(d.diameters[k]) / 2}
