@@ -44,7 +44,7 @@ async def ready_client(sim, patient_T_base, tgt=None):
 
 def test_whole_session(patient_T_base):
     async def main():
-        sim = await started_sim()
+        sim = await started_sim(watchdog_ms=1000.0)  # a whole session, not the watchdog (tested on its own): robust to a loaded machine
         T = target(patient_T_base)
         async with await RobotClient.connect("127.0.0.1", sim.port) as r:
             assert (await r.start_up()).code == Code.OK
