@@ -270,6 +270,12 @@ def main(argv=None) -> int:
         print(f"\n### Silent wrong: {n_all} cases ({len(wr)} more, {time.perf_counter() - t0:.0f} s)\n\n"
               f"ok: {len(ok)}; ok with error > 2 mm at 80 mm: **{len(bad)}**; largest error among ok: "
               f"{max(r['err6_max_mm'] for r in ok):.2f} mm")
+        by = defaultdict(lambda: [0, 0])
+        for r in ok:
+            b = by[(r["setting"]["chain"], r["setting"]["design"])]
+            b[0] += 1
+            b[1] += r["err6_max_mm"] > 2.0
+        print("\n" + "; ".join(f"{c} {d}: {v[1]} of {v[0]} ok" for (c, d), v in sorted(by.items())))
         for r in bad[:10]:
             print(f"- {r['setting']}: {r['err6_max_mm']:.2f} mm, predicted {r['predicted_tre_mm']:.2f}")
     if a.plot:
