@@ -531,17 +531,12 @@ def _weighted_centroids(pix, rc0, half, owner_img, own_label, params):
 _TEXTURE_ANGLES = np.radians(np.arange(0, 360, 30))
 
 
-@functools.lru_cache(maxsize=16)
-def _trim_factor_one(n: int) -> float:
-    """E[mean of the n-2 smallest of n chi-square(1) values] (1 for n < 4)."""
-    if n < 4:
-        return 1.0
-    z = np.random.default_rng(12345).normal(size=(40000, n)) ** 2
-    return float(np.sort(z, axis=1)[:, : n - 2].mean())
+# E[mean of the n-2 smallest of n chi-square(1) values], n = 4..12 (400 000 draws each)
+_TRIM_FACTOR = {4: 0.2646, 5: 0.3246, 6: 0.3712, 7: 0.413, 8: 0.4474, 9: 0.4775, 10: 0.5032, 11: 0.5272, 12: 0.5479}
 
 
 def _trim_factor(cnt: np.ndarray) -> np.ndarray:
-    return np.array([_trim_factor_one(int(c)) for c in cnt])
+    return np.array([_TRIM_FACTOR.get(int(c), 1.0) for c in cnt])
 
 
 def _clip_centroid(patch: np.ndarray, params) -> np.ndarray:
