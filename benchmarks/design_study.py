@@ -67,7 +67,7 @@ import numpy as np
 
 from ctbot.fiducial import builtin_design, design_from_dict
 from ctbot.imaging.detect import rod_peak_fraction
-from ctbot.registration.design_check import check_design
+from ctbot.registration.design_check import check_design, tilted_plane
 from ctbot.registration.refine import crb, predicted_tre
 from ctbot.transforms import invert
 
@@ -113,14 +113,7 @@ def frames(heights, tilts, azimuths, centre=CENTRE):
     for h in heights:
         for t in tilts:
             for a in (azimuths if t else (0.0,)):
-                tr, ar = math.radians(t), math.radians(a)
-                n = np.array([math.sin(tr) * math.cos(ar), math.sin(tr) * math.sin(ar), math.cos(tr)])
-                x = np.cross([0.0, 1.0, 0.0] if abs(n[1]) < 0.9 else [1.0, 0, 0], n)
-                x /= np.linalg.norm(x)
-                T = np.eye(4)
-                T[:3, :3] = np.column_stack([x, np.cross(n, x), n])
-                T[:3, 3] = [centre[0], centre[1], h]
-                Ts.append(T)
+                Ts.append(tilted_plane([centre[0], centre[1], h], t, a))
                 meta.append((h, t, a))
     return np.array(Ts), np.array(meta)
 

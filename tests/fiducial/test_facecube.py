@@ -17,7 +17,7 @@ from ctbot.cli import main
 from ctbot.fiducial import builtin_design, builtin_names
 from ctbot.fiducial.analysis import symmetries
 from ctbot.imaging.detect import rod_peak_fraction
-from ctbot.registration.design_check import check_design
+from ctbot.registration.design_check import check_design, tilted_plane
 from ctbot.registration.refine import crb, predicted_tre
 from ctbot.transforms import invert
 
@@ -31,14 +31,7 @@ def _frames(heights, tilts, azimuths):
     for h in heights:
         for t in tilts:
             for a in (azimuths if t else (0.0,)):
-                tr, ar = math.radians(t), math.radians(a)
-                n = np.array([math.sin(tr) * math.cos(ar), math.sin(tr) * math.sin(ar), math.cos(tr)])
-                x = np.cross([0.0, 1.0, 0.0] if abs(n[1]) < 0.9 else [1.0, 0, 0], n)
-                x /= np.linalg.norm(x)
-                T = np.eye(4)
-                T[:3, :3] = np.column_stack([x, np.cross(n, x), n])
-                T[:3, 3] = [15.0, 15.0, h]
-                out.append(T)
+                out.append(tilted_plane([15.0, 15.0, h], t, a))
     return out
 
 

@@ -50,7 +50,7 @@ from ctbot.transforms import invert
 from ctbot.registration.match import design_tables, match_spots
 from ctbot.registration.refine import crb, predicted_tre
 
-__all__ = ["DesignReport", "check_design", "sample_slices"]
+__all__ = ["DesignReport", "check_design", "sample_slices", "tilted_plane"]
 
 
 @dataclass
@@ -89,6 +89,26 @@ class DesignReport:
         }
 
 
+def tilted_plane(origin, tilt_deg: float, azimuth_deg: float) -> np.ndarray:
+    """``fid_T_slice`` of a plane through ``origin`` (fid mm) whose normal is tilted
+    ``tilt_deg`` from fid +z towards azimuth ``azimuth_deg``; x, y in the plane.
+
+    Examples
+    --------
+    >>> T = tilted_plane([1.0, 2.0, 3.0], 0.0, 0.0)
+    >>> T[:3, 2].tolist(), T[:3, 3].tolist()
+    ([0.0, 0.0, 1.0], [1.0, 2.0, 3.0])
+    """
+    t, a = math.radians(tilt_deg), math.radians(azimuth_deg)
+    n = np.array([math.sin(t) * math.cos(a), math.sin(t) * math.sin(a), math.cos(t)])
+    x = np.cross([0.0, 1.0, 0.0] if abs(n[1]) < 0.9 else [1.0, 0, 0], n)
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([x, np.cross(n, x), n])
+    T[:3, 3] = np.asarray(origin, float)
+    return T
+
+
 def sample_slices(design: Design, n_heights: int = 9, tilts_deg=(0, 10, 20, 30), azimuths_deg=(0, 90, 180, 270)):
     """Slice planes through the design: list of (height_mm, tilt_deg, azimuth_deg, fid_T_slice).
 
@@ -100,17 +120,11 @@ def sample_slices(design: Design, n_heights: int = 9, tilts_deg=(0, 10, 20, 30),
         h = lo[2] + size[2] * frac
         for tilt in tilts_deg:
             for az in (azimuths_deg if tilt else (0,)):
-                t, a = math.radians(tilt), math.radians(az)
-                n = np.array([math.sin(t) * math.cos(a), math.sin(t) * math.sin(a), math.cos(t)])
-                x = np.cross([0.0, 1.0, 0.0] if abs(n[1]) < 0.9 else [1.0, 0, 0], n)
-                x /= np.linalg.norm(x)
-                y = np.cross(n, x)
-                T = np.eye(4)
-                T[:3, :3] = np.column_stack([x, y, n])
                 c = lo + size / 2
                 c[2] = h
+                T = tilted_plane(c, tilt, az)
                 # put the fiducial ~100 mm from pixel (0, 0), as in a real image
-                T[:3, 3] = c - 100.0 * x - 100.0 * y
+                T[:3, 3] -= 100.0 * (T[:3, 0] + T[:3, 1])
                 out.append((float(h), float(tilt), float(az), T))
     return out
 
