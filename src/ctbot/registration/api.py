@@ -266,22 +266,31 @@ def register_spots(
             raise InputError(f"`spot_extent_mm` must have shape ({n}, 2), got {ext.shape}")
         ext = ext[cand]
 
+    robust_done: dict = {}  # (hypothesis, noise scale) -> result: the rescale test's run is reused
+
     def robust(h, s):
         """The hypothesis without the spots its other rods disagree with, and those spots."""
-        dropped = []
-        if ext is not None:
-            h, dropped = _drop_misshapen(design, h, ext, xy, sig_xy * s, slice_thickness, sp, need)
-        if h.n_rods >= need:
-            h, more = _drop_inconsistent(design, h, xy, sig_xy * s, need)
-            dropped += more
-        return h, dropped
+        key = (id(h), s)
+        if key not in robust_done:
+            hr, dropped = h, []
+            if ext is not None:
+                hr, dropped = _drop_misshapen(design, hr, ext, xy, sig_xy * s, slice_thickness, sp, need)
+            if hr.n_rods >= need:
+                hr, more = _drop_inconsistent(design, hr, xy, sig_xy * s, need)
+                dropped = dropped + more
+            robust_done[key] = (h, hr, dropped)  # h kept alive so its id is not reused
+        return robust_done[key][1:]
 
     def misfit(h):
         return h.refinement.dof >= 4 and h.chi2 / h.refinement.dof > NOISE_RESCALE_CHI2
 
     # One bad spot (merged with a blob, on a streak) must not inflate every other spot's
     # noise: the data-driven rescale is only for a misfit the robust step cannot explain.
-    if b is not None and misfit(b) and not (lambda h: h.n_rods >= need and not misfit(h))(robust(b, 1.0)[0]):
+    def explained(h):
+        hr = robust(h, 1.0)[0]
+        return hr.n_rods >= need and not misfit(hr)
+
+    if b is not None and misfit(b) and not explained(b):
         scale = float(min(np.sqrt(b.chi2 / b.refinement.dof), NOISE_RESCALE_MAX))
         log.info("centroid noise rescaled x%.1f from the data (reduced chi2 %.1f)", scale, b.chi2 / b.refinement.dof)
         rescaled = match_spots(design, xy, sig_xy * scale, min_rods=4, gate_sigma=gate_sigma, prior=prior)
