@@ -2,8 +2,9 @@
 
 ::
 
-    ctbot register IMAGE [IMAGE ...] [--fiducial DESIGN.json] [--json] [options]
+    ctbot register IMAGE [IMAGE ...] [--fiducial DESIGN_OR_SET.json] [--json] [options]
     ctbot register --spots SPOTS.json [SPOTS.json ...] [--fiducial DESIGN.json] [--json]
+    ctbot register --joint IMAGE... [--spots SPOTS.json...] [--fiducial DESIGN_OR_SET] [--json]
 
 Each input (a DICOM file — every frame of a multi-frame file —, an NRRD volume —
 every slice along its third axis, or those of ``--slice-index`` —, or a SPOTS.json)
@@ -13,6 +14,10 @@ stdout (JSON Lines); without it a one-line summary per input. Logs go to stderr.
 Exit status: 0 when every input is ``ok``; 1 when any is ``failed`` or ``ambiguous``
 (an unreadable image is a ``failed`` input); 2 for a usage error or an unreadable
 design file.
+
+``--joint`` registers every input together (:mod:`ctbot.registration.joint`) and
+prints one result; a fiducial set file as ``--fiducial`` gives ``patient_T_base``,
+with or without ``--joint``.
 """
 
 from __future__ import annotations
@@ -45,7 +50,11 @@ def add_parser(subparsers) -> None:
                    help="spots files: a rod may have no spot (ultrasound dropout, another detector's misses); "
                         "by default a pose that puts a rod across the spots' area with no spot there is refused")
     p.add_argument("--fiducial", metavar="DESIGN", default=None,
-                   help="design JSON file or built-in name (default: built-in ctbot-facecube)")
+                   help="design JSON file, built-in name, or fiducial set file (several fiducials on one base: "
+                        "the pose is patient_T_base) (default: built-in ctbot-facecube)")
+    p.add_argument("--joint", action="store_true",
+                   help="register all inputs together: one pose from every spot of every slice (and of every "
+                        "fiducial of a set), one JSON line; slices that disagree are left out and listed")
     p.add_argument("--json", action="store_true", help="one JSON object per input on stdout (JSON Lines)")
     g = p.add_argument_group("detection")
     g.add_argument("--threshold", type=float, default=None,
@@ -154,15 +163,71 @@ def _iter_inputs(args, design, kw):
                 yield _failed(name, str(e), read_ms)
 
 
+def _joint_kw(kw: dict) -> dict:
+    return {k: v for k, v in kw.items() if k not in ("sigma_px", "threshold", "percentile")}
+
+
+def _run_joint(args, fiducial, kw) -> "JointResult":  # noqa: F821
+    """All inputs as one joint registration (``--joint``)."""
+    from ctbot.registration.joint import JointResult, register_joint, views_from_files
+    from ctbot.registration.result import FAILED
+
+    views, unreadable, timing = views_from_files(args.images, fiducial, spots=args.spots, threshold=kw["threshold"],
+                                                 percentile=kw["percentile"], sigma_px=kw["sigma_px"],
+                                                 allow_lossy=args.allow_lossy, missing_ok=args.missing_ok)
+    names = [v.name for v in views]
+    if not views:
+        r = JointResult(FAILED, reason="No input could be read: " + "; ".join(f"{b['input']}: {b['reason']}"
+                                                                             for b in unreadable),
+                        inputs=[b["input"] for b in unreadable], slices_rejected=unreadable, gate=kw["gate"])
+        r.timing_ms = {"read": timing["read"], "detect": 0.0, "match": 0.0, "refine": 0.0, "total": timing["read"]}
+        return r
+    r = register_joint(views, fiducial, timing_ms=timing, **_joint_kw(kw))
+    if unreadable:
+        r.inputs = names + [b["input"] for b in unreadable]
+        r.slices_rejected = r.slices_rejected + unreadable
+    return r
+
+
+def _joint_summary(r) -> str:
+    t = r.timing_ms.get("total", float("nan"))
+    used = f"{len(r.slices_used)} of {len(r.inputs)} slices used"
+    if r.status == "ok":
+        pose = "patient_T_base" if r.is_set else "patient_T_fid"
+        return (f"joint ({used}): ok - {pose} from {r.n_rods} rod spots, RMS residual {r.rms_mm:.3f} mm, predicted "
+                f"error {r.predicted_tre_mm:.2f} mm at {r.gate.tre_distance_mm:.0f} mm, {t:.1f} ms"
+                + "".join(f"\n  left out {x['input']}: {x['reason']}" for x in r.slices_rejected))
+    return f"joint ({used}): {r.status.upper()} - {r.reason} ({t:.1f} ms)"
+
+
+def _iter_set_inputs(args, fset, kw):
+    """Each input (frame) registered on its own against a fiducial set: ``patient_T_base``."""
+    from ctbot.registration.joint import register_joint, views_from_files
+
+    for path in list(args.spots) + list(args.images):
+        is_spots = path in args.spots
+        views, unreadable, timing = views_from_files([] if is_spots else [path], fset, spots=[path] if is_spots else [],
+                                                     threshold=kw["threshold"], percentile=kw["percentile"],
+                                                     sigma_px=kw["sigma_px"], allow_lossy=args.allow_lossy,
+                                                     missing_ok=args.missing_ok)
+        for b in unreadable:
+            yield _failed(b["input"], b["reason"], timing["read"])
+        n = max(len(views), 1)
+        for v in views:
+            yield register_joint([v], fset, joint=False, timing_ms={"read": timing["read"] / n,
+                                                                    "detect": timing["detect"] / n},
+                                 **_joint_kw(kw))
+
+
 def run(args) -> int:
-    from ctbot.fiducial import load_design
+    from ctbot.fiducial.fiducial_set import FiducialSet, load_fiducial
     from ctbot.registration.result import QualityGate
 
     if not args.images and not args.spots:
         print("ctbot register: error: give IMAGE file(s) or --spots SPOTS.json", file=sys.stderr)
         return 2
     try:
-        design = load_design(args.fiducial)
+        design = load_fiducial(args.fiducial)
         gate = QualityGate(min_rods=args.min_rods, max_rms_mm=args.max_rms_mm, max_rms_px=args.max_rms_px,
                            max_tre_mm=args.max_tre_mm, tre_distance_mm=args.tre_distance_mm,
                            max_tre99_mm=args.max_tre99_mm)
@@ -178,8 +243,13 @@ def run(args) -> int:
     except CtbotError as e:
         print(f"ctbot register: error: {e}", file=sys.stderr)
         return 2
+    if args.joint:
+        r = _run_joint(args, design, kw)
+        print(json.dumps(r.to_dict()) if args.json else _joint_summary(r), flush=True)
+        return 0 if r.status == "ok" else 1
     status = 0
-    for r in _iter_inputs(args, design, kw):
+    results = _iter_set_inputs(args, design, kw) if isinstance(design, FiducialSet) else _iter_inputs(args, design, kw)
+    for r in results:
         if r.status != "ok":
             status = 1
         if args.json:

@@ -172,6 +172,35 @@ def _sigma_colrow(sigma_px, n: int) -> np.ndarray:
     return np.maximum(s, SIGMA_FLOOR_PX)
 
 
+def prepare_spots(rc_img, pixel_spacing, patient_T_slice=None, sigma_px=None, max_sigma_px=None):
+    """Validate one slice's spots and put them in the slice frame.
+
+    Returns
+    -------
+    rc : (N, 2) row, col px;  sp : (2,) [row mm, col mm];  patient_T_slice : (4, 4);
+    sig_px : (N,) each spot's larger sigma, px;  cand : (K,) indices of the spots that may
+    be rod cuts (``sig_px <= max_sigma_px``);  xy : (K, 2) their centres, slice mm;
+    sig_xy : (K, 2) their sigma along slice x and y, mm.
+
+    Raises
+    ------
+    InputError
+        Naming the argument and what came.
+    """
+    rc = _as_rc(rc_img)
+    sp = np.asarray(pixel_spacing, float).reshape(-1)
+    if sp.shape != (2,) or not np.all(np.isfinite(sp)) or np.any(sp <= 0):
+        raise InputError(f"`pixel_spacing` must be 2 positive numbers [row mm, col mm], got {sp.tolist()}")
+    P = np.eye(4) if patient_T_slice is None else np.asarray(patient_T_slice, float)
+    if P.shape != (4, 4) or not np.all(np.isfinite(P)):
+        raise InputError(f"`patient_T_slice` must be a finite (4, 4) matrix, got shape {P.shape}")
+    sig2 = _sigma_colrow(sigma_px, len(rc))  # (n, 2) px along col and row
+    sig_px = sig2.max(axis=1)  # the larger axis, for the per-spot tests
+    spacing_xy = np.array([sp[1], sp[0]])
+    cand = np.flatnonzero(sig_px <= (np.inf if max_sigma_px is None else max_sigma_px))  # spots that may be rod cuts
+    return rc, sp, P, sig_px, cand, rc[cand, ::-1] * spacing_xy, sig2[cand] * spacing_xy[None, :]
+
+
 def register_spots(
     rc_img,
     pixel_spacing,
@@ -248,20 +277,8 @@ def register_spots(
     t0 = time.perf_counter()
     design = load_design(design)
     gate = gate or QualityGate()
-    rc = _as_rc(rc_img)
-    sp = np.asarray(pixel_spacing, float).reshape(-1)
-    if sp.shape != (2,) or not np.all(np.isfinite(sp)) or np.any(sp <= 0):
-        raise InputError(f"`pixel_spacing` must be 2 positive numbers [row mm, col mm], got {sp.tolist()}")
-    P = np.eye(4) if patient_T_slice is None else np.asarray(patient_T_slice, float)
-    if P.shape != (4, 4) or not np.all(np.isfinite(P)):
-        raise InputError(f"`patient_T_slice` must be a finite (4, 4) matrix, got shape {P.shape}")
+    rc, sp, P, sig_px, cand, xy, sig_xy = prepare_spots(rc_img, pixel_spacing, patient_T_slice, sigma_px, max_sigma_px)
     n = len(rc)
-    sig2 = _sigma_colrow(sigma_px, n)  # (n, 2) px along col and row
-    sig_px = sig2.max(axis=1)  # the larger axis, for the per-spot tests
-    spacing_xy = np.array([sp[1], sp[0]])
-    cand = np.flatnonzero(sig_px <= (np.inf if max_sigma_px is None else max_sigma_px))  # spots that may be rod cuts
-    xy = rc[cand, ::-1] * spacing_xy
-    sig_xy = sig2[cand] * spacing_xy[None, :]
     if prior is None:
         prior = make_prior(P, z_axis_patient=prior_z, z_angle_deg=prior_z_angle_deg,
                            approx_patient_T_fid=approx_patient_T_fid, tol_mm=prior_tol_mm, tol_deg=prior_tol_deg)
@@ -642,12 +659,11 @@ def register_slice(slc, design: Design | str | None = None, *, threshold: float 
     return res
 
 
-def _expected_unmatched(design: Design, res: RegistrationResult, slice_thickness):
-    """(rod index, slice xy mm) of every unmatched rod the result's pose puts wholly across
-    the slab (its whole cylinder, not only its axis, away from the rod's ends)."""
-    S = invert(res.fid_T_slice)
+def _expected_unmatched(design: Design, slice_T_fid, matched, slice_thickness):
+    """(rod index, slice xy mm) of every rod not in ``matched`` (ids) that the pose puts
+    wholly across the slab (its whole cylinder, not only its axis, away from the rod's ends)."""
+    S = np.asarray(slice_T_fid, float)
     xy, lam, _ = predict_spots(design, S)
-    matched = {m["rod"] for m in res.matches}
     d_s = design.directions @ S[:3, :3].T
     cz = np.clip(np.abs(d_s[:, 2]), 1e-6, 1.0)
     T = slice_thickness if slice_thickness is not None and np.isfinite(slice_thickness) and slice_thickness > 0 else 1.0
@@ -665,34 +681,34 @@ def _refuse_unseen(res: RegistrationResult, unseen: list[str], where: str) -> No
                   f"or a rod is broken. No pose is given; check the fiducial and rescan.")
 
 
-def _check_unseen_spots(design: Design, res: RegistrationResult, rc, sp, sig_px, slice_thickness) -> None:
-    """Spots only: an expected rod inside the area the spots cover with no spot near it."""
+MISSING_OK_HINT = (" If rods may lack a spot in these data (ultrasound dropout, another detector's misses), "
+                   "say so: --missing-ok (check_unseen=False).")
+
+
+def unseen_in_spots(design: Design, slice_T_fid, matched, rc, sp, sig_px, slice_thickness) -> list[str]:
+    """Spots only: rods (``"id (row r, col c)"``) the pose puts across the slab, inside the
+    area the spots cover, with no spot near them (``matched``: ids of the matched rods)."""
     if not len(rc):
-        return
+        return []
     lo, hi = rc.min(axis=0) - 2.0, rc.max(axis=0) + 2.0
     unseen = []
-    for i, xy in _expected_unmatched(design, res, slice_thickness):
+    for i, xy in _expected_unmatched(design, slice_T_fid, matched, slice_thickness):
         q = np.array([xy[1] / sp[0], xy[0] / sp[1]])
         if np.any(q < lo) or np.any(q > hi):
             continue
         near = np.linalg.norm(rc - q, axis=1) <= design.rods[i].diameter / min(sp) + 4 * np.max(sig_px) + 1.0
         if not near.any():
             unseen.append(f"{design.rods[i].id} (row {q[0]:.0f}, col {q[1]:.0f})")
-    if unseen:
-        _refuse_unseen(res, unseen, "no spot was found")
-        res.reason += (" If rods may lack a spot in these data (ultrasound dropout, another detector's misses), "
-                       "say so: --missing-ok (check_unseen=False).")
+    return unseen
 
 
-def _check_unseen_rods(slc, design: Design, res: RegistrationResult, thr: float) -> None:
-    """Fail an ``ok`` result whose pose puts a rod across the slab, well inside the image,
-    where the image shows nothing bright: a wrong match of clutter that fits (several
-    rods' worth of rod-like blobs near the fiducial), or a broken or missing rod. Either way
-    the pose is not trusted."""
+def unseen_in_image(slc, design: Design, slice_T_fid, matched, thr: float) -> list[str]:
+    """Rods (``"id (row r, col c)"``) the pose puts across the slab, well inside the image,
+    where the image shows nothing bright (below half the spot threshold ``thr``)."""
     sr, sc = slc.pixel_spacing
     H, W = slc.pixels.shape
     unseen = []
-    for i, xy in _expected_unmatched(design, res, slc.slice_thickness):
+    for i, xy in _expected_unmatched(design, slice_T_fid, matched, slc.slice_thickness):
         rod = design.rods[i]
         r, c = xy[1] / sr, xy[0] / sc
         rad = rod.diameter / 2 / min(sr, sc) + 2
@@ -701,6 +717,24 @@ def _check_unseen_rods(slc, design: Design, res: RegistrationResult, thr: float)
         r0, r1, c0, c1 = int(r - rad), int(r + rad) + 1, int(c - rad), int(c + rad) + 1
         if float(slc.pixels[r0:r1, c0:c1].max()) < 0.5 * thr:
             unseen.append(f"{rod.id} (row {r:.0f}, col {c:.0f})")
+    return unseen
+
+
+def _check_unseen_spots(design: Design, res: RegistrationResult, rc, sp, sig_px, slice_thickness) -> None:
+    """Spots only: an expected rod inside the area the spots cover with no spot near it."""
+    unseen = unseen_in_spots(design, invert(res.fid_T_slice), {m["rod"] for m in res.matches}, rc, sp, sig_px,
+                             slice_thickness)
+    if unseen:
+        _refuse_unseen(res, unseen, "no spot was found")
+        res.reason += MISSING_OK_HINT
+
+
+def _check_unseen_rods(slc, design: Design, res: RegistrationResult, thr: float) -> None:
+    """Fail an ``ok`` result whose pose puts a rod across the slab, well inside the image,
+    where the image shows nothing bright: a wrong match of clutter that fits (several
+    rods' worth of rod-like blobs near the fiducial), or a broken or missing rod. Either way
+    the pose is not trusted."""
+    unseen = unseen_in_image(slc, design, invert(res.fid_T_slice), {m["rod"] for m in res.matches}, thr)
     if unseen:
         _refuse_unseen(res, unseen, "the image shows nothing bright")
 

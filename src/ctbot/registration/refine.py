@@ -52,7 +52,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ctbot.errors import InputError, RegistrationError
-from ctbot.transforms import skew
+from ctbot.transforms import invert, skew
 
 __all__ = [
     "predict_spots",
@@ -64,6 +64,12 @@ __all__ = [
     "crb",
     "se3_exp_update",
     "adjoint",
+    "levenberg_marquardt",
+    "deleted_residuals",
+    "block_deleted_residuals",
+    "refine_joint",
+    "JointRefinement",
+    "whitened_terms",
 ]
 
 log = logging.getLogger(__name__)
@@ -213,6 +219,80 @@ def _crossings_and_jacobian(T, S, Y, xy_obs):
     return q - xy_obs, J, lam, Jlam
 
 
+
+def whitened_terms(r, J, lam, Jlam, inv_sig, lo, hi, sig_lam):
+    """The refinement's cost, Gauss-Newton Hessian and gradient from in-plane residuals.
+
+    ``r`` (K, 2) mm and ``J`` (K, 2, 6) are whitened by ``inv_sig`` (K, 2); a crossing
+    outside ``[lo, hi]`` along its rod (``lam``, ``Jlam`` (K, 6)) adds the extent hinge
+    ``(lam - bound) / sig_lam``. Returns ``(cost, H, g, w, Jw, r, lam)`` (``w``, ``Jw``:
+    the whitened spot rows only, for the covariance).
+    """
+    w = (r * inv_sig).reshape(-1)
+    Jw = (J * inv_sig[:, :, None]).reshape(-1, 6)
+    out = (lam > hi) | (lam < lo)
+    if out.any():  # the extent hinge: a crossing beyond its rod's end is pulled back
+        h = np.where(lam > hi, lam - hi, lam - lo)[out] / sig_lam
+        Jh = Jlam[out] / sig_lam
+        cost = float(w @ w + h @ h)
+        H = Jw.T @ Jw + Jh.T @ Jh
+        g = Jw.T @ w + Jh.T @ h
+    else:
+        cost = float(w @ w)
+        H = Jw.T @ Jw
+        g = Jw.T @ w
+    return cost, H, g, w, Jw, r, lam
+
+
+def levenberg_marquardt(T, terms, cost_terms, max_iter: int):
+    """Levenberg-Marquardt over SE(3) with left perturbations (:func:`se3_exp_update`).
+
+    ``cost_terms(T)`` returns a tuple ``(cost, H, g, ...)`` (cost, Gauss-Newton Hessian
+    and gradient of half the cost, 6 x 6 and 6) or None when ``T`` is not admissible
+    (a rod turned into the plane); ``terms`` is its value at the start. Returns
+    ``(T, terms, converged, n_iter)`` at the optimum. Shared by the one-slice and the
+    joint refinements.
+    """
+    cost, H, g = terms[:3]
+    mu = 1e-3
+    converged = False
+    it = 0
+    rel = np.inf
+    for it in range(1, max_iter + 1):
+        # scale-invariant damping (Marquardt): mu * diag(H)
+        dH = np.maximum(np.diag(H), 1e-12)
+        improved = False
+        small_step = False
+        for _ in range(10):
+            try:
+                step = -np.linalg.solve(H + np.diag(mu * dH), g)
+            except np.linalg.LinAlgError:
+                mu *= 10
+                continue
+            # predicted decrease of the quadratic model; negligible: we are at the optimum
+            pred = -(g @ step) - 0.5 * (step @ H @ step)
+            if pred <= _CONVERGED * cost + 1e-300 or 100 * math.sqrt(step[:3] @ step[:3]) + math.sqrt(step[3:] @ step[3:]) < 1e-7:
+                small_step = True
+                break
+            Tn = se3_exp_update(T, step)
+            new = cost_terms(Tn)
+            if new is None:  # a rod turned into the plane: a smaller step
+                mu *= 10
+                continue
+            if new[0] <= cost:
+                rel = (cost - new[0]) / max(cost, 1e-300)
+                T, terms = Tn, new
+                cost, H, g = terms[:3]
+                mu = max(mu / 10, 1e-12)
+                improved = True
+                break
+            mu *= 10
+        if small_step or not improved or rel < _CONVERGED:
+            converged = True
+            break
+    return T, terms, converged, it
+
+
 @dataclass
 class Refinement:
     """Result of :func:`refine_pose`.
@@ -245,8 +325,6 @@ class Refinement:
 
     @property
     def fid_T_slice(self) -> np.ndarray:
-        from ctbot.transforms import invert
-
         return invert(self.slice_T_fid)
 
 
@@ -324,60 +402,13 @@ def refine_pose(
         r, J, lam, Jlam = _crossings_and_jacobian(T, S, Y, xy)
         if r is None:
             return None
-        w = (r * inv_sig).reshape(-1)
-        Jw = (J * inv_sig[:, :, None]).reshape(-1, 6)
-        out = (lam > hi) | (lam < lo)
-        if out.any():  # the extent hinge: a crossing beyond its rod's end is pulled back
-            h = np.where(lam > hi, lam - hi, lam - lo)[out] / sig_lam
-            Jh = Jlam[out] / sig_lam
-            cost = float(w @ w + h @ h)
-            H = Jw.T @ Jw + Jh.T @ Jh
-            g = Jw.T @ w + Jh.T @ h
-        else:
-            cost = float(w @ w)
-            H = Jw.T @ Jw
-            g = Jw.T @ w
-        return cost, H, g, w, Jw, r, lam
+        return whitened_terms(r, J, lam, Jlam, inv_sig, lo, hi, sig_lam)
 
     terms = cost_terms(T)
     if terms is None:
         raise RegistrationError("a matched rod lies in the slice plane at the starting pose: no crossing")
+    T, terms, converged, it = levenberg_marquardt(T, terms, cost_terms, max_iter)
     cost, H, g, w, Jw, r, lam = terms
-    mu = 1e-3
-    converged = False
-    it = 0
-    rel = np.inf
-    for it in range(1, max_iter + 1):
-        # scale-invariant damping (Marquardt): mu * diag(H)
-        dH = np.maximum(np.diag(H), 1e-12)
-        improved = False
-        small_step = False
-        for _ in range(10):
-            try:
-                step = -np.linalg.solve(H + np.diag(mu * dH), g)
-            except np.linalg.LinAlgError:
-                mu *= 10
-                continue
-            # predicted decrease of the quadratic model; negligible: we are at the optimum
-            pred = -(g @ step) - 0.5 * (step @ H @ step)
-            if pred <= _CONVERGED * cost + 1e-300 or 100 * math.sqrt(step[:3] @ step[:3]) + math.sqrt(step[3:] @ step[3:]) < 1e-7:
-                small_step = True
-                break
-            Tn = se3_exp_update(T, step)
-            new = cost_terms(Tn)
-            if new is None:  # a rod turned into the plane: a smaller step
-                mu *= 10
-                continue
-            if new[0] <= cost:
-                rel = (cost - new[0]) / max(cost, 1e-300)
-                T, (cost, H, g, w, Jw, r, lam) = Tn, new
-                mu = max(mu / 10, 1e-12)
-                improved = True
-                break
-            mu *= 10
-        if small_step or not improved or rel < _CONVERGED:
-            converged = True
-            break
     H = Jw.T @ Jw
     try:
         cov = np.linalg.inv(H)
@@ -431,19 +462,44 @@ def deleted_residuals(design, slice_T_fid, rods, xy_obs, sigma_xy) -> np.ndarray
     K = len(rods)
     sig = np.broadcast_to(np.asarray(sigma_xy, float).reshape(-1, 1) if np.ndim(sigma_xy) == 1 else np.asarray(sigma_xy, float), (K, 2))
     r, J, _, _ = residuals_and_jacobian(design, slice_T_fid, rods, xy_obs)
-    e = r / sig
+    e = (r / sig).reshape(-1)
     A = (J / sig[:, :, None]).reshape(-1, 6)
+    return block_deleted_residuals(A, e, np.repeat(np.arange(K), 2))
+
+
+def block_deleted_residuals(A, e, block) -> np.ndarray:
+    """Deleted (leave-one-block-out) residual statistic of each block of a linearised fit.
+
+    For whitened rows ``A`` (n, p) and residuals ``e`` (n,), block b (rows ``R_b``) gives
+    ``t_b = e_bᵀ (I - H_bb)⁻¹ e_b`` with ``H = A (AᵀA)⁻¹ Aᵀ``: χ² with ``|R_b|``
+    degrees of freedom when the block is where the noise model says. A block is one
+    spot (2 rows) in :func:`deleted_residuals`, one slice in a joint registration.
+
+    Parameters
+    ----------
+    A : (n, p) whitened Jacobian; e : (n,) whitened residuals; block : (n,) int block
+        label of each row, 0 .. B-1.
+
+    Returns
+    -------
+    ndarray, shape (B,)
+        ``t_b``; inf where the block is needed to determine the fit at all (H_bb ≈ I).
+    """
+    A = np.asarray(A, float)
+    e = np.asarray(e, float).reshape(-1)
+    block = np.asarray(block, int).reshape(-1)
+    B = int(block.max()) + 1 if block.size else 0
     try:
         G = np.linalg.inv(A.T @ A)
     except np.linalg.LinAlgError:
-        return np.full(K, np.inf)
-    Ab = A.reshape(K, 2, 6)
-    Hii = Ab @ G @ Ab.transpose(0, 2, 1)  # (K, 2, 2) diagonal blocks of the hat matrix
-    M = np.eye(2)[None] - Hii
-    out = np.full(K, np.inf)
-    for i in range(K):
-        if np.linalg.cond(M[i]) < 1e8:
-            out[i] = float(e[i] @ np.linalg.solve(M[i], e[i]))
+        return np.full(B, np.inf)
+    out = np.full(B, np.inf)
+    for b in range(B):
+        rows = block == b
+        Ab = A[rows]
+        M = np.eye(len(Ab)) - Ab @ G @ Ab.T
+        if len(Ab) and np.linalg.cond(M) < 1e8:
+            out[b] = float(e[rows] @ np.linalg.solve(M, e[rows]))
     return out
 
 
@@ -499,3 +555,145 @@ def crb(design, slice_T_fid, sigma_xy, *, rods=None) -> np.ndarray:
     if s[-1] < 1e-12 * s[0]:
         return np.full((6, 6), np.inf)
     return np.linalg.inv(F)
+
+
+@dataclass
+class JointRefinement:
+    """Result of :func:`refine_joint`.
+
+    Attributes
+    ----------
+    patient_T_x : (4, 4) refined pose of the design's frame (``fid``, or ``base`` for a set).
+    cov : (6, 6) covariance of the left perturbation ξ = (ω rad, v mm), patient frame.
+    residuals_mm : list of (K_k, 2) per slice, predicted - observed, slice mm.
+    whitened : (2 ΣK_k,) whitened residuals, slice by slice.
+    jacobian : (2 ΣK_k, 6) whitened Jacobian w.r.t. ξ about the design's centre.
+    chi2, dof (2 ΣK_k - 6), rms_mm; converged, n_iter.
+    """
+
+    patient_T_x: np.ndarray
+    cov: np.ndarray
+    residuals_mm: list
+    whitened: np.ndarray
+    jacobian: np.ndarray
+    chi2: float
+    dof: int
+    rms_mm: float
+    converged: bool
+    n_iter: int
+
+
+def refine_joint(design, slices, patient_T_x0, *, max_iter: int = 30,
+                 scale_cov_by_residual: bool = True) -> JointRefinement:
+    """One pose from matched spots in several slices (Levenberg-Marquardt over SE(3)).
+
+    Slice k has its own geometry ``patient_T_slice`` and its own spots; the rods cut it
+    at ``slice_T_x = inv(patient_T_slice) @ patient_T_x``, so every slice's residuals
+    (as in :func:`refine_pose`, extent hinge included) depend on the one unknown
+    ``patient_T_x``. The covariance is that of the maximum-likelihood estimate from all
+    spots together — not an average of per-slice poses.
+
+    Parameters
+    ----------
+    design : Design
+        In the frame ``x`` of the pose (a fiducial set's union design: ``base``).
+    slices : list of (patient_T_slice (4, 4), rods (K,) int, xy_obs (K, 2) slice mm,
+        sigma_xy (K, 2) mm)
+        Slices without spots (K = 0) are allowed and ignored.
+    patient_T_x0 : (4, 4) starting pose.
+
+    Raises
+    ------
+    InputError
+        Shapes wrong, fewer than 3 spots in all, a rod matched twice in one slice.
+    RegistrationError
+        A matched rod lies in a slice plane at the starting pose.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from ctbot.fiducial import builtin_design
+    >>> d = builtin_design()
+    >>> truth = np.eye(4); truth[:3, 3] = [-15.0, -15.0, -20.0]      # patient_T_fid
+    >>> views = []
+    >>> for z in (-2.0, 0.0, 2.0):                                     # three axial slices
+    ...     P = np.eye(4); P[2, 3] = z
+    ...     xy, _, inside = predict_spots(d, np.linalg.inv(P) @ truth)
+    ...     views.append((P, np.flatnonzero(inside), xy[inside], np.full((int(inside.sum()), 2), 0.02)))
+    >>> start = truth.copy(); start[:3, 3] += [0.3, -0.2, 0.4]
+    >>> j = refine_joint(d, views, start)
+    >>> bool(np.allclose(j.patient_T_x, truth, atol=1e-6)), j.dof
+    (True, 30)
+    """
+    B = np.asarray(patient_T_x0, float)
+    if B.shape != (4, 4) or not np.all(np.isfinite(B)):
+        raise InputError(f"`patient_T_x0` must be a finite (4, 4) transform, got shape {B.shape}")
+    # perturb about the design's centre in the patient frame: rotation decoupled from translation
+    C = np.eye(4)
+    C[:3, 3] = B[:3, :3] @ design.centre() + B[:3, 3]
+    Cinv = np.eye(4)
+    Cinv[:3, 3] = -C[:3, 3]
+    groups = []
+    for k, item in enumerate(slices):
+        try:
+            P, rods, xy, sig = item
+        except (TypeError, ValueError):
+            raise InputError(f"slice {k}: expected (patient_T_slice, rods, xy_obs, sigma_xy)") from None
+        P = np.asarray(P, float)
+        rods = np.asarray(rods, int).reshape(-1)
+        xy = np.asarray(xy, float).reshape(-1, 2)
+        sig = np.broadcast_to(np.asarray(sig, float), xy.shape).astype(float)
+        if P.shape != (4, 4) or not np.all(np.isfinite(P)):
+            raise InputError(f"slice {k}: `patient_T_slice` must be a finite (4, 4) matrix")
+        if len(rods) != len(xy):
+            raise InputError(f"slice {k}: {len(rods)} rods for {len(xy)} spots")
+        if len(set(rods.tolist())) != len(rods):
+            raise InputError(f"slice {k}: a rod is matched to two spots")
+        if np.any(rods < 0) or np.any(rods >= len(design.rods)):
+            raise InputError(f"slice {k}: `rods` must index the design's {len(design.rods)} rods")
+        if not np.all(np.isfinite(xy)) or not np.all(np.isfinite(sig)) or np.any(sig <= 0):
+            raise InputError(f"slice {k}: spots must be finite and sigma finite and positive")
+        if len(rods):
+            Q = invert(P) @ C  # slice <- centred patient frame
+            groups.append((Q, adjoint(Q), design.starts[rods], design.directions[rods], xy, 1.0 / sig,
+                           -design.diameters[rods] / 2, design.lengths[rods] + design.diameters[rods] / 2,
+                           float(np.min(sig)) / 100))
+    n_spots = sum(len(g[4]) for g in groups)
+    if n_spots < 3:
+        raise InputError(f"a joint refinement needs at least 3 matched spots, got {n_spots}")
+
+    def cost_terms(Bc):
+        parts = []
+        for Q, Ad, S, Y, xy, inv_sig, lo, hi, sig_lam in groups:
+            r, J, lam, Jlam = _crossings_and_jacobian(Q @ Bc, S, Y, xy)
+            if r is None:
+                return None
+            parts.append(whitened_terms(r, J @ Ad, lam, Jlam @ Ad, inv_sig, lo, hi, sig_lam))
+        return (sum(p[0] for p in parts), sum(p[1] for p in parts), sum(p[2] for p in parts),
+                np.concatenate([p[3] for p in parts]), np.vstack([p[4] for p in parts]), [p[5] for p in parts])
+
+    Bc = Cinv @ B
+    terms = cost_terms(Bc)
+    if terms is None:
+        raise RegistrationError("a matched rod lies in a slice plane at the starting pose: no crossing")
+    Bc, terms, converged, it = levenberg_marquardt(Bc, terms, cost_terms, max_iter)
+    _, _, _, w, Jw, r = terms
+    try:
+        cov = np.linalg.inv(Jw.T @ Jw)
+    except np.linalg.LinAlgError:
+        cov = np.full((6, 6), np.inf)
+    Ad = adjoint(C)
+    cov = Ad @ cov @ Ad.T if np.all(np.isfinite(cov)) else np.full((6, 6), np.inf)
+    dof = 2 * n_spots - 6
+    chi2 = float(w @ w)
+    if scale_cov_by_residual and dof > 0:
+        cov = cov * max(1.0, chi2 / dof)
+    dist = np.concatenate([np.linalg.norm(x, axis=1) for x in r])
+    res, k = [], 0
+    for item in slices:
+        if len(np.asarray(item[1]).reshape(-1)):
+            res.append(r[k])
+            k += 1
+        else:
+            res.append(np.zeros((0, 2)))
+    return JointRefinement(C @ Bc, cov, res, w, Jw, chi2, dof, float(np.sqrt(np.mean(dist**2))), converged, it)
