@@ -167,7 +167,7 @@ def _joint_kw(kw: dict) -> dict:
     return {k: v for k, v in kw.items() if k not in ("sigma_px", "threshold", "percentile")}
 
 
-def _run_joint(args, fiducial, kw) -> "JointResult":  # noqa: F821
+def _run_joint(args, fiducial, kw):
     """All inputs as one joint registration (``--joint``)."""
     from ctbot.registration.joint import JointResult, register_joint, views_from_files
     from ctbot.registration.result import FAILED
