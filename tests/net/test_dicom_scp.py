@@ -61,7 +61,10 @@ def test_storescu_300_slices_all_stored_and_registered(server, series300):
     assert len(regs) == 300  # every slice registered (most do not cut the fiducial: failed, with a reason)
     n_ok = sum(s == "ok" for s in regs.values())
     assert n_ok >= 0.8 * n_cut and n_ok > 20
-    assert case["phase"] == "planning" and case["data"]["registration"]["n_rods"] == 6
+    reg = case["data"]["registration"]
+    # the series is registered jointly: the 24 slices that matched the most rods, all 6 rods each
+    assert case["phase"] == "planning" and reg["joint"]["status"] == "ok", reg
+    assert reg["joint"]["n_series"] == 300 and reg["joint"]["n_inputs"] == 24 and reg["n_rods"] >= 6 * 20
     kinds = [e["kind"] for e in store.events(case["id"])]
     assert kinds.count("image_received") == 300 and kinds.count("registration") == 300
     assert store.verify_audit() == (True, None)

@@ -13,6 +13,14 @@ to the active (newest open) case if it has no study yet; otherwise a new case is
 An image that arrives while its case is in ``insertion`` or ``control_scan`` is a control
 scan; otherwise a registration scan.
 
+A registration *series* (two or more slices of one Series Instance UID with at least 3
+spots each; of a longer series the ``JOINT_MAX_SLICES`` that matched the most rods) is also
+registered **jointly** once it is complete — no slice of it has arrived for ``JOINT_QUIET_S`` and none
+is waiting — (:func:`ctbot.registration.joint.register_joint`: one pose from every spot of
+every slice, slices that are off left out). An ``ok`` joint result explains more rods than
+any one slice of its series, so it becomes the registration by the rule below; its record
+in the case says ``joint`` with the slices used and those left out, with their reasons.
+
 Registration consequences, in ``setup`` / ``registration_scan`` / ``planning``:
 
 - an ``ok`` slice that is better than the case's registration (another series: the
@@ -37,12 +45,14 @@ from ctbot.transforms import as_rigid
 from ctbot.workflow.machine import TransitionError, Workflow, retry_on_conflict
 from ctbot.workflow.store import ConflictError, check_uid
 
-__all__ = ["Intake", "registration_summary", "REG_PHASES", "CONTROL_PHASES"]
+__all__ = ["Intake", "registration_summary", "REG_PHASES", "CONTROL_PHASES", "JOINT_QUIET_S"]
 
 log = logging.getLogger(__name__)
 
 REG_PHASES = ("setup", "registration_scan", "planning")
 CONTROL_PHASES = ("insertion", "control_scan")
+JOINT_QUIET_S = 1.0  # a series is complete when no slice of it came for this long and none is queued
+JOINT_MAX_SLICES = 24  # slices of one series registered jointly at most (those that matched the most rods)
 
 
 def _without_path(reason: str, path, sop_uid: str) -> str:
@@ -129,11 +139,14 @@ class Intake:
     """
 
     def __init__(self, store, design, *, register: Callable, measure: Callable, emit: Callable,
-                 on_pose_change: Callable[[str, str], None]):
+                 on_pose_change: Callable[[str, str], None], register_series: Callable | None = None):
         self.store = store
         self.workflow = Workflow(store)
         self.design = design
         self._register = register
+        self._register_series = register_series
+        self._joint_due: dict[tuple[str, str], float] = {}  # (case, series) -> when the series counts as complete
+        self._joint_lock = threading.Lock()
         self._measure = measure
         self._emit = emit
         self._on_pose_change = on_pose_change
@@ -158,6 +171,8 @@ class Intake:
         return len(todo)
 
     def close(self) -> None:
+        with self._joint_lock:
+            self._joint_due.clear()
         self._queue.put(None)
         if self._worker is not None:
             self._worker.join(timeout=10.0)
@@ -241,12 +256,49 @@ class Intake:
 
     # ------------------------------------------------------------------ the worker
 
+    def _schedule_joint(self, case_id: str, series_uid: str) -> None:
+        """(Re)start the quiet period after which series ``series_uid`` is registered jointly."""
+        if self._register_series is None:
+            return
+        key = (case_id, series_uid)
+        with self._joint_lock:
+            new = key not in self._joint_due
+            self._joint_due[key] = time.monotonic() + JOINT_QUIET_S
+        if new:
+            with self._pending_cv:
+                self._pending += 1  # wait_idle waits for the joint registration too
+            self._joint_timer(key, JOINT_QUIET_S)
+
+    def _joint_timer(self, key, delay: float) -> None:
+        t = threading.Timer(delay, self._joint_tick, args=(key,))
+        t.daemon = True
+        t.start()
+
+    def _joint_tick(self, key) -> None:
+        with self._joint_lock:
+            due = self._joint_due.get(key)
+            if due is None:  # closed meanwhile
+                with self._pending_cv:
+                    self._pending -= 1
+                    self._pending_cv.notify_all()
+                return
+            left = due - time.monotonic()
+            if left <= 0:
+                del self._joint_due[key]
+        if left > 0:
+            self._joint_timer(key, left)
+        else:
+            self._queue.put(("joint", *key))  # counted in _pending since scheduling
+
     def _work(self) -> None:
         while True:
             sop = self._queue.get()
             if sop is None:
                 return
             try:
+                if isinstance(sop, tuple):
+                    self._process_joint(*sop[1:])
+                    continue
                 self._process(sop)
             except Exception as e:  # noqa: BLE001 - keep the worker alive; the instance stays queued on disk
                 log.exception("processing instance %s failed", sop)
@@ -329,6 +381,94 @@ class Intake:
         self._emit("registration", case_id=inst["case_id"], sop_instance_uid=sop_uid, status=status,
                    applied=bool(outcome and best_i is not None), alert=bool(outcome and best_i is None),
                    seq=inst["seq"])
+        if inst["series_uid"]:
+            self._schedule_joint(inst["case_id"], inst["series_uid"])
+
+    def _process_joint(self, case_id: str, series_uid: str) -> None:
+        """Register a complete registration series jointly; apply it as a registration."""
+        case = self.store.case(case_id)
+        if case["closed"] or case["phase"] not in REG_PHASES:
+            return
+        insts = [i for i in self.store.instances(case_id)
+                 if i["series_uid"] == series_uid and i["role"] == "registration"]
+        if any(not i.get("reg_status") for i in insts):
+            return  # a slice of it is still queued: its registration schedules the joint one again
+        if len(insts) < 2:
+            return
+        # slices that can add to the pose: at least 3 spots found in one frame; of a long series
+        # (a whole volume through the fiducial), the JOINT_MAX_SLICES that matched the most rods
+        scored = []
+        for i in insts:
+            frames = (self.store.registration(i["sop_uid"]) or {}).get("frames") or []
+            spots = max((len(f.get("matches") or []) + len(f.get("unmatched_spots") or []) for f in frames), default=0)
+            if spots >= 3:
+                scored.append((max((f.get("n_rods") or 0 for f in frames), default=0), i["seq"], i))
+        scored.sort(key=lambda x: (-x[0], x[1]))
+        chosen = [x[2] for x in scored[:JOINT_MAX_SLICES]]
+        if len(chosen) < 2:
+            return
+        n_series = len(insts)
+        insts = sorted(chosen, key=lambda i: i["seq"])
+        paths = {str(self.store.instance_path(i["sop_uid"])): i["sop_uid"] for i in insts}
+
+        def where(name: str) -> dict:
+            path, _, k = name.partition("#")
+            return {"sop_instance_uid": paths.get(path, name), "frame": int(k) if k else 0}
+
+        t0 = time.perf_counter()
+        try:
+            res = self._register_series(list(paths), self.design)
+        except CtbotError as e:
+            log.warning("joint registration of series %s failed: %s", series_uid, e)
+            return
+        for x in res.get("slices_rejected") or []:
+            x["reason"] = _without_path(x.get("reason") or "", x["input"].partition("#")[0],
+                                        where(x["input"])["sop_instance_uid"])
+        joint = {"n_slices": len(res.get("slices_used") or []), "n_inputs": len(insts), "n_series": n_series,
+                 "slices_used": [where(n) for n in res.get("slices_used") or []],
+                 "slices_rejected": [{**where(x["input"]), "reason": x["reason"]} for x in res.get("slices_rejected") or []],
+                 "status": res.get("status"), "reason": res.get("reason"),
+                 "ms": round((time.perf_counter() - t0) * 1e3, 1)}
+        log.info("joint registration of series %s: %s from %d of %d slices", series_uid, res.get("status"),
+                 joint["n_slices"], len(insts))
+        if res.get("status") != "ok":
+            self.store.append_event(case_id, "joint_registration", joint, actor="registration")
+            self._emit("registration", case_id=case_id, joint=True, status=res.get("status"), applied=False)
+            return
+        # the slice shown with the registration: the one with the most matched spots
+        counts: dict[str, int] = {}
+        for m in res.get("matches") or []:
+            counts[m["input"]] = counts.get(m["input"], 0) + 1
+        shown = where(max(counts, key=counts.get)) if counts else where(res["slices_used"][0])
+        cand = registration_summary(shown["sop_instance_uid"], series_uid, shown["frame"], res)
+        cand["joint"] = joint
+        cand["series_order"] = series_order(self.store.instance_path(shown["sop_instance_uid"]))
+
+        def decide_and_store() -> str | None:
+            case = self.store.case(case_id)
+            if case["phase"] not in REG_PHASES or case["closed"]:
+                return None
+            cur = case["data"].get("registration")
+            if not _better(cand, cur):
+                self.store.append_event(case_id, "joint_registration", {**joint, "applied": False},
+                                        actor="registration")
+                return None
+            data = {"registration": cand, "registration_alert": None}
+            note = {}
+            if case["data"].get("plan"):
+                data["plan"] = None
+                note = {"plan_invalidated": True}
+            update = self.workflow.update_for(case, "registered", {"sop_instance_uid": shown["sop_instance_uid"],
+                                                                   "frame": shown["frame"], "joint": joint, **note},
+                                              actor="registration", data=data)
+            self.store.update_case(case_id, **update)
+            return f"the joint registration of its series ({joint['n_slices']} slices) replaced it"
+
+        outcome = retry_on_conflict(decide_and_store, f"joint registration of series {series_uid}")
+        if outcome:
+            self._on_pose_change(case_id, outcome)
+        self._emit("registration", case_id=case_id, sop_instance_uid=shown["sop_instance_uid"], joint=True,
+                   status="ok", applied=bool(outcome))
 
     def _process_control(self, inst: dict, path) -> None:
         case = self.store.case(inst["case_id"])

@@ -96,6 +96,10 @@ class Navigator:
     register : callable(path, design) -> list[dict], optional
         Registers a stored DICOM file, one result dict per frame (default
         :func:`ctbot.registration.api.register`).
+    register_series : callable(paths, design) -> dict, optional
+        Registers a complete series jointly, the JSON of ``ctbot register --joint``
+        (default :func:`ctbot.registration.joint.register_joint`; none when a custom
+        ``register`` is given without it).
     measure_control : callable(path, case) -> dict, optional
         Measures the needle in a control scan (default
         :func:`ctbot.workflow.control.measure_control`).
@@ -105,7 +109,7 @@ class Navigator:
 
     def __init__(self, store: CaseStore, design, *, geometry=None, robot_connect: Callable | None = None,
                  register: Callable | None = None, measure_control: Callable | None = None,
-                 robot_backoff_s: tuple[float, float] = (0.25, 5.0)):
+                 register_series: Callable | None = None, robot_backoff_s: tuple[float, float] = (0.25, 5.0)):
         from ctbot.robot import builtin_geometry
 
         self.store = store
@@ -116,7 +120,9 @@ class Navigator:
         self._llock = threading.Lock()
         self.intake = Intake(store, design, register=register or self._default_register,
                              measure=measure_control or self._default_measure, emit=self._emit,
-                             on_pose_change=self.invalidate)
+                             on_pose_change=self.invalidate,
+                             register_series=register_series if register_series is not None
+                             else (self._default_register_series if register is None else None))
         self.robot = (RobotLink(robot_connect, self._on_robot_event, on_connected=self._on_robot_connected,
                                 backoff_s=robot_backoff_s) if robot_connect else None)
         self._lock = threading.RLock()  # epochs, latch, move
@@ -211,6 +217,18 @@ class Navigator:
         res = register(path, design)
         res = res if isinstance(res, list) else [res]
         return [r.to_dict() for r in res]
+
+    @staticmethod
+    def _default_register_series(paths, design) -> dict:
+        from ctbot.registration.joint import register_joint, views_from_files
+
+        views, unreadable, timing = views_from_files(paths, design)
+        if not views:
+            return {"status": "failed", "reason": "no slice of the series could be read", "slices_used": [],
+                    "slices_rejected": unreadable}
+        d = register_joint(views, design, timing_ms=timing).to_dict()
+        d["slices_rejected"] = d["slices_rejected"] + unreadable
+        return d
 
     def _default_measure(self, path, case: dict) -> dict:
         from ctbot.workflow.control import measure_control

@@ -1,0 +1,69 @@
+"""The server registers a complete registration series jointly, and plans on the joint pose.
+
+Real DICOM files of a simulated series, a real store, the navigator's own worker and timer.
+"""
+
+import numpy as np
+
+from ctbot.workflow.navigator import Navigator
+from ctbot.workflow.store import CaseStore
+
+
+def _tre80(design, A, B):
+    pts = design.centre() + 80 * np.vstack([np.eye(3), -np.eye(3)])
+    return float(np.max(np.linalg.norm((pts @ A[:3, :3].T + A[:3, 3]) - (pts @ B[:3, :3].T + B[:3, 3]), axis=1)))
+
+
+def test_a_series_is_registered_jointly_and_planned_on(tmp_path, wf):
+    from pydicom import dcmread
+
+    from ctbot.cli.demo import SCAN
+    from ctbot.imaging.dicom_write import write_dicom
+    from ctbot.imaging.simulate import simulate_slice
+
+    store = CaseStore(tmp_path / "st")
+    sc, files = wf.series(tmp_path, 3, n=4)
+    # a fifth slice of the same series, the patient moved 0.2 mm before it
+    moved = np.array(sc["patient_T_fid"], float)
+    moved[:3, 3] += [0.2, 0.0, 0.0]
+    P = np.array(dcmread(files[-1], stop_before_pixels=True).ImagePositionPatient, float)
+    T = np.array(sc["patient_T_slice"], float)
+    T[:3, 3] = P
+    T[:3, 3] += 1.0 * T[:3, 2]
+    ct, _ = simulate_slice(sc["design"], moved, seed=9, supersample=2, patient_T_slice=T, **SCAN)
+    ds0 = dcmread(files[0], stop_before_pixels=True)
+    ct.series_uid, ct.study_uid = str(ds0.SeriesInstanceUID), str(ds0.StudyInstanceUID)
+    ct.instance_uid = "1.2.826.0.1.3680043.10.999.5"
+    write_dicom(ct, tmp_path / "moved.dcm", sidecar=False)
+    nav = Navigator(store, sc["design"]).start()
+    try:
+        insts = [wf.receive(nav, f) for f in files + [tmp_path / "moved.dcm"]]
+        assert nav.wait_idle(120)
+        cid = insts[0]["case_id"]
+        case = store.case(cid)
+        reg = case["data"]["registration"]
+        joint = reg.get("joint")
+        assert joint is not None, reg
+        assert joint["status"] == "ok" and joint["n_inputs"] == 5
+        # the moved slice is found and named by its SOP Instance UID (no server path)
+        rej = {x["sop_instance_uid"]: x["reason"] for x in joint["slices_rejected"]}
+        assert "1.2.826.0.1.3680043.10.999.5" in rej and "motion" in rej["1.2.826.0.1.3680043.10.999.5"]
+        assert all(str(tmp_path) not in r for r in rej.values())
+        singles = [store.registration(i["sop_uid"]) for i in insts]
+        best_single = max(f.get("n_rods") or 0 for r in singles for f in r["frames"])
+        assert reg["n_rods"] > best_single
+        e_joint = _tre80(sc["design"], np.array(reg["patient_T_fid"]), np.array(sc["patient_T_fid"]))
+        assert e_joint < 0.15
+        assert any(e["kind"] == "transition" and e["payload"].get("joint") for e in store.events(cid))
+        # the plan is made on the joint pose
+        e, t, _ = wf.plan_points(sc)
+        plan = nav.plan(cid, e, t)
+        assert plan["status"] == "ok"
+        assert np.allclose(store.case(cid)["data"]["registration"]["patient_T_fid"], reg["patient_T_fid"])
+        # nothing new: a second pass of the worker (a restart) changes nothing and keeps the plan
+        nav.intake._schedule_joint(cid, insts[0]["series_uid"])
+        assert nav.wait_idle(60)
+        assert store.case(cid)["data"]["plan"] is not None
+    finally:
+        nav.close()
+        store.close()
