@@ -135,6 +135,24 @@ def test_alike_fiducials_one_seen_is_ambiguous_unless_the_image_refutes_the_othe
     assert _tre80(near.union, j2.patient_T_fid, B) < 0.5
 
 
+def test_one_cube_with_its_twins_in_view_is_ambiguous_not_a_guess():
+    """A design registered alone in an image that holds three identical cubes: any of them fits."""
+    fs3 = fiducial_set_from_dict({"name": "three", "fiducials": [
+        {"design": "ctbot-facecube", "base_T_fid": _T(0, 0, 0).tolist()},
+        {"design": "ctbot-facecube", "base_T_fid": _T(55, 0, 0).tolist()},
+        {"design": "ctbot-facecube", "base_T_fid": _T(0, 55, 0).tolist()}]})
+    B = _T(-40, -40, -20, 15)
+    ct, t = simulate_slice(fs3.union, B, seed=8, shape=(400, 400))
+    assert len(t.spots) == 18
+    d = builtin_design()
+    j = register_joint([view_from_slice(ct, d, name="s0")[0]], d)
+    assert j.status == "ambiguous", (j.status, j.reason)
+    assert len(j.candidates) == 3
+    # the set itself is not: its three cubes fix the pose together
+    j3 = register_joint([view_from_slice(ct, fs3, name="s0")[0]], fs3)
+    assert j3.status == "ok" and j3.n_rods == 18 and _tre80(fs3.union, j3.patient_T_fid, B) < 0.1
+
+
 def test_joint_bad_input_is_named():
     d = builtin_design()
     with pytest.raises(InputError, match="at least one slice"):
@@ -207,3 +225,25 @@ def test_cli_joint_one_line_for_the_series_and_set_per_input(tmp_path):
     out = subprocess.run([sys.executable, "-m", "ctbot", "register", "--joint", files[0], "--fiducial",
                           str(tmp_path / "bad_set.json")], capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "design 'nope'" in out.stderr
+
+
+def test_register_gives_one_result_per_scan_a_multiframe_one_jointly(tmp_path):
+    """`ctbot.register` has one return type: a multi-frame image is one scan, registered over its
+    frames; `register_frames` gives one result per frame."""
+    from ctbot.registration import register, register_frames
+    from ctbot.registration.joint import JointResult
+
+    from ..web.test_gui_multiframe import enhanced_ct
+
+    d = builtin_design()
+    vol = simulate_series(d, n_slices=3, spacing_mm=3.0, seed=21, shape=(256, 256))
+    path = enhanced_ct([ct for ct, _ in vol], tmp_path / "mf.dcm")
+    truth = vol[0][1].patient_T_fid
+    r = register(path, d)
+    assert isinstance(r, JointResult) and r.status == "ok", r.reason
+    assert r.inputs == [f"{path}#{k}" for k in range(3)] and r.to_dict()["input"] == r.inputs
+    frames = register_frames(path, d)
+    assert len(frames) == 3 and all(not isinstance(f, JointResult) for f in frames)
+    assert _tre80(d, r.patient_T_fid, truth) < min(_tre80(d, f.patient_T_fid, truth) for f in frames if f.ok)
+    one = register(vol[1][0], d)  # a CTSlice: one result, not a list
+    assert one.status == "ok" and not isinstance(one, list)

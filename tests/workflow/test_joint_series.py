@@ -67,3 +67,46 @@ def test_a_series_is_registered_jointly_and_planned_on(tmp_path, wf):
     finally:
         nav.close()
         store.close()
+
+
+def test_a_plan_made_before_the_joint_registration_is_kept_and_the_joint_one_offered(tmp_path, wf, monkeypatch):
+    import time
+
+    from ctbot.errors import StateError
+    from ctbot.workflow import intake
+
+    monkeypatch.setattr(intake, "JOINT_QUIET_S", 2.0)  # time to plan before the series counts as complete
+    store = CaseStore(tmp_path / "st")
+    sc, files = wf.series(tmp_path, 3, n=3)
+    nav = Navigator(store, sc["design"]).start()
+    try:
+        insts = [wf.receive(nav, f) for f in files]
+        cid = insts[0]["case_id"]
+        end = time.monotonic() + 60
+        while any(not i.get("reg_status") for i in store.instances(cid)) and time.monotonic() < end:
+            time.sleep(0.05)
+        with __import__("pytest").raises(StateError, match="no registration is offered"):
+            nav.accept_registration_offer(cid)
+        single = store.case(cid)["data"]["registration"]
+        assert "joint" not in single
+        e, t, _ = wf.plan_points(sc)
+        plan = nav.plan(cid, e, t)
+        assert plan["status"] == "ok"
+        epoch = nav.confirm_epoch(cid)
+        assert nav.wait_idle(60)  # the joint registration ran meanwhile
+        case = store.case(cid)
+        # the operator's plan and its registration are untouched, confirmations still valid
+        assert case["data"]["plan"]["digest"] == plan["digest"] and case["data"]["registration"] == single
+        assert nav.confirm_epoch(cid) == epoch
+        offer = case["data"]["registration_offer"]
+        assert offer["joint"]["status"] == "ok" and offer["n_rods"] > single["n_rods"]
+        assert any(ev["kind"] == "joint_registration" and ev["payload"].get("offered") for ev in store.events(cid))
+        # accepted: the joint pose is the registration, the plan is void, confirmations too
+        nav.accept_registration_offer(cid)
+        case = store.case(cid)
+        assert case["data"]["registration"] == offer and case["data"]["plan"] is None
+        assert case["data"]["registration_offer"] is None
+        assert nav.confirm_epoch(cid) != epoch
+    finally:
+        nav.close()
+        store.close()

@@ -54,6 +54,7 @@ from ctbot.registration.result import AMBIGUOUS, FAILED, OK, QualityGate, Regist
 
 __all__ = [
     "register",
+    "register_frames",
     "register_spots",
     "register_slice",
     "make_prior",
@@ -739,29 +740,60 @@ def _check_unseen_rods(slc, design: Design, res: RegistrationResult, thr: float)
         _refuse_unseen(res, unseen, "the image shows nothing bright")
 
 
-def register(source, design: Design | str | None = None, **kwargs) -> RegistrationResult | list[RegistrationResult]:
-    """Register a DICOM file (path), a CTSlice, or a SPOTS.json path (``*.json``).
+def register(source, design: Design | str | None = None, **kwargs) -> RegistrationResult:
+    """Register a DICOM (or NRRD) file path, a CTSlice, or a SPOTS.json path (``*.json``).
 
-    A DICOM file with several frames gives a list of results, one per frame.
-    Keyword arguments as :func:`register_spots` / :func:`register_slice`.
+    Always one :class:`RegistrationResult`. A file with several frames (an Enhanced
+    multi-frame image, a volume) is one scan: it is registered jointly over its frames
+    (a :class:`~ctbot.registration.joint.JointResult`); :func:`register_frames` gives one
+    result per frame instead. Keyword arguments as :func:`register_spots` /
+    :func:`register_slice`.
     """
+    out = _register_each(source, design, kwargs, joint_frames=True)
+    return out[0]
+
+
+def register_frames(source, design: Design | str | None = None, **kwargs) -> list[RegistrationResult]:
+    """One :class:`RegistrationResult` per frame of ``source`` (as :func:`register`)."""
+    return _register_each(source, design, kwargs, joint_frames=False)
+
+
+def _register_each(source, design, kwargs: dict, *, joint_frames: bool) -> list[RegistrationResult]:
     from ctbot.imaging.slice import CTSlice
 
     if isinstance(source, CTSlice):
-        return register_slice(source, design, **kwargs)
+        return [register_slice(source, design, **kwargs)]
     path = Path(source)
     if path.suffix.lower() == ".json":
         args = load_spots_json(path)
         kwargs["sigma_px"] = merge_spot_sigma(args["sigma_px"], kwargs.get("sigma_px"))
         kwargs.pop("threshold", None)
         kwargs.pop("percentile", None)
-        return register_spots(args["rc_img"], args["pixel_spacing"], design, patient_T_slice=args["patient_T_slice"],
-                              input_name=str(path), **{k: v for k, v in kwargs.items()})
+        return [register_spots(args["rc_img"], args["pixel_spacing"], design, patient_T_slice=args["patient_T_slice"],
+                               input_name=str(path), **{k: v for k, v in kwargs.items()})]
     from ctbot.imaging.dicom import read_slices
 
     t0 = time.perf_counter()
-    slices = read_slices(path)
+    if path.suffix.lower() in (".nrrd", ".nhdr"):
+        from ctbot.imaging.nrrd import read_nrrd_slices
+
+        slices = read_nrrd_slices(path)
+    else:
+        slices = read_slices(path)
     read_ms = (time.perf_counter() - t0) * 1e3
-    out = [register_slice(s, design, timing_ms={"read": read_ms / len(slices)}, input_name=str(path), **kwargs)
-           for s in slices]
-    return out[0] if len(out) == 1 else out
+    if joint_frames and len(slices) > 1:
+        import inspect
+
+        from ctbot.registration.joint import register_joint, view_from_slice
+
+        views, detect_ms = [], 0.0
+        for k, s in enumerate(slices):
+            v, ms = view_from_slice(s, design, threshold=kwargs.get("threshold"), percentile=kwargs.get("percentile"),
+                                    name=f"{path}#{k}")
+            views.append(v)
+            detect_ms += ms
+        accepted = set(inspect.signature(register_joint).parameters)
+        return [register_joint(views, design, timing_ms={"read": read_ms, "detect": detect_ms},
+                               **{k: v for k, v in kwargs.items() if k in accepted})]
+    return [register_slice(s, design, timing_ms={"read": read_ms / len(slices)}, input_name=str(path), **kwargs)
+            for s in slices]

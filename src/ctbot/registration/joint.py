@@ -83,7 +83,7 @@ __all__ = ["View", "JointResult", "register_joint", "views_from_files", "view_fr
 
 log = logging.getLogger(__name__)
 
-SEEDS_PER_SLICE = 3  # interpretations of each (slice, fiducial) tried as starting poses
+SEEDS_PER_SLICE = 3  # interpretations of each (slice, fiducial) tried as starting poses, beyond those as good as the best
 SLICE_ALPHA = 1e-3  # false-alarm rate per registration of the slice consistency test
 SPOT_ALPHA = 1e-3  # ... and of the single-spot test
 MODEL_SIGMA_MM = 0.03  # design and geometry tolerance added to every predicted crossing
@@ -448,7 +448,12 @@ def register_joint(views, fiducial=None, *, gate: QualityGate | None = None, gat
             out = matched[key]
             if out.incomplete:
                 incomplete.append(pv.view.name)
-            for h in out.hypotheses[:SEEDS_PER_SLICE]:
+            top = out.best.n_rods if out.best is not None else 0
+            # every interpretation that explains as many rods as the best (any of them may be the
+            # winner's rival: alike fiducials, a symmetric design), and the next few
+            for i, h in enumerate(out.hypotheses):
+                if i >= SEEDS_PER_SLICE and h.n_rods < top:
+                    break
                 if h.refinement.rms_mm > gate.max_rms_mm or not np.all(np.isfinite(h.refinement.cov)):
                     continue
                 Ad = adjoint(pv.P)

@@ -24,6 +24,7 @@ point-and-click move, a plan like any other), ``POST /api/cases/{id}/draft`` (a 
 every confirmation of the case is void), ``POST /api/cases/{id}/confirm`` (``{"digest",
 "epoch"}``: the plan and the confirmation epoch the window was shown),
 ``POST /api/cases/{id}/keep-registration`` (after a failed newer registration scan),
+``POST /api/cases/{id}/registration-offer`` (use the joint registration offered while planning),
 ``POST /api/cases/{id}/event/{event}``, ``POST /api/estop``, ``POST /api/robot/release``,
 ``GET /api/instances/{uid}`` (geometry + overlay), ``GET /api/instances/{uid}/pixels``
 (float32 little-endian, rows × cols), ``WS /ws``.
@@ -235,6 +236,11 @@ def create_app(nav, *, token: str, allowed_hosts=("127.0.0.1", "localhost"), scp
     def keep_registration(case_id: str, body: KeepRegistrationBody, who: str = Depends(operator)):
         case = nav.keep_registration(check_case_id(case_id), check_uid(body.sop_instance_uid, "sop_instance_uid"),
                                      actor=who)
+        return _jsonable({"ok": True, "phase": case["phase"], "version": case["version"]})
+
+    @app.post("/api/cases/{case_id}/registration-offer")
+    def accept_registration_offer(case_id: str, who: str = Depends(operator)):
+        case = nav.accept_registration_offer(check_case_id(case_id), actor=who)
         return _jsonable({"ok": True, "phase": case["phase"], "version": case["version"]})
 
     @app.post("/api/robot/release")

@@ -19,7 +19,10 @@ registered **jointly** once it is complete — no slice of it has arrived for ``
 is waiting — (:func:`ctbot.registration.joint.register_joint`: one pose from every spot of
 every slice, slices that are off left out). An ``ok`` joint result explains more rods than
 any one slice of its series, so it becomes the registration by the rule below; its record
-in the case says ``joint`` with the slices used and those left out, with their reasons.
+in the case says ``joint`` with the slices used and those left out, with their reasons. If
+the operator has already planned on the current registration, it is not replaced behind
+their back: it is offered (``registration_offer``; accepting it,
+:meth:`~ctbot.workflow.navigator.Navigator.accept_registration_offer`, voids the plan).
 
 Registration consequences, in ``setup`` / ``registration_scan`` / ``planning``:
 
@@ -353,7 +356,7 @@ class Intake:
                     cand = registration_summary(sop_uid, inst["series_uid"], best_i, frames[best_i])
                     cand["series_order"] = order
                     if _better(cand, cur):
-                        data = {"registration": cand, "registration_alert": None}
+                        data = {"registration": cand, "registration_alert": None, "registration_offer": None}
                         note = {}
                         if case["data"].get("plan"):
                             data["plan"] = None  # the pose changed: the operator must plan (and confirm) again
@@ -453,22 +456,26 @@ class Intake:
                 self.store.append_event(case_id, "joint_registration", {**joint, "applied": False},
                                         actor="registration")
                 return None
-            data = {"registration": cand, "registration_alert": None}
-            note = {}
             if case["data"].get("plan"):
-                data["plan"] = None
-                note = {"plan_invalidated": True}
+                # the operator is planning on the current registration: it is not replaced behind
+                # their back; the joint one is offered (the GUI says so; accepting it voids the plan)
+                self.store.update_case(case_id, expected_version=case["version"],
+                                       data={"registration_offer": cand},
+                                       event=("joint_registration", {**joint, "applied": False, "offered": True},
+                                              "registration"))
+                return "offered"
+            data = {"registration": cand, "registration_alert": None, "registration_offer": None}
             update = self.workflow.update_for(case, "registered", {"sop_instance_uid": shown["sop_instance_uid"],
-                                                                   "frame": shown["frame"], "joint": joint, **note},
+                                                                   "frame": shown["frame"], "joint": joint},
                                               actor="registration", data=data)
             self.store.update_case(case_id, **update)
             return f"the joint registration of its series ({joint['n_slices']} slices) replaced it"
 
         outcome = retry_on_conflict(decide_and_store, f"joint registration of series {series_uid}")
-        if outcome:
+        if outcome and outcome != "offered":
             self._on_pose_change(case_id, outcome)
         self._emit("registration", case_id=case_id, sop_instance_uid=shown["sop_instance_uid"], joint=True,
-                   status="ok", applied=bool(outcome))
+                   status="ok", applied=bool(outcome and outcome != "offered"), offered=outcome == "offered")
 
     def _process_control(self, inst: dict, path) -> None:
         case = self.store.case(inst["case_id"])

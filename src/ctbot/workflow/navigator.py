@@ -212,11 +212,9 @@ class Navigator:
 
     @staticmethod
     def _default_register(path, design) -> list[dict]:
-        from ctbot.registration.api import register
+        from ctbot.registration.api import register_frames
 
-        res = register(path, design)
-        res = res if isinstance(res, list) else [res]
-        return [r.to_dict() for r in res]
+        return [r.to_dict() for r in register_frames(path, design)]
 
     @staticmethod
     def _default_register_series(paths, design) -> dict:
@@ -368,6 +366,26 @@ class Navigator:
                                                                      "reason": alert.get("reason")},
                                       actor=actor, data={"registration_alert": None}, expected_version=case["version"])
         self.invalidate(case_id, "the operator kept the registration after a failed newer scan", actor)
+        self._emit("phase", case_id=case_id, phase=case["phase"])
+        return case
+
+    def accept_registration_offer(self, case_id: str, *, actor: str = "operator") -> dict:
+        """Use the registration offered while the operator was planning (the joint registration
+        of the series): it becomes the case's registration and the plan made on the old one is void."""
+        case = self.store.case(check_case_id(case_id))
+        offer = case["data"].get("registration_offer")
+        if not offer:
+            raise StateError("no registration is offered in this case")
+        if case["phase"] not in ("registration_scan", "planning"):
+            raise TransitionError(f"a registration can only be changed while planning; the case is in {case['phase']!r}")
+        note = {"plan_invalidated": True} if case["data"].get("plan") else {}
+        case, _ = self.workflow.apply(case_id, "registered", {"sop_instance_uid": offer.get("sop_instance_uid"),
+                                                              "frame": offer.get("frame"), "joint": offer.get("joint"),
+                                                              "accepted_offer": True, **note},
+                                      actor=actor, data={"registration": offer, "registration_offer": None,
+                                                         "plan": None, "registration_alert": None},
+                                      expected_version=case["version"])
+        self.invalidate(case_id, "the operator chose the joint registration of the series: plan again", actor)
         self._emit("phase", case_id=case_id, phase=case["phase"])
         return case
 
