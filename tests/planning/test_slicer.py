@@ -9,8 +9,9 @@ import pytest
 
 from ctbot.errors import InputError
 from ctbot.net import igtl
-from ctbot.planning.slicer import (LPS_TO_RAS, MARKUPS_SCHEMA, igtl_messages_for_plan, plan_markups, read_itk_transform,
-                                   send_igtl, spots_markups, write_itk_transform, write_markups)
+from ctbot.net.slicer_igtl import igtl_messages_for_plan, send_igtl
+from ctbot.planning.slicer import (LPS_TO_RAS, MARKUPS_SCHEMA, plan_markups, read_itk_transform, spots_markups,
+                                   write_itk_transform, write_markups)
 from ctbot.planning.trajectory import plan_trajectory
 
 sitk = pytest.importorskip("SimpleITK")

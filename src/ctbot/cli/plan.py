@@ -86,6 +86,7 @@ def run(args) -> int:
     import numpy as np
 
     from ctbot.fiducial import load_design
+    from ctbot.net import slicer_igtl
     from ctbot.planning import slicer
     from ctbot.planning.trajectory import plan_trajectory
     from ctbot.planning.uncertainty import RobotAccuracy
@@ -166,7 +167,7 @@ def run(args) -> int:
         if not host or not port.isdigit():
             raise InputError(f"--igtl must be HOST:PORT, got {args.igtl!r}")
         try:
-            slicer.send_igtl(host, int(port), slicer.igtl_messages_for_plan(P_F, plan))
+            slicer_igtl.send_igtl(host, int(port), slicer_igtl.igtl_messages_for_plan(P_F, plan))
         except CtbotError as e:
             log.error("%s", e)
             out["igtl_error"] = str(e)

@@ -1,4 +1,4 @@
-"""3D Slicer interop: ITK transform files, Markups JSON, OpenIGTLink messages.
+"""3D Slicer interop: ITK transform files and Markups JSON (OpenIGTLink: :mod:`ctbot.net.slicer_igtl`).
 
 **ITK transform (.tfm).** ITK files are in LPS (the DICOM patient frame, which is ctbot's
 ``patient`` frame: no sign flip is needed on our side) and in the *resampling*
@@ -19,13 +19,6 @@ file holds the *inverse*, ``fid_T_patient``, as an ``AffineTransform_double_3_3`
 numbers, "selected", "locked", "visibility", "positionStatus": "defined"}]}]}``. ctbot
 writes positions in LPS (``coordinateSystem: "LPS"``), which Slicer converts on load.
 
-**OpenIGTLink.** The registration as a TRANSFORM message and the plan as a POINT
-message (entry, target), in RAS — Slicer's OpenIGTLinkIF reads them so — with the one
-conversion every ctbot edge uses (:func:`ctbot.transforms.patient_to_wire`:
-``ras_T_fid = F @ lps_T_fid``, so a model in ``fid`` coordinates under the transform node
-lands on the rods, exactly as the robot link's ``CLB_``/``TGT_`` do), over a real TCP
-socket with the project's codec (:mod:`ctbot.net.igtl`).
-
 Examples
 --------
 >>> import numpy as np, tempfile, os
@@ -40,16 +33,15 @@ from __future__ import annotations
 
 import json
 import logging
-import socket
 from pathlib import Path
 
 import numpy as np
 
 from ctbot.errors import InputError
-from ctbot.transforms import LPS_TO_RAS, as_rigid, check_point, patient_to_wire
+from ctbot.transforms import LPS_TO_RAS, as_rigid, check_point
 
 __all__ = ["MARKUPS_SCHEMA", "LPS_TO_RAS", "write_itk_transform", "read_itk_transform", "markups_document",
-           "plan_markups", "spots_markups", "write_markups", "igtl_messages_for_plan", "send_igtl"]
+           "plan_markups", "spots_markups", "write_markups"]
 
 log = logging.getLogger(__name__)
 
@@ -163,48 +155,3 @@ def write_markups(path, markups: list[dict]) -> None:
     """Write a ``.mrk.json`` file Slicer opens (drag and drop, or ``slicer.util.loadMarkups``)."""
     Path(path).write_text(json.dumps(markups_document(markups), indent=2), encoding="utf-8")
     log.info("wrote markups %s", path)
-
-
-def igtl_messages_for_plan(patient_T_fid, plan=None, *, device_prefix: str = "ctbot") -> list:
-    """OpenIGTLink messages for Slicer: the registration (TRANSFORM) and the plan (POINT), in RAS.
-
-    The TRANSFORM ``<prefix>_Registration`` carries ``patient_T_fid`` in RAS (its "to
-    parent" transform in Slicer); with a plan, TRANSFORM ``<prefix>_Guide`` carries
-    ``patient_T_guide`` and POINT ``<prefix>_Plan`` the entry and the target.
-    """
-    from ctbot.net import igtl
-
-    T = as_rigid(patient_T_fid, "patient_T_fid")
-    msgs = [igtl.TransformMessage(device_name=f"{device_prefix}_Registration", matrix=patient_to_wire(T, "RAS"))]
-    if plan is not None:
-        if np.all(np.isfinite(plan.patient_T_guide)):
-            msgs.append(igtl.TransformMessage(device_name=f"{device_prefix}_Guide",
-                                              matrix=patient_to_wire(plan.patient_T_guide, "RAS")))
-        ras = lambda p: tuple(float(v) for v in (LPS_TO_RAS[:3, :3] @ p))  # noqa: E731
-        els = [igtl.PointElement(name="entry", group="ctbot", rgba=(50, 230, 50, 255), position=ras(plan.entry_patient),
-                                 diameter=3.0, owner=f"{device_prefix}_Registration"),
-               igtl.PointElement(name="target", group="ctbot", rgba=(230, 50, 50, 255),
-                                 position=ras(plan.target_patient), diameter=3.0,
-                                 owner=f"{device_prefix}_Registration")]
-        msgs.append(igtl.PointMessage(device_name=f"{device_prefix}_Plan", points=els))
-    return msgs
-
-
-def send_igtl(host: str, port: int, messages, *, timeout_s: float = 5.0) -> int:
-    """Send OpenIGTLink messages to a server (e.g. Slicer's OpenIGTLinkIF) over TCP.
-
-    Returns the number of bytes sent. Raises :class:`~ctbot.errors.InputError` on a bad
-    port and :class:`ctbot.net.igtl.ConnectionClosed` (a ``ConnectionError``) when the
-    connection cannot be made or breaks.
-    """
-    from ctbot.net import igtl
-
-    if not (isinstance(port, int) and 0 < port < 65536):
-        raise InputError(f"`port` must be an integer in 1..65535, got {port!r}")
-    data = b"".join(igtl.encode(m) for m in messages)
-    try:
-        with socket.create_connection((host, port), timeout=timeout_s) as s:
-            s.sendall(data)
-    except OSError as e:
-        raise igtl.ConnectionClosed(f"cannot send OpenIGTLink messages to {host}:{port}: {e}") from None
-    return len(data)
