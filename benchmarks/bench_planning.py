@@ -1,6 +1,6 @@
 """Planning benchmark: control-scan tip detection accuracy and end-to-end placement error.
 
-Runs seeded end-to-end cases (ctbot.planning.simulation.run_case): simulated registration
+Runs seeded end-to-end cases (ctbot.planning.simulated_placement.run_case): simulated registration
 slice → real registration → plan → kinematic robot + drawn robot error → simulated control
 scan → needle detection → error report. Prints, per control-scan mode, the tip detection
 error (vs simulator truth), the true and reported placement errors, and how often they fall
@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from ctbot.planning.simulation import run_case
+from ctbot.planning.simulated_placement import run_case
 
 
 def main(n: int = 40) -> None:

@@ -43,7 +43,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from ctbot.cli.demo import SCAN, needle_control_slice, scene  # noqa: E402
 from ctbot.errors import CtbotError  # noqa: E402
 from ctbot.imaging.simulate import simulate_slice  # noqa: E402
-from ctbot.planning.control import NeedleNotFound, detect_needle  # noqa: E402
+from ctbot.planning.needle import NeedleNotFound, detect_needle  # noqa: E402
 from ctbot.planning.displacement import plan_displacement  # noqa: E402
 from ctbot.planning.trajectory import plan_trajectory  # noqa: E402
 from ctbot.planning.uncertainty import RobotAccuracy  # noqa: E402

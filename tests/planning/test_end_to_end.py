@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from ctbot.planning.simulation import run_case
+from ctbot.planning.simulated_placement import run_case
 
 
 @pytest.mark.slow

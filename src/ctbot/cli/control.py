@@ -39,7 +39,7 @@ def add_parser(subparsers) -> None:
 
 def run(args) -> int:
     from ctbot.imaging.dicom import read_slices
-    from ctbot.planning.control import NeedleNotFound, control_report, detect_needle
+    from ctbot.planning.needle import NeedleNotFound, control_report, detect_needle
 
     try:
         d = json.loads(Path(args.plan).read_text(encoding="utf-8"))

@@ -102,7 +102,7 @@ class Navigator:
         ``register`` is given without it).
     measure_control : callable(path, case) -> dict, optional
         Measures the needle in a control scan (default
-        :func:`ctbot.workflow.control.measure_control`).
+        :func:`ctbot.workflow.control_scan.measure_control`).
     robot_backoff_s : (first, max)
         Reconnection delays of the robot link.
     """
@@ -229,7 +229,7 @@ class Navigator:
         return d
 
     def _default_measure(self, path, case: dict) -> dict:
-        from ctbot.workflow.control import measure_control
+        from ctbot.workflow.control_scan import measure_control
 
         return measure_control(path, case, design=self.design)
 

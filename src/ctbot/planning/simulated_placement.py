@@ -13,7 +13,7 @@ One case (:func:`run_case`, seeded):
    error with the :class:`~ctbot.planning.uncertainty.RobotAccuracy` statistics — and the
    needle is rendered where it truly is, in the *true* frame.
 5. A control series (256², 0.5 mm, around the target) is simulated and the needle
-   detected (:func:`~ctbot.planning.control.detect_needle`); the report's error is compared
+   detected (:func:`~ctbot.planning.needle.detect_needle`); the report's error is compared
    with the prediction (plan error + the control measurement's own uncertainty).
 """
 
@@ -25,7 +25,7 @@ import numpy as np
 
 from ctbot.fiducial import load_design
 from ctbot.transforms import invert
-from ctbot.planning.control import NeedleNotFound, control_report, detect_needle
+from ctbot.planning.needle import NeedleNotFound, control_report, detect_needle
 from ctbot.planning.trajectory import plan_trajectory
 from ctbot.planning.uncertainty import RobotAccuracy, radial_quantile
 

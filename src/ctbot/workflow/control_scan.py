@@ -1,8 +1,8 @@
 """The control scan as the server and the GUI show it.
 
-The needle is found and measured by one mechanism, :mod:`ctbot.planning.control`
-(:func:`~ctbot.planning.control.detect_needle` and
-:func:`~ctbot.planning.control.control_report`, also behind ``ctbot control`` and the
+The needle is found and measured by one mechanism, :mod:`ctbot.planning.needle`
+(:func:`~ctbot.planning.needle.detect_needle` and
+:func:`~ctbot.planning.needle.control_report`, also behind ``ctbot control`` and the
 planning benchmark): the search stays within 10 mm of the planned trajectory, which keeps
 the fiducial's rods and other metal out; an in-plane needle gives its tip and axis, a
 series of slices across it gives its tip from the last slab that shows it, and one slice
@@ -36,7 +36,7 @@ import numpy as np
 
 from ctbot.errors import CtbotError
 from ctbot.imaging.slice import CTSlice
-from ctbot.planning.control import NeedleNotFound, control_report, detect_needle
+from ctbot.planning.needle import NeedleNotFound, control_report, detect_needle
 
 __all__ = ["measure_needle", "measure_control"]
 

@@ -1,4 +1,4 @@
-"""The server's control-scan measurement (ctbot.workflow.control: planning.control's needle
+"""The server's control-scan measurement (ctbot.workflow.control_scan: planning.needle's needle
 detection, flattened for the case record and the GUI) on simulated scans with known truth."""
 
 import numpy as np
@@ -7,7 +7,7 @@ import pytest
 from ctbot.cli.demo import control_slice_geometry
 from ctbot.errors import InputError
 from ctbot.imaging.simulate import simulate_slice
-from ctbot.workflow.control import measure_needle
+from ctbot.workflow.control_scan import measure_needle
 
 
 def _needle_scene(seed):
@@ -53,7 +53,7 @@ def test_needle_across_the_slice_gives_the_lateral_offset():
 def test_series_across_the_needle_gives_the_tip(tmp_path):
     """A series of axial slices over the tip: the tip from the last slab that shows it."""
     from ctbot.imaging.dicom_write import write_dicom
-    from ctbot.workflow.control import measure_control
+    from ctbot.workflow.control_scan import measure_control
 
     tip = np.array([5.0, 3.0, 4.2])
     entry = np.array([9.0, -1.0, -50.0])

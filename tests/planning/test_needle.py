@@ -5,7 +5,7 @@ import pytest
 
 from ctbot.errors import InputError
 from ctbot.imaging.simulate import simulate_series, simulate_slice
-from ctbot.planning.control import NeedleNotFound, control_report, detect_needle
+from ctbot.planning.needle import NeedleNotFound, control_report, detect_needle
 
 SHAPE = (256, 256)
 
