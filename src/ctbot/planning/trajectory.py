@@ -283,26 +283,26 @@ def plan_trajectory(entry_patient, target_patient, patient_T_fid, pose_cov, *, b
     X = _point(target_patient, "target_patient")
     if np.linalg.norm(X - E) < 1.0:
         raise InputError(f"entry and target must be at least 1 mm apart, got {np.linalg.norm(X - E):.3f} mm")
-    P_F = as_rigid(patient_T_fid, "patient_T_fid")
-    B_F = as_rigid(base_T_fid, "base_T_fid")
+    patient_T_fid = as_rigid(patient_T_fid, "patient_T_fid")
+    base_T_fid = as_rigid(base_T_fid, "base_T_fid")
     C = check_pose_cov(pose_cov)
-    B_P = B_F @ invert(P_F)
-    P_B = invert(B_P)
-    Eb = B_P[:3, :3] @ E + B_P[:3, 3]
-    Xb = B_P[:3, :3] @ X + B_P[:3, 3]
+    base_T_patient = base_T_fid @ invert(patient_T_fid)
+    patient_T_base = invert(base_T_patient)
+    Eb = base_T_patient[:3, :3] @ E + base_T_patient[:3, 3]
+    Xb = base_T_patient[:3, :3] @ X + base_T_patient[:3, 3]
     d_b = (Xb - Eb) / np.linalg.norm(Xb - Eb)
     d_p = (X - E) / np.linalg.norm(X - E)
-    plan = _make_plan(geometry, E, X, d_p, Eb, Xb, d_b, P_F, B_F, P_B, C, accuracy, prob)
+    plan = _make_plan(geometry, E, X, d_p, Eb, Xb, d_b, patient_T_fid, base_T_fid, patient_T_base, C, accuracy, prob)
     if not plan.ok and search_alternative:
         found = _nearest_direction(geometry, Xb, d_b) if d_b[2] > -1 else None
         if found is not None:
             d_alt_b, ang = found
-            d_alt_p = P_B[:3, :3] @ d_alt_b
+            d_alt_p = patient_T_base[:3, :3] @ d_alt_b
             L = float(np.linalg.norm(X - E))
             E_alt = X - L * d_alt_p
             E_alt_b = Xb - L * d_alt_b
-            alt = _make_plan(geometry, E_alt, X, d_alt_p, E_alt_b, Xb, d_alt_b, P_F, B_F, P_B, C, accuracy, prob,
-                             entry_check=False)
+            alt = _make_plan(geometry, E_alt, X, d_alt_p, E_alt_b, Xb, d_alt_b, patient_T_fid, base_T_fid,
+                             patient_T_base, C, accuracy, prob, entry_check=False)
             if alt.ok:
                 plan.alternative = alt
                 plan.alternative_angle_deg = ang
@@ -311,7 +311,8 @@ def plan_trajectory(entry_patient, target_patient, patient_T_fid, pose_cov, *, b
     return plan
 
 
-def _make_plan(geometry, E, X, d_p, Eb, Xb, d_b, P_F, B_F, P_B, C, accuracy, prob, entry_check=True) -> Plan:
+def _make_plan(geometry, E, X, d_p, Eb, Xb, d_b, patient_T_fid, base_T_fid, patient_T_base, C, accuracy, prob,
+               entry_check=True) -> Plan:
     from ctbot.robot.kinematics import guide_frame
 
     exit_b, t, reason = line_to_guide(geometry, Eb, d_b)
@@ -328,15 +329,15 @@ def _make_plan(geometry, E, X, d_p, Eb, Xb, d_b, P_F, B_F, P_B, C, accuracy, pro
         else:
             reason = reasons[0]
     if np.all(np.isfinite(exit_b)):
-        B_G = guide_frame(exit_b, d_b)
+        base_T_guide = guide_frame(exit_b, d_b)
     else:
-        B_G = np.full((4, 4), np.nan)
-    P_G = P_F @ invert(B_F) @ B_G
+        base_T_guide = np.full((4, 4), np.nan)
+    patient_T_guide = patient_T_fid @ invert(base_T_fid) @ base_T_guide
     # predicted error at the target
     Creg = registration_point_cov(C, X)
     Crob = robot_cov(accuracy, d_p, depth if math.isfinite(depth) else 0.0)
     S = skew(d_p)
     ang_var = float(np.trace(S @ C[:3, :3] @ S.T)) + 2 * math.radians(accuracy.angle_sigma_deg) ** 2
     err = predict_error(Creg, Crob, d_p, prob=prob, angle_var_rad2=ang_var)
-    return Plan(E, X, d_p, Eb, Xb, d_b, exit_b, B_G, P_G, depth, float(np.linalg.norm(X - E)), q,
-                reason is None, reason, None, float("nan"), err, P_F, B_F)
+    return Plan(E, X, d_p, Eb, Xb, d_b, exit_b, base_T_guide, patient_T_guide, depth, float(np.linalg.norm(X - E)), q,
+                reason is None, reason, None, float("nan"), err, patient_T_fid, base_T_fid)

@@ -739,28 +739,28 @@ def _stage(design, xy, sig, sig_gate, spot_idx, rod_idx, tol_verify, gate_sigma,
     group = np.zeros(len(spot_idx), int) if group is None else group
     m = len(design.rods)
     S, Y = design.starts, design.directions
-    T_fs, ok, per = design.solve_batch(xy[spot_idx], rod_idx)
+    fid_T_slice, ok, per = design.solve_batch(xy[spot_idx], rod_idx)
     out.n_hypotheses += int(np.sum(ok))
     src = np.repeat(np.arange(len(spot_idx)), per)[ok]
-    T_fs = T_fs[ok]
-    if len(T_fs) == 0:
+    fid_T_slice = fid_T_slice[ok]
+    if len(fid_T_slice) == 0:
         return
     # slice_T_fid for all hypotheses
-    R = T_fs[:, :3, :3]
-    t = T_fs[:, :3, 3]
-    T_sf = np.zeros_like(T_fs)
-    T_sf[:, :3, :3] = R.transpose(0, 2, 1)
-    T_sf[:, :3, 3] = -np.einsum("kji,kj->ki", R, t)
-    T_sf[:, 3, 3] = 1.0
-    pxy, lam, _ = predict_spots(design, T_sf)
+    R = fid_T_slice[:, :3, :3]
+    t = fid_T_slice[:, :3, 3]
+    slice_T_fid = np.zeros_like(fid_T_slice)
+    slice_T_fid[:, :3, :3] = R.transpose(0, 2, 1)
+    slice_T_fid[:, :3, 3] = -np.einsum("kji,kj->ki", R, t)
+    slice_T_fid[:, 3, 3] = 1.0
+    pxy, lam, _ = predict_spots(design, slice_T_fid)
     inside = np.isfinite(lam) & (lam >= -margin) & (lam <= design.lengths + margin)
     # cheap screen first: the seed rods must cross within their extents, and enough of the
     # other rods must land near some spot; the full assignment only for the survivors
     seeds = rod_idx[src]  # (H, s)
     ns = seeds.shape[1]
-    rows = np.arange(len(T_sf))[:, None]
+    rows = np.arange(len(slice_T_fid))[:, None]
     seed_in = inside[rows, seeds].all(axis=1)
-    others = np.ones((len(T_sf), m), bool)
+    others = np.ones((len(slice_T_fid), m), bool)
     others[rows, seeds] = False
     dx = pxy[:, :, None, 0] - xy[None, None, :, 0]
     dy = pxy[:, :, None, 1] - xy[None, None, :, 1]
@@ -769,7 +769,7 @@ def _stage(design, xy, sig, sig_gate, spot_idx, rod_idx, tol_verify, gate_sigma,
     if not np.any(pre):
         return
     sel = np.flatnonzero(pre)
-    T_sf, pxy, inside, src = T_sf[sel], pxy[sel], inside[sel], src[sel]
+    slice_T_fid, pxy, inside, src = slice_T_fid[sel], pxy[sel], inside[sel], src[sel]
     assign, dist = _assign_nearest(pxy, inside, xy, tol_verify)
     # the 4 seed correspondences must themselves be consistent (extents, one spot per rod)
     seed_ok = (assign[np.arange(len(assign))[:, None], rod_idx[src]] == spot_idx[src]).all(axis=1)
@@ -789,15 +789,15 @@ def _stage(design, xy, sig, sig_gate, spot_idx, rod_idx, tol_verify, gate_sigma,
         # symmetric height): a start far from every pose already found for it is refined too
         near = [S for S in seen.get(key, [])] + [x.slice_T_fid for x in hyps.get(key, [])]
         if len(near) >= _MAX_POSES_PER_ASSIGNMENT or any(
-                _pose_distance_mm(design, T_sf[h], S) < _SAME_BASIN_MM for S in near):
+                _pose_distance_mm(design, slice_T_fid[h], S) < _SAME_BASIN_MM for S in near):
             continue
-        seen.setdefault(key, []).append(T_sf[h])
+        seen.setdefault(key, []).append(slice_T_fid[h])
         g = int(g_of[h])
         if n_ref.get(g, 0) >= _MAX_REFINE:
             continue
         n_ref[g] = n_ref.get(g, 0) + 1
         t0 = time.perf_counter()
-        hyp = _refine_assignment(design, xy, sig, sig_gate, assign[h].copy(), T_sf[h], gate_sigma, margin)
+        hyp = _refine_assignment(design, xy, sig, sig_gate, assign[h].copy(), slice_T_fid[h], gate_sigma, margin)
         out.refine_s += time.perf_counter() - t0
         out.n_refined += 1
         if hyp is None:
