@@ -738,7 +738,6 @@ def _stage(design, xy, sig, sig_gate, spot_idx, rod_idx, tol_verify, gate_sigma,
     rod 4-set its own refinement budget (``_MAX_REFINE``)."""
     group = np.zeros(len(spot_idx), int) if group is None else group
     m = len(design.rods)
-    S, Y = design.starts, design.directions
     fid_T_slice, ok, per = design.solve_batch(xy[spot_idx], rod_idx)
     out.n_hypotheses += int(np.sum(ok))
     src = np.repeat(np.arange(len(spot_idx)), per)[ok]
