@@ -154,7 +154,7 @@ def _row(label: str, rows: list) -> str:
     ratio = float(np.sqrt(np.mean([r["err"] ** 2 for r in got]) / np.mean([r["pred"] ** 2 for r in got]))) if got else np.nan
     return (f"| {label} | {len(rows)} | {100.0 * len(ok) / len(rows):.0f} % | {med('err', got):.3f} | "
             f"{med('pred', got):.3f} | {ratio:.2f} | {cover:.0f} % | "
-            f"{(np.median(base) if base else float('nan')):.3f} | {med('ms', rows):.0f} |")
+            f"{f'{np.median(base):.3f}' if base else '—'} | {med('ms', rows):.0f} |")
 
 
 HEADER = ("| setting | cases | ok | TRE80 median, mm | predicted (RMS) median, mm | RMS true / predicted | "

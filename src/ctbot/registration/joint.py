@@ -87,10 +87,6 @@ SEEDS_PER_SLICE = 3  # interpretations of each (slice, fiducial) tried as starti
 SLICE_ALPHA = 1e-3  # false-alarm rate per registration of the slice consistency test
 SPOT_ALPHA = 1e-3  # ... and of the single-spot test
 MODEL_SIGMA_MM = 0.03  # design and geometry tolerance added to every predicted crossing
-#: the share of a spot's centroid error that repeats for every spot of a rod at the same
-#: angle to the slices (partial-volume and streak bias: 0.035 px RMS for ctbot-facecube's
-#: noise-free spots on the fast chain, 0.03-0.11 px on the physics chain, docs/coverage.md)
-SHARED_SIGMA_PX = 0.035
 _MAX_ROUNDS = 6  # associate - refit rounds per seed
 
 
@@ -223,8 +219,7 @@ def _prepare(v: View) -> _Prepared:
 def _refit(U, pvs, pairs, B0):
     slices = [(pv.P, r, pv.xy[s], pv.sig[s]) for pv, (r, s) in zip(pvs, pairs)]
     try:
-        return _Fit(pairs, refine_joint(U, slices, B0, shared_sigma_mm=[SHARED_SIGMA_PX * float(np.mean(pv.sp))
-                                                                      for pv in pvs]))
+        return _Fit(pairs, refine_joint(U, slices, B0))
     except (InputError, RegistrationError, np.linalg.LinAlgError):
         return None
 

@@ -583,8 +583,8 @@ class JointRefinement:
     n_iter: int
 
 
-def refine_joint(design, slices, patient_T_x0, *, max_iter: int = 30, scale_cov_by_residual: bool = True,
-                 shared_sigma_mm=None, shared_angle_deg: float = 2.0) -> JointRefinement:
+def refine_joint(design, slices, patient_T_x0, *, max_iter: int = 30,
+                 scale_cov_by_residual: bool = True) -> JointRefinement:
     """One pose from matched spots in several slices (Levenberg-Marquardt over SE(3)).
 
     Slice k has its own geometry ``patient_T_slice`` and its own spots; the rods cut it
@@ -601,16 +601,6 @@ def refine_joint(design, slices, patient_T_x0, *, max_iter: int = 30, scale_cov_
         sigma_xy (K, 2) mm)
         Slices without spots (K = 0) are allowed and ignored.
     patient_T_x0 : (4, 4) starting pose.
-    shared_sigma_mm : list of float, optional
-        Per slice, the standard deviation (mm, each slice axis) of a centroid error that
-        is *shared* by every spot of rods crossing the slices at the same angle (within
-        ``shared_angle_deg``): the same rod in parallel slices, alike rods of alike
-        fiducials. A centroid bias of partial volume or of streaks depends on that angle;
-        it does not average out over repeated spots, and a common shift is absorbed by the
-        pose where chi² cannot see it. That share of each spot's own sigma is moved from
-        the independent to the shared error: ``G (Σ_shared - Σ_own share) Gᵀ`` (G the
-        least-squares gain) is added to the covariance (after the chi² scaling), nothing
-        for a rod seen once. None: independent spots only.
 
     Raises
     ------
@@ -695,8 +685,6 @@ def refine_joint(design, slices, patient_T_x0, *, max_iter: int = 30, scale_cov_
     dof = 2 * n_spots - 6
     chi2 = float(w @ w)
     cov = N_inv * (max(1.0, chi2 / dof) if scale_cov_by_residual and dof > 0 else 1.0)
-    if shared_sigma_mm is not None and np.all(np.isfinite(N_inv)):
-        cov = cov + _shared_error_cov(groups, Bc, N_inv, Jw, shared_sigma_mm, slices, shared_angle_deg)
     Ad = adjoint(C)
     cov = Ad @ cov @ Ad.T if np.all(np.isfinite(cov)) else np.full((6, 6), np.inf)
     dist = np.concatenate([np.linalg.norm(x, axis=1) for x in r])
@@ -709,40 +697,3 @@ def refine_joint(design, slices, patient_T_x0, *, max_iter: int = 30, scale_cov_
             res.append(np.zeros((0, 2)))
     return JointRefinement(C @ Bc, cov, res, w, Jw, chi2, dof, float(np.sqrt(np.mean(dist**2))), converged, it)
 
-
-def _shared_error_cov(groups, Bc, N_inv, Jw, shared_sigma_mm, slices, angle_deg: float) -> np.ndarray:
-    """``G Σ_b Gᵀ`` of :func:`refine_joint`'s shared centroid error, centred frame."""
-    sig_b = [float(shared_sigma_mm[k]) for k, item in enumerate(slices) if len(np.asarray(item[1]).reshape(-1))]
-    dirs, scale, rows = [], [], 0
-    cols = []  # (row index of x, sigma_b / sigma_x, sigma_b / sigma_y) per spot
-    for (Q, _, _, Y, xy, inv_sig, *_), sb in zip(groups, sig_b):
-        d = Y @ (Q @ Bc)[:3, :3].T  # rod directions in the slice frame
-        d = d * np.sign(d[:, 2:3] + 1e-300)
-        for i in range(len(xy)):
-            dirs.append(d[i])
-            # the shared part is a share of each spot's own sigma (at most all of it)
-            cols.append((rows + 2 * i, min(sb * inv_sig[i, 0], 1.0), min(sb * inv_sig[i, 1], 1.0)))
-        rows += 2 * len(xy)
-    dirs = np.asarray(dirs)
-    cos_max = math.cos(math.radians(angle_deg))
-    label = -np.ones(len(dirs), int)
-    for i in range(len(dirs)):  # greedy grouping by angle
-        if label[i] < 0:
-            label[i] = i
-            same = (label < 0) & (dirs @ dirs[i] >= cos_max)
-            label[same] = i
-    G = N_inv @ Jw.T  # (6, n_rows): ξ error per whitened residual
-    out = np.zeros((6, 6))
-    for g in np.unique(label):
-        members = np.flatnonzero(label == g)
-        if len(members) < 2:
-            continue
-        for axis in (0, 1):  # a shared error along slice x, and one along y
-            v = np.zeros(6)
-            for m in members:
-                row, sx, sy = cols[m]
-                u = G[:, row + axis] * (sx if axis == 0 else sy)
-                v += u
-                out -= np.outer(u, u)  # that share is no longer independent
-            out += np.outer(v, v)
-    return out
