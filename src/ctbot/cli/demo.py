@@ -122,10 +122,12 @@ def control_slice_geometry(tip, direction, shape=SCAN["shape"], spacing=SCAN["pi
 # ---------------------------------------------------------------------------- processes
 
 
-def start_servers(store: Path, *, port: int = 0, token: str | None = None, group: ChildGroup | None = None):
+def start_servers(store: Path, *, port: int = 0, token: str | None = None, group: ChildGroup | None = None,
+                  serve_args: tuple = ()):
     """Start ``ctbot robot-sim`` and ``ctbot serve``; returns (sim, serve, info dict).
 
     Both are :class:`~ctbot.cli.procs.ChildProcess` es (of ``group`` if given): ``stop()`` them.
+    ``serve_args``: more ``ctbot serve`` options.
     """
     import secrets
 
@@ -135,7 +137,8 @@ def start_servers(store: Path, *, port: int = 0, token: str | None = None, group
     robot = f"{sim.match.group(1)}:{sim.match.group(2)}"
     env = {**os.environ, "CTBOT_TOKEN": token}
     try:
-        srv = start(["serve", "--store", str(store), "--port", str(port), "--dicom-port", "0", "--robot", robot],
+        srv = start(["serve", "--store", str(store), "--port", str(port), "--dicom-port", "0", "--robot", robot,
+                     *serve_args],
                     r"ready web=([\d.]+:\d+) dicom=([\d.]+):(\d+)", env=env)
     except BaseException:
         sim.stop()

@@ -40,6 +40,9 @@ def add_parser(sub) -> None:
                    help="frame of the robot link's transforms (default RAS, as 3D Slicer; see docs/robot-protocol.md)")
     p.add_argument("--fiducial", default=DEFAULT_DESIGN, help=f"fiducial design (built-in name or JSON; default {DEFAULT_DESIGN})")
     p.add_argument("--geometry", default=None, help="robot geometry JSON (default built-in ctbot-5dof)")
+    p.add_argument("--series-quiet-s", type=float, default=None, metavar="S",
+                   help="a registration series counts as complete, and is registered jointly, when no slice of it "
+                        "came for S seconds (default 1.0)")
     p.add_argument("--token-file", type=Path, default=None,
                    help="file holding the operator token (else $CTBOT_TOKEN, else a new one is generated)")
     p.add_argument("--allowed-host", action="append", default=None, metavar="NAME",
@@ -95,6 +98,14 @@ def run(args: argparse.Namespace) -> int:
     from ctbot.web.stack import NavigationStack
 
     log = logging.getLogger("ctbot.serve")
+    from ctbot.errors import DesignError, InputError
+    from ctbot.fiducial.fiducial_set import FiducialSet, load_fiducial
+
+    if isinstance(load_fiducial(args.fiducial), FiducialSet):
+        raise DesignError(f"{args.fiducial} is a fiducial set: ctbot serve registers one fiducial design for now; "
+                          "register a set with `ctbot register --joint IMAGE... --fiducial SET.json`")
+    if args.series_quiet_s is not None and not (0 < args.series_quiet_s <= 600):
+        raise InputError(f"--series-quiet-s must be in (0, 600] seconds, got {args.series_quiet_s}")
     design = load_design(args.fiducial)
     geometry = load_geometry(args.geometry) if args.geometry else builtin_geometry()
     token, token_src = load_token(args.token_file)
@@ -111,7 +122,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         stack = NavigationStack.open(args.store, design, geometry=geometry, robot_connect=robot_connect,
                                      scp=dict(ae_title=args.ae_title, allowed_calling_aets=allowed, host=args.host,
-                                              port=args.dicom_port))
+                                              port=args.dicom_port),
+                                     **({} if args.series_quiet_s is None else {"series_quiet_s": args.series_quiet_s}))
     except OSError as e:  # the DICOM port is taken (another ctbot serve, a PACS) or not ours to bind
         print(f"ctbot serve: error: cannot listen for DICOM on {args.host}:{args.dicom_port}: "
               f"{e.strerror or e}; choose another --dicom-port", file=sys.stderr)

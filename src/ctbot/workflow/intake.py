@@ -142,12 +142,14 @@ class Intake:
     """
 
     def __init__(self, store, design, *, register: Callable, measure: Callable, emit: Callable,
-                 on_pose_change: Callable[[str, str], None], register_series: Callable | None = None):
+                 on_pose_change: Callable[[str, str], None], register_series: Callable | None = None,
+                 series_quiet_s: float | None = None):
         self.store = store
         self.workflow = Workflow(store)
         self.design = design
         self._register = register
         self._register_series = register_series
+        self._quiet_s = series_quiet_s  # None: JOINT_QUIET_S, read when a slice is processed
         self._joint_due: dict[tuple[str, str], float] = {}  # (case, series) -> when the series counts as complete
         self._joint_lock = threading.Lock()
         self._measure = measure
@@ -264,13 +266,14 @@ class Intake:
         if self._register_series is None:
             return
         key = (case_id, series_uid)
+        quiet = JOINT_QUIET_S if self._quiet_s is None else float(self._quiet_s)
         with self._joint_lock:
             new = key not in self._joint_due
-            self._joint_due[key] = time.monotonic() + JOINT_QUIET_S
+            self._joint_due[key] = time.monotonic() + quiet
         if new:
             with self._pending_cv:
                 self._pending += 1  # wait_idle waits for the joint registration too
-            self._joint_timer(key, JOINT_QUIET_S)
+            self._joint_timer(key, quiet)
 
     def _joint_timer(self, key, delay: float) -> None:
         t = threading.Timer(delay, self._joint_tick, args=(key,))

@@ -100,6 +100,9 @@ class Navigator:
         Registers a complete series jointly, the JSON of ``ctbot register --joint``
         (default :func:`ctbot.registration.joint.register_joint`; none when a custom
         ``register`` is given without it).
+    series_quiet_s : float, optional
+        A series is complete when no slice of it came for this long (default
+        :data:`ctbot.workflow.intake.JOINT_QUIET_S`).
     measure_control : callable(path, case) -> dict, optional
         Measures the needle in a control scan (default
         :func:`ctbot.workflow.control_scan.measure_control`).
@@ -109,7 +112,8 @@ class Navigator:
 
     def __init__(self, store: CaseStore, design, *, geometry=None, robot_connect: Callable | None = None,
                  register: Callable | None = None, measure_control: Callable | None = None,
-                 register_series: Callable | None = None, robot_backoff_s: tuple[float, float] = (0.25, 5.0)):
+                 register_series: Callable | None = None, series_quiet_s: float | None = None,
+                 robot_backoff_s: tuple[float, float] = (0.25, 5.0)):
         from ctbot.robot import builtin_geometry
 
         self.store = store
@@ -122,7 +126,8 @@ class Navigator:
                              measure=measure_control or self._default_measure, emit=self._emit,
                              on_pose_change=self.invalidate,
                              register_series=register_series if register_series is not None
-                             else (self._default_register_series if register is None else None))
+                             else (self._default_register_series if register is None else None),
+                             series_quiet_s=series_quiet_s)
         self.robot = (RobotLink(robot_connect, self._on_robot_event, on_connected=self._on_robot_connected,
                                 backoff_s=robot_backoff_s) if robot_connect else None)
         self._lock = threading.RLock()  # epochs, latch, move

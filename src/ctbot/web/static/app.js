@@ -296,7 +296,14 @@ function words(reg) {
   const q = tre == null ? "" : tre < 0.5 ? "excellent" : tre < 1.0 ? "good" : tre < 1.5 ? "acceptable" : "poor";
   return [`Robot registered: ${reg.n_rods} of ${reg.rods_expected ?? "?"} rods matched, residual ${(reg.rms_residual_mm ?? 0).toFixed(3)} mm ` +
     `(${(reg.rms_residual_px ?? 0).toFixed(2)} px). Predicted error 80 mm from the fiducial: ${tre?.toFixed(2)} mm — ${q} quality. ` +
-    `From image #${instNo(reg.sop_instance_uid)}${reg.frame ? ` frame ${reg.frame}` : ""}.`, tre != null && tre < 1.5 ? "good" : "warn"];
+    (reg.joint ? jointWords(reg.joint) :
+      `From image #${instNo(reg.sop_instance_uid)}${reg.frame ? ` frame ${reg.frame}` : ""}.`), tre != null && tre < 1.5 ? "good" : "warn"];
+}
+// a registration made jointly from the slices of a series: how many, and those left out with why
+function jointWords(j) {
+  const out = (j.slices_rejected || []).map((x) => `image #${instNo(x.sop_instance_uid)}${x.frame ? ` frame ${x.frame}` : ""}: ${x.reason}`);
+  return `Joint registration of the series: ${j.n_slices} of ${j.n_inputs} slices used` +
+    (out.length ? `; left out ${out.join("; ")}` : "") + ".";
 }
 const sentence = (t) => /[.?!]$/.test(t) ? t : t + "."; // a reason ends a sentence once
 function setBox(id, text, cls) { const b = $(id); b.textContent = text; b.className = "status-box " + (cls || ""); }
@@ -377,6 +384,15 @@ function renderCase() {
       `${alert.ts ? `, ${new Date(alert.ts * 1000).toLocaleTimeString()}` : ""}): ${sentence(alert.reason || "no reason given")} ` +
       "Motion is blocked. The plan still uses the current registration above: keep it if neither the robot nor the " +
       "patient has moved, or send a new registration scan instead.";
+  }
+  // a joint registration of the series offered while the operator plans on the current one
+  const offer = data.registration_offer;
+  $("reg-offer").hidden = !offer;
+  if (offer) {
+    $("reg-offer-text").textContent = `The whole series is now registered jointly (${offer.joint.n_slices} slices, ` +
+      `predicted error 80 mm from the fiducial ${offer.predicted_tre_mm?.toFixed(2)} mm instead of ` +
+      `${reg && reg.predicted_tre_mm != null ? reg.predicted_tre_mm.toFixed(2) : "?"} mm). Your plan uses the current ` +
+      "registration and stays valid; using the joint one voids it.";
   }
   // the picks and the plan
   const un = unplanned();
@@ -931,6 +947,13 @@ $("keep-reg-btn").addEventListener("click", async () => {
   if (!al) return;
   setMsg("reg-msg", "");
   try { await api("POST", `/api/cases/${S.caseId}/keep-registration`, { sop_instance_uid: al.sop_instance_uid }); }
+  catch (e) { showErr(e, "reg-msg"); }
+  await refreshCase().catch(showErr);
+});
+$("use-offer-btn").addEventListener("click", async () => {
+  if (!(S.view && S.view.case.data.registration_offer)) return;
+  setMsg("reg-msg", "");
+  try { await api("POST", `/api/cases/${S.caseId}/registration-offer`); }
   catch (e) { showErr(e, "reg-msg"); }
   await refreshCase().catch(showErr);
 });
