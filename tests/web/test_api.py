@@ -143,9 +143,10 @@ def test_estop_needs_no_token_and_latches(servers, case):
     assert api("GET", f"/api/cases/{case}")["allowed"] == ["reset", "emergency_stop"]
     evs = api("GET", f"/api/cases/{case}/events")
     assert any(e["kind"] == "robot_status" and e["payload"]["command"] == "EMERGENCY" for e in evs)
+    reg0 = api("GET", f"/api/cases/{case}")["case"]["data"]["registration"]
     api("POST", f"/api/cases/{case}/event/reset")
-    view = api("GET", f"/api/cases/{case}")
-    assert view["case"]["phase"] == "registration_scan" and view["case"]["data"]["registration"] is None
+    view = api("GET", f"/api/cases/{case}")  # the stop destroys nothing (issue 14.10)
+    assert view["case"]["phase"] == "planning" and view["case"]["data"]["registration"] == reg0 is not None
     # nothing about the request can refuse the stop: a malformed case id is reported, the robot stopped
     for bad in ("garbage", "..%2F..%2Fx", "c20240101-000000-abcdef"):
         code, data = _req(servers["web"], "POST", f"/api/estop?case_id={bad}")
@@ -161,10 +162,13 @@ def test_websocket_needs_token_and_pushes_updates(servers):
     url = servers["web"].replace("http", "ws") + "/ws"
 
     async def go():
-        with pytest.raises((websockets.exceptions.ConnectionClosed, websockets.exceptions.InvalidStatus)):
-            async with websockets.connect(url + "?token=nope") as ws:
-                await ws.recv()
-        async with websockets.connect(url + f"?token={servers['token']}") as ws:
+        with pytest.raises(websockets.exceptions.ConnectionClosed) as closed:
+            async with websockets.connect(url) as ws:
+                await ws.send(json.dumps({"type": "auth", "token": "nope-nope-nope-nope"}))
+                await asyncio.wait_for(ws.recv(), 10)
+        assert closed.value.rcvd.code == 1008 and closed.value.rcvd.reason == "operator token wrong"
+        async with websockets.connect(url) as ws:
+            await ws.send(json.dumps({"type": "auth", "token": servers["token"]}))
             hello = json.loads(await asyncio.wait_for(ws.recv(), 5))
             assert hello["type"] == "hello"
             await asyncio.to_thread(_req, servers["web"], "POST", "/api/cases", {"label": "ws"}, servers["token"])

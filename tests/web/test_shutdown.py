@@ -6,6 +6,7 @@
 - :class:`ctbot.cli.procs.ChildProcess` leaves no child behind when one fails to start.
 """
 
+import json
 import os
 import queue
 import re
@@ -175,7 +176,8 @@ def test_serve_exits_on_sigterm_with_a_websocket_and_an_association_open(tmp_pat
     dicom = (m.group(3), int(m.group(4)))
     ae = AE(ae_title="SCANNER")
     ae.add_requested_context("1.2.840.10008.1.1")
-    with connect(f"ws://{web[0]}:{web[1]}/ws?token={TOKEN}", open_timeout=10) as ws:
+    with connect(f"ws://{web[0]}:{web[1]}/ws", open_timeout=10) as ws:
+        ws.send(json.dumps({"type": "auth", "token": TOKEN}))
         assert '"hello"' in ws.recv(timeout=10)
         assoc = ae.associate(*dicom, ae_title="CTBOT")
         assert assoc.is_established

@@ -247,7 +247,7 @@ def test_an_estop_from_another_window_or_with_a_bad_case_id_stops_the_moving_cas
     t.join(10)
     assert not fut.result(10)["ok"]
     assert out["cases"] == {other: "emergency_stop", cid: "emergency_stop"}
-    assert nav.store.case(cid)["phase"] == "emergency_stop"  # not back to planning: a new scan is required
+    assert nav.store.case(cid)["phase"] == "emergency_stop"  # not back to planning until the operator resets
     # a malformed and an unknown case id: the stop is sent and acknowledged, the id problem reported
     nav.operator_event(cid, "reset")
     for bad in ("../../etc", "c20240101-000000-abcdef"):
@@ -262,7 +262,7 @@ def test_release_is_refused_during_an_emergency_stop_and_voids_every_confirmatio
 
     nav.emergency_stop(cid)
     with pytest.raises(StateError, match="is in emergency stop: Reset it"):
-        nav.release_robot(case_id=cid)  # there the release is the case's reset (a new scan is required)
+        nav.release_robot(case_id=cid)  # there the release is the case's reset
     nav.operator_event(cid, "reset")
     with pytest.raises(NotFoundError):
         nav.release_robot(case_id="c20240101-000000-abcdef")  # an unknown case: refused, nothing sent
@@ -278,3 +278,40 @@ def test_release_is_refused_during_an_emergency_stop_and_voids_every_confirmatio
     # the joints shown are what the robot said last on this link, not a stale moving sample
     st = nav.robot_status()
     assert st["joints"] is None or st["joints"]["moving"] is False
+
+
+def test_an_estop_mid_move_keeps_the_registration_and_plan_and_voids_only_the_confirmation(rig):
+    """Issue 14.10: the stop destroys no data. After the stop and the operator's Reset the case
+    is back in planning with the same registration, plan and record; the confirmation given
+    before the stop is refused; a new confirmation of that same plan moves the robot."""
+    from ctbot.errors import StateError
+
+    nav, proxy, cid, plan = rig
+    reg0 = nav.store.case(cid)["data"]["registration"]
+    events0 = nav.store.events(cid)
+    proxy.pause_on = lambda m: isinstance(m, StringMessage) and m.text == "TARGETING"
+    epoch0 = nav.confirm_epoch(cid)
+    fut = nav.confirm_move(cid, plan["digest"], epoch0)
+    assert proxy.paused.wait(5)
+    t, out = _estop_in_thread(nav, cid)
+    _wait(lambda: proxy.index_of("EMERGENCY") is not None, what="EMERGENCY on the wire")
+    proxy.resume()
+    t.join(10)
+    assert not fut.result(10)["ok"] and out["phase"] == "emergency_stop"
+    proxy.pause_on = None
+    nav.operator_event(cid, "reset")
+    case = nav.store.case(cid)
+    assert case["phase"] == "planning"
+    assert case["data"]["registration"] == reg0
+    assert case["data"]["plan"]["digest"] == plan["digest"]
+    events = nav.store.events(cid)
+    assert len(events) > len(events0) and events[:len(events0)] == events0  # the record only grows
+    assert nav.store.verify_audit() == (True, None)
+    # the confirmation of before the stop is void; the same plan, confirmed again, moves
+    with pytest.raises(StateError):
+        nav.confirm_move(cid, plan["digest"], epoch0)
+    assert nav.store.case(cid)["phase"] == "planning"
+    _wait(lambda: nav.motion_view(nav.store.case(cid))["confirmable"], what="the plan confirmable again")
+    res = nav.confirm_move(cid, plan["digest"], nav.confirm_epoch(cid)).result(30)
+    assert res["ok"], res
+    assert nav.store.case(cid)["phase"] == "insertion"

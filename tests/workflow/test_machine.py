@@ -24,9 +24,15 @@ def test_emergency_stop_from_every_phase(phase):
     assert "emergency_stop" in allowed_events(phase)
 
 
-def test_after_emergency_only_reset_leads_back_to_a_new_registration():
+def test_after_emergency_only_reset_leads_back_and_keeps_the_registration():
+    """Issue 14.10: reset goes back to planning (the registration kept), to registration_scan
+    only for a case that has no registration to plan on."""
     assert allowed_events("emergency_stop") == ["reset", "emergency_stop"]
-    assert next_phase("emergency_stop", "reset") == "registration_scan"
+    assert next_phase("emergency_stop", "reset") == "planning"
+    stopped = {"id": "c1", "phase": "emergency_stop", "version": 3, "closed": False}
+    assert Workflow.update_for({**stopped, "data": {"registration": {"status": "ok"}}}, "reset")["phase"] == "planning"
+    assert Workflow.update_for({**stopped, "data": {"registration": None}}, "reset")["phase"] == "registration_scan"
+    assert Workflow.update_for({**stopped, "data": {}}, "reset")["phase"] == "registration_scan"
     with pytest.raises(TransitionError, match="not allowed in phase 'emergency_stop'"):
         next_phase("emergency_stop", "confirm_move")
 

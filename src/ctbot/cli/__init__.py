@@ -17,7 +17,7 @@ from ctbot.errors import CtbotError
 
 # Sub-command modules, in the order --help lists them. A module that is missing
 # (a later issue not landed yet) is simply not offered.
-_COMMANDS = ["simulate", "register", "design", "robot", "plan", "control", "serve", "demo"]
+_COMMANDS = ["simulate", "register", "design", "robot", "plan", "control", "serve", "estop", "demo"]
 
 
 def build_parser() -> argparse.ArgumentParser:

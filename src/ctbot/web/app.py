@@ -5,11 +5,19 @@ Security by default (see ``docs/server.md``):
 - ``ctbot serve`` binds 127.0.0.1 unless told otherwise; the ``Host`` header must name
   an allowed host (protection against DNS rebinding from a web page);
 - every ``/api`` request except ``GET /api/health`` and ``POST /api/estop`` needs the
-  operator token (``Authorization: Bearer <token>`` or ``X-Ctbot-Token``; the WebSocket
-  takes ``?token=``), compared in constant time. The token is not a cookie, so another
-  site's page cannot make the browser send it (no CSRF);
+  operator token (``Authorization: Bearer <token>`` or ``X-Ctbot-Token``), compared in
+  constant time; so does the API description ``GET /api/openapi.json`` (``/docs`` and
+  ``/redoc`` are not served). The token is not a cookie, so another site's page cannot make
+  the browser send it (no CSRF);
+- the WebSocket ``/ws`` is authenticated by its first message, ``{"type": "auth", "token":
+  ...}`` (never the URL, which browsers print in their error messages); a socket that has
+  not authenticated within :data:`WS_AUTH_TIMEOUT_S`, sends a wrong token or puts one in the
+  URL is closed with 1008 (policy violation) and the reason;
 - the emergency stop needs no token: it can only stop the robot, and nothing may stand
-  between an operator and stopping it. It is logged with the client's address;
+  between an operator and stopping it. It is logged with the client's address. It cannot
+  be forged by another site's page (:func:`estop_refusal`: a browser's request must be
+  same-origin and carry ``X-Ctbot-Estop: 1``, which no cross-origin page can send without
+  a CORS preflight, and the server grants none). See ``docs/safety.md`` (H29);
 - images are addressed by SOP Instance UID (validated as a DICOM UID) and read from the
   path the store recorded, checked to lie inside the case store: no request names a file;
 - request bodies are validated (pydantic) and ctbot errors become JSON
@@ -50,11 +58,68 @@ from ctbot.transforms import check_point
 from ctbot.errors import CtbotError, InputError, NotFoundError, RobotFault, StateError, UnreachableError
 from ctbot.workflow.store import check_case_id, check_uid
 
-__all__ = ["create_app", "STATIC_DIR"]
+__all__ = ["create_app", "estop_refusal", "STATIC_DIR", "ESTOP_HEADER", "WS_AUTH_TIMEOUT_S", "WS_POLICY_VIOLATION"]
 
 log = logging.getLogger(__name__)
 
 STATIC_DIR = Path(__file__).parent / "static"
+
+#: the header a browser page must send with ``POST /api/estop`` (value ``1``): a custom header
+#: makes a cross-origin request "non-simple", so the browser asks first (CORS preflight), and
+#: the server never says yes
+ESTOP_HEADER = "X-Ctbot-Estop"
+#: seconds a WebSocket may stay open without its ``auth`` message
+WS_AUTH_TIMEOUT_S = 5.0
+#: RFC 6455 close code for an unauthenticated or misbehaving socket
+WS_POLICY_VIOLATION = 1008
+
+#: request headers only browsers send: a request with one of them is held to the browser rules
+_BROWSER_HEADERS = ("origin", "referer", "sec-fetch-site", "sec-fetch-mode")
+
+
+def estop_refusal(headers, scheme: str) -> str | None:
+    """Why an unauthenticated ``POST /api/estop`` looks forged by another site's page, or None to stop.
+
+    The rule (threat model in ``docs/safety.md``, H29): a request that carries none of the
+    headers browsers add (``Origin``, ``Referer``, ``Sec-Fetch-*``) and no browser
+    ``User-Agent`` comes from a program (``ctbot estop``, a foot-switch script, ``curl``)
+    and stops the robot, whatever else it carries. A browser's request stops it only if it
+    is same-origin (``Origin`` equal to ``scheme://Host``, ``Sec-Fetch-Site`` ``same-origin``
+    when sent) and carries ``X-Ctbot-Estop: 1``.
+
+    Parameters
+    ----------
+    headers : mapping
+        The request headers (case-insensitive keys, as Starlette's).
+    scheme : str
+        ``"http"`` or ``"https"``: the scheme the request came in on.
+
+    Examples
+    --------
+    >>> estop_refusal({}, "http") is None
+    True
+    >>> estop_refusal({"host": "127.0.0.1:8000", "origin": "http://127.0.0.1:8000",
+    ...                "x-ctbot-estop": "1"}, "http") is None
+    True
+    >>> estop_refusal({"host": "127.0.0.1:8000", "origin": "http://evil.example"}, "http")
+    "a cross-origin emergency stop (from 'http://evil.example') is refused: another site's page cannot stop the robot"
+    """
+    h = {k.lower(): v for k, v in headers.items()}
+    browser = any(k in h for k in _BROWSER_HEADERS) or h.get("user-agent", "").startswith("Mozilla/")
+    if not browser:
+        return None
+    origin = h.get("origin")
+    own = f"{scheme}://{h.get('host', '')}"
+    if origin is not None and origin != own:
+        return (f"a cross-origin emergency stop (from {origin[:100]!r}) is refused: another site's page cannot "
+                "stop the robot")
+    site = h.get("sec-fetch-site")
+    if site is not None and site not in ("same-origin", "none"):
+        return f"an emergency stop sent by a {site[:20]} page is refused: use ctbot's own window"
+    if h.get(ESTOP_HEADER.lower()) != "1":
+        return (f"an emergency stop from a browser needs the header {ESTOP_HEADER}: 1 (ctbot's own window sends it; "
+                "a program without browser headers needs nothing)")
+    return None
 
 
 def _jsonable(o: Any) -> Any:
@@ -121,7 +186,8 @@ def create_app(nav, *, token: str, allowed_hosts=("127.0.0.1", "localhost"), scp
     """
     if not isinstance(token, str) or len(token) < 16:
         raise InputError("the operator token must be a string of at least 16 characters")
-    app = FastAPI(title="ctbot navigation", version="1", docs_url=None, redoc_url=None, openapi_url="/api/openapi.json")
+    # the API description is served to the operator only (with the token, below); no /docs or /redoc pages
+    app = FastAPI(title="ctbot navigation", version="1", docs_url=None, redoc_url=None, openapi_url=None)
     app.add_middleware(TrustedHostMiddleware, allowed_hosts=list(allowed_hosts))
     app.state.nav = nav
 
@@ -147,12 +213,17 @@ def create_app(nav, *, token: str, allowed_hosts=("127.0.0.1", "localhost"), scp
 
     # ------------------------------------------------------------------ auth
 
+    def token_ok(given) -> bool:
+        return isinstance(given, str) and bool(given) and secrets.compare_digest(given.encode(), token.encode())
+
+    def given_token(authorization: str | None, x_ctbot_token: str | None) -> str | None:
+        if authorization and authorization.lower().startswith("bearer "):
+            return authorization[7:].strip()
+        return x_ctbot_token
+
     def operator(request: Request, authorization: str | None = Header(default=None),
                  x_ctbot_token: str | None = Header(default=None)) -> str:
-        given = x_ctbot_token
-        if authorization and authorization.lower().startswith("bearer "):
-            given = authorization[7:].strip()
-        if not given or not secrets.compare_digest(given.encode(), token.encode()):
+        if not token_ok(given_token(authorization, x_ctbot_token)):
             raise HTTPException(status_code=401, detail="operator token missing or wrong",
                                 headers={"WWW-Authenticate": "Bearer"})
         host = request.client.host if request.client else "?"
@@ -180,6 +251,10 @@ def create_app(nav, *, token: str, allowed_hosts=("127.0.0.1", "localhost"), scp
     @app.get("/api/health")
     def health():
         return {"ok": True}
+
+    @app.get("/api/openapi.json", include_in_schema=False)
+    def openapi(who: str = Depends(operator)):
+        return app.openapi()
 
     @app.get("/api/status")
     def status(who: str = Depends(operator)):
@@ -249,9 +324,16 @@ def create_app(nav, *, token: str, allowed_hosts=("127.0.0.1", "localhost"), scp
         return _jsonable({"ok": True, "phase": case["phase"], "version": case["version"]})
 
     @app.post("/api/estop")
-    def estop(request: Request, case_id: str | None = Query(default=None)):
-        # nothing about the request may prevent the stop: a bad case id is reported in the answer, not refused
+    def estop(request: Request, case_id: str | None = Query(default=None),
+              authorization: str | None = Header(default=None), x_ctbot_token: str | None = Header(default=None)):
+        # nothing about the operator's request may prevent the stop: a bad case id is reported in the answer,
+        # not refused; only a request forged by another site's page is (the operator's token always stops)
         host = request.client.host if request.client else "?"
+        if not token_ok(given_token(authorization, x_ctbot_token)):
+            why = estop_refusal(request.headers, request.url.scheme)
+            if why is not None:
+                log.warning("emergency stop from %s refused: %s", host, why)
+                return JSONResponse({"error": why, "kind": "ForgedRequest"}, status_code=403)
         return _jsonable(nav.emergency_stop(case_id or None, actor=f"estop@{host}"))
 
     @app.get("/api/instances/{sop_uid}")
@@ -290,12 +372,42 @@ def create_app(nav, *, token: str, allowed_hosts=("127.0.0.1", "localhost"), scp
 
     # ------------------------------------------------------------------ live updates
 
-    @app.websocket("/ws")
-    async def ws(websocket: WebSocket, token_q: str | None = Query(default=None, alias="token")):
-        if not token_q or not secrets.compare_digest(token_q.encode(), token.encode()):
-            await websocket.close(code=4401)
-            return
+    async def ws_authenticate(websocket: WebSocket) -> bool:
+        """Accept, then wait for ``{"type": "auth", "token": ...}``; close 1008 with the reason otherwise."""
         await websocket.accept()
+        why = None
+        if "token" in websocket.query_params:
+            why = "the token does not go in the URL: send {\"type\": \"auth\", \"token\": ...} as the first message"
+        else:
+            try:
+                first = await asyncio.wait_for(websocket.receive_text(), timeout=app.state.ws_auth_timeout_s)
+                msg = json.loads(first)
+            except asyncio.TimeoutError:
+                why = f"not authenticated within {app.state.ws_auth_timeout_s:g} s"
+            except (ValueError, KeyError):  # not JSON; a binary frame
+                msg = None
+            except (WebSocketDisconnect, RuntimeError):
+                return False
+            if why is None and not (isinstance(msg, dict) and msg.get("type") == "auth"):
+                why = "the first message must be {\"type\": \"auth\", \"token\": ...}"
+            elif why is None and not token_ok(msg.get("token")):
+                why = "operator token wrong"
+        if why is None:
+            return True
+        host = websocket.client.host if websocket.client else "?"
+        log.warning("WebSocket from %s refused: %s", host, why)
+        try:
+            await websocket.close(code=WS_POLICY_VIOLATION, reason=why)
+        except RuntimeError:  # the client went first
+            pass
+        return False
+
+    app.state.ws_auth_timeout_s = WS_AUTH_TIMEOUT_S
+
+    @app.websocket("/ws")
+    async def ws(websocket: WebSocket):
+        if not await ws_authenticate(websocket):
+            return
         loop = asyncio.get_running_loop()
         q: asyncio.Queue = asyncio.Queue(maxsize=1000)
 

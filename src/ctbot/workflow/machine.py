@@ -17,9 +17,12 @@ Rules that matter for safety:
 
 - ``confirm_move`` (planning → positioning) is the only way to start a motion; it needs
   an operator (the web API checks the token) and a plan that is reachable.
-- After ``emergency_stop`` the only way out is ``reset`` by an operator, which leads to
-  ``registration_scan``: the fiducial may have moved, so a new registration scan is
-  required before planning again.
+- After ``emergency_stop`` the only way out is ``reset`` by an operator (it releases the
+  robot). The stop destroys nothing: ``reset`` leads back to ``planning`` with the
+  registration, the plan and the record as they were (to ``registration_scan`` when the
+  case has no registration yet); what the stop voids is every confirmation, so a plan must
+  be confirmed again before the robot moves. A newer registration scan still replaces the
+  pose as in planning, should the operator suspect the fiducial moved.
 - A restart never re-sends a motion: a case found in ``positioning`` stays there and the
   operator sees that the move's outcome is unknown (see ``docs/server.md``).
 
@@ -70,7 +73,7 @@ TRANSITIONS: dict[tuple[str, str], str] = {
     ("control_scan", "control_measured"): "control_scan",
     ("control_scan", "accept"): "done",
     ("control_scan", "replan"): "planning",
-    ("emergency_stop", "reset"): "registration_scan",
+    ("emergency_stop", "reset"): "planning",  # registration_scan when the case has no registration (update_for)
 }
 for _p in PHASES:
     TRANSITIONS[(_p, "emergency_stop")] = "emergency_stop"
@@ -156,6 +159,8 @@ class Workflow:
         if case["closed"] and event != "emergency_stop":
             raise TransitionError(f"case {case['id']} is closed; it accepts no event but emergency_stop")
         to = next_phase(case["phase"], event)
+        if event == "reset" and not (case.get("data") or {}).get("registration"):
+            to = "registration_scan"  # a stop before any registration: nothing to plan on yet
         ev_payload = {"event": event, "from": case["phase"], "to": to, **(payload or {})}
         return dict(expected_version=case["version"] if expected_version is None else expected_version, phase=to,
                     data=data, closed=True if event == "close" else None, event=("transition", ev_payload, actor))

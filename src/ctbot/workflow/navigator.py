@@ -728,7 +728,7 @@ class Navigator:
         """The operator releases a latched stop: START_UP, logged. The only path that sends it after a stop.
 
         Refused while a move runs, and while a case is in ``emergency_stop`` (there the
-        release is the case's ``reset``, which also requires a new registration scan).
+        release is the case's ``reset``, which voids every confirmation and keeps the case's data).
         Every confirmation of every open case is void afterwards: the robot starts afresh.
         """
         if self._move_future is not None and not self._move_future.done():
@@ -740,7 +740,7 @@ class Navigator:
         stopped = [c["id"] for c in self.store.cases() if not c["closed"] and c["phase"] == "emergency_stop"]
         if not _reset and stopped:
             raise StateError(f"case {stopped[0]} is in emergency stop: Reset it to release the robot "
-                             "(a new registration scan is then required)")
+                             "(its registration and plan are kept; the plan must be confirmed again)")
         case_id = case_id or (self.active_case() or {}).get("id")
         out: dict[str, Any] = {"case_id": case_id}
         if self.robot is not None:
@@ -766,7 +766,8 @@ class Navigator:
         """Apply a plain operator event (begin_scan, cancel, begin_control, accept, replan, reset, close).
 
         ``reset`` (after an emergency stop) first releases the robot (:meth:`release_robot`):
-        if that fails nothing changes.
+        if that fails nothing changes. It keeps the registration, the plan and any registration
+        alert; every confirmation is void (the plan must be confirmed again).
         """
         if event not in ("begin_scan", "cancel", "begin_control", "accept", "replan", "reset", "close"):
             raise InputError(f"event {event!r} cannot be sent this way; use the dedicated endpoint")
@@ -776,7 +777,6 @@ class Navigator:
             if case["phase"] != "emergency_stop":
                 raise TransitionError(f"reset is for a case in emergency_stop; the case is in {case['phase']!r}")
             self.release_robot(actor=actor, case_id=case_id, _reset=True)
-            data = {"registration": None, "plan": None, "registration_alert": None}  # a new scan is required
         if event == "replan":
             data = {"plan": None}
         if event == "cancel" and self.robot is not None and self.robot.connected:

@@ -459,7 +459,7 @@ function paintRobot() {
     setBox("robot-status", (st.estop_unacknowledged
       ? "EMERGENCY STOP pressed, NOT ACKNOWLEDGED by the robot: use the hardware stop. It is sent again first when the link is back."
       : "EMERGENCY STOP: robot halted and latched" + (S.estopMsg || "") + ".") +
-      " Check the patient; Reset requires a new registration scan." +
+      " Check the patient; Reset releases the robot and keeps the registration and the plan, which must be confirmed again." +
       (down ? ` The robot link is lost: its state is unknown (reconnecting${attempts}).` : ""), "bad");
   } else if (st.configured === false) setBox("robot-status", "No robot is configured on this server (planning only).", "");
   else if (down) {
@@ -672,13 +672,16 @@ function renderRobot(r) {
 
 function connectWs() {
   const proto = location.protocol === "https:" ? "wss" : "ws";
-  const ws = new WebSocket(`${proto}://${location.host}/ws?token=${encodeURIComponent(S.token)}`);
+  // the token goes in the first message, never in the URL (browsers print URLs in their error messages)
+  const ws = new WebSocket(`${proto}://${location.host}/ws`);
   S.ws = ws;
-  ws.onopen = () => { S.wsOpen = true; document.body.dataset.ws = "open"; renderCase(); scheduleRefresh(); }; // whatever was missed meanwhile
+  ws.onopen = () => ws.send(JSON.stringify({ type: "auth", token: S.token }));
   ws.onclose = () => { S.wsOpen = false; document.body.dataset.ws = "closed"; renderCase(); setTimeout(connectWs, 1000); };
   ws.onmessage = (m) => {
     const msg = JSON.parse(m.data);
-    if (msg.type === "hello") { renderRobot(msg.robot); return; }
+    if (msg.type === "hello") { // authenticated: live from here on; reload whatever was missed meanwhile
+      S.wsOpen = true; document.body.dataset.ws = "open"; renderRobot(msg.robot); scheduleRefresh(); return;
+    }
     if (msg.type === "robot") { renderRobot(msg); return; }
     if (msg.type === "case" && !S.caseId) S.caseId = msg.case_id;
     if (msg.case_id && msg.case_id !== S.caseId && msg.type !== "case") return;
@@ -952,7 +955,8 @@ for (const [btn, ev] of [["needle-in-btn", "begin_control"], ["accept-btn", "acc
 $("estop").addEventListener("click", async () => {
   // no confirmation, no token needed, never disabled: stop first, explain after
   try {
-    const r = await fetch(`/api/estop${S.caseId ? `?case_id=${S.caseId}` : ""}`, { method: "POST", headers: S.token ? { "Authorization": "Bearer " + S.token } : {} });
+    // X-Ctbot-Estop: what another site's page cannot send (docs/safety.md, H29); the token is not needed
+    const r = await fetch(`/api/estop${S.caseId ? `?case_id=${S.caseId}` : ""}`, { method: "POST", headers: { "X-Ctbot-Estop": "1", ...(S.token ? { "Authorization": "Bearer " + S.token } : {}) } });
     const d = await r.json();
     S.estopMsg = d.robot ? ` (robot answered: ${d.robot.status})` : d.robot_error ? ` — THE ROBOT DID NOT ANSWER: ${d.robot_error}; use the hardware stop` : "";
     setBox("robot-status", "EMERGENCY STOP sent" + S.estopMsg, "bad");
