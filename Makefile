@@ -5,7 +5,7 @@ SHELL := /bin/bash
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
-APT_PACKAGES := python3-venv python3-dev dcmtk dicom3tools chromium chromium-driver g++ libopenigtlink-dev
+APT_PACKAGES := python3-venv python3-dev dcmtk dicom3tools chromium chromium-driver g++ libopenigtlink-dev openssl
 STAMP := $(VENV)/.ctbot-setup
 
 .PHONY: setup demo test bench clean apt

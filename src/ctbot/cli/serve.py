@@ -11,6 +11,11 @@ Once listening it prints, on stdout::
     ctbot serve ready web=127.0.0.1:8000 dicom=127.0.0.1:11112 store=/path
 
 (the last line is for scripts: ``--port 0`` / ``--dicom-port 0`` pick free ports).
+
+TLS (plain is the default): ``--tls-cert/--tls-key`` serve the GUI and API over HTTPS
+(``https://`` and ``wss://``); ``--dicom-tls-cert/--dicom-tls-key`` serve DICOM over TLS on
+the DICOM port (plain-TCP peers are refused there), ``--dicom-tls-ca`` also requires each
+scanner to present a certificate signed by that CA. PEM files; keys unencrypted.
 """
 
 from __future__ import annotations
@@ -44,6 +49,15 @@ def add_parser(sub) -> None:
                    help="file holding the operator token (else $CTBOT_TOKEN, else a new one is generated)")
     p.add_argument("--allowed-host", action="append", default=None, metavar="NAME",
                    help="extra Host header value accepted by the web server (e.g. the machine's name)")
+    p.add_argument("--tls-cert", type=Path, default=None, metavar="CERT.pem",
+                   help="serve the GUI/API over HTTPS with this certificate (PEM, chain after the leaf)")
+    p.add_argument("--tls-key", type=Path, default=None, metavar="KEY.pem", help="the private key of --tls-cert")
+    p.add_argument("--dicom-tls-cert", type=Path, default=None, metavar="CERT.pem",
+                   help="serve DICOM over TLS (PS3.15 Annex B) with this certificate; plain-TCP peers are refused")
+    p.add_argument("--dicom-tls-key", type=Path, default=None, metavar="KEY.pem",
+                   help="the private key of --dicom-tls-cert")
+    p.add_argument("--dicom-tls-ca", type=Path, default=None, metavar="CA.pem",
+                   help="require DICOM peers to present a certificate signed by this CA (mutual TLS)")
     p.set_defaults(func=run)
 
 
@@ -89,7 +103,9 @@ def run(args: argparse.Namespace) -> int:
 
     import uvicorn
 
+    from ctbot.errors import InputError
     from ctbot.fiducial import load_design
+    from ctbot.net.tls import server_context
     from ctbot.robot import builtin_geometry, load_geometry
     from ctbot.web.app import create_app
     from ctbot.web.stack import NavigationStack
@@ -108,10 +124,19 @@ def run(args: argparse.Namespace) -> int:
             return await RobotClient.connect(rhost, rport, connect_timeout_s=3.0, wire_frame=args.robot_wire_frame)
 
     allowed = args.allow_aet or ["SCANNER"]
+    # TLS files are checked before anything listens: a bad file is one line and exit 2
+    if args.tls_cert is not None or args.tls_key is not None:
+        server_context(args.tls_cert, args.tls_key, flag="--tls")
+    dicom_tls = None
+    if args.dicom_tls_cert is not None or args.dicom_tls_key is not None or args.dicom_tls_ca is not None:
+        if args.dicom_tls_cert is None:
+            raise InputError("--dicom-tls-ca needs --dicom-tls-cert and --dicom-tls-key")
+        dicom_tls = server_context(args.dicom_tls_cert, args.dicom_tls_key, args.dicom_tls_ca, flag="--dicom-tls")
+    https = args.tls_cert is not None
     try:
         stack = NavigationStack.open(args.store, design, geometry=geometry, robot_connect=robot_connect,
                                      scp=dict(ae_title=args.ae_title, allowed_calling_aets=allowed, host=args.host,
-                                              port=args.dicom_port))
+                                              port=args.dicom_port, ssl_context=dicom_tls))
     except OSError as e:  # the DICOM port is taken (another ctbot serve, a PACS) or not ours to bind
         print(f"ctbot serve: error: cannot listen for DICOM on {args.host}:{args.dicom_port}: "
               f"{e.strerror or e}; choose another --dicom-port", file=sys.stderr)
@@ -132,20 +157,26 @@ def run(args: argparse.Namespace) -> int:
         hosts = {"127.0.0.1", "localhost", "[::1]", args.host} | set(args.allowed_host or [])
         app = create_app(nav, token=token, allowed_hosts=sorted(hosts),
                          scp_info={"ae_title": scp.ae_title, "host": args.host, "port": scp.port,
-                                   "allowed_calling_aets": allowed})
+                                   "allowed_calling_aets": allowed, "tls": dicom_tls is not None,
+                                   "tls_client_certificates": args.dicom_tls_ca is not None})
         if args.host not in ("127.0.0.1", "localhost", "::1"):
             print(f"ctbot serve: WARNING: listening on {args.host}: reachable from the network; "
                   "the token protects the robot, the images are patient data", file=sys.stderr)
         shown = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
+        scheme = "https" if https else "http"
         if token_src == "generated":
-            print(f"ctbot serve: GUI http://{shown}:{web_port}/#token={token}", flush=True)
+            print(f"ctbot serve: GUI {scheme}://{shown}:{web_port}/#token={token}", flush=True)
         else:  # a configured token is not echoed into logs
-            print(f"ctbot serve: GUI http://{shown}:{web_port}/#token=<the token from {token_src}>", flush=True)
-        print(f"ctbot serve: DICOM SCP {scp.ae_title} on {args.host}:{scp.port} "
+            print(f"ctbot serve: GUI {scheme}://{shown}:{web_port}/#token=<the token from {token_src}>", flush=True)
+        tls_note = "" if dicom_tls is None else (" over TLS, client certificates required" if args.dicom_tls_ca
+                                                 else " over TLS")
+        print(f"ctbot serve: DICOM SCP {scp.ae_title} on {args.host}:{scp.port}{tls_note} "
               f"(calling AE titles accepted: {', '.join(allowed)})", flush=True)
         print(f"ctbot serve: robot {'none' if robot_connect is None else args.robot}; store {store.root}", flush=True)
         config = uvicorn.Config(app, log_level="warning", lifespan="off", ws="websockets-sansio"
-                                if _has_ws_sansio() else "auto", timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S)
+                                if _has_ws_sansio() else "auto", timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S,
+                                ssl_certfile=str(args.tls_cert) if https else None,
+                                ssl_keyfile=str(args.tls_key) if https else None)
         # set on shutdown: ends the /ws handlers (uvicorn would otherwise wait for them forever)
         app.state.shutdown = asyncio.Event()
 
@@ -180,7 +211,9 @@ def run(args: argparse.Namespace) -> int:
             server.should_exit = True
 
         signal.signal(signal.SIGTERM, early_exit)
-        print(f"ctbot serve ready web={shown}:{web_port} dicom={args.host}:{scp.port} store={store.root}", flush=True)
+        tls = ",".join(n for n, on in (("https", https), ("dicom", dicom_tls is not None)) if on)
+        print(f"ctbot serve ready web={shown}:{web_port} dicom={args.host}:{scp.port}{' tls=' + tls if tls else ''} "
+              f"store={store.root}", flush=True)
         asyncio.run(server.serve(sockets=[sock]))
     finally:
         log.info("closing the SCP, the navigator and the robot link, the store")

@@ -89,11 +89,15 @@ class StorageSCP:
     on_event : callable(kind, payload), optional
         Receives ``association_rejected`` / ``association_accepted`` / ``echo``, for
         the audit log.
+    ssl_context : ssl.SSLContext, optional
+        Serve DICOM over TLS (PS3.15 Annex B) with this server context
+        (:func:`ctbot.net.tls.server_context`; with a CA, peers must present a certificate
+        it signed). None (the default): plain TCP. A TLS port refuses plain-TCP peers.
     """
 
     def __init__(self, receive: Callable, *, ae_title: str = "CTBOT", allowed_calling_aets=("SCANNER",),
                  host: str = "127.0.0.1", port: int = 11112, on_event: Callable[[str, dict], None] | None = None,
-                 max_associations: int = 8):
+                 max_associations: int = 8, ssl_context=None):
         from pynetdicom import AE
 
         self._receive = receive
@@ -117,6 +121,10 @@ class StorageSCP:
             ae.add_supported_context(uid, TRANSFER_SYNTAXES)
         ae.add_supported_context("1.2.840.10008.1.1", ["1.2.840.10008.1.2.1", "1.2.840.10008.1.2"])
         self._ae = ae
+        self.ssl_context = ssl_context
+        if ssl_context is not None and hasattr(ssl_context, "on_refused"):  # a peer refused at the TLS handshake
+            ssl_context.on_refused = lambda peer, why: self._safe_event(
+                "association_rejected", {"address": peer, "reason": f"TLS handshake failed: {why}"})
         self._server = None
         self.n_stored = 0
         self.n_failed = 0
@@ -134,9 +142,10 @@ class StorageSCP:
 
         handlers = [(evt.EVT_C_STORE, self._on_store), (evt.EVT_C_ECHO, self._on_echo),
                     (evt.EVT_REJECTED, self._on_rejected), (evt.EVT_ACCEPTED, self._on_accepted)]
-        self._server = self._ae.start_server((self.host, self._port), block=False, evt_handlers=handlers)
-        log.info("DICOM SCP %s listening on %s:%d (calling AE titles accepted: %s)", self.ae_title, self.host,
-                 self.port, ", ".join(self.allowed))
+        self._server = self._ae.start_server((self.host, self._port), block=False, evt_handlers=handlers,
+                                             ssl_context=self.ssl_context)
+        log.info("DICOM SCP %s listening on %s:%d%s (calling AE titles accepted: %s)", self.ae_title, self.host,
+                 self.port, " over TLS" if self.ssl_context is not None else "", ", ".join(self.allowed))
         return self
 
     def close(self) -> None:
@@ -282,9 +291,10 @@ def error_comment(reason: str) -> str:
 
 
 def send_files(paths, host: str, port: int, *, calling_ae: str = "SCANNER", called_ae: str = "CTBOT",
-               timeout_s: float = 30.0) -> list[int]:
+               timeout_s: float = 30.0, ssl_context=None) -> list[int]:
     """C-STORE DICOM files to an SCP on one association (a simulated scanner); returns the statuses.
 
+    ``ssl_context``: a client context (:func:`ctbot.net.tls.client_context`) for an SCP over TLS.
     Raises :class:`~ctbot.errors.CtbotError` when the association is rejected or aborted.
     """
     from pydicom import dcmread
@@ -295,7 +305,8 @@ def send_files(paths, host: str, port: int, *, calling_ae: str = "SCANNER", call
     datasets = [dcmread(p) for p in paths]
     for uid in sorted({str(ds.SOPClassUID) for ds in datasets}):
         ae.add_requested_context(uid, sorted({str(ds.file_meta.TransferSyntaxUID) for ds in datasets}))
-    assoc = ae.associate(host, int(port), ae_title=_check_ae(called_ae, "`called_ae`"))
+    assoc = ae.associate(host, int(port), ae_title=_check_ae(called_ae, "`called_ae`"),
+                         tls_args=None if ssl_context is None else (ssl_context, host))
     if not assoc.is_established:
         raise CtbotError(f"association to {called_ae}@{host}:{port} as {calling_ae} was rejected or failed")
     out = []
