@@ -14,6 +14,18 @@ def servers(tmp_path_factory):
     sim.stop()
 
 
+@pytest.fixture(scope="module")
+def case(servers):
+    """The id of a case registered from a 3-slice scan sent to ``servers``, in planning."""
+    from ctbot.cli.demo import Api, push_registration_scan
+
+    push_registration_scan(servers, servers["files"], seed=9, n_slices=3)
+    api = Api(servers["web"], servers["token"])
+    cid = api.wait(lambda: api("GET", "/api/status")["active_case"], "case")
+    api.wait(lambda: api("GET", f"/api/cases/{cid}")["case"]["phase"] == "planning", "registration")
+    return cid
+
+
 CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
         "--disable-background-networking", "--disable-component-update", "--disable-sync"]

@@ -24,17 +24,6 @@ def _req(base, method, path, body=None, token=None, headers=None, raw: bytes | N
         return e.code, e.read()
 
 
-@pytest.fixture(scope="module")
-def case(servers):
-    from ctbot.cli.demo import Api, push_registration_scan
-
-    push_registration_scan(servers, servers["files"], seed=9, n_slices=3)
-    api = Api(servers["web"], servers["token"])
-    cid = api.wait(lambda: api("GET", "/api/status")["active_case"], "case")
-    api.wait(lambda: api("GET", f"/api/cases/{cid}")["case"]["phase"] == "planning", "registration")
-    return cid
-
-
 @pytest.mark.parametrize("method,path,body", [
     ("GET", "/api/cases", None), ("POST", "/api/cases", {"label": "x"}), ("GET", "/api/status", None),
     ("POST", "/api/cases/c20240101-000000-abcdef/confirm", {"digest": "0" * 64, "epoch": 1}),

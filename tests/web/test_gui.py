@@ -103,9 +103,9 @@ def test_gui_register_plan_move_estop(servers, browser):
     assert page.is_enabled("#reset-btn") and page.is_disabled("#move-btn")
     page.wait_for_function("document.getElementById('history').textContent.includes('emergency_stop')")
     page.screenshot(path=str(ARTIFACTS / "gui-estop.png"))
-    # only the operator releases the latched stop: Reset (registration and plan kept, to be confirmed again)
+    # only the operator releases the latched stop: Reset, back to where the stop came (nothing cleared)
     page.click("#reset-btn")
-    page.wait_for_function("document.getElementById('phase').dataset.phase == 'planning'", timeout=10000)
+    page.wait_for_function("document.getElementById('phase').dataset.phase == 'insertion'", timeout=10000)
     page.wait_for_function("document.getElementById('history').textContent.includes('robot released')")
     page.wait_for_function("!window.ctbot.state.robot.estop_latched && window.ctbot.state.robot.state != 'latched'",
                            timeout=10000)

@@ -19,17 +19,6 @@ from .test_api import _req
 needs_chromium = pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="Debian chromium not installed")
 
 
-@pytest.fixture(scope="module")
-def case(servers):
-    from ctbot.cli.demo import Api, push_registration_scan
-
-    push_registration_scan(servers, servers["files"], seed=5, n_slices=3)
-    api = Api(servers["web"], servers["token"])
-    cid = api.wait(lambda: api("GET", "/api/status")["active_case"], "case")
-    api.wait(lambda: api("GET", f"/api/cases/{cid}")["case"]["phase"] == "planning", "registration")
-    return cid
-
-
 def _api(servers):
     from ctbot.cli.demo import Api
 
@@ -153,9 +142,11 @@ def test_estop_forged_by_a_browser_is_refused_with_the_reason(servers, case, hea
     {"Origin": "{web}", "X-Ctbot-Estop": "1", "Sec-Fetch-Site": "same-origin",
      "User-Agent": "Mozilla/5.0 Chrome/120"},  # ctbot's own window
     {"Origin": "http://evil.example", "Authorization": "Bearer {token}"},  # whoever holds the token
+    {"Origin": "https://{host}", "X-Ctbot-Estop": "1", "User-Agent": "Mozilla/5.0"},  # own page via a TLS proxy
 ])
 def test_estop_from_a_program_or_the_own_window_stops(servers, case, headers):
-    h = {k: v.format(web=servers["web"], token=servers["token"]) for k, v in headers.items()}
+    h = {k: v.format(web=servers["web"], token=servers["token"], host=servers["web"].removeprefix("http://"))
+         for k, v in headers.items()}
     code, data = _req(servers["web"], "POST", f"/api/estop?case_id={case}", headers=h)
     out = json.loads(data)
     assert code == 200 and out["phase"] == "emergency_stop" and out["robot"]["code"] == 1, out

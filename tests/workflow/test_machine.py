@@ -24,15 +24,34 @@ def test_emergency_stop_from_every_phase(phase):
     assert "emergency_stop" in allowed_events(phase)
 
 
-def test_after_emergency_only_reset_leads_back_and_keeps_the_registration():
-    """Issue 14.10: reset goes back to planning (the registration kept), to registration_scan
-    only for a case that has no registration to plan on."""
+def test_after_emergency_only_reset_leads_back_to_where_the_stop_came_and_keeps_the_data(tmp_path):
+    """Issue 14.10: the stop remembers the phase it interrupted; reset returns there (a motion
+    to planning), with the case's data as it was; never to planning without a registration."""
     assert allowed_events("emergency_stop") == ["reset", "emergency_stop"]
-    assert next_phase("emergency_stop", "reset") == "planning"
-    stopped = {"id": "c1", "phase": "emergency_stop", "version": 3, "closed": False}
-    assert Workflow.update_for({**stopped, "data": {"registration": {"status": "ok"}}}, "reset")["phase"] == "planning"
-    assert Workflow.update_for({**stopped, "data": {"registration": None}}, "reset")["phase"] == "registration_scan"
-    assert Workflow.update_for({**stopped, "data": {}}, "reset")["phase"] == "registration_scan"
+    with pytest.raises(TransitionError, match="not allowed in phase 'emergency_stop'"):
+        next_phase("emergency_stop", "confirm_move")
+    store = CaseStore(tmp_path / "st")
+    wf = Workflow(store)
+    expect = {"setup": "setup", "registration_scan": "registration_scan", "planning": "planning",
+              "positioning": "planning", "insertion": "insertion", "control_scan": "control_scan", "done": "done"}
+    for phase, back in expect.items():
+        cid = store.create_case(phase)["id"]
+        reg = {"status": "ok", "patient_T_fid": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}
+        data = {"registration": reg, "plan": {"digest": "d" * 64}} if phase not in ("setup", "registration_scan") \
+            else {}
+        store.update_case(cid, expected_version=store.case(cid)["version"], phase=phase, data=data,
+                          event=("test", {}, "test"))
+        wf.apply(cid, "emergency_stop")
+        wf.apply(cid, "emergency_stop")  # pressed twice: still returns to where the first stop came
+        case, ev = wf.apply(cid, "reset")
+        assert case["phase"] == back and ev["payload"]["to"] == back, (phase, case["phase"])
+        assert {k: case["data"].get(k) for k in data} == data  # nothing cleared
+    # a case with no registration never returns to planning
+    cid = store.create_case("no registration")["id"]
+    store.update_case(cid, expected_version=store.case(cid)["version"], phase="planning", event=("test", {}, "t"))
+    wf.apply(cid, "emergency_stop")
+    assert wf.apply(cid, "reset")[0]["phase"] == "registration_scan"
+    store.close()
     with pytest.raises(TransitionError, match="not allowed in phase 'emergency_stop'"):
         next_phase("emergency_stop", "confirm_move")
 

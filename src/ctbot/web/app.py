@@ -77,31 +77,30 @@ WS_POLICY_VIOLATION = 1008
 _BROWSER_HEADERS = ("origin", "referer", "sec-fetch-site", "sec-fetch-mode")
 
 
-def estop_refusal(headers, scheme: str) -> str | None:
+def estop_refusal(headers) -> str | None:
     """Why an unauthenticated ``POST /api/estop`` looks forged by another site's page, or None to stop.
 
     The rule (threat model in ``docs/safety.md``, H29): a request that carries none of the
     headers browsers add (``Origin``, ``Referer``, ``Sec-Fetch-*``) and no browser
     ``User-Agent`` comes from a program (``ctbot estop``, a foot-switch script, ``curl``)
     and stops the robot, whatever else it carries. A browser's request stops it only if it
-    is same-origin (``Origin`` equal to ``scheme://Host``, ``Sec-Fetch-Site`` ``same-origin``
-    when sent) and carries ``X-Ctbot-Estop: 1``.
+    is same-origin (``Origin`` naming the ``Host`` it was sent to, ``Sec-Fetch-Site``
+    ``same-origin`` when sent) and carries ``X-Ctbot-Estop: 1``. (A request with the operator
+    token is not asked: ctbot's window sends it, so its stop holds behind any proxy.)
 
     Parameters
     ----------
     headers : mapping
-        The request headers (case-insensitive keys, as Starlette's).
-    scheme : str
-        ``"http"`` or ``"https"``: the scheme the request came in on.
+        The request headers (any case of keys).
 
     Examples
     --------
-    >>> estop_refusal({}, "http") is None
+    >>> estop_refusal({}) is None
     True
     >>> estop_refusal({"host": "127.0.0.1:8000", "origin": "http://127.0.0.1:8000",
-    ...                "x-ctbot-estop": "1"}, "http") is None
+    ...                "x-ctbot-estop": "1"}) is None
     True
-    >>> estop_refusal({"host": "127.0.0.1:8000", "origin": "http://evil.example"}, "http")
+    >>> estop_refusal({"host": "127.0.0.1:8000", "origin": "http://evil.example"})
     "a cross-origin emergency stop (from 'http://evil.example') is refused: another site's page cannot stop the robot"
     """
     h = {k.lower(): v for k, v in headers.items()}
@@ -109,8 +108,9 @@ def estop_refusal(headers, scheme: str) -> str | None:
     if not browser:
         return None
     origin = h.get("origin")
-    own = f"{scheme}://{h.get('host', '')}"
-    if origin is not None and origin != own:
+    # the page's host:port must be this server's (the scheme may differ behind a TLS-terminating proxy:
+    # one port is one server, so a page on this host:port was served by ctbot)
+    if origin is not None and origin.partition("://")[2] != h.get("host", "").lower():
         return (f"a cross-origin emergency stop (from {origin[:100]!r}) is refused: another site's page cannot "
                 "stop the robot")
     site = h.get("sec-fetch-site")
@@ -330,7 +330,7 @@ def create_app(nav, *, token: str, allowed_hosts=("127.0.0.1", "localhost"), scp
         # not refused; only a request forged by another site's page is (the operator's token always stops)
         host = request.client.host if request.client else "?"
         if not token_ok(given_token(authorization, x_ctbot_token)):
-            why = estop_refusal(request.headers, request.url.scheme)
+            why = estop_refusal(request.headers)
             if why is not None:
                 log.warning("emergency stop from %s refused: %s", host, why)
                 return JSONResponse({"error": why, "kind": "ForgedRequest"}, status_code=403)

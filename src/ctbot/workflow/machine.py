@@ -18,11 +18,13 @@ Rules that matter for safety:
 - ``confirm_move`` (planning → positioning) is the only way to start a motion; it needs
   an operator (the web API checks the token) and a plan that is reachable.
 - After ``emergency_stop`` the only way out is ``reset`` by an operator (it releases the
-  robot). The stop destroys nothing: ``reset`` leads back to ``planning`` with the
-  registration, the plan and the record as they were (to ``registration_scan`` when the
-  case has no registration yet); what the stop voids is every confirmation, so a plan must
-  be confirmed again before the robot moves. A newer registration scan still replaces the
-  pose as in planning, should the operator suspect the fiducial moved.
+  robot). The stop destroys nothing: the case's data (registration, plan, control scan) and
+  record stay, and ``reset`` returns to the phase the stop interrupted
+  (:func:`resume_phase`) — except a motion, ``positioning``, which returns to ``planning``:
+  the move's outcome is unknown and the robot starts afresh. What the stop voids is every
+  confirmation, so a plan must be confirmed again before the robot moves. A newer
+  registration scan still replaces the pose as in planning, should the operator suspect
+  the fiducial moved.
 - A restart never re-sends a motion: a case found in ``positioning`` stays there and the
   operator sees that the move's outcome is unknown (see ``docs/server.md``).
 
@@ -46,7 +48,7 @@ from typing import Any
 from ctbot.errors import InputError, StateError
 
 __all__ = ["PHASES", "EVENTS", "TRANSITIONS", "MAX_RETRIES", "TransitionError", "next_phase", "allowed_events",
-           "retry_on_conflict", "Workflow"]
+           "resume_phase", "retry_on_conflict", "Workflow"]
 
 log = logging.getLogger(__name__)
 
@@ -73,7 +75,7 @@ TRANSITIONS: dict[tuple[str, str], str] = {
     ("control_scan", "control_measured"): "control_scan",
     ("control_scan", "accept"): "done",
     ("control_scan", "replan"): "planning",
-    ("emergency_stop", "reset"): "planning",  # registration_scan when the case has no registration (update_for)
+    ("emergency_stop", "reset"): "planning",  # in fact resume_phase(case): the phase the stop interrupted
 }
 for _p in PHASES:
     TRANSITIONS[(_p, "emergency_stop")] = "emergency_stop"
@@ -137,6 +139,29 @@ def next_phase(phase: str, event: str) -> str:
                               f"{', '.join(allowed_events(phase))}") from None
 
 
+def resume_phase(case: dict) -> str:
+    """The phase ``reset`` returns a case in ``emergency_stop`` to: the one the stop interrupted.
+
+    A stopped motion (``positioning``) returns to ``planning``; a case without a
+    registration returns to ``registration_scan``, one with a registration never to before
+    ``planning``. Case data written by a stop before this rule (no ``stopped_in``): ``planning``.
+
+    >>> resume_phase({"phase": "emergency_stop", "data": {"stopped_in": "positioning", "registration": {"status": "ok"}}})
+    'planning'
+    >>> resume_phase({"phase": "emergency_stop", "data": {"stopped_in": "control_scan", "registration": {"status": "ok"}}})
+    'control_scan'
+    >>> resume_phase({"phase": "emergency_stop", "data": {"stopped_in": "planning", "registration": None}})
+    'registration_scan'
+    """
+    data = case.get("data") or {}
+    was = data.get("stopped_in")
+    if was not in PHASES or was in ("emergency_stop", "positioning"):
+        was = "planning"
+    if not data.get("registration"):
+        return "setup" if was == "setup" else "registration_scan"
+    return "planning" if was in ("setup", "registration_scan") else was
+
+
 class Workflow:
     """Applies workflow events to cases in a :class:`~ctbot.workflow.store.CaseStore`.
 
@@ -159,8 +184,11 @@ class Workflow:
         if case["closed"] and event != "emergency_stop":
             raise TransitionError(f"case {case['id']} is closed; it accepts no event but emergency_stop")
         to = next_phase(case["phase"], event)
-        if event == "reset" and not (case.get("data") or {}).get("registration"):
-            to = "registration_scan"  # a stop before any registration: nothing to plan on yet
+        if event == "emergency_stop" and case["phase"] != "emergency_stop":
+            data = {**(data or {}), "stopped_in": case["phase"]}  # what reset returns to (resume_phase)
+        if event == "reset":
+            to = resume_phase(case)
+            data = {**(data or {}), "stopped_in": None}
         ev_payload = {"event": event, "from": case["phase"], "to": to, **(payload or {})}
         return dict(expected_version=case["version"] if expected_version is None else expected_version, phase=to,
                     data=data, closed=True if event == "close" else None, event=("transition", ev_payload, actor))

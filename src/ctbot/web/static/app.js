@@ -459,7 +459,7 @@ function paintRobot() {
     setBox("robot-status", (st.estop_unacknowledged
       ? "EMERGENCY STOP pressed, NOT ACKNOWLEDGED by the robot: use the hardware stop. It is sent again first when the link is back."
       : "EMERGENCY STOP: robot halted and latched" + (S.estopMsg || "") + ".") +
-      " Check the patient; Reset releases the robot and keeps the registration and the plan, which must be confirmed again." +
+      " Check the patient; Reset releases the robot and returns the case to where it was (a stopped move: to planning), nothing cleared; a plan must be confirmed again." +
       (down ? ` The robot link is lost: its state is unknown (reconnecting${attempts}).` : ""), "bad");
   } else if (st.configured === false) setBox("robot-status", "No robot is configured on this server (planning only).", "");
   else if (down) {
@@ -958,6 +958,7 @@ $("estop").addEventListener("click", async () => {
     // X-Ctbot-Estop: what another site's page cannot send (docs/safety.md, H29); the token is not needed
     const r = await fetch(`/api/estop${S.caseId ? `?case_id=${S.caseId}` : ""}`, { method: "POST", headers: { "X-Ctbot-Estop": "1", ...(S.token ? { "Authorization": "Bearer " + S.token } : {}) } });
     const d = await r.json();
+    if (!r.ok) throw new Error(`the server refused it (${d.error || r.status})`);
     S.estopMsg = d.robot ? ` (robot answered: ${d.robot.status})` : d.robot_error ? ` — THE ROBOT DID NOT ANSWER: ${d.robot_error}; use the hardware stop` : "";
     setBox("robot-status", "EMERGENCY STOP sent" + S.estopMsg, "bad");
   } catch (e) { setBox("robot-status", "EMERGENCY STOP: request failed: " + e.message + " — use the hardware stop", "bad"); }
