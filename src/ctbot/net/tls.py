@@ -10,12 +10,15 @@ naming the flag and the reason, before anything listens.
 from __future__ import annotations
 
 import logging
+import shutil
 import ssl
+import subprocess
 from pathlib import Path
+from types import SimpleNamespace
 
 from ctbot.errors import InputError
 
-__all__ = ["server_context", "client_context", "HANDSHAKE_TIMEOUT_S"]
+__all__ = ["server_context", "client_context", "make_test_pki", "HANDSHAKE_TIMEOUT_S"]
 
 log = logging.getLogger(__name__)
 
@@ -118,3 +121,39 @@ def _why(e: Exception) -> str:
     if isinstance(e, ssl.SSLError):
         return e.reason or str(e)
     return e.strerror or str(e)
+
+
+def make_test_pki(directory, *, days: int = 2) -> SimpleNamespace:
+    """A throw-away certificate authority and a server and a client certificate it signed, for
+    tests, benchmarks and a first trial (never for clinical use: a real site's CA issues these).
+
+    Made with the ``openssl`` command (PEM, RSA 2048, keys unencrypted), in ``directory``.
+    Returns paths ``ca``, ``server_cert``, ``server_key`` (valid for 127.0.0.1 and localhost),
+    ``client_cert``, ``client_key`` (for a DICOM peer, mutual TLS) and ``other_ca`` (a CA that
+    signed none of them), and ``dir``.
+    """
+    if shutil.which("openssl") is None:
+        raise InputError("the openssl command is needed to make test certificates (apt-get install openssl)")
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+
+    def openssl(*args):
+        r = subprocess.run(["openssl", *map(str, args)], cwd=d, capture_output=True, text=True, timeout=60)
+        if r.returncode != 0:
+            raise InputError(f"openssl {args[0]} failed: {r.stderr.strip()[-300:]}")
+
+    for ca in ("ca", "other-ca"):
+        openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", days, "-subj", f"/CN=ctbot test {ca}",
+                "-keyout", f"{ca}.key", "-out", f"{ca}.pem", "-addext", "basicConstraints=critical,CA:TRUE",
+                "-addext", "keyUsage=critical,keyCertSign,cRLSign")
+    for name, eku in (("server", "serverAuth"), ("client", "clientAuth")):
+        openssl("req", "-new", "-newkey", "rsa:2048", "-nodes", "-subj", f"/CN=ctbot test {name}",
+                "-keyout", f"{name}.key", "-out", f"{name}.csr")
+        (d / f"{name}.ext").write_text(
+            "basicConstraints=critical,CA:FALSE\nkeyUsage=critical,digitalSignature,keyEncipherment\n"
+            f"extendedKeyUsage={eku}\nsubjectAltName=IP:127.0.0.1,DNS:localhost\n"
+            "authorityKeyIdentifier=keyid\nsubjectKeyIdentifier=hash\n")
+        openssl("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
+                "-days", days, "-extfile", f"{name}.ext", "-out", f"{name}.pem")
+    return SimpleNamespace(dir=d, ca=d / "ca.pem", other_ca=d / "other-ca.pem", server_cert=d / "server.pem",
+                           server_key=d / "server.key", client_cert=d / "client.pem", client_key=d / "client.key")
