@@ -25,10 +25,10 @@ import time
 from pathlib import Path
 
 
-def _storescu(port: int, paths) -> float:
+def _storescu(port: int, paths, tls_args=()) -> float:
     t0 = time.perf_counter()
-    r = subprocess.run(["storescu", "-aet", "SCANNER", "-aec", "CTBOT", "127.0.0.1", str(port), *map(str, paths)],
-                       capture_output=True, text=True)
+    r = subprocess.run(["storescu", *tls_args, "-aet", "SCANNER", "-aec", "CTBOT", "127.0.0.1", str(port),
+                        *map(str, paths)], capture_output=True, text=True)
     dt = time.perf_counter() - t0
     if r.returncode != 0:
         raise RuntimeError(f"storescu failed: {r.stderr[-500:]}")
@@ -93,14 +93,20 @@ def ctbot(paths, root: Path, register: bool) -> tuple[float, float, int]:
     return dt, t_reg, n_ok
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def series_args(doc: str, argv=None) -> argparse.Namespace:
+    """``--slices N --size PX --quick``: the series an SCP benchmark sends (also ``bench_tls.py``)."""
+    ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--slices", type=int, default=300)
     ap.add_argument("--size", type=int, default=512, help="image rows = cols (default 512, 0.5 mm pixels)")
     ap.add_argument("--quick", action="store_true", help="100 slices of 256 x 256")
     a = ap.parse_args(argv)
     if a.quick:
         a.slices, a.size = 100, 256
+    return a
+
+
+def main(argv=None) -> int:
+    a = series_args(__doc__, argv)
     if shutil.which("storescu") is None:
         print("bench_scp: dcmtk's storescu is not installed (apt-get install dcmtk)", file=sys.stderr)
         return 2

@@ -11,26 +11,17 @@ a request on a kept-alive connection, and of a new connection's first request (t
 
 from __future__ import annotations
 
-import argparse
 import http.client
 import shutil
 import statistics
-import subprocess
 import sys
 import tempfile
 import threading
 import time
 from pathlib import Path
 
-
-def _storescu(port: int, paths, tls_args=()) -> float:
-    t0 = time.perf_counter()
-    r = subprocess.run(["storescu", *tls_args, "-aet", "SCANNER", "-aec", "CTBOT", "127.0.0.1", str(port),
-                        *map(str, paths)], capture_output=True, text=True)
-    dt = time.perf_counter() - t0
-    if r.returncode != 0:
-        raise RuntimeError(f"storescu failed: {r.stderr[-500:]}")
-    return dt
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_scp import _storescu, series_args  # noqa: E402 - the SCP benchmark's sender and series
 
 
 def dicom(paths, root: Path, pki, tls: bool) -> float:
@@ -106,13 +97,7 @@ def api(root: Path, pki, tls: bool, n: int = 200) -> tuple[float, float]:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--slices", type=int, default=300)
-    ap.add_argument("--size", type=int, default=512, help="image rows = cols (default 512)")
-    ap.add_argument("--quick", action="store_true", help="100 slices of 256 x 256")
-    a = ap.parse_args(argv)
-    if a.quick:
-        a.slices, a.size = 100, 256
+    a = series_args(__doc__, argv)
     if shutil.which("storescu") is None or shutil.which("openssl") is None:
         print("bench_tls: dcmtk's storescu and openssl are needed (apt-get install dcmtk openssl)", file=sys.stderr)
         return 2
