@@ -676,7 +676,8 @@ function connectWs() {
   const ws = new WebSocket(`${proto}://${location.host}/ws`);
   S.ws = ws;
   ws.onopen = () => ws.send(JSON.stringify({ type: "auth", token: S.token }));
-  ws.onclose = () => { S.wsOpen = false; document.body.dataset.ws = "closed"; renderCase(); setTimeout(connectWs, 1000); };
+  // 1008: the server refused this window's token (the token dialog asks for it): retry less often
+  ws.onclose = (e) => { S.wsOpen = false; document.body.dataset.ws = "closed"; renderCase(); setTimeout(connectWs, e.code === 1008 ? 5000 : 1000); };
   ws.onmessage = (m) => {
     const msg = JSON.parse(m.data);
     if (msg.type === "hello") { // authenticated: live from here on; reload whatever was missed meanwhile
