@@ -192,6 +192,9 @@ def test_pynetdicom_stores_over_tls(tls_server, pki, tmp_path):
     f2, sop2 = _ct_file(tmp_path, 14)
     with pytest.raises(CtbotError, match="rejected or failed"):  # plain TCP on the TLS port
         send_files([f2], tls_server["host"], tls_server["dicom_port"], timeout_s=10)
+    untrusted = client_context(pki.ca, pki.other_ca, pki.other_key)  # a certificate the SCP's CA did not sign
+    with pytest.raises(CtbotError, match="rejected or failed"):
+        send_files([f2], tls_server["host"], tls_server["dicom_port"], timeout_s=10, ssl_context=untrusted)
     assert not _stored(tls_server["store"], sop2)
 
 

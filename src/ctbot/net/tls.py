@@ -129,8 +129,8 @@ def make_test_pki(directory, *, days: int = 2) -> SimpleNamespace:
 
     Made with the ``openssl`` command (PEM, RSA 2048, keys unencrypted), in ``directory``.
     Returns paths ``ca``, ``server_cert``, ``server_key`` (valid for 127.0.0.1 and localhost),
-    ``client_cert``, ``client_key`` (for a DICOM peer, mutual TLS) and ``other_ca`` (a CA that
-    signed none of them), and ``dir``.
+    ``client_cert``, ``client_key`` (for a DICOM peer, mutual TLS), ``other_ca`` and ``other_key``
+    (a self-signed CA that signed none of them: an untrusted certificate), and ``dir``.
     """
     if shutil.which("openssl") is None:
         raise InputError("the openssl command is needed to make test certificates (apt-get install openssl)")
@@ -155,5 +155,6 @@ def make_test_pki(directory, *, days: int = 2) -> SimpleNamespace:
             "authorityKeyIdentifier=keyid\nsubjectKeyIdentifier=hash\n")
         openssl("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
                 "-days", days, "-extfile", f"{name}.ext", "-out", f"{name}.pem")
-    return SimpleNamespace(dir=d, ca=d / "ca.pem", other_ca=d / "other-ca.pem", server_cert=d / "server.pem",
-                           server_key=d / "server.key", client_cert=d / "client.pem", client_key=d / "client.key")
+    return SimpleNamespace(dir=d, ca=d / "ca.pem", other_ca=d / "other-ca.pem", other_key=d / "other-ca.key",
+                           server_cert=d / "server.pem", server_key=d / "server.key", client_cert=d / "client.pem",
+                           client_key=d / "client.key")
