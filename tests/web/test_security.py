@@ -43,14 +43,14 @@ def _reset(servers, case):
 # ---------------------------------------------------------------------- item 9: the WebSocket
 
 
-def _ws_close(url, first=None):
+def _ws_close(url, first=None, origin=None):
     """Connect, send ``first`` (if any), return the server's close frame (code, reason) or the first message."""
     import websockets
     import websockets.exceptions
 
     async def go():
         try:
-            async with websockets.connect(url) as ws:
+            async with websockets.connect(url, origin=origin) as ws:
                 if first is not None:
                     await ws.send(first)
                 return ("message", await asyncio.wait_for(ws.recv(), 30))
@@ -76,6 +76,16 @@ def test_websocket_refuses_the_token_in_the_url(servers):
 def test_websocket_unauthenticated_is_closed_with_policy_violation(servers, first, why):
     code, reason = _ws_close(servers["web"].replace("http", "ws") + "/ws", first)
     assert code == 1008 and why in reason, (code, reason)
+
+
+def test_websocket_from_another_sites_page_is_refused_even_with_the_token(servers):
+    """Browsers let any page open a WebSocket anywhere (no same-origin rule): a foreign Origin is refused."""
+    url = servers["web"].replace("http", "ws") + "/ws"
+    auth = json.dumps({"type": "auth", "token": servers["token"]})
+    code, reason = _ws_close(url, auth, origin="http://evil.example")
+    assert code == 1008 and "another site's page (http://evil.example)" in reason, (code, reason)
+    kind, msg = _ws_close(url, auth, origin=servers["web"])  # ctbot's own page
+    assert kind == "message" and json.loads(msg)["type"] == "hello"
 
 
 def test_websocket_first_message_auth_gets_hello(servers):
@@ -165,7 +175,8 @@ window.results = {{}};
 window.formPost = () => new Promise((res) => {{
   document.getElementById("sink").onload = () => res("loaded"); document.getElementById("f").submit(); }});
 window.tryFetch = async (name, init) => {{
-  try {{ const r = await fetch("{target}/api/estop", init); window.results[name] = "status " + r.status + " " + r.type; }}
+  try {{ const r = await fetch("{target}/api/estop", init);
+        window.results[name] = "status " + r.status + " " + r.type; }}
   catch (e) {{ window.results[name] = "blocked: " + e.message; }}
   return window.results[name];
 }};

@@ -11,8 +11,9 @@ Security by default (see ``docs/server.md``):
   the browser send it (no CSRF);
 - the WebSocket ``/ws`` is authenticated by its first message, ``{"type": "auth", "token":
   ...}`` (never the URL, which browsers print in their error messages); a socket that has
-  not authenticated within :data:`WS_AUTH_TIMEOUT_S`, sends a wrong token or puts one in the
-  URL is closed with 1008 (policy violation) and the reason;
+  not authenticated within :data:`WS_AUTH_TIMEOUT_S`, sends a wrong token, puts one in the
+  URL or comes from another site's page (:func:`foreign_origin`) is closed with 1008
+  (policy violation) and the reason;
 - the emergency stop needs no token: it can only stop the robot, and nothing may stand
   between an operator and stopping it. It is logged with the client's address. It cannot
   be forged by another site's page (:func:`estop_refusal`: a browser's request must be
@@ -58,7 +59,8 @@ from ctbot.transforms import check_point
 from ctbot.errors import CtbotError, InputError, NotFoundError, RobotFault, StateError, UnreachableError
 from ctbot.workflow.store import check_case_id, check_uid
 
-__all__ = ["create_app", "estop_refusal", "STATIC_DIR", "ESTOP_HEADER", "WS_AUTH_TIMEOUT_S", "WS_POLICY_VIOLATION"]
+__all__ = ["create_app", "estop_refusal", "foreign_origin", "STATIC_DIR", "ESTOP_HEADER", "WS_AUTH_TIMEOUT_S",
+           "WS_POLICY_VIOLATION"]
 
 log = logging.getLogger(__name__)
 
@@ -75,6 +77,25 @@ WS_POLICY_VIOLATION = 1008
 
 #: request headers only browsers send: a request with one of them is held to the browser rules
 _BROWSER_HEADERS = ("origin", "referer", "sec-fetch-site", "sec-fetch-mode")
+
+
+def foreign_origin(headers) -> str | None:
+    """The ``Origin`` of a request sent by another site's page, or None (same origin, or no browser).
+
+    Same origin: the page's host:port is the ``Host`` the request was sent to (the scheme may
+    differ behind a TLS-terminating proxy: one port is one server, so a page on this
+    host:port was served by ctbot). ``Origin: null`` (sandboxed frames, files) is foreign.
+
+    >>> foreign_origin({"Host": "127.0.0.1:8000", "Origin": "http://127.0.0.1:8000"}) is None
+    True
+    >>> foreign_origin({"Host": "127.0.0.1:8000", "Origin": "http://127.0.0.1:9000"})
+    'http://127.0.0.1:9000'
+    """
+    h = {k.lower(): v for k, v in headers.items()}
+    origin = h.get("origin")
+    if origin is None or origin.partition("://")[2] == h.get("host", "").lower():
+        return None
+    return origin[:100]
 
 
 def estop_refusal(headers) -> str | None:
@@ -107,12 +128,9 @@ def estop_refusal(headers) -> str | None:
     browser = any(k in h for k in _BROWSER_HEADERS) or h.get("user-agent", "").startswith("Mozilla/")
     if not browser:
         return None
-    origin = h.get("origin")
-    # the page's host:port must be this server's (the scheme may differ behind a TLS-terminating proxy:
-    # one port is one server, so a page on this host:port was served by ctbot)
-    if origin is not None and origin.partition("://")[2] != h.get("host", "").lower():
-        return (f"a cross-origin emergency stop (from {origin[:100]!r}) is refused: another site's page cannot "
-                "stop the robot")
+    origin = foreign_origin(h)
+    if origin is not None:
+        return f"a cross-origin emergency stop (from {origin!r}) is refused: another site's page cannot stop the robot"
     site = h.get("sec-fetch-site")
     if site is not None and site not in ("same-origin", "none"):
         return f"an emergency stop sent by a {site[:20]} page is refused: use ctbot's own window"
@@ -376,7 +394,9 @@ def create_app(nav, *, token: str, allowed_hosts=("127.0.0.1", "localhost"), scp
         """Accept, then wait for ``{"type": "auth", "token": ...}``; close 1008 with the reason otherwise."""
         await websocket.accept()
         why = None
-        if "token" in websocket.query_params:
+        if (origin := foreign_origin(websocket.headers)) is not None:  # browsers let any page open a socket
+            why = f"a WebSocket from another site's page ({origin}) is refused"
+        elif "token" in websocket.query_params:
             why = "the token does not go in the URL: send {\"type\": \"auth\", \"token\": ...} as the first message"
         else:
             try:

@@ -146,9 +146,10 @@ def resume_phase(case: dict) -> str:
     registration returns to ``registration_scan``, one with a registration never to before
     ``planning``. Case data written by a stop before this rule (no ``stopped_in``): ``planning``.
 
-    >>> resume_phase({"phase": "emergency_stop", "data": {"stopped_in": "positioning", "registration": {"status": "ok"}}})
+    >>> reg = {"status": "ok"}
+    >>> resume_phase({"phase": "emergency_stop", "data": {"stopped_in": "positioning", "registration": reg}})
     'planning'
-    >>> resume_phase({"phase": "emergency_stop", "data": {"stopped_in": "control_scan", "registration": {"status": "ok"}}})
+    >>> resume_phase({"phase": "emergency_stop", "data": {"stopped_in": "control_scan", "registration": reg}})
     'control_scan'
     >>> resume_phase({"phase": "emergency_stop", "data": {"stopped_in": "planning", "registration": None}})
     'registration_scan'
