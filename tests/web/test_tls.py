@@ -3,6 +3,8 @@
 ``storescu``/``echoscu`` with ``--enable-tls`` and pynetdicom with an ``ssl_context``."""
 
 import asyncio
+import base64
+import hashlib
 import http.client
 import json
 import os
@@ -95,15 +97,34 @@ def test_ctbot_estop_over_https(tls_server, pki):
     assert "case_id" in json.loads(r.stdout)
 
 
+def _spki_sha256(cert) -> str:
+    """base64 SHA-256 of a certificate's public key (what Chromium pins with --ignore-certificate-errors-spki-list)."""
+    pem = subprocess.run(["openssl", "x509", "-in", str(cert), "-pubkey", "-noout"], capture_output=True,
+                         check=True).stdout
+    der = subprocess.run(["openssl", "pkey", "-pubin", "-outform", "der"], input=pem, capture_output=True,
+                         check=True).stdout
+    return base64.b64encode(hashlib.sha256(der).digest()).decode()
+
+
 @pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="Debian chromium not installed")
 def test_chromium_over_https(tls_server, pki):
-    """The GUI in Chromium over HTTPS: the page loads and its live updates (wss://) open."""
+    """The GUI in Chromium over HTTPS: refused while Chromium does not trust the certificate; with the
+    server's key pinned (the test CA is not in Chromium's store), the page loads and its live updates
+    (wss://) open."""
     sync_api = pytest.importorskip("playwright.sync_api")
+    url = f"{tls_server['web']}/#token={TOKEN}"
     with sync_api.sync_playwright() as pw:
         b = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
         try:
-            page = b.new_context(ignore_https_errors=True).new_page()  # the test CA is not in Chromium's store
-            page.goto(f"{tls_server['web']}/#token={TOKEN}")
+            with pytest.raises(sync_api.Error, match="ERR_CERT_AUTHORITY_INVALID"):
+                b.new_page().goto(url)
+        finally:
+            b.close()
+        pin = f"--ignore-certificate-errors-spki-list={_spki_sha256(pki.server_cert)}"
+        b = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=[*ARGS, pin])
+        try:
+            page = b.new_page()
+            page.goto(url)
             page.wait_for_function("document.body.dataset.ws == 'open'")
             assert page.evaluate("location.protocol") == "https:"
         finally:
