@@ -146,6 +146,19 @@ def test_estop_forged_by_a_browser_is_refused_with_the_reason(servers, case, hea
     _not_stopped(servers, case, n)
 
 
+def test_estop_by_dns_rebinding_or_a_get_is_refused(servers, case):
+    """A page on the attacker's name resolved to 127.0.0.1 is "same-origin" to the browser: the Host
+    check refuses it (400). An <img src> or a link is a GET: not a stop (405)."""
+    n = len(_api(servers)("GET", f"/api/cases/{case}/events"))
+    port = servers["web"].rsplit(":", 1)[1]
+    code, _ = _req(servers["web"], "POST", "/api/estop", headers={
+        "Host": f"evil.example:{port}", "Origin": f"http://evil.example:{port}", "X-Ctbot-Estop": "1",
+        "Sec-Fetch-Site": "same-origin", "User-Agent": "Mozilla/5.0"})
+    assert code == 400
+    assert _req(servers["web"], "GET", "/api/estop", headers={"User-Agent": "Mozilla/5.0"})[0] == 405
+    _not_stopped(servers, case, n)
+
+
 @pytest.mark.parametrize("headers", [
     {},  # a program (curl, a foot switch's script): no browser headers at all
     {"X-Ctbot-Estop": "1"},
