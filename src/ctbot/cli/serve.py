@@ -106,17 +106,15 @@ def run(args: argparse.Namespace) -> int:
 
     import uvicorn
 
-    from ctbot.errors import InputError
+    from ctbot.errors import DesignError, InputError
     from ctbot.fiducial import load_design
+    from ctbot.fiducial.fiducial_set import FiducialSet, load_fiducial
     from ctbot.net.tls import server_context
     from ctbot.robot import builtin_geometry, load_geometry
     from ctbot.web.app import create_app
     from ctbot.web.stack import NavigationStack
 
     log = logging.getLogger("ctbot.serve")
-    from ctbot.errors import DesignError, InputError
-    from ctbot.fiducial.fiducial_set import FiducialSet, load_fiducial
-
     if isinstance(load_fiducial(args.fiducial), FiducialSet):
         raise DesignError(f"{args.fiducial} is a fiducial set: ctbot serve registers one fiducial design for now; "
                           "register a set with `ctbot register --joint IMAGE... --fiducial SET.json`")
