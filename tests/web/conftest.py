@@ -36,10 +36,15 @@ def js_text(el: str) -> str:
     return f"document.getElementById('{el}').textContent"
 
 
-def open_case_tab(browser, info, case_id, *, registered: bool = False):
+def open_case_tab(browser, info, case_id, *, registered: bool = False, device_scale_factor: float | None = None):
     """A new tab on the GUI, showing ``case_id`` (and, with ``registered``, its registration
-    described), live updates open; page errors are collected in ``page.errors``."""
+    described), live updates open; page errors are collected in ``page.errors``.
+    ``device_scale_factor`` emulates a screen of that devicePixelRatio (Chromium's DevTools protocol)."""
     page = browser.new_page()
+    if device_scale_factor is not None:
+        vp = page.viewport_size
+        page.context.new_cdp_session(page).send("Emulation.setDeviceMetricsOverride", {
+            "width": vp["width"], "height": vp["height"], "deviceScaleFactor": device_scale_factor, "mobile": False})
     page.errors = []
     page.on("pageerror", lambda e: page.errors.append(str(e)))
     page.goto(info["gui"])

@@ -79,6 +79,7 @@ __all__ = [
     "read_slice",
     "read_dataset",
     "read_pixels",
+    "header_summary",
     "check_hu_or_threshold",
     "is_lossy",
     "LOSSY_TRANSFER_SYNTAXES",
@@ -746,3 +747,58 @@ def same_image(data: bytes, path) -> bool:
         return bool(np.array_equal(a.pixel_array, b.pixel_array))
     except Exception:  # noqa: BLE001 - undecodable: not shown to be the same
         return False
+
+
+def _person_name(value: Any) -> str | None:
+    """A DICOM PN as a console shows it: "FAMILY, Given Middle" (None when empty)."""
+    text = str(value or "").split("=")[0].strip()  # the alphabetic representation only
+    if not text:
+        return None
+    parts = [p.strip() for p in text.split("^")]
+    family, given = parts[0], " ".join(p for p in parts[1:3] if p)
+    return f"{family}, {given}" if family and given else (family or given or None)
+
+
+def header_summary(source: Source) -> dict:
+    """What a viewer shows of an instance without decoding its pixels.
+
+    Parameters
+    ----------
+    source : path, binary file-like or pydicom.Dataset
+
+    Returns
+    -------
+    dict
+        ``patient_name`` ("FAMILY, Given", None when absent), ``patient_id`` (None when
+        absent), ``series_uid``, ``series_number``, ``series_description``,
+        ``position_mm``: the position of the first frame along its slice normal
+        (``ImagePositionPatient · (row cosines × column cosines)``, mm, LPS; None when the
+        geometry is missing or invalid), ``acquisition_time`` (DICOM TM text or None).
+        Never raises on a readable file: a value it cannot read is None.
+
+    Examples
+    --------
+    >>> from pydicom.data import get_testdata_file
+    >>> s = header_summary(get_testdata_file("CT_small.dcm"))
+    >>> s["patient_name"], s["patient_id"], round(s["position_mm"], 3)
+    ('CompressedSamples, CT1', '1CT1', -75.7)
+    """
+    ds = source if isinstance(source, Dataset) else pydicom.dcmread(source, stop_before_pixels=True, force=True)
+    name = _source_name(source, ds)
+    out: dict[str, Any] = {"patient_name": _person_name(ds.get("PatientName")),
+                           "patient_id": str(ds.get("PatientID", "") or "").strip() or None,
+                           "series_uid": str(ds.get("SeriesInstanceUID", "") or "") or None,
+                           "series_description": str(ds.get("SeriesDescription", "") or "").strip() or None,
+                           "acquisition_time": str(ds.get("AcquisitionTime", "") or "").strip() or None,
+                           "series_number": None, "position_mm": None}
+    try:
+        out["series_number"] = int(ds.get("SeriesNumber")) if ds.get("SeriesNumber") not in (None, "") else None
+    except (TypeError, ValueError):
+        pass
+    try:
+        _, _, T = _geometry(ds, 0, name, _ENHANCED_MARKER in ds)
+        T = np.asarray(T, float)
+        out["position_mm"] = float(T[:3, 3] @ T[:3, 2])
+    except (CtbotError, ValueError, TypeError, AttributeError, IndexError):
+        pass
+    return out

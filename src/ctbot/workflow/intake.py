@@ -199,7 +199,7 @@ class Intake:
                 c, _ = self.store.update_case(c["id"], expected_version=None, study_uid=study_uid,
                                               event=("study_bound", {"study_instance_uid": study_uid}, "scp"))
                 self._study_case[study_uid] = c["id"]
-            self._emit("case", case_id=c["id"], phase=c["phase"])
+            self._emit("case", case_id=c["id"], phase=c["phase"], source="scanner")  # a new study: the GUI tells its open tabs
             return c
 
     def receive(self, data: bytes, *, sop_uid: str, sop_class_uid: str, study_uid: str | None = None,

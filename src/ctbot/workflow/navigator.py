@@ -124,6 +124,8 @@ class Navigator:
         self._epochs: dict[str, int] = {}
         self._drafts: dict[str, str] = {}  # case id -> who has unplanned picks (motion blocked meanwhile)
         self._void_reason: dict[str, str] = {}
+        self._headers: dict[str, dict] = {}  # sop uid -> header_summary (a stored instance never changes)
+        self._hlock = threading.Lock()
         self.estop_epoch = 0
         self.estop_latched = False
         self.estop_unacknowledged = False
@@ -189,16 +191,43 @@ class Navigator:
 
     def new_case(self, label: str = "", actor: str = "operator") -> dict:
         case = self.store.create_case(label=label, actor=actor)
-        self._emit("case", case_id=case["id"], phase=case["phase"])
+        self._emit("case", case_id=case["id"], phase=case["phase"], source="operator")
         return case
 
     def case_view(self, case_id: str) -> dict:
         """The case as the GUI shows it: row, phase, allowed events, instances, robot, motion."""
         case = self.store.case(case_id)
         insts = self.store.instances(case_id)
+        patient = {"name": None, "id": None}
+        for inst in insts:  # what a viewer shows of each image (series, position): read once per instance
+            h = self.instance_header(inst["sop_uid"])
+            inst.update(series_number=h.get("series_number"), series_description=h.get("series_description"),
+                        position_mm=h.get("position_mm"))
+            for k in ("name", "id"):
+                patient[k] = patient[k] or h.get(f"patient_{k}")
         return {"case": case, "allowed": allowed_events(case["phase"]), "instances": insts,
                 "n_instances": len(insts), "n_registered": sum(1 for i in insts if i.get("reg_status")),
-                "robot": self.robot_status(), "motion": self.motion_view(case)}
+                "patient": patient, "robot": self.robot_status(), "motion": self.motion_view(case)}
+
+    def instance_header(self, sop_uid: str) -> dict:
+        """:func:`ctbot.imaging.dicom.header_summary` of a stored instance (patient, series, position
+        along the slice normal), read once and cached; ``{}`` when its file cannot be read."""
+        with self._hlock:
+            h = self._headers.get(sop_uid)
+        if h is not None:
+            return h
+        from ctbot.imaging.dicom import header_summary
+
+        try:
+            h = header_summary(self.store.instance_path(sop_uid))
+        except Exception as e:  # noqa: BLE001 - a damaged file still lists; its reason is its registration's
+            log.warning("instance %s: header not readable (%s)", sop_uid, e)
+            h = {}
+        with self._hlock:
+            if len(self._headers) > 20000:
+                self._headers.clear()
+            self._headers[sop_uid] = h
+        return h
 
     def receive_instance(self, data: bytes, **kw) -> dict:
         """Store one received instance durably and queue it (see :meth:`ctbot.workflow.intake.Intake.receive`)."""

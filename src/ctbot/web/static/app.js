@@ -30,6 +30,9 @@ const S = {
   voidEpoch: 0, // the highest confirmation epoch announced for the case: a view older than that is stale
   voidNote: null, // {withdrawn, reasons}: why the confirmation was withdrawn (shown until ticked again)
   moveInFlight: false, drawn: { mode: null }, regFailure: null, ctlFailure: null,
+  measures: [], ruler: null, // rulers ({uid, frame, a: [r, c], b: [r, c], mm}) and the one being drawn
+  undo: [], // the unplanned picks and clicks, in order: {set: "picks" | "pac", k, prev} (Delete undoes the last)
+  knownCases: null, // case ids seen by this window: a new study's case is announced, never switched to silently
 };
 
 // ------------------------------------------------------------------ token and API
@@ -47,11 +50,15 @@ $("token-form").addEventListener("submit", (e) => {
   $("token-dialog").hidden = true; start();
 });
 
+// Every request of the window goes through here: a network failure (the server down) is one clear error
 async function api(method, path, body) {
-  const r = await fetch(path, {
-    method, headers: { "Authorization": "Bearer " + S.token, ...(body ? { "Content-Type": "application/json" } : {}) },
-    body: body ? JSON.stringify(body) : undefined,
-  });
+  let r;
+  try {
+    r = await fetch(path, {
+      method, headers: { "Authorization": "Bearer " + S.token, ...(body ? { "Content-Type": "application/json" } : {}) },
+      body: body ? JSON.stringify(body) : undefined,
+    });
+  } catch (e) { throw Object.assign(new Error(UNREACHABLE), { detail: String(e && e.message || e) }); }
   if (r.status === 401) { sessionStorage.removeItem("ctbot-token"); $("token-dialog").hidden = false; throw new Error("token refused"); }
   const ct = r.headers.get("content-type") || "";
   const data = ct.includes("json") ? await r.json() : await r.arrayBuffer();
@@ -61,6 +68,32 @@ async function api(method, path, body) {
   }
   return data;
 }
+const UNREACHABLE = "server unreachable — check that ctbot serve is running";
+
+// What the operator should do, not the protocol's words: known technical fragments of robot and server
+// messages are replaced by plain advice; the original text is kept as the detail (shown small, and logged).
+const PLAIN = [
+  [/(the robot is )?not started: send START_UP first/gi, "the robot is not started: ctbot starts it at the next move"],
+  [/[;:,]?\s*(send START_UP( to reset| first)?|only START_UP \(the operator's reset\) releases it)/gi,
+    ": the operator releases it (“Release robot”, or Reset after an emergency stop)"],
+  [/\[Errno (111|61|10061)\][^;)]*|Connection refused|Connect call failed[^;)]*/gi,
+    "the robot controller refuses the connection: check that it is switched on and running; ctbot retries by itself"],
+  [/\[Errno (110|60|10060)\][^;)]*|(Connection )?timed out/gi, "the robot does not answer: check its power and network cable"],
+  [/\[Errno (113|101|65|51|10065|10051)\][^;)]*|No route to host|Network is unreachable/gi,
+    "the robot's network cannot be reached: check the network cable and the robot's address"],
+  [/\[Errno (104|32|54|10054)\][^;)]*|Connection reset by peer|Broken pipe/gi,
+    "the robot dropped the connection (restarted?): check the robot controller; ctbot reconnects by itself"],
+  [/\[Errno \d+\][^;)]*/g, "a network error on the robot link: check the robot's power and cable"],
+  [/Failed to fetch|NetworkError when attempting to fetch resource\.?|Load failed/g, UNREACHABLE],
+];
+function plain(text) {
+  text = String(text ?? "");
+  let out = text;
+  for (const [re, say] of PLAIN) out = out.replace(re, say);
+  out = out.replace(/::/g, ":").replace(/: :/g, ":");
+  return out === text ? { text } : { text: out, detail: text };
+}
+
 // ------------------------------------------------------------------ geometry
 
 function inv4(T) { // rigid inverse
@@ -78,6 +111,16 @@ function patientToRc(meta, p) { // returns [row, col, z_mm]
   const s = apply(inv4(meta.patient_T_slice), p);
   return [s[1] / meta.pixel_spacing[0], s[0] / meta.pixel_spacing[1], s[2]];
 }
+const axis = (T, j) => [T[0][j], T[1][j], T[2][j]];
+// The patient direction a unit vector (LPS) points to, as scanner consoles and Slicer letter it: L/R, P/A, S/I,
+// strongest first (an oblique direction gets two or three letters)
+function dirLetters(v) {
+  const names = [["L", "R"], ["P", "A"], ["S", "I"]];
+  return [0, 1, 2].map((i) => [Math.abs(v[i]), names[i][v[i] > 0 ? 0 : 1]]).filter(([a]) => a > 0.26)
+    .sort((a, b) => b[0] - a[0]).map(([, l]) => l).join("");
+}
+// The slice's position along its normal (mm): ImagePositionPatient · (row cosines × column cosines)
+function slicePosition(meta) { const T = meta.patient_T_slice, n = axis(T, 2); return T[0][3] * n[0] + T[1][3] * n[1] + T[2][3] * n[2]; }
 
 
 // ------------------------------------------------------------------ image loading and drawing
@@ -115,21 +158,50 @@ function failureReason(meta) {
 
 function current() { return S.series[S.idx] ? S.cache.get(key(S.series[S.idx].sop_uid, S.frame)) : null; }
 
-function toCanvas(r, c, meta) { // image (row, col) -> canvas px
-  const s = Math.min(canvas.width / meta.cols, canvas.height / meta.rows) * S.zoom;
-  const ox = (canvas.width - meta.cols * s) / 2 + S.panX, oy = (canvas.height - meta.rows * s) / 2 + S.panY;
+// The view is drawn in CSS pixels (V.w × V.h, what the page shows) on a backing store of V.w·dpr × V.h·dpr
+// device pixels: sharp at any devicePixelRatio, never stretched. All canvas coordinates below are CSS px.
+const V = { w: canvas.width, h: canvas.height, dpr: 1 };
+function sizeCanvas() {
+  const r = canvas.getBoundingClientRect(), dpr = window.devicePixelRatio || 1;
+  if (!(r.width > 0 && r.height > 0)) return;
+  const bw = Math.round(r.width * dpr), bh = Math.round(r.height * dpr);
+  if (canvas.width !== bw || canvas.height !== bh) { canvas.width = bw; canvas.height = bh; }
+  V.w = r.width; V.h = r.height; V.dpr = bw / r.width;
+}
+new ResizeObserver(() => draw()).observe(canvas);
+// client (page) px of a mouse event -> view px
+function eventXY(e) { const rect = canvas.getBoundingClientRect(); return [e.clientX - rect.left, e.clientY - rect.top]; }
+
+function toCanvas(r, c, meta) { // image (row, col) -> view px
+  const s = Math.min(V.w / meta.cols, V.h / meta.rows) * S.zoom;
+  const ox = (V.w - meta.cols * s) / 2 + S.panX, oy = (V.h - meta.rows * s) / 2 + S.panY;
   return [ox + (c + 0.5) * s, oy + (r + 0.5) * s, s];
 }
 function fromCanvas(x, y, meta) {
-  const s = Math.min(canvas.width / meta.cols, canvas.height / meta.rows) * S.zoom;
-  const ox = (canvas.width - meta.cols * s) / 2 + S.panX, oy = (canvas.height - meta.rows * s) / 2 + S.panY;
+  const s = Math.min(V.w / meta.cols, V.h / meta.rows) * S.zoom;
+  const ox = (V.w - meta.cols * s) / 2 + S.panX, oy = (V.h - meta.rows * s) / 2 + S.panY;
   return [(y - oy) / s - 0.5, (x - ox) / s - 0.5];
 }
+// Zoom by `factor` about view point (x, y): the image point under it stays under it
+function zoomAt(x, y, factor) {
+  const z = Math.max(0.25, Math.min(20, S.zoom * factor)), it = current();
+  if (!it) { S.zoom = z; draw(); return; }
+  const [r, c] = fromCanvas(x, y, it.meta);
+  S.zoom = z;
+  const [x1, y1] = toCanvas(r, c, it.meta);
+  S.panX += x - x1; S.panY += y - y1;
+  draw();
+}
+const layer = (name) => $(`layer-${name}`).checked;
 
 function draw() {
+  sizeCanvas();
+  ctx.setTransform(1, 0, 0, 1, 0, 0);
   ctx.fillStyle = "#000"; ctx.fillRect(0, 0, canvas.width, canvas.height);
-  S.drawn = { mode: null };
+  ctx.setTransform(V.dpr, 0, 0, V.dpr, 0, 0);
+  S.drawn = { mode: null }; S.placed = []; S.marks = []; S.pending = [];
   const it = current();
+  annotate(it);
   if (!it) return;
   const { meta, px } = it;
   if (off.width !== meta.cols || off.height !== meta.rows) { off.width = meta.cols; off.height = meta.rows; }
@@ -141,28 +213,100 @@ function draw() {
   }
   offCtx.putImageData(img, 0, 0);
   const [x0, y0, s] = toCanvas(-0.5, -0.5, meta);
-  ctx.imageSmoothingEnabled = s < 2;
+  ctx.imageSmoothingEnabled = s * V.dpr < 2;
   ctx.drawImage(off, x0, y0, meta.cols * s, meta.rows * s);
-  if ($("show-overlay").checked) drawOverlay(meta, s);
+  drawOverlay(meta, s);
+  if (layer("measure")) drawMeasures(meta);
+  placeLabels();
+  drawBanner(meta);
+}
+
+// The corners and edges of the view, as a scanner console shows them: patient, series, position, W/L, orientation
+function annotate(it) {
+  const v = S.view, pat = (v && v.patient) || {}, inst = S.series[S.idx];
+  $("ann-tl").textContent = v ? `${pat.name || "anonymous"}\nID ${pat.id || "—"}` +
+    (inst ? `\nSe ${inst.series_number ?? "?"}${inst.series_description ? ` ${inst.series_description}` : ""} · Im ${inst.instance_number ?? "?"}` : "") : "";
+  if (!it) { for (const k of ["top", "bottom", "left", "right"]) $(`ori-${k}`).textContent = ""; $("ann-br").textContent = ""; return; }
+  const T = it.meta.patient_T_slice, x = axis(T, 0), y = axis(T, 1), neg = (a) => a.map((u) => -u);
+  // the image's +col direction points right on screen, +row down (no flip, no rotation)
+  $("ori-right").textContent = dirLetters(x); $("ori-left").textContent = dirLetters(neg(x));
+  $("ori-bottom").textContent = dirLetters(y); $("ori-top").textContent = dirLetters(neg(y));
+  $("ann-br").textContent = `z ${slicePosition(it.meta).toFixed(1)} mm\nW ${Math.round(S.ww)} L ${Math.round(S.wl)}\nzoom ${S.zoom.toFixed(2)}×`;
+}
+
+// Rulers: the distance between two points of one slice, in patient mm (anisotropic pixels included)
+const rulerMm = (meta, a, b) => Math.hypot(...rcToPatient(meta, a[0], a[1]).map((v, i) => v - rcToPatient(meta, b[0], b[1])[i]));
+function drawMeasures(meta) {
+  const uid = S.series[S.idx].sop_uid;
+  const here = S.measures.filter((m) => m.uid === uid && m.frame === S.frame);
+  if (S.ruler && S.ruler.uid === uid && S.ruler.frame === S.frame && S.ruler.b) here.push(S.ruler);
+  for (const m of here) {
+    const a = toCanvas(m.a[0], m.a[1], meta), b = toCanvas(m.b[0], m.b[1], meta);
+    ctx.beginPath(); ctx.moveTo(a[0], a[1]); ctx.lineTo(b[0], b[1]); ctx.strokeStyle = "#ffd27f"; ctx.lineWidth = 1.5;
+    if (m === S.ruler) ctx.setLineDash([4, 3]);
+    ctx.stroke(); ctx.setLineDash([]);
+    for (const p of [a, b]) { cross(p[0], p[1], 4, "#ffd27f"); mark(p[0], p[1], 4); }
+    label((a[0] + b[0]) / 2, (a[1] + b[1]) / 2, `${rulerMm(meta, m.a, m.b).toFixed(1)} mm`, "#ffd27f", 3);
+  }
 }
 
 function circle(x, y, r, color, width = 1.5) { ctx.beginPath(); ctx.arc(x, y, r, 0, 2 * Math.PI); ctx.strokeStyle = color; ctx.lineWidth = width; ctx.stroke(); }
 function cross(x, y, r, color) { ctx.beginPath(); ctx.moveTo(x - r, y); ctx.lineTo(x + r, y); ctx.moveTo(x, y - r); ctx.lineTo(x, y + r); ctx.strokeStyle = color; ctx.lineWidth = 1.5; ctx.stroke(); }
-function label(x, y, text, color) {
-  ctx.font = "12px monospace"; x = Math.max(2, Math.min(x, canvas.width - ctx.measureText(text).width - 2)); // whole, on the canvas
-  ctx.fillStyle = "#000"; ctx.fillText(text, x + 1, y + 1); ctx.fillStyle = color; ctx.fillText(text, x, y); }
+// Labels are placed after every mark of the slice is drawn, each where it overlaps no other label and no
+// mark: beside its point if free, else further out (on a ring of candidate spots) with a leader line.
+const LABEL_H = 13;
+function mark(x, y, r) { S.marks.push([x - r, y - r, x + r, y + r]); } // a drawn mark labels must not hide
+function label(x, y, text, color, r = 0) { S.pending.push({ x, y, text, color, r }); } // (x, y): the point labelled, r: its mark's radius
+const overlaps = (a, b) => a[0] < b[2] && b[0] < a[2] && a[1] < b[3] && b[1] < a[3];
+function placeLabels() {
+  ctx.font = "12px monospace";
+  const angles = [-0.35, 0.35, Math.PI - 0.35, Math.PI + 0.35, -Math.PI / 2, Math.PI / 2, -0.9, 0.9, Math.PI - 0.9, Math.PI + 0.9, 0, Math.PI];
+  for (const L of S.pending) {
+    const w = ctx.measureText(L.text).width + 2;
+    let best = null;
+    for (const ring of [L.r + 3, L.r + 14, L.r + 28, L.r + 46, L.r + 70, L.r + 100]) {
+      for (const a of angles) {
+        const px = L.x + ring * Math.cos(a), py = L.y + ring * Math.sin(a);
+        // the box's near side touches the candidate point
+        const bx = Math.cos(a) >= 0 ? px : px - w, by = Math.abs(Math.sin(a)) < 0.3 ? py - LABEL_H / 2 : Math.sin(a) > 0 ? py : py - LABEL_H;
+        const box = [bx, by, bx + w, by + LABEL_H];
+        if (box[0] < 1 || box[1] < 1 || box[2] > V.w - 1 || box[3] > V.h - 1) continue; // whole, in the view
+        if (S.placed.some((p) => overlaps(p.box, box)) || S.marks.some((m) => overlaps(m, box))) continue;
+        best = { box, ring, a }; break;
+      }
+      if (best) break;
+    }
+    if (!best) { // nowhere free: at its point, clipped into the view
+      const bx = Math.max(1, Math.min(L.x + L.r + 3, V.w - w - 1)), by = Math.max(1, Math.min(L.y - LABEL_H / 2, V.h - LABEL_H - 1));
+      best = { box: [bx, by, bx + w, by + LABEL_H], ring: 0 };
+    }
+    const [bx, by] = best.box;
+    if (best.ring > L.r + 3) { // a leader line from the mark's edge to the label
+      const cx = Math.max(best.box[0], Math.min(L.x, best.box[2])), cy = Math.max(best.box[1], Math.min(L.y, best.box[3]));
+      const d = Math.hypot(cx - L.x, cy - L.y) || 1;
+      ctx.beginPath(); ctx.moveTo(L.x + (cx - L.x) * L.r / d, L.y + (cy - L.y) * L.r / d); ctx.lineTo(cx, cy);
+      ctx.strokeStyle = L.color; ctx.lineWidth = 1; ctx.stroke();
+    }
+    ctx.fillStyle = "rgba(0,0,0,.55)"; ctx.fillRect(bx, by, best.box[2] - bx, LABEL_H);
+    ctx.fillStyle = L.color; ctx.fillText(L.text, bx + 1, by + LABEL_H - 3);
+    S.placed.push({ box: best.box, text: L.text });
+  }
+  S.pending = [];
+}
 function banner(lines, color) { // text on a dark band at the top of the image
   ctx.font = "13px sans-serif";
   const out = [];
-  for (const line of lines) { // wrap to the canvas width
+  for (const line of lines) { // wrap to the view's width
     let cur = "";
     for (const w of line.split(" ")) {
-      if (cur && ctx.measureText(cur + " " + w).width > canvas.width - 16) { out.push(cur); cur = w; } else cur = cur ? cur + " " + w : w;
+      if (cur && ctx.measureText(cur + " " + w).width > V.w - 16) { out.push(cur); cur = w; } else cur = cur ? cur + " " + w : w;
     }
     out.push(cur);
   }
-  ctx.fillStyle = "rgba(0,0,0,.75)"; ctx.fillRect(0, 0, canvas.width, 8 + 17 * out.length);
+  const h = 8 + 17 * out.length;
+  ctx.fillStyle = "rgba(0,0,0,.75)"; ctx.fillRect(0, 0, V.w, h);
   ctx.fillStyle = color; out.forEach((t, i) => ctx.fillText(t, 8, 20 + 17 * i));
+  $("ann-tl").style.top = $("ori-top").style.top = `${h + 4}px`; // the corner texts move below it
 }
 
 const UNPLANNED = "#b8b8b8";
@@ -189,15 +333,28 @@ function arrow(a, b, color) { // a line from a to b (canvas px) with its head at
 function drawOverlay(meta, s) {
   const reg = meta.registration;
   const R = Math.max(6, 2.5 * s);
-  if (reg) { // this slice's own result, and nothing of another slice's registration
-    for (const u of reg.unmatched_spots || []) { const [x, y] = toCanvas(u.row, u.col, meta); circle(x, y, R, "#ffd000"); }
+  if (reg && layer("spots")) { // this slice's own result, and nothing of another slice's registration
+    for (const u of reg.unmatched_spots || []) { const [x, y] = toCanvas(u.row, u.col, meta); circle(x, y, R, "#ffd000"); mark(x, y, R); }
     for (const p of reg.predicted || []) { if (!p.inside) continue; const [x, y] = toCanvas(p.row, p.col, meta); cross(x, y, R * 0.8, "#00e5ff"); }
     for (const m of reg.matches || []) {
-      const [x, y] = toCanvas(m.row, m.col, meta); circle(x, y, R, "#39ff6a", 2);
-      label(x + R + 2, y - 2, `${m.rod} ${(m.residual_mm * 1000).toFixed(0)}µm`, "#39ff6a");
+      const [x, y] = toCanvas(m.row, m.col, meta); circle(x, y, R, "#39ff6a", 2); mark(x, y, R);
+      label(x, y, `${m.rod} ${(m.residual_mm * 1000).toFixed(0)}µm`, "#39ff6a", R);
     }
   }
-  // the trajectory (or the point-and-click move): exactly the server's plan, or the unplanned picks, marked as such
+  if (layer("plan")) drawPlan(meta);
+  if (layer("needle")) {
+    if (S.manualTip && S.manualTip.uid === S.series[S.idx].sop_uid && S.manualTip.frame === S.frame) {
+      const [x, y] = toCanvas(S.manualTip.row, S.manualTip.col, meta); circle(x, y, 6, "#ffffff", 2); mark(x, y, 6); label(x, y, "your tip", "#ffffff", 6);
+    }
+    const ctl = meta.control;
+    if (ctl && ctl.tip_rc && (ctl.frame ?? 0) === S.frame) {
+      const [x, y] = toCanvas(ctl.tip_rc[0], ctl.tip_rc[1], meta); cross(x, y, 10, "#ff00ff"); mark(x, y, 10); label(x, y, "needle tip", "#ff00ff", 10);
+    }
+  }
+}
+
+// the trajectory (or the point-and-click move): exactly the server's plan, or the unplanned picks, marked as such
+function drawPlan(meta) {
   const plan = S.plan, pts = [];
   let mode = null, pac = false;
   if (unplanned()) {
@@ -225,19 +382,21 @@ function drawOverlay(meta, s) {
     }
     ctx.lineWidth = 2; ctx.stroke(); ctx.setLineDash([]);
     if (pac) arrow(a, b, ctx.strokeStyle); // the needle's tip moves from a to b
-    if (mode === "unplanned" && !pac) label((a[0] + b[0]) / 2 + 8, (a[1] + b[1]) / 2, "not planned", UNPLANNED);
+    if (mode === "unplanned" && !pac) label((a[0] + b[0]) / 2, (a[1] + b[1]) / 2, "not planned", UNPLANNED, 4);
   }
   // the clicked tip is named apart from the control scan's measured one (magenta "needle tip")
   const name = (k) => k === "tip" ? (S.pac.tip && S.pac.tip.detected ? "tip (detected)" : "tip (clicked)") : pac && k === "target" ? "new target" : k;
   for (const [k, rc, col] of proj) {
     const [x, y] = toCanvas(rc[0], rc[1], meta);
-    circle(x, y, 7, col, 2.5);
-    label(x + 9, y + 12, `${name(k)}${mode === "unplanned" ? " (not planned)" : ""}${Math.abs(rc[2]) > 1 ? ` (${rc[2].toFixed(1)} mm off slice)` : ""}`, col);
+    circle(x, y, 7, col, 2.5); mark(x, y, 7);
+    label(x, y, `${name(k)}${mode === "unplanned" ? " (not planned)" : ""}${Math.abs(rc[2]) > 1 ? ` (${rc[2].toFixed(1)} mm off slice)` : ""}`, col, 7);
   }
-  if (S.manualTip && S.manualTip.uid === S.series[S.idx].sop_uid && S.manualTip.frame === S.frame) { const [x, y] = toCanvas(S.manualTip.row, S.manualTip.col, meta); circle(x, y, 6, "#ffffff", 2); label(x + 8, y + 14, "your tip", "#ffffff"); }
-  const ctl = meta.control;
-  if (ctl && ctl.tip_rc && (ctl.frame ?? 0) === S.frame) { const [x, y] = toCanvas(ctl.tip_rc[0], ctl.tip_rc[1], meta); cross(x, y, 10, "#ff00ff"); label(x + 10, y - 8, "needle tip", "#ff00ff"); }
-  // a failure is said on the image itself
+}
+
+// a failure is said on the image itself, whatever the layers
+function drawBanner(meta) {
+  $("ann-tl").style.top = $("ori-top").style.top = "";
+  const reg = meta.registration, ctl = meta.control;
   const alert = S.view && S.view.case.data.registration_alert;
   const isAlert = alert && S.series[S.idx] && alert.sop_instance_uid === S.series[S.idx].sop_uid;
   if (reg && reg.status !== "ok") banner([`${isAlert ? "NEWER REGISTRATION SCAN FAILED" : "Registration failed on this slice"}: ${reg.reason || "no reason given"}`], "#ff8080");
@@ -266,9 +425,37 @@ async function showIndex(i, f = 0) {
   else if (ctl) what = ctl.status === "ok" ? " · needle measured" : ` · needle not measured: ${ctl.reason || "no reason given"}`;
   else if (m.processing && m.processing.status !== "ok") what = ` · ${m.processing.status}: ${failureReason(m)}`;
   else if (!inst.reg_status) what = " · registering…";
-  $("slice-info").textContent = `${S.idx + 1}/${S.series.length} · #${inst.instance_number ?? "?"}` +
-    (n > 1 ? ` · frame ${f + 1}/${n}` : "") + ` · ${inst.role}` + what;
+  const ser = S.series.filter((x) => x.series_uid === inst.series_uid), k = ser.indexOf(inst);
+  $("series-select").value = inst.series_uid || "";
+  $("slice-info").textContent = `Se ${inst.series_number ?? "?"} · ${k + 1}/${ser.length} · #${inst.instance_number ?? "?"}` +
+    (n > 1 ? ` · frame ${f + 1}/${n}` : "") + ` · z ${slicePosition(m).toFixed(1)} mm · ${inst.role}` + what;
   draw();
+}
+
+// The case's images as a console lists them: grouped by series (in the order the series arrived), each series
+// sorted by position along its slice normal (then instance number), not by arrival
+function sortedSeries(insts) {
+  const first = new Map();
+  for (const i of insts) { const k = i.series_uid || ""; if (!first.has(k) || i.seq < first.get(k)) first.set(k, i.seq); }
+  const num = (v) => (v == null || !Number.isFinite(v) ? Infinity : v), diff = (a, b) => (a === b ? 0 : a - b);
+  return [...insts].sort((a, b) => diff(first.get(a.series_uid || ""), first.get(b.series_uid || "")) ||
+    diff(num(a.position_mm), num(b.position_mm)) || diff(num(a.instance_number), num(b.instance_number)) || a.seq - b.seq);
+}
+// The index of the image that arrived last
+const latestIdx = () => S.series.reduce((best, x, i) => (x.seq > S.series[best].seq ? i : best), 0);
+function renderSeriesSelect() {
+  const sel = $("series-select"), groups = [];
+  for (const i of S.series) { const g = groups.find((x) => x.uid === (i.series_uid || "")); if (g) g.n++; else groups.push({ uid: i.series_uid || "", i, n: 1 }); }
+  const keyOf = JSON.stringify(groups.map((g) => [g.uid, g.n]));
+  if (sel.dataset.key === keyOf) return;
+  sel.dataset.key = keyOf; sel.innerHTML = "";
+  for (const g of groups) {
+    const o = document.createElement("option"); o.value = g.uid;
+    o.textContent = `Se ${g.i.series_number ?? "?"}${g.i.series_description ? ` ${g.i.series_description}` : ""} · ${g.i.role} · ${g.n} img`;
+    sel.appendChild(o);
+  }
+  sel.hidden = groups.length === 0;
+  if (S.series[S.idx]) sel.value = S.series[S.idx].series_uid || "";
 }
 
 // One step through the series: frame by frame inside a multi-frame instance, then on to the next instance.
@@ -299,8 +486,14 @@ function words(reg) {
     `From image #${instNo(reg.sop_instance_uid)}${reg.frame ? ` frame ${reg.frame}` : ""}.`, tre != null && tre < 1.5 ? "good" : "warn"];
 }
 const sentence = (t) => /[.?!]$/.test(t) ? t : t + "."; // a reason ends a sentence once
-function setBox(id, text, cls) { const b = $(id); b.textContent = text; b.className = "status-box " + (cls || ""); }
-function setMsg(id, text, cls) { const b = $(id); b.textContent = text || ""; b.hidden = !text; b.className = "msg " + (cls || ""); }
+// Every status box and message says what to do (plain()); the technical text, when replaced, is a "details" line
+function say(b, text, detail) {
+  const p = plain(text); b.textContent = p.text;
+  const d = [p.detail, detail].filter(Boolean).join(" · ");
+  if (d) { const e = document.createElement("div"); e.className = "details"; e.textContent = `details: ${d}`; b.appendChild(e); }
+}
+function setBox(id, text, cls, detail) { const b = $(id); say(b, text, detail); b.className = "status-box " + (cls || ""); }
+function setMsg(id, text, cls, detail) { const b = $(id); say(b, text || "", text ? detail : null); b.hidden = !text; b.className = "msg " + (cls || ""); }
 const fmtP = (p) => p.map((v) => v.toFixed(1)).join(", ") + " mm";
 
 // What makes a reachable plan not executable now (the robot, a registration alert), in words
@@ -364,7 +557,10 @@ function renderCase() {
   const c = v.case, data = c.data || {};
   S.plan = data.plan || null;
   if (!S.pacDirty) S.pac = pacFromPlan(S.plan); // the clicks shown are the plan's, unless being changed
-  $("case-title").textContent = `${c.label || c.id} · ${v.n_registered}/${v.n_instances} images processed`;
+  // the patient, as the scanner named them (the Study UID only in the tooltip); an operator's label beside
+  const pat = v.patient || {}, own = c.label && !c.label.startsWith("study ") ? ` · ${c.label}` : "";
+  $("case-title").textContent = `${pat.name || "anonymous"} · ID ${pat.id || "—"} · case ${c.id}${own} · ${v.n_registered}/${v.n_instances} images processed`;
+  $("case-title").title = c.study_uid ? `Study Instance UID ${c.study_uid}` : "no study yet";
   $("phase").textContent = c.phase.replace("_", " "); $("phase").dataset.phase = c.phase;
   // registration, and a failed newer registration scan
   const [t, cls] = words(data.registration); setBox("reg-status", t, cls);
@@ -390,6 +586,7 @@ function renderCase() {
   $("discard-picks").textContent = elsewhere ? "Keep the current plan (discard the unplanned picks of the other window)"
     : "Show the plan (discard picks)";
   $("plan-btn").disabled = !(c.phase === "planning" && S.picks.entry && S.picks.target);
+  $("undo-pick").disabled = !(unplanned() && S.undo.length); $("clear-picks").disabled = !unplanned();
   // point and click: the mode, the clicks, what the control scan offers
   const unP = unplannedPac();
   $("mode-pac").disabled = !(pacAvailable(v) || S.mode === "pac");
@@ -488,7 +685,7 @@ const stale = () => !!S.view && (S.view.motion?.epoch ?? 0) < S.voidEpoch; // a 
 function tickable() {
   const v = S.view;
   return !!(v && v.case.phase === "planning" && S.plan && S.plan.status === "ok" && S.plan.digest &&
-    v.motion && S.plan.digest === v.motion.digest && !unplanned() && !stale());
+    v.motion && S.plan.digest === v.motion.digest && !unplanned() && !stale() && layer("plan"));
 }
 
 // Every reason why Move is disabled (empty: it can be pressed)
@@ -498,6 +695,7 @@ function moveBlockers() {
   const m = v.motion || {}, out = [], r = S.robot || {};
   if (unplannedPac()) out.push("the needle-tip/target clicks are not planned: press “Plan displacement” (or show the plan again)");
   else if (unplanned()) out.push("the entry/target picks are not planned: press “Plan trajectory” (or show the plan again)");
+  if (!layer("plan")) out.push("the plan layer is hidden: show it (“plan” above the image) to check the plan on the images");
   if (!S.wsOpen) out.push("live updates are disconnected (reconnecting): this window may not show the latest state");
   if (stale()) out.push("the view is reloading after a change");
   for (const b of m.blocked || []) out.push(b);
@@ -544,7 +742,7 @@ function onVoid(msg) {
   // a window kept the current plan: unplanned picks here are discarded too, so that no screen calls dead a plan
   // that may now be executed
   if ((msg.reason || "").includes("unplanned picks were discarded") && unplanned() && !S.ownDiscard) {
-    S.picksDirty = false; S.pacDirty = false;
+    S.picksDirty = false; S.pacDirty = false; S.undo = [];
     setMsg("plan-msg", "Your unplanned picks were discarded in another window, which kept the current plan.", "warn");
     draw();
   }
@@ -576,12 +774,15 @@ async function refreshHistory() {
   if (!S.caseId) return;
   const evs = await api("GET", `/api/cases/${S.caseId}/events`);
   const ol = $("history"); ol.innerHTML = "";
-  for (const e of evs.slice(-200).reverse()) {
-    const li = document.createElement("li");
-    const p = e.payload || {};
-    li.textContent = `${new Date(e.ts * 1000).toLocaleTimeString()} ${eventText(e)}`; li.className = e.kind === "transition" ? p.event : e.kind;
-    ol.appendChild(li);
-  }
+  const first = Math.max(0, evs.length - 200);
+  evs.slice(first).forEach((e, j) => { // numbered in the order they happened (1 = the first), newest on top
+    const li = document.createElement("li"), p = e.payload || {}, t = plain(eventText(e));
+    const n = document.createElement("span"); n.className = "n"; n.textContent = `${first + j + 1}.`;
+    const txt = document.createElement("span"); txt.textContent = `${new Date(e.ts * 1000).toLocaleTimeString()} ${t.text}`;
+    if (t.detail) txt.title = t.detail;
+    li.append(n, txt); li.className = e.kind === "transition" ? p.event : e.kind;
+    ol.prepend(li);
+  });
 }
 
 const robotKey = (r) => r ? [r.configured, r.connected, r.state, r.estop_latched, r.estop_unacknowledged].join("|") : "";
@@ -611,12 +812,12 @@ async function refreshCase(jump) {
   } else if (S.mode === "pac" && !isPac(plan) && !S.pacDirty && !pacAvailable(v)) setMode("trajectory"); // e.g. reset after a stop
   const reg = data.registration, alert = data.registration_alert;
   const prevLen = S.series.length, prevUid = S.series[S.idx]?.sop_uid;
-  S.series = v.instances;
+  S.series = sortedSeries(v.instances); renderSeriesSelect();
   let idx = S.series.findIndex((i) => i.sop_uid === prevUid), frame = S.wantFrame ?? S.frame;
   if (reg && reg.sop_instance_uid !== S.lastRegUid) { // a new registration: show its slice
     S.lastRegUid = reg.sop_instance_uid; idx = S.series.findIndex((i) => i.sop_uid === reg.sop_instance_uid);
     frame = reg.frame || 0;
-  } else if (S.followLatest && S.series.length > prevLen && (!reg || v.case.phase !== "planning")) { idx = S.series.length - 1; frame = 0; }
+  } else if (S.followLatest && S.series.length > prevLen && (!reg || v.case.phase !== "planning")) { idx = latestIdx(); frame = 0; }
   if (alert && alert.sop_instance_uid !== S.lastAlertUid) { // a newer registration scan failed: show that slice, with its own overlay
     S.lastAlertUid = alert.sop_instance_uid; idx = S.series.findIndex((i) => i.sop_uid === alert.sop_instance_uid); frame = 0;
   }
@@ -626,7 +827,7 @@ async function refreshCase(jump) {
   const processed = new Set(S.series.filter((i) => i.reg_status).map((i) => i.sop_uid));
   for (const [k, it] of [...S.cache]) if (processed.has(k.split("#")[0]) && !it.meta.registration && !it.meta.control && !it.meta.processing) S.cache.delete(k);
   renderCase();
-  await showIndex(idx < 0 ? S.series.length - 1 : idx, idx < 0 ? 0 : frame);
+  await showIndex(idx < 0 ? (S.series.length ? latestIdx() : 0) : idx, idx < 0 ? 0 : frame);
   refreshFailures(v).catch(console.error);
   refreshHistory().catch(console.error);
   refreshCases().catch(console.error);
@@ -654,12 +855,23 @@ async function refreshFailures(v) {
 
 async function refreshCases() {
   const cs = await api("GET", "/api/cases");
+  // a case that appeared since this window last looked, from the scanner (a new study): said, never switched to
+  const known = S.knownCases;
+  S.knownCases = new Set(cs.map((c) => c.id));
+  const fresh = known ? cs.filter((c) => !known.has(c.id) && c.study_uid && c.id !== S.caseId) : [];
+  if (fresh.length && S.caseId) {
+    const c = fresh[0]; // newest first
+    $("notice").dataset.caseId = c.id;
+    $("notice-text").textContent = `New study from the scanner: case ${c.id} —`;
+    $("notice").hidden = false;
+  }
+  if (!$("notice").hidden && $("notice").dataset.caseId === S.caseId) $("notice").hidden = true;
   const sel = $("case-select"); const cur = S.caseId; sel.innerHTML = "";
   for (const c of cs) { const o = document.createElement("option"); o.value = c.id; o.textContent = `${c.id} · ${c.phase}${c.closed ? " (closed)" : ""} · ${c.n_instances} img`; sel.appendChild(o); }
   if (cur) sel.value = cur;
 }
 
-function showErr(e, where = "plan-msg") { console.error(e); setMsg(where, "Error: " + e.message, "bad"); }
+function showErr(e, where = "plan-msg") { console.error(e); setMsg(where, "Error: " + e.message, "bad", e.detail); }
 
 // ------------------------------------------------------------------ live updates
 
@@ -707,47 +919,104 @@ setInterval(async () => {
 // ------------------------------------------------------------------ interaction
 
 let drag = null;
+const tool = () => (document.querySelector("input[name=pick]:checked") || {}).value;
 canvas.addEventListener("contextmenu", (e) => e.preventDefault());
-canvas.addEventListener("mousedown", (e) => { drag = { x: e.clientX, y: e.clientY, b: e.button, moved: false, ww: S.ww, wl: S.wl, px: S.panX, py: S.panY }; });
+canvas.addEventListener("mousedown", (e) => {
+  const [x, y] = eventXY(e);
+  drag = { x, y, b: e.button, moved: false, ww: S.ww, wl: S.wl, px: S.panX, py: S.panY, ruler: e.button === 0 && tool() === "measure" };
+});
 window.addEventListener("mouseup", (e) => {
-  if (drag && !drag.moved && drag.b === 0 && e.target === canvas) pick(e);
+  if (drag && drag.b === 0 && e.target === canvas) {
+    if (drag.ruler) rulerUp(e, drag.moved); else if (!drag.moved) pick(e);
+  }
   drag = null;
 });
 canvas.addEventListener("mousemove", (e) => {
-  const it = current();
-  const rect = canvas.getBoundingClientRect(), k = canvas.width / rect.width;
-  if (it) {
-    const [r, c] = fromCanvas((e.clientX - rect.left) * k, (e.clientY - rect.top) * k, it.meta);
-    const ri = Math.round(r), ci = Math.round(c);
-    if (ri >= 0 && ci >= 0 && ri < it.meta.rows && ci < it.meta.cols) {
-      const p = rcToPatient(it.meta, r, c);
-      $("cursor-info").textContent = `r ${r.toFixed(1)} c ${c.toFixed(1)} · ${it.px[ri * it.meta.cols + ci].toFixed(0)}${it.meta.is_hu ? " HU" : ""} · LPS ${p.map((v) => v.toFixed(1)).join(", ")} mm`;
-    }
-  }
+  const it = current(), [x, y] = eventXY(e);
+  if (it) probe(it, x, y);
+  if (S.ruler && !S.ruler.fixed && it) { S.ruler.b = fromCanvas(x, y, it.meta); draw(); } // the ruler follows the mouse
   if (!drag) return;
-  const dx = e.clientX - drag.x, dy = e.clientY - drag.y;
+  const dx = x - drag.x, dy = y - drag.y;
   if (Math.abs(dx) + Math.abs(dy) > 3) drag.moved = true;
   if (!drag.moved) return;
-  if (drag.b === 2) { S.ww = Math.max(1, drag.ww + dx * 4); S.wl = drag.wl - dy * 2; $("ww").value = Math.round(S.ww); $("wl").value = Math.round(S.wl); }
-  else { S.panX = drag.px + dx * k; S.panY = drag.py + dy * k; }
-  draw();
+  if (drag.ruler) { if (it && !S.ruler) rulerStart(it, drag.x, drag.y); }
+  else if (drag.b === 2) setWL(drag.ww + dx * 4, drag.wl - dy * 2);
+  else { S.panX = drag.px + dx; S.panY = drag.py + dy; draw(); }
 });
+canvas.addEventListener("mouseleave", () => { $("probe").textContent = ""; });
 canvas.addEventListener("wheel", (e) => {
   e.preventDefault();
-  if (e.ctrlKey) { S.zoom = Math.max(0.25, Math.min(20, S.zoom * (e.deltaY < 0 ? 1.15 : 1 / 1.15))); draw(); }
+  if (e.ctrlKey) { const [x, y] = eventXY(e); zoomAt(x, y, e.deltaY < 0 ? 1.15 : 1 / 1.15); }
   else step(e.deltaY > 0 ? 1 : -1);
 }, { passive: false });
 window.addEventListener("keydown", (e) => {
-  if (e.target.tagName === "INPUT") return;
+  if (e.target.matches && e.target.matches("input[type=number], input[type=text], input[type=password], textarea, select")) return;
   if (e.key === "ArrowUp") step(-1); if (e.key === "ArrowDown") step(1);
+  if (e.key === "Escape") { e.preventDefault(); clearPending(); }
+  if (e.key === "Delete" || e.key === "Backspace") { e.preventDefault(); undoLast(); }
 });
+
+// The HU probe: the value under the cursor, live (HU when the image says its values are HU)
+function probe(it, x, y) {
+  const [r, c] = fromCanvas(x, y, it.meta), ri = Math.round(r), ci = Math.round(c);
+  if (!(ri >= 0 && ci >= 0 && ri < it.meta.rows && ci < it.meta.cols)) { $("probe").textContent = ""; return; }
+  const v = it.px[ri * it.meta.cols + ci], p = rcToPatient(it.meta, ri, ci);
+  $("probe").textContent = `${it.meta.is_hu ? `HU ${v.toFixed(0)}` : `value ${v.toFixed(0)} (not HU)`} · r ${ri} c ${ci}` +
+    `\nLPS ${p.map((u) => u.toFixed(1)).join(", ")} mm`;
+  S.probe = { row: ri, col: ci, value: v };
+}
+
+// The ruler: drag from one end to the other, or click both ends; Esc cancels the one being drawn
+function rulerStart(it, x, y) {
+  S.ruler = { uid: S.series[S.idx].sop_uid, frame: S.frame, a: fromCanvas(x, y, it.meta), b: null, fixed: false };
+}
+function rulerUp(e, dragged) {
+  const it = current(); if (!it) return;
+  const [x, y] = eventXY(e), rc = fromCanvas(x, y, it.meta);
+  if (!S.ruler || S.ruler.uid !== S.series[S.idx].sop_uid || S.ruler.frame !== S.frame) {
+    if (dragged) return; // a drag that began off the image
+    rulerStart(it, x, y); S.ruler.b = rc; $("measure-info").textContent = "ruler: click the other end (Esc cancels)"; draw(); return;
+  }
+  S.ruler.b = rc;
+  const m = { uid: S.ruler.uid, frame: S.ruler.frame, a: S.ruler.a, b: rc, mm: rulerMm(it.meta, S.ruler.a, rc) };
+  S.ruler = null;
+  if (m.mm > 0) S.measures.push(m);
+  renderMeasures(); draw();
+}
+function renderMeasures() {
+  const last = S.measures[S.measures.length - 1];
+  $("measure-info").textContent = last ? `ruler: ${last.mm.toFixed(2)} mm` + (S.measures.length > 1 ? ` (${S.measures.length} rulers)` : "") : "";
+  $("clear-measures").hidden = !S.measures.length;
+}
+
+// Esc: the ruler being drawn, else every unplanned pick or click (the plan, if any, is shown again)
+function clearPending() {
+  if (S.ruler) { S.ruler = null; renderMeasures(); draw(); return; }
+  if (unplanned()) { S.undo = []; discardPicks(); setMsg("plan-msg", "Unplanned picks cleared.", ""); }
+}
+// Delete / Backspace: the last ruler (ruler tool), else the last unplanned pick or click is undone. A planned
+// point is never removed: what the server planned stays until a new pick (which voids every confirmation).
+function undoLast() {
+  if (S.ruler) { S.ruler = null; renderMeasures(); draw(); return; }
+  if (tool() === "measure" && S.measures.length) { S.measures.pop(); renderMeasures(); draw(); return; }
+  const set = S.mode === "pac" ? "pac" : "picks", dirty = set === "pac" ? S.pacDirty : S.picksDirty;
+  const i = S.undo.map((u) => u.set).lastIndexOf(set);
+  if (!dirty || i < 0) { if (!unplanned()) setMsg("plan-msg", "Nothing to undo: the points shown are the plan (pick again to change it).", ""); return; }
+  const u = S.undo.splice(i, 1)[0];
+  if (!S.undo.some((x) => x.set === set)) { discardPicks(); setMsg("plan-msg", "Last pick undone: no unplanned pick left.", ""); return; }
+  if (set === "pac") { S.pac = { ...S.pac, [u.k]: u.prev }; S.pacSeq = (S.pacSeq || 0) + 1; }
+  else { S.picks = { ...S.picks, [u.k]: u.prev }; S.pickSeq = (S.pickSeq || 0) + 1; }
+  changed(); // still unplanned: Move stays blocked in every window
+  setMsg("plan-msg", `Last pick undone (${u.k}).`, "");
+  renderCase(); draw();
+}
 
 function pick(e) {
   const it = current(); if (!it) return;
-  const rect = canvas.getBoundingClientRect(), k = canvas.width / rect.width;
-  const [r, c] = fromCanvas((e.clientX - rect.left) * k, (e.clientY - rect.top) * k, it.meta);
+  const [r, c] = fromCanvas(...eventXY(e), it.meta);
   if (r < -0.5 || c < -0.5 || r > it.meta.rows - 0.5 || c > it.meta.cols - 0.5) return;
-  const which = document.querySelector("input[name=pick]:checked").value;
+  const which = tool();
+  if (which === "measure") return; // the ruler has its own clicks
   if (which === "pac-tip" || which === "pac-target") { // point and click: the needle's tip now, the new target
     if (!S.view || S.view.case.phase !== "planning") {
       setMsg("plan-msg", "Point and click: the clicks are made in planning, after a control scan showed the needle " +
@@ -763,6 +1032,7 @@ function pick(e) {
     $("manual-tip").textContent = tgt ? `Needle tip you clicked: ${Math.hypot(...p.map((v, i) => v - tgt[i])).toFixed(2)} mm from the target.` : "No target planned yet.";
     draw(); return;
   }
+  S.undo.push({ set: "picks", k: which, prev: S.picks[which] });
   S.picks[which] = { sop_instance_uid: S.series[S.idx].sop_uid, frame: it.meta.frame, row: r, col: c, patient: rcToPatient(it.meta, r, c) };
   S.pickSeq = (S.pickSeq || 0) + 1; // a plan request in flight knows whether it still plans what is shown
   if (which === "entry") document.querySelector("input[name=pick][value=target]").checked = true;
@@ -785,6 +1055,7 @@ function changed() {
 
 // Point and click: the needle's tip (k = "tip") or the new target clicked; both there: ctbot plans the move at once
 function pacSet(k, p) {
+  S.undo.push({ set: "pac", k, prev: S.pac[k] });
   S.pac = { ...S.pac, [k]: p }; S.pacDirty = true;
   S.pacSeq = (S.pacSeq || 0) + 1; // a displacement request in flight knows whether it still plans what is shown
   if (k === "tip") document.querySelector("input[name=pick][value=pac-target]").checked = true;
@@ -804,6 +1075,7 @@ async function planDisplacementNow() {
     await S.draftReq; // the draft is told first: it must not reach the server after this plan
     const p = await api("POST", `/api/cases/${S.caseId}/displacement`, { tip: toPoint(S.pac.tip), target: toPoint(S.pac.target) });
     S.pacDirty = (S.pacSeq || 0) !== seq; // a click made while the request was in flight is not in this plan
+    if (!S.pacDirty) S.undo = S.undo.filter((u) => u.set !== "pac"); // planned: nothing left to undo
     S.seenPacDigest = p.digest;
     if (S.view) S.view.case.data.plan = p; // the server's plan now; the view (its epoch, what blocks) reloads
     renderCase(); draw();
@@ -832,14 +1104,40 @@ function showControl(ctl) {
   if (i >= 0) { S.followLatest = false; showIndex(i, ctl.frame || 0); }
 }
 
-$("ww").addEventListener("input", () => { S.ww = +$("ww").value; draw(); });
-$("wl").addEventListener("input", () => { S.wl = +$("wl").value; draw(); });
-$("preset").addEventListener("change", () => { const v = $("preset").value; if (!v) return; [S.ww, S.wl] = v.split(",").map(Number); $("ww").value = S.ww; $("wl").value = S.wl; draw(); });
+// Window/level. A window below 1 is refused (it would invert or blank the image): 1 is used, and said.
+// The preset shown is the one the values are, else "custom".
+function setWL(ww, wl, { write = true } = {}) {
+  let note = "";
+  if (!Number.isFinite(ww) || ww < 1) { note = `Window ${Number.isFinite(ww) ? Math.round(ww) : "?"} refused: the window is at least 1 (never inverted); 1 is used.`; ww = 1; }
+  if (!Number.isFinite(wl)) wl = S.wl;
+  S.ww = ww; S.wl = wl;
+  const m = $("wl-msg"); m.textContent = note; m.hidden = !note;
+  if (write || note) { $("ww").value = Math.round(S.ww); if (write) $("wl").value = Math.round(S.wl); }
+  const match = [...$("preset").options].find((o) => o.value.includes(",") && o.value === `${Math.round(S.ww)},${Math.round(S.wl)}`);
+  $("preset").value = match ? match.value : "custom";
+  draw();
+}
+$("ww").addEventListener("input", () => { if ($("ww").value !== "") setWL(+$("ww").value, S.wl, { write: false }); });
+$("wl").addEventListener("input", () => { if ($("wl").value !== "") setWL(S.ww, +$("wl").value, { write: false }); });
+$("ww").addEventListener("change", () => setWL($("ww").value === "" ? NaN : +$("ww").value, S.wl));
+$("preset").addEventListener("change", () => { const v = $("preset").value; if (!v.includes(",")) return; setWL(...v.split(",").map(Number)); });
 $("fit").addEventListener("click", () => { S.zoom = 1; S.panX = S.panY = 0; draw(); });
+for (const k of ["spots", "plan", "needle", "measure"]) $(`layer-${k}`).addEventListener("change", () => { draw(); renderMotion(); });
+$("series-select").addEventListener("change", () => {
+  const i = S.series.findIndex((x) => (x.series_uid || "") === $("series-select").value);
+  if (i >= 0) { S.followLatest = false; showIndex(i); }
+});
+$("clear-measures").addEventListener("click", () => { S.measures = []; S.ruler = null; renderMeasures(); draw(); });
+$("undo-pick").addEventListener("click", undoLast);
+$("clear-picks").addEventListener("click", clearPending);
+$("notice-open").addEventListener("click", () => {
+  const id = $("notice").dataset.caseId; $("notice").hidden = true;
+  if (id) { S.caseId = id; resetCaseState(); scheduleRefresh(); }
+});
+$("notice-dismiss").addEventListener("click", () => { $("notice").hidden = true; });
 $("slice").addEventListener("input", () => { S.followLatest = false; showIndex(+$("slice").value); });
 $("prev").addEventListener("click", () => step(-1));
 $("next").addEventListener("click", () => step(1));
-$("show-overlay").addEventListener("change", draw);
 $("confirm-check").addEventListener("change", () => {
   // the tick is bound to the plan shown and to the view's confirmation epoch
   if ($("confirm-check").checked && tickable()) {
@@ -850,7 +1148,8 @@ $("confirm-check").addEventListener("change", () => {
 function resetCaseState() {
   S.series = []; S.lastRegUid = null; S.lastAlertUid = null; S.picks = { entry: null, target: null }; S.picksDirty = false;
   S.tick = null; S.voidEpoch = 0; S.voidNote = null; S.view = null; S.regFailure = S.ctlFailure = null;
-  S.pac = { tip: null, target: null }; S.pacDirty = false; S.seenPacDigest = null; setMode("trajectory");
+  S.pac = { tip: null, target: null }; S.pacDirty = false; S.seenPacDigest = null; S.undo = []; S.ruler = null;
+  S.measures = []; renderMeasures(); setMode("trajectory");
 }
 $("case-select").addEventListener("change", () => { S.caseId = $("case-select").value; resetCaseState(); scheduleRefresh(); });
 $("new-case").addEventListener("click", async () => {
@@ -858,7 +1157,8 @@ $("new-case").addEventListener("click", async () => {
 });
 $("export").addEventListener("click", async (e) => {
   e.preventDefault(); if (!S.caseId) return;
-  const data = await api("GET", `/api/cases/${S.caseId}/export`);
+  let data;
+  try { data = await api("GET", `/api/cases/${S.caseId}/export`); } catch (err) { showErr(err); return; }
   const a = document.createElement("a"); a.href = URL.createObjectURL(new Blob([JSON.stringify(data, null, 1)], { type: "application/json" }));
   a.download = `${S.caseId}.json`; a.click();
 });
@@ -871,6 +1171,7 @@ $("plan-btn").addEventListener("click", async () => {
     const p = await api("POST", `/api/cases/${S.caseId}/plan`, { entry: toPoint(S.picks.entry), target: toPoint(S.picks.target) });
     // a pick made while the request was in flight is not in this plan: it stays shown, unplanned
     S.picksDirty = (S.pickSeq || 0) !== seq;
+    if (!S.picksDirty) S.undo = S.undo.filter((u) => u.set !== "picks"); // planned: nothing left to undo
     if (S.view) S.view.case.data.plan = p; // the server's plan now; the view (its epoch, what blocks) reloads
     renderCase(); draw();
     await refreshCase();
@@ -879,7 +1180,7 @@ $("plan-btn").addEventListener("click", async () => {
 $("discard-picks").addEventListener("click", discardPicks);
 async function discardPicks() {
   // the picks are gone: the server lifts the case-wide block they put on motion (every window re-ticks)
-  S.picksDirty = false; S.pacDirty = false;
+  S.picksDirty = false; S.pacDirty = false; S.undo = [];
   if (!S.plan) { S.picks = { entry: null, target: null }; S.pac = { tip: null, target: null }; } // nothing was drafted
   else {
     S.ownDiscard = true;
@@ -972,8 +1273,13 @@ window.ctbot = {
   state: S,
   rcToClient(r, c) {
     const it = current(); if (!it) return null;
-    const [x, y] = toCanvas(r, c, it.meta), rect = canvas.getBoundingClientRect(), k = rect.width / canvas.width;
-    return [rect.left + x * k, rect.top + y * k];
+    const [x, y] = toCanvas(r, c, it.meta), rect = canvas.getBoundingClientRect();
+    return [rect.left + x, rect.top + y];
+  },
+  // the label boxes last drawn, in client (page) px: [left, top, right, bottom], with their text
+  labelBoxes() {
+    const rect = canvas.getBoundingClientRect();
+    return (S.placed || []).map((p) => ({ text: p.text, box: [p.box[0] + rect.left, p.box[1] + rect.top, p.box[2] + rect.left, p.box[3] + rect.top] }));
   },
   show: (i, frame = 0) => { S.followLatest = false; return showIndex(i, frame); },
   step,
