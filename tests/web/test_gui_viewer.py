@@ -89,6 +89,18 @@ def _show(page, k):
     page.evaluate("window.scrollTo(0, 0)")
 
 
+def _xy_rc(page, rc):
+    """At zoom 1 (fit, square image and view): the whole client pixel nearest to image pixel ``rc`` (a mouse
+    position is whole pixels) and the image point (row, col) it lands on, by simple arithmetic."""
+    box = page.locator("#view").bounding_box()
+    n = page.evaluate("(() => { const s = window.ctbot.state, it = s.cache.get(s.series[s.idx].sop_uid + '#' + s.frame);"
+                      " return [it.meta.rows, it.meta.cols, s.zoom, s.panX, s.panY]; })()")
+    assert n[0] == n[1] and n[2:] == [1, 0, 0], n
+    k = box["width"] / n[1]
+    x, y = round(box["x"] + (rc[1] + 0.5) * k), round(box["y"] + (rc[0] + 0.5) * k)
+    return (x, y), ((y - box["y"]) / k - 0.5, (x - box["x"]) / k - 0.5)
+
+
 def _ctrl_wheel(page, x, y, dy, times):
     """Ctrl + mouse wheel at client (x, y), each notch awaited (the zoom changes)."""
     page.mouse.move(x, y)
@@ -104,7 +116,9 @@ def _ctrl_wheel(page, x, y, dy, times):
 
 
 def test_zoom_about_the_cursor_on_a_sharp_canvas(servers, browser):
-    paths, _ = _series(servers, "v13", seed=4, n_slices=3, patient_name="ZOOM^Test", patient_id="Z-13")
+    from ctbot.cli.demo import SCAN
+
+    paths, _ = _series(servers, "v13", seed=13, n_slices=3, patient_name="ZOOM^Test", patient_id="Z-13")
     _send(servers, paths)
     cid = _case_of(servers, str(_header(paths[0]).StudyInstanceUID))
     page = open_case_tab(browser, servers, cid, device_scale_factor=2)
@@ -114,38 +128,39 @@ def test_zoom_about_the_cursor_on_a_sharp_canvas(servers, browser):
                                             " return [r.width, r.height, c.width, c.height, window.devicePixelRatio]; })()")
     assert dpr == 2 and css_w > 700
     assert (w, h) == (round(css_w * 2), round(css_h * 2))
-    # at zoom 1 the 512 × 512 image fills the square view: pixel (r, c) is where simple arithmetic says
+    # at zoom 1 the square image fills the square view: pixel (r, c) is where simple arithmetic says
     box = page.locator("#view").bounding_box()
-    rows = cols = 512
+    rows, cols = SCAN["shape"]
+    assert rows == cols
 
-    def client(rc):
-        return box["x"] + (rc[1] + 0.5) * box["width"] / cols, box["y"] + (rc[0] + 0.5) * box["height"] / rows
+    def client(rc):  # a mouse position is whole CSS pixels: the nearest one, and the pixel it lands on
+        x, y = round(box["x"] + (rc[1] + 0.5) * box["width"] / cols), round(box["y"] + (rc[0] + 0.5) * box["height"] / rows)
+        return (x, y), ((y - box["y"]) * rows / box["height"] - 0.5, (x - box["x"]) * cols / box["width"] - 0.5)
 
     def picked():
         return np.array(page.evaluate("(() => { const e = window.ctbot.state.picks.entry; return [e.row, e.col]; })()"))
 
-    page.check("input[name=pick][value=entry]")
-    rc0 = (137.0, 402.0)
-    page.mouse.click(*client(rc0))
-    page.wait_for_function("!!window.ctbot.state.picks.entry")
-    np.testing.assert_allclose(picked(), rc0, atol=0.02)
+    def pick_at(xy):
+        n = page.evaluate("window.ctbot.state.pickSeq || 0")
+        page.check("input[name=pick][value=entry]")
+        page.mouse.click(*xy)
+        page.wait_for_function(f"(window.ctbot.state.pickSeq || 0) > {n}")
+        return picked()
+
+    xy0, rc0 = client((0.27 * rows, 0.78 * cols))
+    np.testing.assert_allclose(pick_at(xy0), rc0, atol=0.02)
     # zoom in at a point far from the centre: the pixel under the mouse stays under it
-    rc1 = (96.0, 430.0)
-    x1, y1 = client(rc1)
-    _ctrl_wheel(page, x1, y1, -120, 6)
+    xy1, rc1 = client((0.19 * rows, 0.84 * cols))
+    _ctrl_wheel(page, *xy1, -120, 6)
     assert page.evaluate("window.ctbot.state.zoom") > 2
-    page.check("input[name=pick][value=entry]")
-    page.mouse.click(x1, y1)
-    page.wait_for_function(f"Math.abs(window.ctbot.state.picks.entry.row - {rc1[0]}) < 1")
-    np.testing.assert_allclose(picked(), rc1, atol=0.02)
+    np.testing.assert_allclose(pick_at(xy1), rc1, atol=0.02)
     # and back out at another point: still the pixel under the mouse
-    rc2 = (300.0, 250.0)
-    x2, y2 = page.evaluate(f"window.ctbot.rcToClient({rc2[0]}, {rc2[1]})")
-    _ctrl_wheel(page, x2, y2, 120, 3)
-    page.check("input[name=pick][value=entry]")
-    page.mouse.click(x2, y2)
-    page.wait_for_function(f"Math.abs(window.ctbot.state.picks.entry.row - {rc2[0]}) < 1")
-    np.testing.assert_allclose(picked(), rc2, atol=0.02)
+    xy2 = (xy1[0] - 150, xy1[1] + 110)
+    assert box["x"] < xy2[0] < box["x"] + box["width"] and box["y"] < xy2[1] < box["y"] + box["height"]
+    rc2 = pick_at(xy2)
+    _ctrl_wheel(page, *xy2, 120, 3)
+    assert page.evaluate("window.ctbot.state.zoom") < 2
+    np.testing.assert_allclose(pick_at(xy2), rc2, atol=0.02)
     assert page.errors == []
     page.close()
 
@@ -157,9 +172,9 @@ def test_position_orientation_patient_and_series_order(servers, browser):
     from pydicom.uid import generate_uid
 
     study = generate_uid()
-    a, _ = _series(servers, "v14a", seed=4, n_slices=5, spacing=2.5, study_uid=study, series_uid=generate_uid(),
+    a, _ = _series(servers, "v14a", seed=14, n_slices=5, spacing=2.5, study_uid=study, series_uid=generate_uid(),
                    series_number=3, series_description="reg A", patient_name="DOE^Jane", patient_id="PID-0042")
-    b, _ = _series(servers, "v14b", seed=4, n_slices=4, spacing=1.5, study_uid=study, series_uid=generate_uid(),
+    b, _ = _series(servers, "v14b", seed=15, n_slices=4, spacing=1.5, study_uid=study, series_uid=generate_uid(),
                    series_number=2, series_description="reg B", patient_name="DOE^Jane", patient_id="PID-0042")
     # the scanner sends them interleaved and out of order: B's first, then a shuffle of the rest
     rng = np.random.default_rng(14)
@@ -185,8 +200,11 @@ def test_position_orientation_patient_and_series_order(servers, browser):
     for k in (0, 3, 6):
         _show(page, k)
         z = pos[want[k][0]]
-        page.wait_for_function(f"{js_text('ann-br')}.startsWith('z {z:.1f} mm')")
-        assert f"z {z:.1f} mm" in page.text_content("#slice-info")
+        page.wait_for_function(f"window.ctbot.state.series[window.ctbot.state.idx].sop_uid == '{want[k][0]}' "
+                               f"&& {js_text('ann-br')}.startsWith('z ')")
+        shown = page.text_content("#ann-br").split("\n")[0]
+        assert shown.endswith(" mm") and abs(float(shown.split()[1]) - z) <= 0.05 + 1e-9, (shown, z)
+        assert f"· {shown} ·" in page.text_content("#slice-info")
     iop = np.asarray(_header(a[0]).ImageOrientationPatient, float)
     assert np.allclose(iop, [1, 0, 0, 0, 1, 0])  # axial: as a console shows it
     letters = page.evaluate("['left', 'right', 'top', 'bottom'].map(k => document.getElementById('ori-' + k).textContent)")
@@ -195,7 +213,7 @@ def test_position_orientation_patient_and_series_order(servers, browser):
     page.screenshot(path=str(ARTIFACTS / "gui-viewer-series.png"))
     page.close()
     # a study without a patient name or ID: "anonymous"
-    c, _ = _series(servers, "v14c", seed=5, n_slices=2, patient_name="", patient_id="")
+    c, _ = _series(servers, "v14c", seed=16, n_slices=2, patient_name="", patient_id="")
     _send(servers, c)
     cid2 = _case_of(servers, str(_header(c[0]).StudyInstanceUID))
     page = open_case_tab(browser, servers, cid2)
@@ -226,7 +244,7 @@ def test_orientation_letters_of_an_oblique_and_a_sagittal_slice(servers, browser
     paths = []
     for k, T in enumerate((sag, obl)):
         T[:3, 3] = [-128, -128, 0]
-        ct, _ = simulate_slice(sc["design"], sc["patient_T_fid"], patient_T_slice=T, seed=k,
+        ct, _ = simulate_slice(sc["design"], sc["patient_T_fid"], patient_T_slice=T, seed=101 + k,
                                shape=SCAN["shape"], pixel_spacing=SCAN["pixel_spacing"])
         paths.append(write_dicom(ct, d / f"o{k}.dcm", study_uid=study, series_uid=generate_uid(), series_number=k + 1,
                                  instance_number=1, clip=True))
@@ -279,21 +297,20 @@ def test_ruler_probe_undo_layers_and_labels(servers, browser):
     reg = page.evaluate("window.ctbot.state.view.case.data.registration")
     k = page.evaluate(f"window.ctbot.state.series.findIndex(i => i.sop_uid == '{reg['sop_instance_uid']}')")
     _show(page, k)
-    sp = page.evaluate("window.ctbot.state.cache.get(window.ctbot.state.series[window.ctbot.state.idx].sop_uid + '#0')"
-                       ".meta.pixel_spacing")
+    meta = page.evaluate("window.ctbot.state.cache.get(window.ctbot.state.series[window.ctbot.state.idx].sop_uid + '#0').meta")
+    sp, reg = meta["pixel_spacing"], meta["registration"]  # this slice's own overlay: its matched rods
     # the HU probe: the value under the cursor, live, as the DICOM file holds it
     uid = page.evaluate("window.ctbot.state.series[window.ctbot.state.idx].sop_uid")
     files = list((servers["files"] / "gui-series").glob("*.dcm"))
     path = next(p for p in files if str(_header(p).SOPInstanceUID) == uid)
     hu = read_slice(path).pixels
     m = reg["matches"][0]
-    for rc in [(round(m["row"]), round(m["col"])), (20, 30), (256, 256)]:
-        page.mouse.move(*page.evaluate(f"window.ctbot.rcToClient({rc[0]}, {rc[1]})"))
+    for rc in [(round(m["row"]), round(m["col"])), (20, 30), (160, 200)]:
+        page.mouse.move(*_xy_rc(page, rc)[0])
         page.wait_for_function(f"{js_text('probe')}.startsWith('HU {hu[rc]:.0f} · r {rc[0]} c {rc[1]}')")
     # the ruler: a drag, then two clicks; the distance in mm
     page.check("input[name=pick][value=measure]")
-    a, b = (100, 120), (180, 300)
-    pa, pb = (page.evaluate(f"window.ctbot.rcToClient({r}, {c})") for r, c in (a, b))
+    (pa, a), (pb, b) = _xy_rc(page, (60, 80)), _xy_rc(page, (140, 250))
     page.mouse.move(*pa)
     page.mouse.down()
     page.mouse.move((pa[0] + pb[0]) / 2, (pa[1] + pb[1]) / 2)
@@ -302,17 +319,17 @@ def test_ruler_probe_undo_layers_and_labels(servers, browser):
     want = np.hypot((b[0] - a[0]) * sp[0], (b[1] - a[1]) * sp[1])
     page.wait_for_function(f"{js_text('measure-info')}.startsWith('ruler: ')")
     got = float(page.text_content("#measure-info").split()[1])
-    assert abs(got - want) < 0.02, (got, want)
-    c2 = (400, 400)
+    assert abs(got - want) < 0.006, (got, want)
+    pc, c2 = _xy_rc(page, (300, 290))
     page.mouse.click(*pa)
     assert "click the other end" in page.text_content("#measure-info")
     page.keyboard.press("Escape")  # cancels the ruler being drawn, nothing else
     assert page.evaluate("window.ctbot.state.ruler") is None and len(page.evaluate("window.ctbot.state.measures")) == 1
     page.mouse.click(*pa)
-    page.mouse.click(*page.evaluate(f"window.ctbot.rcToClient({c2[0]}, {c2[1]})"))
+    page.mouse.click(*pc)
     page.wait_for_function(f"{js_text('measure-info')}.includes('2 rulers')")
     want2 = np.hypot((c2[0] - a[0]) * sp[0], (c2[1] - a[1]) * sp[1])
-    assert abs(float(page.text_content("#measure-info").split()[1]) - want2) < 0.02
+    assert abs(float(page.text_content("#measure-info").split()[1]) - want2) < 0.006
     page.keyboard.press("Delete")  # the last ruler
     page.wait_for_function("window.ctbot.state.measures.length == 1")
     # rod labels never overlap one another or a mark: at zoom 1, and zoomed out where they would crowd
@@ -475,6 +492,10 @@ def test_robot_and_server_failures_in_operator_words(own_servers, browser):
     page.wait_for_function(f"({details})('robot-status').includes('START_UP')", timeout=10000)
     said = page.evaluate(f"({main})('robot-status')")
     assert "START_UP" not in said and "robot answered: emergency stop" in said and "the operator releases it" in said
+    page.click("#reset-btn")  # the operator's release
+    page.wait_for_function("document.getElementById('phase').dataset.phase == 'registration_scan'", timeout=10000)
+    page.wait_for_function("!window.ctbot.state.robot.estop_latched && window.ctbot.state.robot.state != 'latched'",
+                           timeout=10000)
     # the robot controller gone: what to check, not "[Errno 111]"
     info["sim"].stop()
     page.wait_for_function(f"({main})('robot-status').includes('refuses the connection')", timeout=20000)
@@ -497,11 +518,11 @@ def test_robot_and_server_failures_in_operator_words(own_servers, browser):
 
 
 def test_a_new_study_is_announced_in_the_open_tabs(servers, browser):
-    first, _ = _series(servers, "v17a", seed=4, n_slices=2, patient_name="FIRST^Case")
+    first, _ = _series(servers, "v17a", seed=17, n_slices=2, patient_name="FIRST^Case")
     _send(servers, first)
     cid = _case_of(servers, str(_header(first[0]).StudyInstanceUID))
     pages = [open_case_tab(browser, servers, cid) for _ in range(2)]
-    second, _ = _series(servers, "v17b", seed=5, n_slices=2, patient_name="SECOND^Case")
+    second, _ = _series(servers, "v17b", seed=18, n_slices=2, patient_name="SECOND^Case")
     _send(servers, second)
     cid2 = _case_of(servers, str(_header(second[0]).StudyInstanceUID))
     for page in pages:

@@ -1270,7 +1270,7 @@ start();
 
 // test and automation hook: client (page) coordinates of image pixel (row, col) of the shown slice
 window.ctbot = {
-  state: S,
+  state: S, view: V,
   rcToClient(r, c) {
     const it = current(); if (!it) return null;
     const [x, y] = toCanvas(r, c, it.meta), rect = canvas.getBoundingClientRect();
