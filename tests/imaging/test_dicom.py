@@ -675,3 +675,34 @@ def test_a_malformed_attribute_is_a_dicom_error_but_ctbots_own_bugs_surface(monk
     with pytest.raises(ValueError, match="a bug in our own code") as info:
         dicom_mod.read_slices(ct_dataset(np.zeros((4, 4), np.int16)))
     assert not isinstance(info.value, DicomError)
+
+
+def test_header_summary_patient_series_and_position_along_the_normal(tmp_path):
+    """What the viewer shows of an instance without its pixels (issue 14.14): the position is
+    ImagePositionPatient along the slice normal, also for an oblique slice; absent values are None."""
+    import numpy as np
+    from pydicom import dcmread
+
+    from ctbot.imaging.dicom import header_summary
+    from ctbot.imaging.dicom_write import write_dicom
+    from ctbot.imaging.simulate import simulate_slice
+
+    T = np.eye(4)
+    c, s = np.cos(0.4), np.sin(0.4)
+    T[:3, 0], T[:3, 1] = [1, 0, 0], [0, c, s]  # a gantry tilt of 0.4 rad
+    T[:3, 2] = np.cross(T[:3, 0], T[:3, 1])
+    T[:3, 3] = [-40.0, -30.0, 12.5]
+    ct, _ = simulate_slice(patient_T_slice=T, seed=1, shape=(64, 64))
+    p = write_dicom(ct, tmp_path / "a.dcm", patient_name="DOE^John", patient_id="P-1", series_number=4,
+                    series_description="tilted", sidecar=False)
+    h = header_summary(p)
+    assert (h["patient_name"], h["patient_id"], h["series_number"], h["series_description"]) == \
+           ("DOE, John", "P-1", 4, "tilted")
+    assert h["position_mm"] == pytest.approx(float(T[:3, 3] @ T[:3, 2]), abs=1e-4)
+    assert h["series_uid"] == str(dcmread(p).SeriesInstanceUID)
+    ds = dcmread(p)
+    ds.PatientName, ds.PatientID = "", ""
+    del ds.ImagePositionPatient
+    ds.save_as(tmp_path / "b.dcm")
+    h = header_summary(tmp_path / "b.dcm")
+    assert h["patient_name"] is None and h["patient_id"] is None and h["position_mm"] is None

@@ -122,7 +122,7 @@ def test_zoom_about_the_cursor_on_a_sharp_canvas(servers, browser):
     _send(servers, paths)
     cid = _case_of(servers, str(_header(paths[0]).StudyInstanceUID))
     page = open_case_tab(browser, servers, cid, device_scale_factor=2)
-    page.wait_for_function("window.ctbot.state.series.length == 3 && !!document.getElementById('ann-br').textContent")
+    page.wait_for_function("window.ctbot.state.series.length == 3 && window.ctbot.state.cache.size > 0")
     # the backing store is the CSS size × devicePixelRatio (2 here): drawn at that resolution, not stretched
     css_w, css_h, w, h, dpr = page.evaluate("(() => { const c = document.getElementById('view'), r = c.getBoundingClientRect();"
                                             " return [r.width, r.height, c.width, c.height, window.devicePixelRatio]; })()")

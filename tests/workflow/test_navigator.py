@@ -254,3 +254,34 @@ def test_interleaved_series_the_one_acquired_later_keeps_the_pose(nav, tmp_path,
     switches = [e for e in nav.store.events(cid) if e["kind"] == "transition" and e["payload"]["event"] == "registered"]
     series_seen = [nav.store.instance(e["payload"]["sop_instance_uid"])["series_uid"] for e in switches]
     assert series["old"][1] not in series_seen, series_seen  # never took the earlier series' pose
+
+
+def test_the_case_view_names_the_patient_and_places_each_image(nav, tmp_path, wf):
+    """What the viewer lists (issue 14.14): the patient from the stored header, each instance's series
+    and position along its slice normal; an image whose file cannot be read still lists."""
+    from pydicom import dcmread
+
+    _, files = wf.series(tmp_path, 3, n=3)
+    for p in files[::-1]:  # the scanner sends them last to first
+        ds = dcmread(p)
+        ds.PatientName, ds.PatientID, ds.SeriesDescription = "ROE^Richard^J", "MRN-7", "fiducial scan"
+        ds.save_as(p)
+        wf.receive(nav, p)
+    assert nav.wait_idle(30)
+    cid = nav.active_case()["id"]
+    v = nav.case_view(cid)
+    assert v["patient"] == {"name": "ROE, Richard J", "id": "MRN-7"}
+    want = {str(dcmread(p).SOPInstanceUID): float(np.asarray(dcmread(p).ImagePositionPatient, float)
+                                                  @ np.cross(*np.asarray(dcmread(p).ImageOrientationPatient,
+                                                                         float).reshape(2, 3)))
+            for p in files}
+    assert {i["sop_uid"]: i["position_mm"] for i in v["instances"]} == pytest.approx(want)
+    assert {i["series_description"] for i in v["instances"]} == {"fiducial scan"}
+    assert all(i["series_number"] == 1 for i in v["instances"])
+    # the stored file gone (a damaged store): the case still lists, with nothing known of that image
+    uid = v["instances"][0]["sop_uid"]
+    nav._headers.pop(uid)
+    nav.store.instance_path(uid).rename(tmp_path / "moved.dcm")
+    v2 = nav.case_view(cid)
+    gone = next(i for i in v2["instances"] if i["sop_uid"] == uid)
+    assert gone["position_mm"] is None and v2["patient"]["name"] == "ROE, Richard J"

@@ -718,7 +718,7 @@ function renderMotion() {
   const blockers = moveBlockers();
   $("move-btn").disabled = blockers.length > 0 || S.moveInFlight || !(S.view && S.view.motion && S.view.motion.confirmable);
   const ul = $("move-blocked"); ul.innerHTML = "";
-  for (const b of blockers) { const li = document.createElement("li"); li.textContent = b; ul.appendChild(li); }
+  for (const b of blockers) { const li = document.createElement("li"), t = plain(b); li.textContent = t.text; if (t.detail) li.title = t.detail; ul.appendChild(li); }
   $("move-blocked-title").textContent = blockers.length ? "Move is disabled because:" :
     `Move sends the robot to ${isPac(S.plan) ? "displacement" : "plan"} ${S.plan ? S.plan.plan_id : "?"}.`;
   const n = S.voidNote;
@@ -1270,7 +1270,7 @@ start();
 
 // test and automation hook: client (page) coordinates of image pixel (row, col) of the shown slice
 window.ctbot = {
-  state: S, view: V,
+  state: S, view: V, draw,
   rcToClient(r, c) {
     const it = current(); if (!it) return null;
     const [x, y] = toCanvas(r, c, it.meta), rect = canvas.getBoundingClientRect();
