@@ -350,6 +350,7 @@ def test_ruler_probe_undo_layers_and_labels(servers, browser):
     _ctrl_wheel(page, cx, cy, 120, 10)
     assert page.evaluate("window.ctbot.state.zoom") < 0.3
     rods = labels_ok()
+    page.locator("#view-box").screenshot(path=str(ARTIFACTS / "gui-viewer-labels.png"))
     # ... where labels beside their circles, as they were drawn before, would overlap
     R = 6
     naive = []

@@ -89,9 +89,10 @@ const PLAIN = [
 function plain(text) {
   text = String(text ?? "");
   let out = text;
-  for (const [re, say] of PLAIN) out = out.replace(re, say);
+  const raw = []; // the technical fragments replaced, in order, once each
+  for (const [re, say] of PLAIN) out = out.replace(re, (m) => { const t = m.replace(/^[;:,]?\s*/, ""); if (!raw.includes(t)) raw.push(t); return say; });
   out = out.replace(/::/g, ":").replace(/: :/g, ":");
-  return out === text ? { text } : { text: out, detail: text };
+  return out === text ? { text } : { text: out, detail: raw.join(" · ") };
 }
 
 // ------------------------------------------------------------------ geometry
@@ -913,7 +914,7 @@ setInterval(async () => {
 setInterval(async () => {
   const r = S.robot;
   if (!S.token || !r || !r.configured || r.connected) return;
-  try { renderRobot((await api("GET", "/api/status")).robot); } catch (e) { /* the server itself may be down: the WebSocket says so */ }
+  try { renderRobot((await api("GET", "/api/status")).robot); await refreshHistory(); } catch (e) { /* the server itself may be down: the WebSocket says so */ }
 }, 1500);
 
 // ------------------------------------------------------------------ interaction
