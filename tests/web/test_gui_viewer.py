@@ -505,7 +505,21 @@ def test_robot_and_server_failures_in_operator_words(own_servers, browser):
     assert "Errno 111" in page.evaluate(f"({details})('robot-status')")
     page.wait_for_function(f"{js_text('history')}.includes('robot link down')")
     assert "Errno" not in page.text_content("#history")
+    page.evaluate("window.scrollTo(0, 0)")
     page.screenshot(path=str(ARTIFACTS / "gui-viewer-robot-down.png"))
+    # every robot text the simulator and the link produce, as the window says it (one mapping for all)
+    raw = ["emergency stop: motion halted and latched; send START_UP to reset",
+           "the robot is not started: send START_UP first",
+           "emergency stop is latched: only START_UP (the operator's reset) releases it",
+           "watchdog: motion halted and latched: send START_UP",
+           "cannot connect to 127.0.0.1:5: [Errno 111] Connect call failed ('127.0.0.1', 5)",
+           "link to the robot lost: connection closed by peer ('127.0.0.1', 5)",
+           "[Errno 110] Connection timed out", "[Errno 113] No route to host", "[Errno 104] Connection reset by peer",
+           "[Errno 5] Input/output error", "request failed: Failed to fetch — use the hardware stop"]
+    for t, p in zip(raw, page.evaluate("(raw) => raw.map(plain)", raw)):
+        assert not any(w in p["text"] for w in ("START_UP", "Errno", "Failed to fetch")), (t, p)
+        assert p["detail"] and all(w in t for w in p["detail"].split(" · ")), (t, p)
+    assert page.evaluate("plain('Robot registered: 6 of 6 rods')") == {"text": "Robot registered: 6 of 6 rods"}
     # the server gone: "new case" says so, nothing uncaught
     info["srv"].stop()
     page.wait_for_function("document.body.dataset.ws == 'closed'", timeout=15000)

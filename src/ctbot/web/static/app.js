@@ -72,18 +72,20 @@ const UNREACHABLE = "server unreachable — check that ctbot serve is running";
 
 // What the operator should do, not the protocol's words: known technical fragments of robot and server
 // messages are replaced by plain advice; the original text is kept as the detail (shown small, and logged).
+const REST = "(?:[^;()]|\\([^()]*\\))*"; // the rest of a socket error: up to a ";", with its "(host, port)"
+const errno = (codes) => new RegExp(`\\[Errno (${codes})\\]${REST}`, "gi");
 const PLAIN = [
   [/(the robot is )?not started: send START_UP first/gi, "the robot is not started: ctbot starts it at the next move"],
   [/[;:,]?\s*(send START_UP( to reset| first)?|only START_UP \(the operator's reset\) releases it)/gi,
     ": the operator releases it (“Release robot”, or Reset after an emergency stop)"],
-  [/\[Errno (111|61|10061)\][^;)]*|Connection refused|Connect call failed[^;)]*/gi,
+  [new RegExp(`${errno("111|61|10061").source}|Connection refused|Connect call failed${REST}`, "gi"),
     "the robot controller refuses the connection: check that it is switched on and running; ctbot retries by itself"],
-  [/\[Errno (110|60|10060)\][^;)]*|(Connection )?timed out/gi, "the robot does not answer: check its power and network cable"],
-  [/\[Errno (113|101|65|51|10065|10051)\][^;)]*|No route to host|Network is unreachable/gi,
+  [new RegExp(`${errno("110|60|10060").source}|(Connection )?timed out`, "gi"), "the robot does not answer: check its power and network cable"],
+  [new RegExp(`${errno("113|101|65|51|10065|10051").source}|No route to host|Network is unreachable`, "gi"),
     "the robot's network cannot be reached: check the network cable and the robot's address"],
-  [/\[Errno (104|32|54|10054)\][^;)]*|Connection reset by peer|Broken pipe/gi,
-    "the robot dropped the connection (restarted?): check the robot controller; ctbot reconnects by itself"],
-  [/\[Errno \d+\][^;)]*/g, "a network error on the robot link: check the robot's power and cable"],
+  [new RegExp(`${errno("104|32|54|10054").source}|Connection reset by peer|Broken pipe|connection closed by peer${REST}`, "gi"),
+    "the robot dropped the connection (restarted or switched off?): check the robot controller; ctbot reconnects by itself"],
+  [errno("\\d+"), "a network error on the robot link: check the robot's power and cable"],
   [/Failed to fetch|NetworkError when attempting to fetch resource\.?|Load failed/g, UNREACHABLE],
 ];
 function plain(text) {
