@@ -161,6 +161,12 @@ def test_zoom_about_the_cursor_on_a_sharp_canvas(servers, browser):
     _ctrl_wheel(page, *xy2, 120, 3)
     assert page.evaluate("window.ctbot.state.zoom") < 2
     np.testing.assert_allclose(pick_at(xy2), rc2, atol=0.02)
+    # the window moved to a screen of ratio 1.5: redrawn at that resolution, by itself
+    vp = page.viewport_size
+    page.context.new_cdp_session(page).send("Emulation.setDeviceMetricsOverride", {
+        "width": vp["width"], "height": vp["height"], "deviceScaleFactor": 1.5, "mobile": False})
+    page.wait_for_function("(() => { const c = document.getElementById('view'), r = c.getBoundingClientRect();"
+                           " return window.devicePixelRatio == 1.5 && c.width == Math.round(r.width * 1.5); })()")
     assert page.errors == []
     page.close()
 

@@ -172,6 +172,11 @@ function sizeCanvas() {
   V.w = r.width; V.h = r.height; V.dpr = bw / r.width;
 }
 new ResizeObserver(() => draw()).observe(canvas);
+// the window moved to a screen of another pixel ratio (or the page zoomed): redraw at the new resolution
+(function watchPixelRatio() {
+  matchMedia(`(resolution: ${window.devicePixelRatio || 1}dppx)`).addEventListener("change", () => { draw(); watchPixelRatio(); }, { once: true });
+})();
+setInterval(() => { if (Math.abs((window.devicePixelRatio || 1) - V.dpr) > 0.01) draw(); }, 1000); // where no media event comes
 // client (page) px of a mouse event -> view px
 function eventXY(e) { const rect = canvas.getBoundingClientRect(); return [e.clientX - rect.left, e.clientY - rect.top]; }
 
