@@ -499,8 +499,8 @@ def test_robot_and_server_failures_in_operator_words(own_servers, browser):
     page.wait_for_function(f"({details})('robot-status').includes('START_UP')", timeout=10000)
     said = page.evaluate(f"({main})('robot-status')")
     assert "START_UP" not in said and "robot answered: emergency stop" in said and "the operator releases it" in said
-    page.click("#reset-btn")  # the operator's release
-    page.wait_for_function("document.getElementById('phase').dataset.phase == 'registration_scan'", timeout=10000)
+    page.click("#reset-btn")  # the operator's release: back to the phase the stop interrupted
+    page.wait_for_function("document.getElementById('phase').dataset.phase == 'planning'", timeout=10000)
     page.wait_for_function("!window.ctbot.state.robot.estop_latched && window.ctbot.state.robot.state != 'latched'",
                            timeout=10000)
     # the robot controller gone: what to check, not "[Errno 111]"
