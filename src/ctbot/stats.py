@@ -25,10 +25,30 @@ def radial_quantile(cov, prob: float = 0.95) -> float:
     quantile of a fixed scrambled Sobol' sample of 2^16 standard normal vectors
     (deterministic; relative error below 0.3 %, checked against the chi-square law).
 
+    Parameters
+    ----------
+    cov : array_like, shape (k, k)
+        Covariance of the error (mm²), symmetric positive semi-definite; any frame (the
+        radius is frame-independent).
+    prob : float
+        Probability in (0, 1): 0.95 for the bound a radiologist sees, 0.99 for the gate.
+
+    Returns
+    -------
+    float
+        The radius in mm (0 for a zero covariance).
+
+    Raises
+    ------
+    ctbot.errors.InputError
+        ``cov`` not a finite square matrix, or ``prob`` outside (0, 1).
+
     Examples
     --------
     >>> bool(abs(radial_quantile(np.diag([4.0, 4.0]), 0.5) - 2 * np.sqrt(2 * np.log(2))) < 0.01)   # Rayleigh median
     True
+    >>> round(radial_quantile([[1.0]], 0.95), 3)   # one dimension: the two-sided normal quantile
+    1.96
     """
     C = np.asarray(cov, float)
     if C.ndim != 2 or C.shape[0] != C.shape[1] or not np.all(np.isfinite(C)):

@@ -37,7 +37,29 @@ def rigid_problem(T, *, tol: float = 1e-6) -> str | None:
     """Why ``T`` is not a rigid 4 × 4 transform (rotation, det +1, last row [0 0 0 1]), or None.
 
     The answer completes a sentence about the matrix: "`patient_T_fid` <answer>".
-    ``tol`` bounds ``max |RᵀR − I|``; 1e-6 for float64 poses, ~1e-4 for float32 on a wire.
+
+    Parameters
+    ----------
+    T : array_like, shape (4, 4)
+        A candidate ``<to>_T_<from>`` transform (translation in mm).
+    tol : float
+        Bound on ``max |RᵀR − I|``; 1e-6 for float64 poses, ~1e-4 for float32 on a wire.
+
+    Returns
+    -------
+    str or None
+        The problem, as the end of a sentence; None when ``T`` is rigid.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> c, s = np.cos(0.3), np.sin(0.3)
+    >>> rigid_problem([[c, -s, 0, 5], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]) is None
+    True
+    >>> rigid_problem(np.eye(3))
+    'must have shape (4, 4), got (3, 3)'
+    >>> rigid_problem(np.diag([1.0, 1, 1, 2]))
+    'must be a rigid transform: the last row must be [0, 0, 0, 1], got [0.0, 0.0, 0.0, 2.0]'
     """
     try:
         A = np.asarray(T, float)
@@ -60,7 +82,38 @@ def rigid_problem(T, *, tol: float = 1e-6) -> str | None:
 
 
 def as_rigid(T, name: str, *, tol: float = 1e-6, error: type[Exception] = InputError) -> np.ndarray:
-    """``T`` as a float (4, 4) array, or ``error`` naming ``name`` and what is wrong."""
+    """``T`` as a float (4, 4) array, or ``error`` naming ``name`` and what is wrong.
+
+    Parameters
+    ----------
+    T : array_like, shape (4, 4)
+        A ``<to>_T_<from>`` transform (translation in mm).
+    name : str
+        The transform's name as the message should show it (``"patient_T_fid"``).
+    tol : float
+        Orthonormality tolerance, as in :func:`rigid_problem`.
+    error : type of Exception
+        The exception raised when ``T`` is not rigid.
+
+    Returns
+    -------
+    numpy.ndarray, shape (4, 4)
+        ``T`` as float64.
+
+    Raises
+    ------
+    error
+        :class:`~ctbot.errors.InputError` by default, the message naming ``name``.
+
+    Examples
+    --------
+    >>> as_rigid([[1, 0, 0, 2], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], "base_T_fid")[:3, 3].tolist()
+    [2.0, 0.0, 0.0]
+    >>> as_rigid([[1, 0], [0, 1]], "base_T_fid")
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.InputError: `base_T_fid` must have shape (4, 4), got (2, 2)
+    """
     problem = rigid_problem(T, tol=tol)
     if problem is not None:
         raise error(f"`{name}` {problem}")
@@ -68,7 +121,28 @@ def as_rigid(T, name: str, *, tol: float = 1e-6, error: type[Exception] = InputE
 
 
 def invert(T) -> np.ndarray:
-    """Inverse of a rigid 4 × 4 transform (``a_T_b`` → ``b_T_a``), exact for rigid input."""
+    """Inverse of a rigid 4 × 4 transform (``a_T_b`` → ``b_T_a``), exact for rigid input.
+
+    Uses ``Rᵀ`` and ``−Rᵀt`` rather than a general matrix inverse.
+
+    Parameters
+    ----------
+    T : array_like, shape (4, 4)
+        A rigid ``a_T_b`` (translation in mm); not checked for rigidity.
+
+    Returns
+    -------
+    numpy.ndarray, shape (4, 4)
+        ``b_T_a``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> c, s = np.cos(0.7), np.sin(0.7)
+    >>> patient_T_fid = np.array([[c, -s, 0, 10.0], [s, c, 0, -4.0], [0, 0, 1, 2.5], [0, 0, 0, 1]])
+    >>> bool(np.allclose(invert(patient_T_fid) @ patient_T_fid, np.eye(4)))
+    True
+    """
     T = np.asarray(T, float)
     R, t = T[:3, :3], T[:3, 3]
     out = np.eye(4)
@@ -80,7 +154,40 @@ def invert(T) -> np.ndarray:
 def read_json(path, what: str = "JSON file", *, error: type[Exception] = InputError) -> Any:
     """Parse a JSON file, or raise ``error`` saying which file and what is wrong with it.
 
-    ``what`` names the file's role in the messages ("design file", "pose file", ...).
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The file (UTF-8).
+    what : str
+        The file's role in the messages ("design file", "pose file", ...).
+    error : type of Exception
+        The exception raised for a missing, unreadable or invalid file.
+
+    Returns
+    -------
+    object
+        The parsed JSON value.
+
+    Raises
+    ------
+    error
+        :class:`~ctbot.errors.InputError` by default: not found, unreadable, or not JSON
+        (with line and column).
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> d = pathlib.Path(tempfile.mkdtemp())
+    >>> (d / "ok.json").write_text('{"name": "cube"}')
+    16
+    >>> read_json(d / "ok.json")
+    {'name': 'cube'}
+    >>> (d / "bad.json").write_text('{"name": }')
+    10
+    >>> read_json(d / "bad.json", "design file")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.InputError: ...bad.json: not valid JSON: Expecting value at line 1 column 10
     """
     p = Path(path)
     try:
@@ -97,7 +204,38 @@ def read_json(path, what: str = "JSON file", *, error: type[Exception] = InputEr
 
 def read_pose_json(path, key: str = "patient_T_fid") -> np.ndarray:
     """A rigid pose from a JSON file: a bare 4 × 4 matrix, or an object holding it under ``key``
-    (a simulator sidecar, a ``ctbot register --json`` line)."""
+    (a simulator sidecar, a ``ctbot register --json`` line).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The JSON file.
+    key : str
+        The key of the 4 × 4 matrix when the file holds an object.
+
+    Returns
+    -------
+    numpy.ndarray, shape (4, 4)
+        The rigid pose (translation in mm), as named by ``key``.
+
+    Raises
+    ------
+    ctbot.errors.InputError
+        The file is missing or not JSON, the key is absent, or the matrix is not rigid.
+
+    Examples
+    --------
+    >>> import json, tempfile, pathlib
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "line.json"
+    >>> T = [[1, 0, 0, 3], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]
+    >>> _ = p.write_text(json.dumps({"status": "ok", "patient_T_fid": T}))
+    >>> read_pose_json(p)[:3, 3].tolist()
+    [3.0, 0.0, 0.0]
+    >>> read_pose_json(p, "patient_T_base")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.InputError: ...line.json: expected key 'patient_T_base' (a 4x4 matrix)
+    """
     data = read_json(path, "pose file")
     if isinstance(data, dict):
         if key not in data:
@@ -107,7 +245,32 @@ def read_pose_json(path, key: str = "patient_T_fid") -> np.ndarray:
 
 
 def check_wire_frame(frame: str) -> str:
-    """``frame`` upper-cased if it is one of :data:`WIRE_FRAMES`, else :class:`InputError`."""
+    """``frame`` upper-cased if it is one of :data:`WIRE_FRAMES`, else :class:`InputError`.
+
+    Parameters
+    ----------
+    frame : str
+        ``"RAS"`` or ``"LPS"``, any case.
+
+    Returns
+    -------
+    str
+        The frame, upper case.
+
+    Raises
+    ------
+    ctbot.errors.InputError
+        For any other frame.
+
+    Examples
+    --------
+    >>> check_wire_frame("ras")
+    'RAS'
+    >>> check_wire_frame("RAI")
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.InputError: the wire frame must be one of RAS, LPS, got 'RAI'
+    """
     f = str(frame).upper()
     if f not in WIRE_FRAMES:
         raise InputError(f"the wire frame must be one of {', '.join(WIRE_FRAMES)}, got {frame!r}")
@@ -147,7 +310,29 @@ def patient_to_wire(patient_T_x, frame: str = "RAS") -> np.ndarray:
 
 
 def wire_to_patient(frame_T_x, frame: str = "RAS") -> np.ndarray:
-    """Inverse of :func:`patient_to_wire`: a transform received in ``frame`` → ``lps_T_x``."""
+    """Inverse of :func:`patient_to_wire`: a transform received in ``frame`` → ``lps_T_x``.
+
+    Parameters
+    ----------
+    frame_T_x : array_like, shape (4, 4)
+        Maps ``x`` coordinates to ``frame`` coordinates (mm), as received.
+    frame : {"RAS", "LPS"}
+        The frame of the wire.
+
+    Returns
+    -------
+    numpy.ndarray, shape (4, 4)
+        ``patient_T_x`` (patient = LPS).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> ras_T_x = np.eye(4); ras_T_x[:3, 3] = [-18.0, 70.0, 49.0]
+    >>> wire_to_patient(ras_T_x)[:3, 3].tolist()
+    [18.0, -70.0, 49.0]
+    >>> wire_to_patient(ras_T_x, "LPS")[:3, 3].tolist()
+    [-18.0, 70.0, 49.0]
+    """
     return patient_to_wire(frame_T_x, frame)  # F is its own inverse
 
 
@@ -155,8 +340,27 @@ def check_point(value, what: str, *, unit: str = "mm", error: type[Exception] = 
     """``value`` as a float array of shape (3,), or ``error`` saying what came instead.
 
     The one validator of "3 finite numbers" at ctbot's boundaries, in the manner of
-    scikit-image's ``check_nD``; ``what`` names the value as the message should
-    (``"`entry_patient`"``, ``"markup point 'target'"``); ``unit`` (with its frame) is shown.
+    scikit-image's ``check_nD``.
+
+    Parameters
+    ----------
+    value : array_like, shape (3,) or (1, 3) or (3, 1)
+        A point or vector, in the frame and unit that ``unit`` states.
+    what : str
+        The value as the message should name it (``"`entry_patient`"``, ``"markup point 'target'"``).
+    unit : str
+        The unit (with its frame) shown in the message.
+    error : type of Exception
+        The exception raised for a bad value.
+
+    Returns
+    -------
+    numpy.ndarray, shape (3,)
+
+    Raises
+    ------
+    error
+        :class:`~ctbot.errors.InputError` by default: wrong size, not numbers, NaN or infinite.
 
     Examples
     --------
@@ -183,10 +387,17 @@ def skew(v) -> np.ndarray:
     Parameters
     ----------
     v : array_like, shape (..., 3)
+        Vectors (any frame and unit; the matrix keeps them).
 
     Returns
     -------
     numpy.ndarray, shape (..., 3, 3)
+        Antisymmetric: ``skew(v).T == -skew(v)``.
+
+    Raises
+    ------
+    ctbot.errors.InputError
+        When the last axis is not of length 3.
 
     Examples
     --------
