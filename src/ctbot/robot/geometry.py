@@ -62,6 +62,33 @@ class FiveBarStage:
     base z) the two actuated pivots are at ``(-a, -c)`` and ``(+a, -c)``; each carries a
     proximal link of length ``l1`` at angle ``theta_i`` from the stage x axis; the two
     distal links (length ``l2``) meet at the stage's guide joint ``P``.
+
+    Attributes
+    ----------
+    name : str
+        The stage's name ("lower", "upper").
+    z : float
+        Plane height in base z, mm.
+    origin : ndarray, shape (2,)
+        Stage centre in base x, y, mm.
+    yaw : float
+        Stage x axis from base x about base z, rad.
+    a, c : float
+        Half spacing of the pivots and distance from the stage centre to the pivot line, mm.
+    l1, l2 : float
+        Proximal and distal link lengths, mm.
+    joint_min, joint_max : ndarray, shape (2,)
+        Limits of the two actuated joints, rad.
+
+    Examples
+    --------
+    >>> g = builtin_geometry()
+    >>> st = g.lower
+    >>> st.pivots.tolist() == [[-st.a, -st.c], [st.a, -st.c]]
+    True
+    >>> import numpy as np
+    >>> bool(np.allclose(st.rotation @ st.rotation.T, np.eye(2)))
+    True
     """
 
     name: str
@@ -89,7 +116,25 @@ class FiveBarStage:
 
 @dataclass(frozen=True)
 class NeedleDriver:
-    """Needle driver unit on the guide: insertion depth and spin about the needle axis."""
+    """Needle driver unit on the guide: insertion depth and spin about the needle axis.
+
+    Attributes
+    ----------
+    depth_range : ndarray, shape (2,)
+        Insertion depth [min, max], mm; 0 = needle tip at the guide exit.
+    spin_range : ndarray, shape (2,)
+        Spin [min, max], rad.
+    depth_velocity, depth_acceleration : float
+        Insertion speed and acceleration limits, mm/s and mm/s².
+    spin_velocity, spin_acceleration : float
+        Spin speed and acceleration limits, rad/s and rad/s².
+
+    Examples
+    --------
+    >>> nd = builtin_geometry().needle
+    >>> bool(nd.depth_range[0] < nd.depth_range[1]), nd.depth_velocity > 0
+    (True, True)
+    """
 
     depth_range: np.ndarray  #: (2,) mm, 0 = needle tip at the guide exit
     spin_range: np.ndarray  #: (2,) rad
@@ -105,6 +150,43 @@ class RobotGeometry:
 
     Joint vector ``q`` of the positioner, shape (5,): ``[theta_lower_1, theta_lower_2,
     theta_upper_1, theta_upper_2, extension]`` (rad x 4, mm).
+
+    Attributes
+    ----------
+    name : str
+        The robot's name.
+    stages : tuple of FiveBarStage
+        (lower, upper); the lower stage, nearer the patient, has the larger base z.
+    extension_range : ndarray, shape (2,)
+        Guide extension from the lower joint to the guide exit [min, max], mm.
+    max_tilt : float
+        Cone of the passive spherical joints about base z, rad.
+    min_inverse_condition : float
+        Below this a stage is "too close to a singularity".
+    guide_exit_z : float
+        Base-z plane the guide exit is placed in for a target, mm.
+    needle : NeedleDriver
+        The needle driver's ranges and limits.
+    velocity_limits, acceleration_limits : ndarray, shape (5,)
+        Joint limits, rad/s (x4) and mm/s; rad/s² (x4) and mm/s².
+    home_entry : ndarray, shape (3,)
+        Home guide exit point, base, mm.
+    home_direction : ndarray, shape (3,)
+        Home needle direction, base, unit.
+    source : str
+        Where the geometry came from (a path or the built-in name).
+    target_tolerance_mm, target_tolerance_deg : float
+        How far the robot's reachable target may lie from the plan and still be accepted.
+    fingerprint : str
+        sha256 of the geometry file's canonical JSON: the version a plan is bound to.
+
+    Examples
+    --------
+    >>> g = builtin_geometry()
+    >>> g.lower is g.stages[0], bool(g.lower.z > g.upper.z), g.joint_min.shape
+    (True, True, (5,))
+    >>> bool((g.joint_min < g.joint_max).all()), len(g.fingerprint)
+    (True, 64)
     """
 
     name: str
@@ -197,11 +279,36 @@ def _stage(d: Any, where: str) -> FiveBarStage:
 def geometry_from_dict(data: Any, source: str = "geometry") -> RobotGeometry:
     """Build and validate a :class:`RobotGeometry` from a parsed geometry file.
 
+    Parameters
+    ----------
+    data : dict
+        The parsed JSON (keys as in ``src/ctbot/robot/ctbot-5dof.json``; lengths in mm,
+        angles in degrees).
+    source : str
+        Where it came from, for the messages and :attr:`RobotGeometry.source`.
+
+    Returns
+    -------
+    RobotGeometry
+
     Raises
     ------
     InputError
         Missing or non-numeric keys, inverted ranges, stages not stacked (the lower stage
         must have the larger base z), non-unit home direction...
+
+    Examples
+    --------
+    >>> import json
+    >>> from importlib import resources
+    >>> data = json.loads(resources.files("ctbot.robot").joinpath("ctbot-5dof.json").read_text())
+    >>> geometry_from_dict(data).fingerprint == builtin_geometry().fingerprint
+    True
+    >>> data["stages"] = data["stages"][::-1]
+    >>> geometry_from_dict(data, "my.json")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.InputError: my.json: stages[0] ('lower', nearer the patient) must have a larger base z than stages[1]; ...
     """
     if not isinstance(data, dict):
         raise InputError(f"{source}: a robot geometry must be a JSON object, got {type(data).__name__}")
@@ -258,12 +365,29 @@ def geometry_from_dict(data: Any, source: str = "geometry") -> RobotGeometry:
 def load_geometry(source: str | Path | RobotGeometry | None = None) -> RobotGeometry:
     """Load a robot geometry: a JSON file path, the built-in name, or an existing geometry.
 
-    ``None`` gives the built-in ``ctbot-5dof`` reference robot.
+    Parameters
+    ----------
+    source : str or Path or RobotGeometry or None
+        A geometry file, ``"ctbot-5dof"``, a geometry (returned as is), or ``None`` for the
+        built-in ``ctbot-5dof`` reference robot.
+
+    Returns
+    -------
+    RobotGeometry
 
     Raises
     ------
     InputError
         Unreadable file, bad JSON, or invalid content (see :func:`geometry_from_dict`).
+
+    Examples
+    --------
+    >>> load_geometry() is builtin_geometry() is load_geometry("ctbot-5dof")
+    True
+    >>> load_geometry("/nonexistent/robot.json")
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.InputError: robot geometry file not found: /nonexistent/robot.json
     """
     if isinstance(source, RobotGeometry):
         return source
@@ -277,7 +401,19 @@ _BUILTIN: RobotGeometry | None = None
 
 
 def builtin_geometry() -> RobotGeometry:
-    """The reference robot shipped with ctbot (``src/ctbot/robot/ctbot-5dof.json``)."""
+    """The reference robot shipped with ctbot (``src/ctbot/robot/ctbot-5dof.json``).
+
+    Returns
+    -------
+    RobotGeometry
+        Parsed once and cached.
+
+    Examples
+    --------
+    >>> g = builtin_geometry()
+    >>> g.source, g is builtin_geometry()
+    ('ctbot-5dof', True)
+    """
     global _BUILTIN
     if _BUILTIN is None:
         text = resources.files("ctbot.robot").joinpath(f"{BUILTIN_NAME}.json").read_text(encoding="utf-8")

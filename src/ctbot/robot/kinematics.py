@@ -148,12 +148,26 @@ def pose_to_line(base_T_guide) -> tuple[np.ndarray, np.ndarray]:
     Parameters
     ----------
     base_T_guide : array_like, shape (4, 4) or (N, 4, 4)
+        Rigid guide pose(s) in ``base`` (translation in mm).
 
     Returns
     -------
     entry_base, direction_base : ndarray, shape (3,) or (N, 3)
         Origin (mm) and z axis (unit) of the pose. The roll about z is not used: it is
         not a degree of freedom of the positioner.
+
+    Raises
+    ------
+    InputError
+        Wrong shape, non-finite or not rigid.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> T = guide_frame([1.0, 2.0, 3.0], [0.0, 0.6, 0.8])
+    >>> entry, d = pose_to_line(T)
+    >>> entry.tolist(), np.round(d, 6).tolist()
+    ([1.0, 2.0, 3.0], [0.0, 0.6, 0.8])
     """
     T = np.asarray(base_T_guide, float)
     if T.shape[-2:] != (4, 4):
@@ -168,7 +182,26 @@ def pose_to_line(base_T_guide) -> tuple[np.ndarray, np.ndarray]:
 
 
 def task_coordinates(entry_base, direction_base) -> np.ndarray:
-    """Task coordinates ``[x, y, z, u, v]`` (mm, mm, mm, -, -) with ``u, v = d_x/d_z, d_y/d_z``."""
+    """Task coordinates ``[x, y, z, u, v]`` (mm, mm, mm, -, -) with ``u, v = d_x/d_z, d_y/d_z``.
+
+    Parameters
+    ----------
+    entry_base : array_like, shape (3,) or (N, 3)
+        Guide exit point(s) in ``base``, mm.
+    direction_base : array_like, shape like ``entry_base``
+        Needle direction(s) in ``base`` (normalised here).
+
+    Returns
+    -------
+    ndarray, shape (5,) or (N, 5)
+        The exit point followed by the line's slopes; ``inf``/NaN for a direction with
+        ``d_z = 0``.
+
+    Examples
+    --------
+    >>> task_coordinates([1.0, 2.0, 3.0], [0.2, -0.4, 2.0]).round(6).tolist()
+    [1.0, 2.0, 3.0, 0.1, -0.2]
+    """
     p, d = _as_line(entry_base, direction_base)
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.concatenate([p, d[..., :2] / d[..., 2:3]], axis=-1)
@@ -344,7 +377,23 @@ def _reason(geom: RobotGeometry, ev: _Eval, p: np.ndarray, d: np.ndarray, i: int
 
 @dataclass(frozen=True)
 class IKBatch:
-    """Result of :func:`ik_batch`: one row per requested line."""
+    """Result of :func:`ik_batch`: one row per requested line.
+
+    Attributes
+    ----------
+    q : ndarray, shape (N, 5)
+        Joints (rad x4, mm); NaN rows where not reachable.
+    ok : ndarray of bool, shape (N,)
+        Reachable lines.
+    reasons : list of (str or None)
+        N entries: None when reachable, else a sentence.
+
+    Examples
+    --------
+    >>> res = ik_batch(builtin_geometry(), [[0, 0, -5.0], [0, 0, -5.0]], [[0, 0, 1.0], [1.0, 0, 1.0]])
+    >>> len(res), res.ok.tolist(), res.reasons[1].startswith("direction is tilted 45.0 deg")
+    (2, [True, False], True)
+    """
 
     q: np.ndarray  #: (N, 5) joints (rad x4, mm); NaN rows where not reachable
     ok: np.ndarray  #: (N,) bool
@@ -356,7 +405,29 @@ class IKBatch:
 
 @dataclass(frozen=True)
 class Branch:
-    """One of the 16 inverse solutions (working modes) for a line."""
+    """One of the 16 inverse solutions (working modes) for a line.
+
+    Attributes
+    ----------
+    signs : tuple of 4 ints
+        Elbow signs (lower 1, lower 2, upper 1, upper 2), each +1 or -1.
+    q : ndarray, shape (5,)
+        Joints, rad x4, mm (computed even when not admissible).
+    ok : bool
+        Within every limit *and* in the robot's assembly mode.
+    reason : str or None
+        Why not ``ok``; None when it is.
+    chosen : bool
+        The working mode the robot is assembled in (:data:`CHOSEN_SIGNS`).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> g = builtin_geometry()
+    >>> chosen = [b for b in ik_branches(g, [0, 0, -5.0], [0, 0, 1.0]) if b.chosen][0]
+    >>> chosen.ok, bool(np.allclose(chosen.q, ik(g, [0, 0, -5.0], [0, 0, 1.0])))
+    (True, True)
+    """
 
     signs: tuple  #: elbow signs (lower 1, lower 2, upper 1, upper 2)
     q: np.ndarray  #: (5,) joints, rad x4, mm (computed even when not admissible)
@@ -371,6 +442,7 @@ def ik_batch(geom: RobotGeometry, entry_base, direction_base, *, signs=CHOSEN_SI
     Parameters
     ----------
     geom : RobotGeometry
+        The robot's geometry (:func:`builtin_geometry` or a geometry file).
     entry_base : array_like, shape (N, 3) or (3,)
         Guide exit points, ``base``, mm.
     direction_base : array_like, shape (N, 3) or (3,)
@@ -382,6 +454,20 @@ def ik_batch(geom: RobotGeometry, entry_base, direction_base, *, signs=CHOSEN_SI
     -------
     IKBatch
         Joints, a reachable mask and a reason per unreachable line. Nothing is clipped.
+
+    Raises
+    ------
+    InputError
+        Wrong shapes, non-finite values or a zero direction.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> g = builtin_geometry()
+    >>> entries = np.array([[0.0, 0, -5], [5, -3, -5], [-4, 6, -2]])
+    >>> res = ik_batch(g, entries, [0, 0, 1.0])
+    >>> res.ok.tolist(), bool(np.allclose(fk(g, res.q)[0], entries))
+    ([True, True, True], True)
     """
     p, d = _as_line(entry_base, direction_base)
     p2, d2 = np.atleast_2d(p), np.atleast_2d(d)
@@ -438,7 +524,33 @@ def ik(geom: RobotGeometry, entry_base, direction_base) -> np.ndarray:
 
 
 def ik_pose(geom: RobotGeometry, base_T_guide) -> np.ndarray:
-    """:func:`ik` of a guide pose (its origin and z axis; the roll is not a DOF)."""
+    """:func:`ik` of a guide pose (its origin and z axis; the roll is not a DOF).
+
+    Parameters
+    ----------
+    geom : RobotGeometry
+        The robot's geometry.
+    base_T_guide : array_like, shape (4, 4)
+        The guide pose in ``base`` (translation in mm).
+
+    Returns
+    -------
+    ndarray, shape (5,)
+        Joints (rad x4, mm), elbows-out working mode.
+
+    Raises
+    ------
+    UnreachableError
+        With the first violated limit as the message.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> g = builtin_geometry()
+    >>> T = guide_frame([5.0, -3.0, -5.0], [0.1, 0.05, 1.0])
+    >>> bool(np.allclose(fk_pose(g, ik_pose(g, T)), T))
+    True
+    """
     p, d = pose_to_line(base_T_guide)
     return ik(geom, p, d)
 
@@ -448,6 +560,20 @@ def ik_branches(geom: RobotGeometry, entry_base, direction_base) -> list[Branch]
 
     Each is checked against every limit; the others than the chosen mode are reported for
     completeness (FK of the assembled robot does not return to them).
+
+    Parameters
+    ----------
+    geom : RobotGeometry
+        The robot's geometry.
+    entry_base : array_like, shape (3,)
+        Guide exit point in ``base``, mm.
+    direction_base : array_like, shape (3,)
+        Needle direction in ``base`` (normalised here).
+
+    Returns
+    -------
+    list of Branch
+        16 entries, exactly one with ``chosen`` set.
 
     Examples
     --------
@@ -495,6 +621,8 @@ def fk(geom: RobotGeometry, q) -> tuple[np.ndarray, np.ndarray]:
 
     Parameters
     ----------
+    geom : RobotGeometry
+        The robot's geometry.
     q : array_like, shape (5,) or (N, 5)
         Joints (rad x4, mm).
 
@@ -505,6 +633,19 @@ def fk(geom: RobotGeometry, q) -> tuple[np.ndarray, np.ndarray]:
         than two distal links).
     direction_base : ndarray, shape (3,) or (N, 3)
         Unit needle direction.
+
+    Raises
+    ------
+    InputError
+        ``q`` of the wrong shape or not finite.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> g = builtin_geometry()
+    >>> entry, d = fk(g, home_joints(g))
+    >>> bool(np.allclose(entry, g.home_entry)), round(float(np.linalg.norm(d)), 12)
+    (True, 1.0)
     """
     q = _as_joints(q)
     entry, d, _ = _fk_parts(geom, np.atleast_2d(q))
@@ -514,7 +655,28 @@ def fk(geom: RobotGeometry, q) -> tuple[np.ndarray, np.ndarray]:
 
 
 def fk_pose(geom: RobotGeometry, q) -> np.ndarray:
-    """``base_T_guide`` (4x4 or (N, 4, 4)) of joints ``q``; NaN where not assembled."""
+    """``base_T_guide`` (4x4 or (N, 4, 4)) of joints ``q``; NaN where not assembled.
+
+    Parameters
+    ----------
+    geom : RobotGeometry
+        The robot's geometry.
+    q : array_like, shape (5,) or (N, 5)
+        Joints (rad x4, mm).
+
+    Returns
+    -------
+    ndarray, shape (4, 4) or (N, 4, 4)
+        Guide pose(s) in ``base`` (mm), as :func:`guide_frame` builds them.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> g = builtin_geometry()
+    >>> T = fk_pose(g, ik(g, [0, 0, -5.0], [0, 0, 1.0]))
+    >>> bool(np.allclose(T[:3, 3], [0, 0, -5.0])), bool(np.allclose(T[:3, 2], [0, 0, 1.0]))
+    (True, True)
+    """
     entry, d = fk(geom, q)
     bad = ~np.all(np.isfinite(entry), axis=-1) | ~np.all(np.isfinite(d), axis=-1)
     if np.any(bad):
@@ -529,8 +691,31 @@ def fk_pose(geom: RobotGeometry, q) -> np.ndarray:
 def jacobian(geom: RobotGeometry, q) -> np.ndarray:
     """Jacobian ``dx/dq`` of the task coordinates ``x = [entry (mm), u, v]`` w.r.t. the joints.
 
-    Computed in closed form as the inverse of ``dq/dx`` (differentiating the IK), shape
-    (5, 5) or (N, 5, 5); columns in mm/rad (x4) and mm/mm. ``inf``/NaN at a singularity.
+    Computed in closed form as the inverse of ``dq/dx`` (differentiating the IK).
+
+    Parameters
+    ----------
+    geom : RobotGeometry
+        The robot's geometry.
+    q : array_like, shape (5,) or (N, 5)
+        Joints (rad x4, mm).
+
+    Returns
+    -------
+    ndarray, shape (5, 5) or (N, 5, 5)
+        Columns in mm/rad (x4) and mm/mm; ``inf``/NaN at a singularity.
+
+    Examples
+    --------
+    A finite difference of FK agrees with it:
+
+    >>> import numpy as np
+    >>> g = builtin_geometry()
+    >>> q = ik(g, [5.0, -3.0, -5.0], [0.1, 0.05, 1.0])
+    >>> dq = np.array([1e-6, 0, 0, 0, 0])
+    >>> dx = task_coordinates(*fk(g, q + dq)) - task_coordinates(*fk(g, q))
+    >>> bool(np.allclose(dx / 1e-6, jacobian(g, q)[:, 0], atol=1e-4))
+    True
     """
     q = _as_joints(q)
     q2 = np.atleast_2d(q)
@@ -572,6 +757,25 @@ def inverse_condition(geom: RobotGeometry, q) -> np.ndarray:
 
     1 is isotropic; 0 is a singularity: an arm stretched or folded (type 1, workspace
     boundary) or the two distal links aligned (type 2, the stage loses stiffness).
+
+    Parameters
+    ----------
+    geom : RobotGeometry
+        The robot's geometry.
+    q : array_like, shape (5,) or (N, 5)
+        Joints (rad x4, mm).
+
+    Returns
+    -------
+    ndarray, shape (2,) or (N, 2)
+        Lower stage, upper stage; in [0, 1].
+
+    Examples
+    --------
+    >>> g = builtin_geometry()
+    >>> k = inverse_condition(g, home_joints(g))
+    >>> k.shape, bool(((k > 0) & (k <= 1)).all())
+    ((2,), True)
     """
     q = _as_joints(q)
     q2 = np.atleast_2d(q)
@@ -582,12 +786,52 @@ def inverse_condition(geom: RobotGeometry, q) -> np.ndarray:
 
 
 def singularity_measure(geom: RobotGeometry, q) -> np.ndarray:
-    """Min over both stages of :func:`inverse_condition` (scalar or (N,)); 0 = singular."""
+    """Min over both stages of :func:`inverse_condition` (scalar or (N,)); 0 = singular.
+
+    Parameters
+    ----------
+    geom : RobotGeometry
+        The robot's geometry.
+    q : array_like, shape (5,) or (N, 5)
+        Joints (rad x4, mm).
+
+    Returns
+    -------
+    float or ndarray, shape (N,)
+
+    Examples
+    --------
+    >>> g = builtin_geometry()
+    >>> q = home_joints(g)
+    >>> bool(singularity_measure(g, q) == inverse_condition(g, q).min())
+    True
+    """
     return np.min(inverse_condition(geom, q), axis=-1)
 
 
 def joint_margins(geom: RobotGeometry, q) -> np.ndarray:
-    """Distance of each joint to its nearest limit (rad x4, mm), negative when outside."""
+    """Distance of each joint to its nearest limit (rad x4, mm), negative when outside.
+
+    Parameters
+    ----------
+    geom : RobotGeometry
+        The robot's geometry (its ``joint_min``, ``joint_max``).
+    q : array_like, shape (5,) or (N, 5)
+        Joints (rad x4, mm); angles are wrapped into the limits' turn.
+
+    Returns
+    -------
+    ndarray, shape like ``q``
+
+    Examples
+    --------
+    >>> g = builtin_geometry()
+    >>> bool((joint_margins(g, home_joints(g)) > 0).all())
+    True
+    >>> q = home_joints(g); q[4] = g.joint_max[4] + 2.0
+    >>> round(float(joint_margins(g, q)[4]), 9)
+    -2.0
+    """
     q = _as_joints(q)
     lo, hi = geom.joint_min, geom.joint_max
     out = np.empty(q.shape)
@@ -599,7 +843,30 @@ def joint_margins(geom: RobotGeometry, q) -> np.ndarray:
 
 
 def home_joints(geom: RobotGeometry) -> np.ndarray:
-    """Joints of the geometry's home pose (raises if the file's home is unreachable)."""
+    """Joints of the geometry's home pose (raises if the file's home is unreachable).
+
+    Parameters
+    ----------
+    geom : RobotGeometry
+        The robot's geometry (its ``home_entry``, ``home_direction``).
+
+    Returns
+    -------
+    ndarray, shape (5,)
+        Joints (rad x4, mm).
+
+    Raises
+    ------
+    InputError
+        The geometry's home pose is not reachable.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> g = builtin_geometry()
+    >>> bool(np.allclose(fk(g, home_joints(g))[0], g.home_entry))
+    True
+    """
     try:
         return ik(geom, geom.home_entry, geom.home_direction)
     except UnreachableError as e:

@@ -31,7 +31,25 @@ __all__ = ["TrapezoidProfile", "plan_trapezoid", "check_path"]
 
 @dataclass(frozen=True)
 class TrapezoidProfile:
-    """A synchronised trapezoidal move from ``q0`` to ``q1``."""
+    """A synchronised trapezoidal move from ``q0`` to ``q1`` (build it with :func:`plan_trapezoid`).
+
+    Attributes
+    ----------
+    q0, q1 : ndarray, shape (n,)
+        Start and end joints (units of the joints: rad or mm).
+    t_acc : float
+        Acceleration (= deceleration) time, s.
+    duration : float
+        Total time, s.
+    s_vel : float
+        Peak rate of the normalised path parameter, 1/s.
+
+    Examples
+    --------
+    >>> prof = TrapezoidProfile(q0=np.zeros(1), q1=np.ones(1), t_acc=1.0, duration=3.0, s_vel=0.5)
+    >>> [float(prof.sample(t)[0][0]) for t in (0.0, 1.0, 1.5, 3.0)]
+    [0.0, 0.25, 0.5, 1.0]
+    """
 
     q0: np.ndarray  #: (n,)
     q1: np.ndarray  #: (n,)
@@ -64,8 +82,33 @@ def plan_trapezoid(q0, q1, vmax, amax) -> TrapezoidProfile:
     Parameters
     ----------
     q0, q1 : array_like, shape (n,)
+        Start and end joints (rad or mm per joint).
     vmax, amax : array_like, shape (n,)
         Per-joint velocity and acceleration limits (> 0), units of q per s and s^2.
+
+    Returns
+    -------
+    TrapezoidProfile
+        Zero duration when ``q0 == q1``; triangular when the peak velocity is never reached.
+
+    Raises
+    ------
+    InputError
+        Shapes differ, values not finite, or a limit not positive.
+
+    Examples
+    --------
+    The move is limited by its slowest joint, and no joint exceeds its limits:
+
+    >>> prof = plan_trapezoid([0.0, 0.0], [1.0, -2.0], vmax=[1.0, 1.0], amax=[4.0, 4.0])
+    >>> ts = np.linspace(0, prof.duration, 201)
+    >>> peak = max(np.abs(prof.sample(t)[1]).max() for t in ts)
+    >>> round(prof.duration, 3), bool(peak <= 1.0 + 1e-9)
+    (2.25, True)
+    >>> plan_trapezoid([0.0], [1.0], vmax=[0.0], amax=[1.0])
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.InputError: vmax and amax must be > 0, got [0.0] and [1.0]
     """
     q0, q1 = np.asarray(q0, float), np.asarray(q1, float)
     vmax, amax = np.asarray(vmax, float), np.asarray(amax, float)
@@ -93,6 +136,31 @@ def check_path(geom: RobotGeometry, q0, q1, *, n: int = 64) -> str | None:
 
     Checks ``n`` evenly spaced configurations: each stage assembled, joints within limits,
     and every stage's inverse condition number above the geometry's threshold.
+
+    Parameters
+    ----------
+    geom : RobotGeometry
+        The robot's geometry.
+    q0, q1 : array_like, shape (5,)
+        Start and end joints (rad x4, mm).
+    n : int
+        Number of configurations checked along the path, ends included.
+
+    Returns
+    -------
+    str or None
+        The first problem and where on the path (percent of the move); None when safe.
+
+    Examples
+    --------
+    >>> from ctbot.robot.kinematics import builtin_geometry, home_joints, ik
+    >>> g = builtin_geometry()
+    >>> q0 = home_joints(g)
+    >>> check_path(g, q0, ik(g, [5.0, -3.0, -5.0], [0.1, 0.05, 1.0])) is None
+    True
+    >>> q1 = q0.copy(); q1[4] = g.joint_max[4] + 10.0
+    >>> check_path(g, q0, q1)  # doctest: +ELLIPSIS
+    'the path violates a joint limit at ...% of the move'
     """
     q0, q1 = np.asarray(q0, float), np.asarray(q1, float)
     s = np.linspace(0.0, 1.0, n)[:, None]

@@ -34,7 +34,23 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class Reachability:
-    """Outcome of :func:`reachable`; falsy when the pose cannot be reached."""
+    """Outcome of :func:`reachable`; falsy when the pose cannot be reached.
+
+    Attributes
+    ----------
+    ok : bool
+        The pose is reachable.
+    reason : str or None
+        The first violated limit, a sentence; None when ok.
+    q : ndarray, shape (5,), or None
+        Joints (rad x4, mm) when ok.
+
+    Examples
+    --------
+    >>> r = Reachability(False, "out of reach", None)
+    >>> bool(r), r.reason
+    (False, 'out of reach')
+    """
 
     ok: bool
     reason: str | None  #: the first violated limit, a sentence; None when ok
@@ -50,9 +66,23 @@ def insertion_depth_ok(geom: RobotGeometry, depth) -> np.ndarray:
     The one rule for the planner and the robot: ``min <= depth <= max`` of
     ``needle_driver.depth_mm`` in the geometry file.
 
+    Parameters
+    ----------
+    geom : RobotGeometry
+        The robot's geometry (its needle driver's ``depth_range``).
+    depth : float or array_like
+        Insertion depths, mm.
+
+    Returns
+    -------
+    ndarray of bool, shape like ``depth``
+        False also for NaN or infinite depths.
+
+    Examples
+    --------
     >>> g = builtin_geometry()
-    >>> insertion_depth_ok(g, [-1.0, 50.0, 1e4]).tolist()
-    [False, True, False]
+    >>> insertion_depth_ok(g, [-1.0, 50.0, 1e4, float("nan")]).tolist()
+    [False, True, False, False]
     """
     lo, hi = geom.needle.depth_range
     d = np.asarray(depth, float)
@@ -60,7 +90,27 @@ def insertion_depth_ok(geom: RobotGeometry, depth) -> np.ndarray:
 
 
 def insertion_depth_problem(geom: RobotGeometry, depth: float) -> str | None:
-    """Why an insertion depth cannot be done (a sentence), or None; see :func:`insertion_depth_ok`."""
+    """Why an insertion depth cannot be done (a sentence), or None; see :func:`insertion_depth_ok`.
+
+    Parameters
+    ----------
+    geom : RobotGeometry
+        The robot's geometry.
+    depth : float
+        Insertion depth, mm (negative: the target is above the guide exit plane).
+
+    Returns
+    -------
+    str or None
+
+    Examples
+    --------
+    >>> g = builtin_geometry()
+    >>> insertion_depth_problem(g, 50.0) is None
+    True
+    >>> insertion_depth_problem(g, -3.0)  # doctest: +ELLIPSIS
+    'the target lies 3.0 mm above the guide exit plane (z = ... mm in base): it cannot be reached by insertion'
+    """
     if bool(insertion_depth_ok(geom, depth)):
         return None
     lo, hi = geom.needle.depth_range
@@ -75,15 +125,21 @@ def target_deviation(geom: RobotGeometry, planned_T, reached_T) -> tuple[float, 
 
     Parameters
     ----------
+    geom : RobotGeometry
+        The robot's geometry (its ``target_tolerance_mm`` and ``_deg``).
     planned_T, reached_T : array_like, shape (4, 4)
-        Target poses in one frame: origin at the needle tip's goal, z along the needle.
+        Target poses in one frame: origin at the needle tip's goal (mm), z along the needle.
 
     Returns
     -------
     (distance_mm, angle_deg, problem)
         ``problem`` is None within ``geom.target_tolerance_mm`` / ``_deg``, else a sentence.
 
+    Examples
+    --------
     >>> T = np.eye(4); U = T.copy(); U[0, 3] = 0.7
+    >>> target_deviation(builtin_geometry(), T, T)
+    (0.0, 0.0, None)
     >>> target_deviation(builtin_geometry(), T, U)[2]
     'the robot would reach the target only within 0.70 mm and 0.00 deg of the plan (limits 0.5 mm, 0.5 deg)'
     """
@@ -102,10 +158,26 @@ def reachable(geom: RobotGeometry, entry_base, direction_base) -> Reachability:
 
     Parameters
     ----------
+    geom : RobotGeometry
+        The robot's geometry.
     entry_base : array_like, shape (3,)
         Guide exit point, ``base``, mm.
     direction_base : array_like, shape (3,)
         Needle direction (normalised here).
+
+    Returns
+    -------
+    Reachability
+        Truthy with the joints when reachable; falsy with the first violated limit.
+
+    Examples
+    --------
+    >>> g = builtin_geometry()
+    >>> r = reachable(g, [0, 0, -5.0], [1.0, 0, 1.0])
+    >>> bool(r), r.reason
+    (False, 'direction is tilted 45.0 deg from the base normal; the guide joints allow at most 40.0 deg')
+    >>> reachable(g, [0, 0, -5.0], [0, 0, 1.0]).q.shape
+    (5,)
     """
     res = ik_batch(geom, entry_base, direction_base)
     return Reachability(bool(res.ok[0]), res.reasons[0], res.q[0] if res.ok[0] else None)
@@ -118,6 +190,25 @@ class DirectionCone:
     A direction ``d`` of tilt ``acos(d_z)`` and azimuth ``atan2(d_y, d_x)`` is reachable
     (to the sampling resolution) when its tilt does not exceed the cone's boundary at
     that azimuth; every tilt below the boundary is reachable too.
+
+    Attributes
+    ----------
+    entry : ndarray, shape (3,)
+        The entry point, base, mm.
+    azimuth : ndarray, shape (K,)
+        Azimuths sampled, rad, in [0, 2 pi).
+    max_tilt : ndarray, shape (K,)
+        Boundary tilt per azimuth, rad; NaN when the base normal itself is not reachable.
+    resolution : float
+        Tilt sampling step, rad.
+    reason : str or None
+        Why the cone is empty, else None (the cone is then truthy).
+
+    Examples
+    --------
+    >>> cone = direction_cone(builtin_geometry(), [0, 0, -5.0])
+    >>> bool(cone.contains([0, 0, 1.0])), bool(cone.contains([1.0, 0, 0.2]))
+    (True, False)
     """
 
     entry: np.ndarray  #: (3,) base, mm
@@ -161,11 +252,33 @@ def direction_cone(geom: RobotGeometry, entry_base, *, n_azimuth: int = 36, reso
 
     Parameters
     ----------
+    geom : RobotGeometry
+        The robot's geometry.
     entry_base : array_like, shape (3,)
+        Guide exit point, base, mm.
     n_azimuth : int
+        Number of azimuths (>= 4).
     resolution_deg : float
+        Tilt sampling step, degrees (> 0).
     max_tilt_deg : float, optional
         Upper end of the scan (default: the geometry's ``max_tilt_deg``).
+
+    Returns
+    -------
+    DirectionCone
+
+    Raises
+    ------
+    ValueError
+        ``entry_base`` not of shape (3,), or a bad sampling.
+
+    Examples
+    --------
+    >>> import math
+    >>> g = builtin_geometry()
+    >>> cone = direction_cone(g, [0, 0, -5.0], n_azimuth=8)
+    >>> len(cone.azimuth), bool(cone.half_angle <= g.max_tilt + 1e-12)
+    (8, True)
     """
     p, _ = _as_line(entry_base, [0.0, 0.0, 1.0])
     if p.shape != (3,):
@@ -188,7 +301,29 @@ def direction_cone(geom: RobotGeometry, entry_base, *, n_azimuth: int = 36, reso
 
 @dataclass(frozen=True)
 class NearestPose:
-    """Outcome of :func:`nearest_reachable`."""
+    """Outcome of :func:`nearest_reachable`.
+
+    Attributes
+    ----------
+    entry : ndarray, shape (3,)
+        Guide exit point, base, mm.
+    direction : ndarray, shape (3,)
+        Needle direction, base, unit.
+    q : ndarray, shape (5,)
+        Joints (rad x4, mm).
+    distance_mm : float
+        How far the exit point moved from the request.
+    angle_deg : float
+        How far the direction turned from the request.
+    requested_reason : str or None
+        Why the requested pose was not reachable (None if it was).
+
+    Examples
+    --------
+    >>> n = NearestPose(np.zeros(3), np.array([0, 0, 1.0]), np.zeros(5), 0.0, 0.0, None)
+    >>> n.distance_mm, n.requested_reason
+    (0.0, None)
+    """
 
     entry: np.ndarray  #: (3,) base, mm
     direction: np.ndarray  #: (3,) unit
@@ -223,10 +358,36 @@ def nearest_reachable(geom: RobotGeometry, entry_base, direction_base, *, mm_per
     Returns the requested pose itself (distance 0) when it is reachable. Never used to move
     silently: callers show the proposal and ask.
 
+    Parameters
+    ----------
+    geom : RobotGeometry
+        The robot's geometry.
+    entry_base : array_like, shape (3,)
+        Requested guide exit point, base, mm.
+    direction_base : array_like, shape (3,)
+        Requested needle direction, base (normalised here).
+    mm_per_deg : float
+        Weight of one degree of turn against one mm of shift.
+    margin : float
+        How far inside every limit the answer is kept (rad or mm).
+
+    Returns
+    -------
+    NearestPose
+
     Raises
     ------
     UnreachableError
         If not even the home pose can start the search (a broken geometry).
+
+    Examples
+    --------
+    A direction tilted beyond the guide joints' 40 deg is brought back inside:
+
+    >>> g = builtin_geometry()
+    >>> n = nearest_reachable(g, [0, 0, -5.0], [1.0, 0, 1.0])
+    >>> bool(reachable(g, n.entry, n.direction)), n.requested_reason.startswith("direction is tilted 45.0")
+    (True, True)
     """
     from scipy.optimize import minimize
 
