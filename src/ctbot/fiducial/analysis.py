@@ -40,7 +40,29 @@ __all__ = [
 def parallel_pairs(design: Design, angle_tol_deg: float = 3.0) -> list[tuple[str, str, float]]:
     """Pairs of rods whose directions differ by less than ``angle_tol_deg`` (either sense).
 
-    Returns ``(id_a, id_b, angle_deg)`` for each such pair.
+    Parameters
+    ----------
+    design : Design
+        The fiducial design.
+    angle_tol_deg : float
+        Angle below which two rods count as parallel, degrees.
+
+    Returns
+    -------
+    list of (id_a, id_b, angle_deg)
+        One entry per such pair, in rod order.
+
+    Examples
+    --------
+    >>> from ctbot.fiducial.design import builtin_design, design_from_dict
+    >>> parallel_pairs(builtin_design("ctbot-cube"))
+    []
+    >>> d = design_from_dict({"rods": [{"id": "a", "start": [0, 0, 0], "end": [0, 0, 40]},
+    ...                                {"id": "b", "start": [10, 0, 0], "end": [10, 0, 40]},
+    ...                                {"id": "c", "start": [0, 10, 0], "end": [30, 10, 40]},
+    ...                                {"id": "d", "start": [0, 20, 0], "end": [-30, 40, 40]}]})
+    >>> parallel_pairs(d)
+    [('a', 'b', 0.0)]
     """
     y = design.directions
     out = []
@@ -55,6 +77,30 @@ def coplanar_triples(design: Design, tol_mm: float = 0.5) -> list[tuple[str, str
     """Triples of rods that lie (within ``tol_mm``) in one plane.
 
     Three coplanar rods always give three collinear spots, whatever the slice.
+
+    Parameters
+    ----------
+    design : Design
+        The fiducial design.
+    tol_mm : float
+        RMS distance of the six end points from their best plane below which the triple
+        counts as coplanar, mm.
+
+    Returns
+    -------
+    list of (id_a, id_b, id_c)
+
+    Examples
+    --------
+    >>> from ctbot.fiducial.design import builtin_design, design_from_dict
+    >>> coplanar_triples(builtin_design("ctbot-cube"))
+    []
+    >>> d = design_from_dict({"rods": [{"id": "a", "start": [0, 0, 0], "end": [0, 0, 40]},
+    ...                                {"id": "b", "start": [10, 0, 0], "end": [20, 0, 40]},
+    ...                                {"id": "c", "start": [30, 0, 0], "end": [20, 0, 40]},
+    ...                                {"id": "d", "start": [0, 20, 0], "end": [-30, 40, 40]}]})
+    >>> coplanar_triples(d)
+    [('a', 'b', 'c')]
     """
     P = np.stack([design.starts, design.ends], axis=1)  # (M, 2, 3)
     out = []
@@ -73,14 +119,25 @@ def axial_crossings(design: Design, heights) -> tuple[np.ndarray, np.ndarray]:
 
     Parameters
     ----------
+    design : Design
+        The fiducial design (M rods).
     heights : array_like, shape (H,)
         z of the slice plane in the ``fid`` frame, mm.
 
     Returns
     -------
     xy : ndarray, shape (H, M, 2)
-        Spot positions (fid x, y), NaN where the rod does not reach that height.
+        Spot positions (fid x, y), mm; NaN where the rod does not reach that height.
     inside : ndarray of bool, shape (H, M)
+        Where the rod crosses the plane within its extent.
+
+    Examples
+    --------
+    >>> from ctbot.fiducial.design import builtin_design
+    >>> d = builtin_design("ctbot-cube")
+    >>> xy, inside = axial_crossings(d, [d.starts[0, 2]])
+    >>> xy.shape == (1, len(d.rods), 2), bool(np.allclose(xy[0, 0], d.starts[0, :2]))
+    (True, True)
     """
     h = np.atleast_1d(np.asarray(heights, float))
     p0, p1 = design.starts, design.ends
@@ -98,6 +155,32 @@ def min_collinearity_mm(design: Design, lo_frac: float = 0.1, hi_frac: float = 0
 
     Slices are perpendicular to the design's z axis, at heights from ``lo_frac`` to
     ``hi_frac`` of the body's z extent. Larger is better: 0 means three collinear spots.
+
+    Parameters
+    ----------
+    design : Design
+        The fiducial design.
+    lo_frac, hi_frac : float
+        The range of heights sampled, as fractions of the body's z extent.
+    n : int
+        Number of heights sampled.
+
+    Returns
+    -------
+    float
+        The distance, mm (``inf`` when no slice has three spots).
+
+    Examples
+    --------
+    >>> from ctbot.fiducial.design import builtin_design, design_from_dict
+    >>> min_collinearity_mm(builtin_design("ctbot-cube")) > 1.0
+    True
+    >>> d = design_from_dict({"rods": [{"id": "a", "start": [0, 0, 0], "end": [0, 0, 40]},
+    ...                                {"id": "b", "start": [10, 0, 0], "end": [20, 0, 40]},
+    ...                                {"id": "c", "start": [30, 0, 0], "end": [20, 0, 40]},
+    ...                                {"id": "d", "start": [0, 20, 0], "end": [-30, 40, 40]}]})
+    >>> round(min_collinearity_mm(d, n=5), 9)   # a, b, c share a plane: collinear spots
+    0.0
     """
     lo, size = design.body_box()
     heights = lo[2] + size[2] * np.linspace(lo_frac, hi_frac, n)
@@ -125,10 +208,30 @@ def symmetries(design: Design, tol_mm: float = 0.05) -> list[list[tuple[str, str
     matrices agree, so we search rod permutations (each rod possibly flipped end for
     end) that preserve every distance between rod end points, with backtracking.
 
+    Parameters
+    ----------
+    design : Design
+        The fiducial design.
+    tol_mm : float
+        Tolerance on each preserved distance, mm.
+
     Returns
     -------
     list of mappings, each a list of ``(rod_id, image_rod_id, flipped)``; empty when
     the design has no symmetry.
+
+    Examples
+    --------
+    Four parallel rods at the corners of a square: the square's symmetries map them onto
+    each other.
+
+    >>> from ctbot.fiducial.design import builtin_design, design_from_dict
+    >>> symmetries(builtin_design("ctbot-cube"))
+    []
+    >>> sq = design_from_dict({"rods": [{"id": k, "start": [x, y, 0], "end": [x, y, 40]}
+    ...                                 for k, x, y in [("a", 0, 0), ("b", 10, 0), ("c", 10, 10), ("d", 0, 10)]]})
+    >>> len(symmetries(sq)) > 0, symmetries(sq)[0][0]
+    (True, ('a', 'a', False))
     """
     m = len(design.rods)
     ends = np.stack([design.starts, design.ends], axis=1)  # (M, 2, 3)
@@ -186,6 +289,16 @@ def natural_normal(design: Design) -> np.ndarray:
     taken as that axis (designs are drawn along their axes); the sign makes its largest
     component positive.
 
+    Parameters
+    ----------
+    design : Design
+        The fiducial design.
+
+    Returns
+    -------
+    ndarray, shape (3,)
+        Unit normal in the ``fid`` frame.
+
     Examples
     --------
     >>> from ctbot.fiducial.design import builtin_design
@@ -205,10 +318,28 @@ def natural_normal(design: Design) -> np.ndarray:
 def normal_frame(normal) -> np.ndarray:
     """A rotation (3, 3) whose third column is the unit ``normal``; the identity for +z.
 
+    Parameters
+    ----------
+    normal : array_like, shape (3,)
+        A non-zero slicing normal (normalised here).
+
+    Returns
+    -------
+    ndarray, shape (3, 3)
+        A proper rotation ``[x, y, n]`` (columns).
+
+    Raises
+    ------
+    ValueError
+        For a zero or non-finite normal.
+
     Examples
     --------
     >>> normal_frame([0, 0, 1]).tolist()
     [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+    >>> R = normal_frame([1.0, 2.0, 2.0])
+    >>> bool(np.allclose(R[:, 2], [1 / 3, 2 / 3, 2 / 3])), round(float(np.linalg.det(R)), 9)
+    (True, 1.0)
     """
     n = np.asarray(normal, float).reshape(3)
     norm = float(np.linalg.norm(n))
@@ -221,7 +352,28 @@ def normal_frame(normal) -> np.ndarray:
 
 
 def height_range(design: Design, normal) -> tuple[float, float]:
-    """Smallest and largest height (mm) of the design's body along ``normal`` (unit)."""
+    """Smallest and largest height (mm) of the design's body along ``normal`` (unit).
+
+    Parameters
+    ----------
+    design : Design
+        The fiducial design (its :meth:`~Design.body_box`).
+    normal : array_like, shape (3,)
+        Unit direction in the ``fid`` frame.
+
+    Returns
+    -------
+    (lo, hi) : tuple of float
+        mm, along ``normal`` from the ``fid`` origin.
+
+    Examples
+    --------
+    >>> from ctbot.fiducial.design import builtin_design
+    >>> d = builtin_design("ctbot-cube")
+    >>> lo, size = d.body_box()
+    >>> height_range(d, [0, 0, 1.0]) == (float(lo[2]), float(lo[2] + size[2]))
+    True
+    """
     lo, size = design.body_box()
     corners = lo + size * np.array(list(itertools.product((0, 1), repeat=3)), float)
     h = corners @ np.asarray(normal, float)

@@ -85,7 +85,23 @@ def plucker(start, end) -> tuple[np.ndarray, np.ndarray]:
 
 @dataclass(frozen=True)
 class Rod:
-    """One rod: a bounded segment in the ``fid`` frame (mm)."""
+    """One rod: a bounded segment in the ``fid`` frame (mm).
+
+    Attributes
+    ----------
+    id : str
+        The rod's id, unique in its design.
+    start, end : ndarray, shape (3,)
+        End points, ``fid`` frame, mm.
+    diameter : float
+        mm.
+
+    Examples
+    --------
+    >>> r = Rod("a", np.array([0.0, 0, 0]), np.array([0.0, 30, 40]))
+    >>> r.length, r.direction.tolist(), float(r.moment @ r.start)
+    (50.0, [0.0, 0.6, 0.8], 0.0)
+    """
 
     id: str
     start: np.ndarray
@@ -114,7 +130,35 @@ def _frozen(a: np.ndarray) -> np.ndarray:
 class Design:
     """A fiducial design: rods (bounded segments) plus its mounting on the robot.
 
-    Array properties stack the rods in order, shape (M, 3), ``fid`` frame, mm.
+    Array properties (``starts``, ``ends``, ``directions``, ``moments``) stack the rods in
+    order, shape (M, 3), ``fid`` frame, mm; ``lengths`` and ``diameters`` are (M,), mm.
+    They are computed once and read-only.
+
+    Attributes
+    ----------
+    name : str
+        The design's name.
+    rods : tuple of Rod
+        M >= 4 rods (checked by :func:`design_from_dict`).
+    base_T_fid : ndarray, shape (4, 4)
+        Mounting on the robot base (mm); identity by default.
+    body_size : ndarray, shape (3,), optional
+        Extent of the plastic body, mm.
+    body_origin : ndarray, shape (3,), optional
+        Corner of the body, ``fid``, mm.
+
+    Examples
+    --------
+    An axial slice at z = 20 mm crosses each of the cube's rods where the rod is at that height:
+
+    >>> d = builtin_design("ctbot-cube")
+    >>> fid_T_slice = np.eye(4); fid_T_slice[2, 3] = 20.0
+    >>> xy, inside, lam = d.intersect_plane(fid_T_slice)
+    >>> p = d.starts + lam[:, None] * d.directions
+    >>> bool(np.allclose(p[inside, 2], 20.0)), bool(np.allclose(p[inside, :2], xy[inside]))
+    (True, True)
+    >>> design_from_dict(d.to_dict()).ids == d.ids
+    True
     """
 
     name: str
@@ -230,11 +274,33 @@ def _vec3(value: Any, where: str) -> np.ndarray:
 def design_from_dict(data: Any, source: str = "design") -> Design:
     """Validate a design JSON object and build a :class:`Design`.
 
+    Parameters
+    ----------
+    data : dict
+        The design object of CONVENTIONS.md: ``name``, ``rods`` (``start``/``end`` in mm,
+        ``fid`` frame; ``diameter`` mm), optional ``base_T_fid`` and ``body``.
+    source : str
+        Its name in messages (a path, "built-in design ...").
+
+    Returns
+    -------
+    Design
+
     Raises
     ------
     DesignError
         Naming the problem: missing keys, fewer than 4 rods, zero-length, duplicate
         or non-finite rods, duplicate ids, bad ``base_T_fid``.
+
+    Examples
+    --------
+    >>> rods = [{"id": k, "start": [i, 0, 0], "end": [0, i, 40]} for i, k in enumerate("abcd", 1)]
+    >>> design_from_dict({"name": "four", "rods": rods}).lengths.shape
+    (4,)
+    >>> design_from_dict({"rods": rods[:3]}, "my.json")
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.DesignError: my.json: a design needs at least 4 rods, got 3
     """
     if not isinstance(data, dict):
         raise DesignError(f"{source}: a design must be a JSON object, got {type(data).__name__}")
@@ -309,13 +375,48 @@ DEFAULT_DESIGN = "ctbot-facecube"
 
 
 def builtin_names() -> list[str]:
-    """Names of the designs shipped with ctbot."""
+    """Names of the designs shipped with ctbot.
+
+    Returns
+    -------
+    list of str
+        Sorted.
+
+    Examples
+    --------
+    >>> DEFAULT_DESIGN in builtin_names(), "ctbot-cube" in builtin_names()
+    (True, True)
+    """
     root = resources.files("ctbot.fiducial") / "builtin"
     return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".json"))
 
 
 def builtin_design(name: str | None = None) -> Design:
-    """A design shipped with ctbot, by name (default :data:`DEFAULT_DESIGN`)."""
+    """A design shipped with ctbot, by name (default :data:`DEFAULT_DESIGN`).
+
+    Parameters
+    ----------
+    name : str, optional
+        One of :func:`builtin_names`.
+
+    Returns
+    -------
+    Design
+
+    Raises
+    ------
+    DesignError
+        For an unknown name (listing the built-in ones).
+
+    Examples
+    --------
+    >>> builtin_design().name == DEFAULT_DESIGN
+    True
+    >>> builtin_design("no-such")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.DesignError: no built-in design 'no-such'; built-in designs: ctbot-cube, ...
+    """
     name = DEFAULT_DESIGN if name is None else name
     if name not in builtin_names():
         raise DesignError(f"no built-in design {name!r}; built-in designs: {', '.join(builtin_names())}")
@@ -326,12 +427,28 @@ def builtin_design(name: str | None = None) -> Design:
 def load_design(source: str | Path | Design | None = None) -> Design:
     """Load a design from a JSON file path, a built-in name, or pass a Design through.
 
-    ``None`` gives the built-in default, :data:`DEFAULT_DESIGN`.
+    Parameters
+    ----------
+    source : str or Path or Design or None
+        A design file, a built-in name, a design (returned as is), or ``None`` for the
+        built-in default, :data:`DEFAULT_DESIGN`.
+
+    Returns
+    -------
+    Design
 
     Raises
     ------
     DesignError
         The file is missing, not JSON, or not a valid design.
+
+    Examples
+    --------
+    >>> import json, tempfile, pathlib
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "mine.json"
+    >>> _ = p.write_text(json.dumps(builtin_design("ctbot-cube").to_dict() | {"name": "mine"}))
+    >>> load_design(p).name, load_design("ctbot-cube").name, load_design().name == DEFAULT_DESIGN
+    ('mine', 'ctbot-cube', True)
     """
     if source is None:
         return builtin_design()

@@ -53,12 +53,25 @@ class FiducialSet:
     Attributes
     ----------
     name : str
+        The set's name.
     designs : tuple of Design
+        The members' designs.
     base_T_fids : tuple of (4, 4) ndarray
-        Each member's mounting, ``base`` ← ``fid``.
+        Each member's mounting, ``base`` ← ``fid`` (mm).
     is_set : bool
         False for a single design wrapped by :func:`as_fiducial_set` (its pose is then
         reported as ``patient_T_fid``, the design's own frame).
+
+    Examples
+    --------
+    >>> from ctbot.fiducial.design import builtin_design
+    >>> d = builtin_design("ctbot-cube")
+    >>> shift = np.eye(4); shift[:3, 3] = [60.0, 0, 0]
+    >>> s = FiducialSet("pair", (d, d), (np.eye(4), shift))
+    >>> len(s.union.rods), s.member_rods(1).tolist() == list(range(6, 12))
+    (12, True)
+    >>> bool(np.allclose(s.union.starts[6:], d.starts + [60.0, 0, 0]))
+    True
     """
 
     name: str
@@ -109,17 +122,31 @@ def fiducial_set_from_dict(data: Any, source: str = "fiducial set", root: Path |
     Parameters
     ----------
     data : dict
-        The set object (CONVENTIONS.md).
+        The set object (CONVENTIONS.md); each ``base_T_fid`` a rigid 4 x 4 in mm.
     source : str
         Its name in messages.
     root : Path, optional
         The folder design paths are relative to (the set file's); default the
         current directory.
 
+    Returns
+    -------
+    FiducialSet
+
     Raises
     ------
     DesignError
         Naming the entry and the problem.
+
+    Examples
+    --------
+    >>> s = fiducial_set_from_dict({"fiducials": [{"design": "ctbot-cube"}]}, "one.json")
+    >>> s.name, s.is_set, bool(np.array_equal(s.base_T_fids[0], s.designs[0].base_T_fid))   # the design's own mounting
+    ('one', True, True)
+    >>> fiducial_set_from_dict({"fiducials": [{"design": "ctbot-cube"}, {"design": "ctbot-cube"}]}, "two.json")
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.DesignError: two.json: fiducials 1 and 2 are the same design at the same place
     """
     if not isinstance(data, dict):
         raise DesignError(f"{source}: a fiducial set must be a JSON object, got {type(data).__name__}")
@@ -174,9 +201,27 @@ def load_fiducial(source: str | Path | Design | FiducialSet | None = None) -> De
     :func:`~ctbot.fiducial.design.load_design` (a design file, a built-in name, None
     for the default design).
 
+    Parameters
+    ----------
+    source : str or Path or Design or FiducialSet or None
+        A file, a built-in name, an object (returned as is), or None.
+
+    Returns
+    -------
+    Design or FiducialSet
+
     Raises
     ------
     DesignError
+        Missing file, bad JSON, or invalid content.
+
+    Examples
+    --------
+    >>> import json, tempfile, pathlib
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "set.json"
+    >>> _ = p.write_text(json.dumps({"name": "s", "fiducials": [{"design": "ctbot-cube"}]}))
+    >>> type(load_fiducial(p)).__name__, type(load_fiducial("ctbot-cube")).__name__
+    ('FiducialSet', 'Design')
     """
     if isinstance(source, (Design, FiducialSet)):
         return source
@@ -191,7 +236,23 @@ def load_fiducial(source: str | Path | Design | FiducialSet | None = None) -> De
 
 
 def as_fiducial_set(fiducial: Design | FiducialSet | str | Path | None) -> FiducialSet:
-    """A set from a set, or a set of one from a design (mounted at identity, ``is_set`` False)."""
+    """A set from a set, or a set of one from a design (mounted at identity, ``is_set`` False).
+
+    Parameters
+    ----------
+    fiducial : Design or FiducialSet or str or Path or None
+        Anything :func:`load_fiducial` accepts.
+
+    Returns
+    -------
+    FiducialSet
+
+    Examples
+    --------
+    >>> s = as_fiducial_set("ctbot-cube")
+    >>> s.is_set, s.union is s.designs[0]
+    (False, True)
+    """
     f = load_fiducial(fiducial)
     if isinstance(f, FiducialSet):
         return f
