@@ -65,6 +65,15 @@ class Displacement:
     rms_mm, bound_mm : float
         RMS error and the radius containing it with probability ``prob``.
     prob : float
+        The probability of ``bound_mm``.
+
+    Examples
+    --------
+    >>> cov = np.diag([1e-6] * 3 + [0.01] * 3)
+    >>> m = relative_displacement([0, 0, 50.0], [3.0, 4.0, 50.0], np.eye(4), cov, base_T_fid=np.eye(4))
+    >>> d = m.to_dict()
+    >>> d["delta_base_mm"], d["distance_mm"], d["bound_probability"]
+    ([3.0, 4.0, 0.0], 5.0, 0.95)
     """
 
     tip_patient: np.ndarray
@@ -97,13 +106,37 @@ def relative_displacement(tip_patient, target_patient, patient_T_fid, pose_cov, 
     tip_patient, target_patient : array_like, shape (3,)
         mm, patient frame.
     patient_T_fid : array_like, shape (4, 4)
+        The registration (mm).
     pose_cov : array_like, shape (6, 6)
         Left perturbation (ω rad, v mm) of ``patient_T_fid``, patient frame.
     base_T_fid : array_like, shape (4, 4)
+        Where the fiducial sits on the robot base (mm).
     cov_tip_patient, cov_target_patient : array_like, shape (3, 3), optional
         Uncertainty of each picked point (mm², patient); default 0.
     accuracy : RobotAccuracy, optional
+        The robot's error terms (its ``relative_sigma_mm`` enters); default :class:`RobotAccuracy`.
     prob : float
+        Probability of the reported radius ``bound_mm``.
+
+    Returns
+    -------
+    Displacement
+
+    Raises
+    ------
+    InputError
+        A point, transform or covariance of the wrong shape or not finite.
+
+    Examples
+    --------
+    Only the rotation reaches the move: a registration rotated 90° about z turns a
+    patient x move into a base y move, and its translation does not matter.
+
+    >>> patient_T_fid = np.array([[0.0, -1, 0, 40], [1, 0, 0, -7], [0, 0, 1, 3], [0, 0, 0, 1]])
+    >>> cov = np.diag([1e-6] * 3 + [0.01] * 3)
+    >>> m = relative_displacement([1, 2, 3], [11, 2, 3], patient_T_fid, cov, base_T_fid=np.eye(4))
+    >>> m.delta_base.round(9).tolist()
+    [0.0, -10.0, 0.0]
     """
     a = _p3(tip_patient, "tip_patient")
     b = _p3(target_patient, "target_patient")
@@ -136,10 +169,37 @@ def point_and_click(tip_slice, tip_rc, target_slice, target_rc, patient_T_fid, p
     tip_slice, target_slice : CTSlice
         The slices clicked on (the same object, or two slices of a series).
     tip_rc, target_rc : array_like, shape (2,)
-        Clicked pixels, (row, col).
-    patient_T_fid, pose_cov, base_T_fid : see :func:`relative_displacement`.
+        Clicked pixels, (row, col), ``img`` frame, px.
+    patient_T_fid, pose_cov, base_T_fid : array_like
+        As in :func:`relative_displacement`.
     click_sigma_px : float
         1σ of a click per pixel axis (the operator's share, paper §5).
+    accuracy : RobotAccuracy, optional
+        The robot's error terms.
+    prob : float
+        Probability of the reported radius ``bound_mm``.
+
+    Returns
+    -------
+    Displacement
+
+    Raises
+    ------
+    InputError
+        A click outside the image or not two finite numbers, or a bad ``click_sigma_px``.
+
+    Examples
+    --------
+    >>> from ctbot.imaging.slice import CTSlice
+    >>> s = CTSlice(np.zeros((512, 512), np.float32), pixel_spacing=(0.5, 0.5))
+    >>> cov = np.diag([1e-6] * 3 + [0.01] * 3)
+    >>> m = point_and_click(s, [200.0, 100.0], s, [206.0, 150.0], np.eye(4), cov, base_T_fid=np.eye(4))
+    >>> m.delta_base.round(3).tolist()     # 50 columns and 6 rows of 0.5 mm
+    [25.0, 3.0, 0.0]
+    >>> point_and_click(s, [600.0, 100.0], s, [206.0, 150.0], np.eye(4), cov, base_T_fid=np.eye(4))
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.InputError: `tip_rc` [600.0, 100.0] lies outside the 512x512 image
     """
     if not (isinstance(click_sigma_px, (int, float)) and math.isfinite(click_sigma_px) and click_sigma_px >= 0):
         raise InputError(f"`click_sigma_px` must be a finite number >= 0, got {click_sigma_px!r}")
@@ -178,6 +238,30 @@ def plan_displacement(tip_patient, target_patient, patient_T_fid, pose_cov, *, b
     one, and the predicted error is the *relative* one (rotation of the registration,
     the clicks, the robot's repeatability).
 
+    Parameters
+    ----------
+    tip_patient, target_patient : array_like, shape (3,)
+        The clicked needle tip and target, mm, patient (LPS).
+    patient_T_fid, pose_cov, base_T_fid : array_like
+        Registration (4, 4), its covariance (6, 6; ω rad, v mm, patient frame) and the
+        fiducial's mounting (4, 4), as in :func:`relative_displacement`.
+    patient_T_guide_now : array_like, shape (4, 4)
+        The guide pose now, as the robot reports it, mm.
+    depth_now_mm : float
+        The current insertion depth, mm, >= 0.
+    geometry : RobotGeometry, optional
+        Default: the built-in positioner.
+    joints_now : array_like, shape (5,), optional
+        The current joints (rad x4, mm), for the joint changes.
+    cov_tip_patient, cov_target_patient : array_like, shape (3, 3), optional
+        Uncertainty of each click, mm², patient.
+    accuracy : RobotAccuracy, optional
+        The robot's error terms.
+    prob : float
+        Probability of the reported radius ``bound_mm``.
+    max_skin_shift_mm : float
+        How far the needle's skin crossing may move, mm.
+
     Returns
     -------
     dict
@@ -188,6 +272,26 @@ def plan_displacement(tip_patient, target_patient, patient_T_fid, pose_cov, *, b
         clicks, ``delta_patient_mm``, ``delta_base_mm``, ``distance_mm``, the pose it
         starts from (``from_patient_T_guide``, ``from_depth_mm``), the skin shift and the
         joint changes.
+
+    Raises
+    ------
+    InputError
+        A bad depth, pose, point or covariance.
+
+    Examples
+    --------
+    The robot's goal moves by the clicked displacement, the direction unchanged:
+
+    >>> from ctbot.planning.trajectory import plan_trajectory
+    >>> cov = np.diag([1e-6] * 3 + [0.01] * 3)
+    >>> p = plan_trajectory([0, 0, 0], [5, 3, 70], np.eye(4), cov, base_T_fid=np.eye(4))
+    >>> tip = p.target_patient
+    >>> d = plan_displacement(tip, tip + [8.0, 3.0, -4.0], np.eye(4), cov, base_T_fid=np.eye(4),
+    ...                       patient_T_guide_now=p.patient_T_guide, depth_now_mm=p.depth_mm)
+    >>> d["status"], d["kind"], np.round(np.subtract(d["target_patient"], tip), 3).tolist()
+    ('ok', 'displacement', [8.0, 3.0, -4.0])
+    >>> bool(np.allclose(d["direction_patient"], p.direction_patient))
+    True
     """
     from ctbot.planning.trajectory import plan_trajectory
     from ctbot.robot import builtin_geometry

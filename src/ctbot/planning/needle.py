@@ -74,18 +74,34 @@ class SliceNeedle:
     Attributes
     ----------
     kind : "line" or "spot"
+        An in-plane needle, or its cross-section.
     index : int
         Position of the slice in the list given.
     centroid_patient : ndarray (3,)
         Weighted centroid of the needle's pixels, mm, patient.
     points_patient : ndarray (K, 3)
-        Pixel centres, mm, patient; ``weights`` (K,) their weights.
+        Pixel centres, mm, patient.
+    weights : ndarray (K,)
+        Their weights (intensity above the threshold, + 1).
     excess : float
         Integrated intensity above the threshold (HU·mm²).
     length_mm, width_mm : float
         Principal extents (4σ) of the component.
     distance_to_plan_mm : float
         Distance of the centroid to the planned line.
+    rc_img : ndarray (K, 2)
+        The pixels, (row, col), px.
+
+    Examples
+    --------
+    A needle drawn along column 100 of a 0.5 mm slice, rows 20 to 100:
+
+    >>> from ctbot.imaging.slice import CTSlice
+    >>> px = np.full((200, 200), -1000.0, np.float32); px[20:101, 99:102] = 3000.0
+    >>> ct = CTSlice(px, pixel_spacing=(0.5, 0.5), slice_thickness=1.0)
+    >>> sn = find_needle_in_slice(ct, [50, 10, 0], [50, 60, 0])
+    >>> sn.kind, sn.centroid_patient.tolist(), sn.distance_to_plan_mm, len(sn.rc_img)
+    ('line', [50.0, 30.0, 0.0], 0.0, 243)
     """
 
     kind: str
@@ -117,6 +133,16 @@ class NeedleObservation:
     tip_cov_patient : ndarray (3, 3)
         Predicted covariance of the tip estimate, mm² (the measurement's own uncertainty).
     slices : list of SliceNeedle
+        What each slice showed.
+
+    Examples
+    --------
+    >>> from ctbot.imaging.slice import CTSlice
+    >>> px = np.full((200, 200), -1000.0, np.float32); px[20:101, 99:102] = 3000.0
+    >>> obs = detect_needle(CTSlice(px, pixel_spacing=(0.5, 0.5), slice_thickness=1.0), [50, 10, 0], [50, 60, 0])
+    >>> d = obs.to_dict()
+    >>> d["kind"], d["tip_patient"], d["axis_patient"], len(d["slices"])
+    ('line', [50.0, 50.25, 0.0], [0.0, 1.0, 0.0], 1)
     """
 
     kind: str
@@ -160,10 +186,36 @@ def find_needle_in_slice(ct: CTSlice, entry_patient, target_patient, *, index: i
         A CT slice in HU.
     entry_patient, target_patient : array_like, shape (3,)
         The planned trajectory, mm, patient; the search stays within ``roi_mm`` of its line.
+    index : int
+        The slice's position in its series (copied into the result).
+    roi_mm : float
+        How far from the planned line a component may lie, mm.
     threshold_hu : float
-        Metal threshold.
+        Metal threshold, HU.
     min_line_mm : float
-        Shortest component called a line.
+        Shortest component called a line, mm.
+
+    Returns
+    -------
+    SliceNeedle or None
+        Lines first, then the spot nearest the plan; None when nothing is above the threshold.
+
+    Raises
+    ------
+    InputError
+        Not a CTSlice, or a CT slice not in HU.
+
+    Examples
+    --------
+    >>> from ctbot.imaging.slice import CTSlice
+    >>> px = np.full((200, 200), -1000.0, np.float32)
+    >>> ct = CTSlice(px, pixel_spacing=(0.5, 0.5))
+    >>> find_needle_in_slice(ct, [50, 10, 0], [50, 60, 0]) is None
+    True
+    >>> px[60:63, 99:102] = 3000.0   # a needle across the slice: a spot at (50, 30.5)
+    >>> sn = find_needle_in_slice(CTSlice(px, pixel_spacing=(0.5, 0.5)), [50, 10, 0], [50, 60, 0])
+    >>> sn.kind, sn.centroid_patient.tolist()
+    ('spot', [50.0, 30.5, 0.0])
     """
     if not isinstance(ct, CTSlice):
         raise InputError(f"expected a CTSlice, got {type(ct).__name__}")
@@ -250,6 +302,12 @@ def detect_needle(slices, entry_patient, target_patient, *, roi_mm: float = 10.0
         The control scan, in any order (a series is sorted along the slice normal).
     entry_patient, target_patient : array_like, shape (3,)
         The planned trajectory, mm, patient.
+    roi_mm : float
+        How far from the planned line the needle may lie, mm.
+    threshold_hu : float
+        Metal threshold, HU.
+    min_line_mm : float
+        Shortest component called a line, mm.
 
     Returns
     -------
@@ -259,6 +317,21 @@ def detect_needle(slices, entry_patient, target_patient, *, roi_mm: float = 10.0
     ------
     NeedleNotFound
         Nothing bright enough near the planned line.
+
+    Examples
+    --------
+    An in-plane needle whose last pixel (row 100, 0.5 mm) is centred at y = 50 mm: the tip
+    is read at its edge, half a pixel beyond.
+
+    >>> from ctbot.imaging.slice import CTSlice
+    >>> px = np.full((200, 200), -1000.0, np.float32); px[20:101, 99:102] = 3000.0
+    >>> obs = detect_needle(CTSlice(px, pixel_spacing=(0.5, 0.5), slice_thickness=1.0), [50, 10, 0], [50, 60, 0])
+    >>> obs.kind, obs.tip_patient.tolist()
+    ('line', [50.0, 50.25, 0.0])
+    >>> detect_needle(CTSlice(np.zeros((50, 50)), pixel_spacing=(0.5, 0.5)), [50, 10, 0], [50, 60, 0])
+    Traceback (most recent call last):
+    ...
+    ctbot.planning.needle.NeedleNotFound: no metal above 1500 HU within 10.0 mm of the planned trajectory in the 1 control slice(s)
     """
     if isinstance(slices, CTSlice):
         slices = [slices]
@@ -431,6 +504,28 @@ class ControlReport:
     ``depth_mm`` is signed along the planned direction (+: beyond the target);
     ``lateral_mm`` perpendicular to it. For a single spot only ``lateral_mm`` (offset of
     the crossing from the planned line, in the slice) is known; the others are None.
+
+    Attributes
+    ----------
+    observation : NeedleObservation
+        What the control scan showed.
+    error_patient : ndarray (3,) or None
+        Tip minus target, mm, patient.
+    total_mm, lateral_mm, depth_mm : float or None
+        ``|error|``, its part perpendicular to the plan, its signed part along it, mm.
+    angle_deg : float or None
+        Angle between the needle's axis and the planned direction.
+    note : str or None
+        Why figures are missing (a single spot).
+
+    Examples
+    --------
+    >>> from ctbot.imaging.slice import CTSlice
+    >>> px = np.full((200, 200), -1000.0, np.float32); px[20:101, 99:102] = 3000.0
+    >>> obs = detect_needle(CTSlice(px, pixel_spacing=(0.5, 0.5), slice_thickness=1.0), [50, 10, 0], [50, 60, 0])
+    >>> r = control_report(obs, [50, 10, 0], [50, 60, 0]).to_dict()
+    >>> r["status"], r["total_mm"], r["depth_mm"], r["lateral_mm"], r["angle_deg"]
+    ('ok', 9.75, -9.75, 0.0, 0.0)
     """
 
     observation: NeedleObservation
@@ -450,7 +545,30 @@ class ControlReport:
 
 
 def control_report(observation: NeedleObservation, entry_patient, target_patient) -> ControlReport:
-    """Compare a needle observation with the planned trajectory."""
+    """Compare a needle observation with the planned trajectory.
+
+    Parameters
+    ----------
+    observation : NeedleObservation
+        From :func:`detect_needle`.
+    entry_patient, target_patient : array_like, shape (3,)
+        The planned trajectory, mm, patient.
+
+    Returns
+    -------
+    ControlReport
+
+    Examples
+    --------
+    A needle 9.75 mm short of its target, on the planned line:
+
+    >>> from ctbot.imaging.slice import CTSlice
+    >>> px = np.full((200, 200), -1000.0, np.float32); px[20:101, 99:102] = 3000.0
+    >>> obs = detect_needle(CTSlice(px, pixel_spacing=(0.5, 0.5), slice_thickness=1.0), [50, 10, 0], [50, 60, 0])
+    >>> rep = control_report(obs, [50, 10, 0], [50, 60, 0])
+    >>> rep.error_patient.tolist(), rep.depth_mm, rep.lateral_mm
+    ([0.0, -9.75, 0.0], -9.75, 0.0)
+    """
     E, d = _line(entry_patient, target_patient)
     X = np.asarray(target_patient, float)
     if observation.tip_patient is None:

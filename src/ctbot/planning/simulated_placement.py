@@ -39,7 +39,37 @@ def _rot(axis, angle):
 
 
 def run_case(seed: int, *, mode: str = "series", accuracy: RobotAccuracy | None = None, prob: float = 0.95) -> dict:
-    """One seeded end-to-end case; returns the figures (mm, deg) and pass/fail against the bound."""
+    """One seeded end-to-end case; returns the figures (mm, deg) and pass/fail against the bound.
+
+    Simulated registration slice, plan, robot move with its error, control scan, needle
+    detection and report, all in one seeded run.
+
+    Parameters
+    ----------
+    seed : int
+        Seeds ``numpy.random.default_rng``: the same seed gives the same case.
+    mode : {"series", "axial"}
+        Control scan: a 17-slice series over the tip, or one slice holding the needle.
+    accuracy : RobotAccuracy, optional
+        The robot's error terms (used for the simulated error and the prediction).
+    prob : float
+        Probability of the predicted bound.
+
+    Returns
+    -------
+    dict
+        ``seed``, ``mode``, ``registered``, ``planned``, ``found`` and, when all are True,
+        the predicted and true errors (``predicted_bound_mm``, ``true_error_mm``,
+        ``reported_total_mm``, ...) and ``true_within_bound``; else ``reason``.
+
+    Examples
+    --------
+    >>> r = run_case(1, mode="axial")
+    >>> r["registered"], r["planned"], r["found"], r == run_case(1, mode="axial")
+    (True, True, True, True)
+    >>> bool(r["true_error_mm"] <= r["bound_with_measurement_mm"]) == r["true_within_bound"]
+    True
+    """
     from ctbot.imaging.simulate import simulate_series, simulate_slice, slice_geometry
     from ctbot.registration.api import register_slice
     from ctbot.robot import builtin_geometry, fk

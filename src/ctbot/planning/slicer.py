@@ -59,6 +59,20 @@ def write_itk_transform(path, patient_T_fid) -> None:
     patient_T_fid : array_like, shape (4, 4)
         Registration, LPS, mm. The file stores its inverse (ITK's resampling convention);
         Slicer's node then has ``patient_T_fid`` as its "to parent" transform.
+
+    Raises
+    ------
+    InputError
+        ``patient_T_fid`` is not rigid.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "reg.tfm"
+    >>> T = np.eye(4); T[:3, 3] = [10.0, -20.0, 30.0]
+    >>> write_itk_transform(p, T)
+    >>> p.read_text().splitlines()[3]
+    'Parameters: 1.0 0.0 0.0 0.0 1.0 0.0 0.0 0.0 1.0 -10.0 20.0 -30.0'
     """
     T = as_rigid(patient_T_fid, "patient_T_fid")
     inv = np.linalg.inv(T)
@@ -77,6 +91,32 @@ def read_itk_transform(path) -> np.ndarray:
 
     Returns the "to parent" transform, i.e. ``patient_T_fid`` (4x4, LPS). Handles a
     non-zero centre (FixedParameters).
+
+    Parameters
+    ----------
+    path : str or Path
+        An ITK text transform file (``AffineTransform_double_3_3``).
+
+    Returns
+    -------
+    ndarray, shape (4, 4)
+        ``patient_T_fid``, mm.
+
+    Raises
+    ------
+    InputError
+        Unreadable file, another transform type, or malformed parameters.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> from ctbot.transforms import skew
+    >>> from scipy.linalg import expm
+    >>> T = np.eye(4); T[:3, :3] = expm(skew([0.1, -0.2, 0.3])); T[:3, 3] = [10.0, -20.0, 30.0]
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "reg.tfm"
+    >>> write_itk_transform(p, T)
+    >>> bool(np.allclose(read_itk_transform(p), T))
+    True
     """
     try:
         lines = Path(path).read_text(encoding="ascii").splitlines()
@@ -122,12 +162,49 @@ def _markup(kind, name, points, color=(1.0, 0.5, 0.5)):
 
 
 def markups_document(markups: list[dict]) -> dict:
-    """A Markups JSON document (schema v1.0.3) holding the given markups."""
+    """A Markups JSON document (schema v1.0.3) holding the given markups.
+
+    Parameters
+    ----------
+    markups : list of dict
+        Markup nodes, as :func:`plan_markups` or :func:`spots_markups` make them.
+
+    Returns
+    -------
+    dict
+        ``{"@schema": ..., "markups": [...]}``.
+
+    Examples
+    --------
+    >>> doc = markups_document(spots_markups([[1.0, 2.0, 3.0]]))
+    >>> doc["@schema"].endswith("markups-schema-v1.0.3.json#"), len(doc["markups"])
+    (True, 1)
+    """
     return {"@schema": MARKUPS_SCHEMA, "markups": list(markups)}
 
 
 def plan_markups(plan) -> list[dict]:
-    """Markups for a :class:`~ctbot.planning.trajectory.Plan`: entry/target points and the trajectory line (LPS)."""
+    """Markups for a :class:`~ctbot.planning.trajectory.Plan`: entry/target points and the trajectory line (LPS).
+
+    Parameters
+    ----------
+    plan : Plan
+        A planned trajectory (its ``entry_patient``, ``target_patient``, ``alternative``).
+
+    Returns
+    -------
+    list of dict
+        A Fiducial markup (entry, target) and a Line markup, plus a Line for the
+        alternative when there is one; coordinates LPS, mm.
+
+    Examples
+    --------
+    >>> from ctbot.planning.trajectory import plan_trajectory
+    >>> plan = plan_trajectory([0, 0, 0], [5, 3, 80], np.eye(4), np.diag([1e-6] * 3 + [0.01] * 3), base_T_fid=np.eye(4))
+    >>> m = plan_markups(plan)
+    >>> [x["type"] for x in m], m[0]["coordinateSystem"], m[0]["controlPoints"][1]["position"]
+    (['Fiducial', 'Line'], 'LPS', [5.0, 3.0, 80.0])
+    """
     E, X = plan.entry_patient, plan.target_patient
     pts = _markup("Fiducial", "ctbot plan", [_point("entry", E, 1, "skin entry point"),
                                              _point("target", X, 2, "target")], (0.2, 0.9, 0.2))
@@ -142,7 +219,37 @@ def plan_markups(plan) -> list[dict]:
 
 
 def spots_markups(points_patient, labels=None, name: str = "ctbot spots") -> list[dict]:
-    """A Fiducial markup of detected spots (patient LPS, mm), labelled by rod id when known."""
+    """A Fiducial markup of detected spots (patient LPS, mm), labelled by rod id when known.
+
+    Parameters
+    ----------
+    points_patient : array_like, shape (N, 3)
+        Spot centres, patient (LPS), mm.
+    labels : list of str, optional
+        N labels (rod ids); default ``spot-1``, ``spot-2``, ...
+    name : str
+        The markup node's name.
+
+    Returns
+    -------
+    list of dict
+        One Fiducial markup.
+
+    Raises
+    ------
+    InputError
+        ``labels`` of the wrong length.
+
+    Examples
+    --------
+    >>> m = spots_markups([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]], labels=["a", "b"])
+    >>> [(p["label"], p["position"]) for p in m[0]["controlPoints"]]
+    [('a', [1.0, 2.0, 3.0]), ('b', [4.0, 5.0, 6.0])]
+    >>> spots_markups([[1.0, 2.0, 3.0]], labels=["a", "b"])
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.InputError: `labels` must have 1 entries, got 2
+    """
     P = np.asarray(points_patient, float).reshape(-1, 3) if np.size(points_patient) else np.zeros((0, 3))
     labels = labels or [f"spot-{i + 1}" for i in range(len(P))]
     if len(labels) != len(P):
@@ -152,6 +259,22 @@ def spots_markups(points_patient, labels=None, name: str = "ctbot spots") -> lis
 
 
 def write_markups(path, markups: list[dict]) -> None:
-    """Write a ``.mrk.json`` file Slicer opens (drag and drop, or ``slicer.util.loadMarkups``)."""
+    """Write a ``.mrk.json`` file Slicer opens (drag and drop, or ``slicer.util.loadMarkups``).
+
+    Parameters
+    ----------
+    path : str or Path
+        Output file (``.mrk.json``).
+    markups : list of dict
+        Markup nodes (:func:`plan_markups`, :func:`spots_markups`).
+
+    Examples
+    --------
+    >>> import json, tempfile, pathlib
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "spots.mrk.json"
+    >>> write_markups(p, spots_markups([[1.0, 2.0, 3.0]]))
+    >>> json.loads(p.read_text())["markups"][0]["controlPoints"][0]["position"]
+    [1.0, 2.0, 3.0]
+    """
     Path(path).write_text(json.dumps(markups_document(markups), indent=2), encoding="utf-8")
     log.info("wrote markups %s", path)

@@ -74,6 +74,7 @@ class Plan:
     exit_base : ndarray (3,)
         Where the guide's exit point is placed, base, mm.
     base_T_guide, patient_T_guide : ndarray (4, 4)
+        The guide pose (origin at the exit point, z along the needle), mm.
     depth_mm : float
         Insertion depth from the guide exit to the target.
     skin_depth_mm : float
@@ -81,6 +82,7 @@ class Plan:
     joints : ndarray (5,) or None
         Positioner joints (rad x4, mm) when reachable.
     ok : bool
+        The robot can execute the plan.
     reason : str or None
         Why the robot cannot execute the plan.
     alternative : Plan or None
@@ -89,6 +91,17 @@ class Plan:
         How far the alternative's direction turns from this plan's.
     error : ErrorPrediction or None
         Predicted error at the target.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> cov = np.diag([1e-6] * 3 + [0.01] * 3)
+    >>> plan = plan_trajectory([0, 0, 0], [5, 3, 80], np.eye(4), cov, base_T_fid=np.eye(4))
+    >>> exit_ = plan.patient_T_guide[:3, 3]   # the target lies depth_mm along the guide's z
+    >>> bool(np.allclose(exit_ + plan.depth_mm * plan.patient_T_guide[:3, 2], plan.target_patient))
+    True
+    >>> plan.require() is plan
+    True
     """
 
     entry_patient: np.ndarray
@@ -158,8 +171,34 @@ class Plan:
 def line_to_guide(geometry, entry_base, direction_base) -> tuple[np.ndarray, float, str | None]:
     """Guide exit point on a needle line (base frame) and why it cannot be used, if so.
 
-    Returns ``(exit_base, t, reason)`` with ``exit = entry + t d`` on the plane
-    ``z = geometry.guide_exit_z``; ``reason`` is None when the exit lies before the entry.
+    Parameters
+    ----------
+    geometry : RobotGeometry
+        The robot's geometry (its ``guide_exit_z``).
+    entry_base : array_like, shape (3,)
+        Skin entry point, base, mm.
+    direction_base : array_like, shape (3,)
+        Needle direction, base (normalised here; must have base z > 0).
+
+    Returns
+    -------
+    exit_base : ndarray, shape (3,)
+        ``exit = entry + t d`` on the plane ``z = geometry.guide_exit_z``, mm (NaN when the
+        direction does not point into the patient).
+    t : float
+        Signed distance along ``d`` from the entry to the exit, mm (negative when usable).
+    reason : str or None
+        None when the exit lies before the entry.
+
+    Examples
+    --------
+    >>> from ctbot.robot import builtin_geometry
+    >>> g = builtin_geometry()
+    >>> exit_, t, reason = line_to_guide(g, [0, 0, 0], [0, 0, 1.0])
+    >>> exit_.tolist() == [0, 0, g.guide_exit_z], bool(t == g.guide_exit_z), reason
+    (True, True, None)
+    >>> line_to_guide(g, [0, 0, 0], [0, 0, -1.0])[2]
+    'the needle direction points away from the patient in the robot base frame (base z component -1.000); the robot inserts along +z'
     """
     p = _point(entry_base, "entry_base")
     d = _point(direction_base, "direction_base")
@@ -274,6 +313,23 @@ def plan_trajectory(entry_patient, target_patient, patient_T_fid, pose_cov, *, b
     ------
     InputError
         Bad shapes, non-rigid transforms, entry and target closer than 1 mm.
+
+    Examples
+    --------
+    A needle tilted 45° is beyond the guide joints' cone: the plan is refused, with the
+    nearest reachable direction through the same target as an alternative.
+
+    >>> cov = np.diag([1e-6] * 3 + [0.01] * 3)
+    >>> plan = plan_trajectory([0, 0, 0], [60, 0, 60], np.eye(4), cov, base_T_fid=np.eye(4))
+    >>> bool(plan), plan.reason.startswith("direction is tilted 45.0 deg")
+    (False, True)
+    >>> alt = plan.alternative
+    >>> bool(alt), bool(np.allclose(alt.target_patient, [60, 0, 60])), round(plan.alternative_angle_deg, 3)
+    (True, True, 5.0)
+    >>> plan.require()  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.UnreachableError: direction is tilted 45.0 deg...
     """
     from ctbot.robot import builtin_geometry
 

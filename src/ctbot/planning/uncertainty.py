@@ -52,7 +52,34 @@ log = logging.getLogger(__name__)
 
 
 def check_pose_cov(pose_cov, name: str = "pose_cov") -> np.ndarray:
-    """Validate a 6x6 pose covariance (symmetric, finite, positive semi-definite)."""
+    """Validate a 6x6 pose covariance (symmetric, finite, positive semi-definite).
+
+    Parameters
+    ----------
+    pose_cov : array_like, shape (6, 6)
+        Left perturbation (ω rad, v mm) of a pose, patient frame: rad², rad·mm, mm².
+    name : str
+        The covariance's name in messages.
+
+    Returns
+    -------
+    ndarray, shape (6, 6)
+        Symmetrised.
+
+    Raises
+    ------
+    InputError
+        Wrong shape, non-finite, asymmetric or not positive semi-definite.
+
+    Examples
+    --------
+    >>> check_pose_cov(np.eye(6)).shape
+    (6, 6)
+    >>> check_pose_cov(-np.eye(6))
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.InputError: `pose_cov` must be positive semi-definite
+    """
     C = np.asarray(pose_cov, float)
     if C.shape != (6, 6):
         raise InputError(f"`{name}` must have shape (6, 6) (left perturbation (ω rad, v mm), patient frame), got {C.shape}")
@@ -91,6 +118,28 @@ def registration_displacement_cov(pose_cov, delta_patient) -> np.ndarray:
     """Covariance (3x3, mm², patient frame) of a relative displacement mapped through the registration.
 
     Only the rotation part of the pose error matters: ``δΔ = -ω × Δ``.
+
+    Parameters
+    ----------
+    pose_cov : array_like, shape (6, 6)
+        Registration covariance, left perturbation (ω rad, v mm), patient frame.
+    delta_patient : array_like, shape (3,)
+        The displacement, mm, patient frame.
+
+    Returns
+    -------
+    ndarray, shape (3, 3)
+        mm².
+
+    Examples
+    --------
+    A pure translation error does not move a relative displacement; a rotation error
+    about z moves a displacement along x sideways, in y only:
+
+    >>> registration_displacement_cov(np.diag([0, 0, 0, 1.0, 1, 1]), [10.0, 0, 0]).tolist() == np.zeros((3, 3)).tolist()
+    True
+    >>> np.diag(registration_displacement_cov(np.diag([0, 0, 1e-4, 0, 0, 0]), [10.0, 0, 0])).round(6).tolist()
+    [0.0, 0.01, 0.0]
     """
     C = check_pose_cov(pose_cov)
     d = _vec3(delta_patient, "delta_patient")
@@ -115,6 +164,16 @@ class RobotAccuracy:
     relative_sigma_mm : float
         Per-axis error of a *relative* displacement (paper §5: the calibration error is
         constant and cancels in a relative move; what remains is repeatability), mm.
+
+    Examples
+    --------
+    >>> acc = RobotAccuracy.from_dict({"position_sigma_mm": 0.5})
+    >>> RobotAccuracy.from_dict(acc.to_dict()) == acc, acc.depth_sigma_mm
+    (True, 0.3)
+    >>> RobotAccuracy(depth_sigma_mm=-1.0)
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.InputError: RobotAccuracy.depth_sigma_mm must be a finite number >= 0, got -1.0
     """
 
     position_sigma_mm: float = 0.3
@@ -148,6 +207,27 @@ def robot_cov(accuracy: RobotAccuracy, direction, depth_mm: float) -> np.ndarray
 
     ``σ_pos² I + (depth σ_angle)² (I - d dᵀ) + σ_depth² d dᵀ``; rotation-invariant in form,
     so pass ``direction`` in the frame you want the result in.
+
+    Parameters
+    ----------
+    accuracy : RobotAccuracy
+        The robot's error terms.
+    direction : array_like, shape (3,)
+        Needle direction (normalised here), in the frame wanted for the result.
+    depth_mm : float
+        Insertion depth (the lever arm of the angle error), mm, >= 0.
+
+    Returns
+    -------
+    ndarray, shape (3, 3)
+        mm².
+
+    Examples
+    --------
+    >>> acc = RobotAccuracy(position_sigma_mm=0.0, angle_sigma_deg=1.0, depth_sigma_mm=0.2)
+    >>> C = robot_cov(acc, [0, 0, 1.0], 100.0)
+    >>> bool(np.isclose(C[0, 0], np.radians(1.0) ** 2 * 100.0 ** 2)), round(float(C[2, 2]), 6)
+    (True, 0.04)
     """
     d = _unit(direction, "direction")
     if not (math.isfinite(depth_mm) and depth_mm >= 0):
@@ -176,8 +256,16 @@ class ErrorPrediction:
     bound_mm : float
         Radius containing the error with probability ``prob``.
     prob : float
+        The probability of ``bound_mm``.
     angle_rms_deg : float
         RMS angle between the planned and the achieved needle direction (NaN if unknown).
+
+    Examples
+    --------
+    >>> e = predict_error(np.diag([0.04, 0.04, 0.0]), np.diag([0.0, 0.0, 0.09]), [0, 0, 1.0])
+    >>> d = e.to_dict()
+    >>> d["rms_mm"], d["lateral_rms_mm"], d["depth_sigma_mm"], d["angle_rms_deg"]
+    (0.4123, 0.2828, 0.3, None)
     """
 
     cov_patient: np.ndarray
@@ -207,7 +295,36 @@ class ErrorPrediction:
 
 def predict_error(cov_registration, cov_robot, direction_patient, *, prob: float = 0.95,
                   angle_var_rad2: float = float("nan")) -> ErrorPrediction:
-    """Combine the contributions (3x3 each, patient frame) into an :class:`ErrorPrediction`."""
+    """Combine the contributions (3x3 each, patient frame) into an :class:`ErrorPrediction`.
+
+    Parameters
+    ----------
+    cov_registration, cov_robot : array_like, shape (3, 3)
+        Registration and robot covariances at the target, mm², patient frame.
+    direction_patient : array_like, shape (3,)
+        Needle direction, patient (normalised here).
+    prob : float
+        Probability of the reported radius ``bound_mm``.
+    angle_var_rad2 : float
+        Variance of the needle direction's angle, rad² (NaN if unknown).
+
+    Returns
+    -------
+    ErrorPrediction
+
+    Raises
+    ------
+    InputError
+        A covariance not a finite (3, 3) matrix, or a zero direction.
+
+    Examples
+    --------
+    Lateral and depth parts add up to the total:
+
+    >>> e = predict_error(np.diag([0.04, 0.01, 0.02]), 0.01 * np.eye(3), [0, 0, 1.0], angle_var_rad2=1e-6)
+    >>> bool(np.isclose(e.lateral_rms_mm ** 2 + e.depth_sigma_mm ** 2, e.rms_mm ** 2)), round(e.angle_rms_deg, 4)
+    (True, 0.0573)
+    """
     Cr = np.asarray(cov_registration, float)
     Cb = np.asarray(cov_robot, float)
     for name, M in (("cov_registration", Cr), ("cov_robot", Cb)):
