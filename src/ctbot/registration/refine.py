@@ -99,7 +99,28 @@ def _exp_so3(w):
 
 
 def se3_exp_update(T, xi) -> np.ndarray:
-    """Apply the left perturbation ``ξ = (ω, v)`` to ``T`` (4x4): ``[Exp(ω) R, Exp(ω) t + v]``."""
+    """Apply the left perturbation ``ξ = (ω, v)`` to ``T`` (4x4): ``[Exp(ω) R, Exp(ω) t + v]``.
+
+    Parameters
+    ----------
+    T : array_like, shape (4, 4)
+        A rigid pose (mm).
+    xi : array_like, shape (6,)
+        ``(ω rad, v mm)``, in ``T``'s target frame.
+
+    Returns
+    -------
+    ndarray, shape (4, 4)
+
+    Examples
+    --------
+    >>> T = np.eye(4); T[:3, 3] = [1.0, 0, 0]
+    >>> U = se3_exp_update(T, [0, 0, np.pi / 2, 0, 0, 5.0])   # 90° about z, then 5 mm up
+    >>> U.round(12)[:3, 3].tolist(), U.round(12)[:3, 0].tolist()
+    ([0.0, 1.0, 5.0], [0.0, 1.0, 0.0])
+    >>> bool(np.allclose(se3_exp_update(U, [0, 0, -np.pi / 2, 0, 0, 0])[:3, :3], np.eye(3)))
+    True
+    """
     T = np.asarray(T, float)
     xi = np.asarray(xi, float)
     out = np.empty((4, 4))
@@ -110,7 +131,29 @@ def se3_exp_update(T, xi) -> np.ndarray:
 
 
 def adjoint(T) -> np.ndarray:
-    """6x6 adjoint of ``T`` for ``ξ = (ω, v)``: maps a left perturbation in T's source frame to its target frame."""
+    """6x6 adjoint of ``T`` for ``ξ = (ω, v)``: maps a left perturbation in T's source frame to its target frame.
+
+    Parameters
+    ----------
+    T : array_like, shape (4, 4)
+        A rigid ``a_T_b`` (mm).
+
+    Returns
+    -------
+    ndarray, shape (6, 6)
+        ``ξ_a = Ad(a_T_b) ξ_b``; a covariance maps as ``Ad C Adᵀ``.
+
+    Examples
+    --------
+    To first order, perturbing in b is perturbing in a by the mapped ξ:
+
+    >>> T = se3_exp_update(np.eye(4), [0.2, -0.1, 0.3, 10.0, -4.0, 2.0])
+    >>> xi_b, eps = np.array([0.1, 0.2, -0.1, 5.0, 1.0, -3.0]), 1e-7
+    >>> lhs = T @ se3_exp_update(np.eye(4), eps * xi_b)
+    >>> rhs = se3_exp_update(T, adjoint(T) @ (eps * xi_b))
+    >>> bool(np.allclose((lhs - T) / eps, (rhs - T) / eps, atol=1e-5))
+    True
+    """
     T = np.asarray(T, float)
     R, t = T[:3, :3], T[:3, 3]
     Ad = np.zeros((6, 6))
@@ -130,7 +173,9 @@ def predict_spots(design, slice_T_fid, rods=None) -> tuple[np.ndarray, np.ndarra
     Parameters
     ----------
     design : Design
+        The fiducial design (M rods, ``fid`` frame, mm).
     slice_T_fid : array_like, shape (4, 4), or (K, 4, 4) for many poses at once
+        Pose of the fiducial in the slice frame (mm).
     rods : array_like of int, optional
         Rod indices (default all).
 
@@ -142,6 +187,23 @@ def predict_spots(design, slice_T_fid, rods=None) -> tuple[np.ndarray, np.ndarra
         Distance from the rod's start to the crossing, mm.
     inside : ndarray of bool, shape (..., M)
         The crossing lies on the rod segment (the rod makes a spot).
+
+    Examples
+    --------
+    The crossings agree with :meth:`Design.intersect_plane`, and a batch of poses gives the
+    same as one at a time:
+
+    >>> from ctbot.fiducial import builtin_design
+    >>> from ctbot.transforms import invert
+    >>> d = builtin_design()
+    >>> slice_T_fid = np.eye(4); slice_T_fid[:3, 3] = [20.0, 20.0, -18.0]
+    >>> xy, lam, inside = predict_spots(d, slice_T_fid)
+    >>> xy2, inside2, _ = d.intersect_plane(invert(slice_T_fid))
+    >>> bool(np.allclose(xy, xy2)), bool((inside == inside2).all()), int(inside.sum())
+    (True, True, 6)
+    >>> xyb, _, _ = predict_spots(d, np.stack([slice_T_fid, slice_T_fid]))
+    >>> xyb.shape, bool(np.allclose(xyb[1], xy))
+    ((2, 6, 2), True)
     """
     T = np.asarray(slice_T_fid, float)
     S, Y, L = _rod_arrays(design)
@@ -165,11 +227,46 @@ def residuals_and_jacobian(design, slice_T_fid, rods, xy_obs):
 
     Parameters
     ----------
-    rods : (K,) int rod indices; xy_obs : (K, 2) slice mm.
+    design : Design
+        The fiducial design.
+    slice_T_fid : array_like, shape (4, 4)
+        The pose, mm.
+    rods : array_like of int, shape (K,)
+        Rod indices, one per observed spot.
+    xy_obs : array_like, shape (K, 2)
+        Observed spot centres, slice mm.
 
     Returns
     -------
-    r : (K, 2) mm;  J : (K, 2, 6);  lam : (K,) mm;  Jlam : (K, 6)
+    r : ndarray, shape (K, 2)
+        Residuals, mm.
+    J : ndarray, shape (K, 2, 6)
+        ∂r/∂ξ for the left perturbation ξ = (ω rad, v mm), slice frame.
+    lam : ndarray, shape (K,)
+        Crossing distance along each rod, mm.
+    Jlam : ndarray, shape (K, 6)
+        ∂λ/∂ξ.
+
+    Raises
+    ------
+    RegistrationError
+        A rod lies in the slice plane at this pose.
+
+    Examples
+    --------
+    The Jacobian agrees with a finite difference:
+
+    >>> from ctbot.fiducial import builtin_design
+    >>> d = builtin_design()
+    >>> T = np.eye(4); T[:3, 3] = [20.0, 20.0, -18.0]
+    >>> xy, _, _ = predict_spots(d, T)
+    >>> r, J, lam, Jlam = residuals_and_jacobian(d, T, np.arange(6), xy)
+    >>> float(np.abs(r).max())
+    0.0
+    >>> h = 1e-6 * np.eye(6)[0]
+    >>> r1 = residuals_and_jacobian(d, se3_exp_update(T, h), np.arange(6), xy)[0]
+    >>> bool(np.allclose((r1 - r) / 1e-6, J[:, :, 0], atol=1e-4))
+    True
     """
     S, Y, _ = _rod_arrays(design)
     rods = np.asarray(rods, int)
@@ -223,10 +320,42 @@ def _crossings_and_jacobian(T, S, Y, xy_obs):
 def whitened_terms(r, J, lam, Jlam, inv_sig, lo, hi, sig_lam):
     """The refinement's cost, Gauss-Newton Hessian and gradient from in-plane residuals.
 
-    ``r`` (K, 2) mm and ``J`` (K, 2, 6) are whitened by ``inv_sig`` (K, 2); a crossing
-    outside ``[lo, hi]`` along its rod (``lam``, ``Jlam`` (K, 6)) adds the extent hinge
-    ``(lam - bound) / sig_lam``. Returns ``(cost, H, g, w, Jw, r, lam)`` (``w``, ``Jw``:
-    the whitened spot rows only, for the covariance).
+    A crossing outside ``[lo, hi]`` along its rod adds the extent hinge
+    ``(lam - bound) / sig_lam``.
+
+    Parameters
+    ----------
+    r : ndarray, shape (K, 2)
+        Residuals, slice mm.
+    J : ndarray, shape (K, 2, 6)
+        Their Jacobian w.r.t. ξ (ω rad, v mm).
+    lam : ndarray, shape (K,)
+        Crossing distance along each rod, mm.
+    Jlam : ndarray, shape (K, 6)
+        ∂λ/∂ξ.
+    inv_sig : ndarray, shape (K, 2)
+        1/σ of each residual, 1/mm.
+    lo, hi : float or ndarray, shape (K,)
+        Admissible range of ``lam``, mm.
+    sig_lam : float
+        Scale of the hinge, mm.
+
+    Returns
+    -------
+    (cost, H, g, w, Jw, r, lam)
+        Cost (sum of squares), Gauss-Newton Hessian (6, 6) and gradient (6,) of half the
+        cost; ``w``, ``Jw``: the whitened spot rows only, for the covariance.
+
+    Examples
+    --------
+    >>> r = np.array([[0.1, 0.0], [0.0, -0.2]])
+    >>> J = np.zeros((2, 2, 6)); J[0, 0, 3] = J[1, 1, 4] = 1.0
+    >>> cost, H, g, *_ = whitened_terms(r, J, np.array([5.0, 50.0]), np.zeros((2, 6)),
+    ...                                 np.full((2, 2), 10.0), 0.0, 40.0, 0.5)
+    >>> round(cost, 9)        # (0.1·10)² + (0.2·10)² + ((50 − 40) / 0.5)²
+    405.0
+    >>> np.diag(H)[3:5].tolist(), g[3:5].round(9).tolist()
+    ([100.0, 100.0], [10.0, -20.0])
     """
     w = (r * inv_sig).reshape(-1)
     Jw = (J * inv_sig[:, :, None]).reshape(-1, 6)
@@ -247,11 +376,41 @@ def whitened_terms(r, J, lam, Jlam, inv_sig, lo, hi, sig_lam):
 def levenberg_marquardt(T, terms, cost_terms, max_iter: int):
     """Levenberg-Marquardt over SE(3) with left perturbations (:func:`se3_exp_update`).
 
-    ``cost_terms(T)`` returns a tuple ``(cost, H, g, ...)`` (cost, Gauss-Newton Hessian
-    and gradient of half the cost, 6 x 6 and 6) or None when ``T`` is not admissible
-    (a rod turned into the plane); ``terms`` is its value at the start. Returns
-    ``(T, terms, converged, n_iter)`` at the optimum. Shared by the one-slice and the
-    joint refinements.
+    Shared by the one-slice and the joint refinements.
+
+    Parameters
+    ----------
+    T : ndarray, shape (4, 4)
+        Starting pose.
+    terms : tuple
+        ``cost_terms(T)`` at the start.
+    cost_terms : callable
+        ``cost_terms(T)`` returns a tuple ``(cost, H, g, ...)`` (cost, Gauss-Newton Hessian
+        and gradient of half the cost, 6 x 6 and 6) or None when ``T`` is not admissible
+        (a rod turned into the plane).
+    max_iter : int
+        Iteration limit.
+
+    Returns
+    -------
+    (T, terms, converged, n_iter)
+        The pose at the optimum, its terms, whether it converged, iterations used.
+
+    Examples
+    --------
+    From a perturbed start back to the pose that made the spots:
+
+    >>> from ctbot.fiducial import builtin_design
+    >>> d = builtin_design()
+    >>> T0 = np.eye(4); T0[:3, 3] = [20.0, 20.0, -18.0]
+    >>> xy, _, _ = predict_spots(d, T0)
+    >>> def cost_terms(T):
+    ...     r, J, lam, Jlam = residuals_and_jacobian(d, T, np.arange(6), xy)
+    ...     return whitened_terms(r, J, lam, Jlam, np.full((6, 2), 20.0), -0.5, d.lengths + 0.5, 0.05)
+    >>> start = se3_exp_update(T0, [0.02, -0.01, 0.03, 0.5, -0.4, 0.3])
+    >>> T, terms, converged, n_iter = levenberg_marquardt(start, cost_terms(start), cost_terms, 30)
+    >>> converged, bool(np.allclose(T, T0, atol=1e-6))
+    (True, True)
     """
     cost, H, g = terms[:3]
     mu = 1e-3
@@ -309,6 +468,16 @@ class Refinement:
     lam : (K,) crossing distance along each matched rod, mm.
     extents_ok : bool, every matched crossing within its rod (± margin).
     converged : bool; n_iter : int.
+
+    Examples
+    --------
+    >>> from ctbot.fiducial import builtin_design
+    >>> d = builtin_design()
+    >>> T = np.eye(4); T[:3, 3] = [20.0, 20.0, -18.0]
+    >>> xy, _, _ = predict_spots(d, T)
+    >>> r = refine_pose(d, xy, 0.05, np.arange(6), T)
+    >>> r.dof, r.residuals_mm.shape, r.extents_ok, bool(np.allclose(r.whitened, r.residuals_mm / 0.05))
+    (6, (6, 2), True, True)
     """
 
     slice_T_fid: np.ndarray
@@ -344,6 +513,7 @@ def refine_pose(
     Parameters
     ----------
     design : Design
+        The fiducial design.
     xy_obs : array_like, shape (K, 2)
         Observed spot centres, slice mm.
     sigma_xy : array_like, shape (K, 2) or (K,) or scalar
@@ -352,16 +522,41 @@ def refine_pose(
         The rod matched to each spot (distinct).
     slice_T_fid0 : array_like, shape (4, 4)
         Starting pose (e.g. from the linear solver).
+    max_iter : int
+        Iteration limit.
     extent_margin_mm : float, optional
         How far beyond its ends a crossing may lie (default: the rod's radius).
     scale_cov_by_residual : bool
         Multiply the covariance by ``max(1, chi2/dof)`` so that a detector that
         underestimates its noise does not make the pose look better than it is.
 
+    Returns
+    -------
+    Refinement
+
     Raises
     ------
     InputError
         Shapes or values wrong, fewer than 3 correspondences, repeated rods.
+
+    Examples
+    --------
+    Noisy spots from a known pose: the refined pose lies within its own predicted
+    uncertainty of the truth.
+
+    >>> from ctbot.fiducial import builtin_design
+    >>> d = builtin_design()
+    >>> T = np.eye(4); T[:3, 3] = [20.0, 20.0, -18.0]
+    >>> xy, _, _ = predict_spots(d, T)
+    >>> noisy = xy + np.random.default_rng(0).normal(scale=0.05, size=xy.shape)
+    >>> r = refine_pose(d, noisy, 0.05, np.arange(6), se3_exp_update(T, [0.01, 0, 0, 0.3, 0, 0]))
+    >>> err = np.linalg.norm(r.slice_T_fid[:3, 3] - T[:3, 3])
+    >>> r.converged, bool(err < 4 * np.sqrt(np.trace(r.cov[3:, 3:])))
+    (True, True)
+    >>> refine_pose(d, xy[:2], 0.05, [0, 1], T)
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.InputError: refinement needs at least 3 matched spots, got 2
     """
     xy = np.asarray(xy_obs, float)
     if xy.ndim != 2 or xy.shape[1] != 2:
@@ -451,12 +646,35 @@ def deleted_residuals(design, slice_T_fid, rods, xy_obs, sigma_xy) -> np.ndarray
 
     Parameters
     ----------
-    rods : (K,) int; xy_obs : (K, 2) slice mm; sigma_xy : (K, 2) or (K,) mm.
+    design : Design
+        The fiducial design.
+    slice_T_fid : array_like, shape (4, 4)
+        The fitted pose, mm.
+    rods : array_like of int, shape (K,)
+        The rod of each spot.
+    xy_obs : array_like, shape (K, 2)
+        Spot centres, slice mm.
+    sigma_xy : array_like, shape (K, 2) or (K,)
+        Their standard deviations, mm.
 
     Returns
     -------
     ndarray, shape (K,)
         ``t_i`` (inf where a spot is needed to determine the pose at all: H_ii ≈ I).
+
+    Examples
+    --------
+    One spot moved by 1 mm (20 σ) stands out:
+
+    >>> from ctbot.fiducial import builtin_design
+    >>> d = builtin_design()
+    >>> T = np.eye(4); T[:3, 3] = [20.0, 20.0, -18.0]
+    >>> xy, _, _ = predict_spots(d, T)
+    >>> xy[2] += [1.0, 0.0]
+    >>> fit = refine_pose(d, xy, 0.05, np.arange(6), T)
+    >>> t = deleted_residuals(d, fit.slice_T_fid, np.arange(6), xy, np.full(6, 0.05))
+    >>> int(np.argmax(t)), bool(t[2] > 100)
+    (2, True)
     """
     rods = np.asarray(rods, int)
     K = len(rods)
@@ -477,13 +695,27 @@ def block_deleted_residuals(A, e, block) -> np.ndarray:
 
     Parameters
     ----------
-    A : (n, p) whitened Jacobian; e : (n,) whitened residuals; block : (n,) int block
-        label of each row, 0 .. B-1.
+    A : array_like, shape (n, p)
+        Whitened Jacobian.
+    e : array_like, shape (n,)
+        Whitened residuals.
+    block : array_like of int, shape (n,)
+        Block label of each row, 0 .. B-1.
 
     Returns
     -------
     ndarray, shape (B,)
         ``t_b``; inf where the block is needed to determine the fit at all (H_bb ≈ I).
+
+    Examples
+    --------
+    Fitting a constant to 1, 1, 1, 5: left out, the last point lies 4 / sqrt(1 + 1/3) σ off.
+
+    >>> A = np.ones((4, 1)); y = np.array([1.0, 1, 1, 5])
+    >>> e = y - A @ np.linalg.lstsq(A, y, rcond=None)[0]
+    >>> t = block_deleted_residuals(A, e, np.arange(4))
+    >>> bool(np.isclose(t[3], 16 / (4 / 3))), bool(np.allclose(t[:3], t[0]))
+    (True, True)
     """
     A = np.asarray(A, float)
     e = np.asarray(e, float).reshape(-1)
@@ -508,13 +740,29 @@ def point_covariance(cov, slice_T_fid, points_fid) -> np.ndarray:
 
     Parameters
     ----------
-    cov : (6, 6) covariance of ξ (slice frame).
-    slice_T_fid : (4, 4).
-    points_fid : (P, 3) mm, ``fid`` frame.
+    cov : array_like, shape (6, 6)
+        Covariance of ξ (ω rad, v mm), slice frame.
+    slice_T_fid : array_like, shape (4, 4)
+        The estimated pose, mm.
+    points_fid : array_like, shape (P, 3)
+        Points, mm, ``fid`` frame.
 
     Returns
     -------
     ndarray, shape (P, 3, 3)
+        mm², slice frame.
+
+    Examples
+    --------
+    A pure translation uncertainty is the same everywhere; a rotation one grows with the
+    distance from the rotation centre:
+
+    >>> C = np.diag([0, 0, 0, 0.04, 0.04, 0.01])
+    >>> point_covariance(C, np.eye(4), [[0, 0, 0], [100.0, 0, 0]])[1].diagonal().round(9).tolist()
+    [0.04, 0.04, 0.01]
+    >>> Cr = np.diag([0, 0, 1e-6, 0, 0, 0])       # 1 mrad about slice z
+    >>> point_covariance(Cr, np.eye(4), [[100.0, 0, 0]])[0].diagonal().round(9).tolist()
+    [0.0, 0.01, 0.0]
     """
     pts = np.asarray(points_fid, float).reshape(-1, 3)
     T = np.asarray(slice_T_fid, float)
@@ -530,6 +778,25 @@ def predicted_tre(cov, slice_T_fid, points_fid) -> np.ndarray:
 
     ``sqrt(trace Σ_p)``: the root-mean-square 3-D distance between where the point
     truly is and where the estimated pose puts it.
+
+    Parameters
+    ----------
+    cov : array_like, shape (6, 6)
+        Covariance of ξ (ω rad, v mm), slice frame.
+    slice_T_fid : array_like, shape (4, 4)
+        The estimated pose, mm.
+    points_fid : array_like, shape (P, 3)
+        Targets, mm, ``fid`` frame.
+
+    Returns
+    -------
+    ndarray, shape (P,)
+        mm.
+
+    Examples
+    --------
+    >>> predicted_tre(np.diag([0, 0, 0, 0.04, 0.04, 0.01]), np.eye(4), [[0, 0, 0], [5.0, 5, 5]]).round(9).tolist()
+    [0.3, 0.3]
     """
     C = point_covariance(cov, slice_T_fid, points_fid)
     return np.sqrt(np.maximum(np.trace(C, axis1=1, axis2=2), 0.0))
@@ -539,9 +806,36 @@ def crb(design, slice_T_fid, sigma_xy, *, rods=None) -> np.ndarray:
     """Cramér–Rao bound on the covariance of ξ for a design, a true pose and a noise.
 
     Every rod that crosses the slice (or the given ``rods``) contributes a spot at
-    its true crossing with centroid noise ``sigma_xy`` (mm; scalar or (2,) for
-    slice x and y). Returns the 6x6 inverse Fisher information (slice frame);
-    ``inf`` entries when fewer than 3 rods cross or the pose is unobservable.
+    its true crossing with centroid noise ``sigma_xy``.
+
+    Parameters
+    ----------
+    design : Design
+        The fiducial design.
+    slice_T_fid : array_like, shape (4, 4)
+        The true pose, mm.
+    sigma_xy : float or array_like, shape (2,)
+        Centroid noise, mm; scalar or (slice x, slice y).
+    rods : array_like of int, optional
+        The rods that make spots (default: every rod that crosses the slice).
+
+    Returns
+    -------
+    ndarray, shape (6, 6)
+        The inverse Fisher information (ξ = (ω rad, v mm), slice frame); ``inf`` entries
+        when fewer than 3 rods cross or the pose is unobservable.
+
+    Examples
+    --------
+    The bound scales with the noise variance:
+
+    >>> from ctbot.fiducial import builtin_design
+    >>> d = builtin_design()
+    >>> T = np.eye(4); T[:3, 3] = [20.0, 20.0, -18.0]
+    >>> bool(np.allclose(crb(d, T, 0.1), 4 * crb(d, T, 0.05)))
+    True
+    >>> bool(np.isinf(crb(d, T, 0.05, rods=[0, 1])).all())
+    True
     """
     xy, _, inside = predict_spots(design, slice_T_fid)
     idx = np.flatnonzero(inside) if rods is None else np.asarray(rods, int)
@@ -569,6 +863,13 @@ class JointRefinement:
     whitened : (2 ΣK_k,) whitened residuals, slice by slice.
     jacobian : (2 ΣK_k, 6) whitened Jacobian w.r.t. ξ about the design's centre.
     chi2, dof (2 ΣK_k - 6), rms_mm; converged, n_iter.
+
+    Examples
+    --------
+    >>> jr = JointRefinement(np.eye(4), np.eye(6), [np.zeros((4, 2))], np.zeros(8), np.zeros((8, 6)),
+    ...                      0.0, 2, 0.0, True, 1)
+    >>> jr.dof == 2 * sum(len(r) for r in jr.residuals_mm) - 6
+    True
     """
 
     patient_T_x: np.ndarray
