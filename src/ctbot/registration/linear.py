@@ -79,7 +79,26 @@ _SECOND_ROOT_TOL = 1e-3
 
 
 def nearest_rotation(M) -> np.ndarray:
-    """Nearest proper rotation (Frobenius norm) to ``M``, shape (..., 3, 3), by SVD."""
+    """Nearest proper rotation (Frobenius norm) to ``M``, shape (..., 3, 3), by SVD.
+
+    Parameters
+    ----------
+    M : array_like, shape (..., 3, 3)
+        Any real matrices (a noisy rotation estimate).
+
+    Returns
+    -------
+    ndarray, shape (..., 3, 3)
+        Orthonormal with determinant +1.
+
+    Examples
+    --------
+    >>> R = nearest_rotation([[1.0, 0.1, 0], [-0.1, 1.0, 0], [0, 0, 1.2]])
+    >>> bool(np.allclose(R @ R.T, np.eye(3))), round(float(np.linalg.det(R)), 12)
+    (True, 1.0)
+    >>> nearest_rotation(np.diag([1.0, 1, -1])).round(12).tolist()[2][2] > 0   # never a reflection
+    True
+    """
     M = np.asarray(M, float)
     U, _, Vt = np.linalg.svd(M)
     d = np.sign(np.linalg.det(U @ Vt))
@@ -119,7 +138,25 @@ def _orthonormal_pairs(r1, r2):
 
 
 def perpendicular_basis(y) -> np.ndarray:
-    """Two orthonormal vectors orthogonal to each unit direction ``y`` (M, 3) -> (M, 2, 3)."""
+    """Two orthonormal vectors orthogonal to each unit direction ``y`` (M, 3) -> (M, 2, 3).
+
+    Parameters
+    ----------
+    y : array_like, shape (M, 3) or (3,)
+        Unit rod directions (any frame).
+
+    Returns
+    -------
+    ndarray, shape (M, 2, 3)
+        ``e1, e2`` with ``(e1, e2, y)`` orthonormal and right-handed.
+
+    Examples
+    --------
+    >>> y = np.array([[0, 0, 1.0], [0.6, 0.8, 0]])
+    >>> B = perpendicular_basis(y)
+    >>> bool(np.allclose(np.einsum("mkj,mj->mk", B, y), 0)), bool(np.allclose(np.cross(B[:, 0], B[:, 1]), y))
+    (True, True)
+    """
     y = np.asarray(y, float).reshape(-1, 3)
     # pick the coordinate axis least aligned with y
     k = np.argmin(np.abs(y), axis=1)
@@ -350,13 +387,40 @@ def solve_linear(xy_slice, rod_points, rod_dirs, *, cond_tol: float = DEFAULT_CO
     a one-parameter family of solutions for more points — five rods of a design whose rods
     are all perpendicular to one direction (N-wire layers, see :func:`family_rank`) — the
     free parameter is fixed by the orthonormality constraints, as in the minimal solver.
-    Parameters and return as :func:`solve_minimal`; shapes (N, 2), (N, 3), (N, 3).
+
+    Parameters
+    ----------
+    xy_slice : array_like, shape (N, 2)
+        Spot centres, slice mm.
+    rod_points : array_like, shape (N, 3)
+        A point on each matched rod, ``fid`` mm.
+    rod_dirs : array_like, shape (N, 3)
+        Unit direction of each matched rod, ``fid``.
+    cond_tol : float
+        Relative singular value below which the system counts as degenerate.
+
+    Returns
+    -------
+    ndarray, shape (4, 4)
+        ``fid_T_slice``.
 
     Raises
     ------
     DegenerateError
         Two or more free parameters: the 8th singular value of the normalised system is
         below ``cond_tol`` relative.
+
+    Examples
+    --------
+    All six rods of a tilted slice give the pose back:
+
+    >>> from ctbot.fiducial import builtin_design
+    >>> from ctbot.registration.design_check import tilted_plane
+    >>> d = builtin_design()
+    >>> T = tilted_plane([15.0, 15.0, 20.0], 10.0, 40.0)
+    >>> xy, inside, _ = d.intersect_plane(T)
+    >>> bool(inside.all()), bool(np.allclose(solve_linear(xy, d.starts, d.directions), T, atol=1e-9))
+    (True, True)
     """
     xy, P, Y = _check_inputs(xy_slice, rod_points, rod_dirs, 4)
     if len(xy) == 4:
@@ -384,7 +448,27 @@ def solve_linear(xy_slice, rod_points, rod_dirs, *, cond_tol: float = DEFAULT_CO
 
 def family_normal(rod_dirs, tol: float = 1e-6) -> np.ndarray | None:
     """The direction every rod is perpendicular to (unit, ``fid``), or None when there is none
-    (:func:`family_rank` 3) or the rods are all parallel."""
+    (:func:`family_rank` 3) or the rods are all parallel.
+
+    Parameters
+    ----------
+    rod_dirs : array_like, shape (M, 3)
+        Rod directions (normalised here), ``fid``.
+    tol : float
+        Relative singular value below which a direction counts as missing.
+
+    Returns
+    -------
+    ndarray, shape (3,), or None
+        Its largest component positive.
+
+    Examples
+    --------
+    >>> family_normal([[0, 1, 0], [1, 1, 0], [1, 0, 0]]).tolist()
+    [0.0, 0.0, 1.0]
+    >>> family_normal([[0, 1, 0], [1, 1, 0], [0, 0, 1]]) is None
+    True
+    """
     Y = np.asarray(rod_dirs, float).reshape(-1, 3)
     Y = Y / np.linalg.norm(Y, axis=1, keepdims=True)
     _, sv, Vt = np.linalg.svd(Y)
@@ -602,10 +686,24 @@ def family_rank(rod_dirs, tol: float = 1e-6) -> int:
     leave two free parameters and 5 leave one (:func:`minimal_set_size`);
     :func:`solve_planar_batch` needs only 4.
 
+    Parameters
+    ----------
+    rod_dirs : array_like, shape (M, 3)
+        Rod directions (normalised here).
+    tol : float
+        Relative singular value below which a direction counts as missing.
+
+    Returns
+    -------
+    int
+        1, 2 or 3.
+
     Examples
     --------
     >>> family_rank([[0, 1, 0], [1, 1, 0], [0, 1, 0], [1, 0, 0]])
     2
+    >>> family_rank([[0, 1, 0], [1, 1, 0], [0, 0, 1]]), family_rank([[0, 0, 1], [0, 0, -2]])
+    (3, 1)
     """
     Y = np.asarray(rod_dirs, float).reshape(-1, 3)
     Y = Y / np.linalg.norm(Y, axis=1, keepdims=True)
@@ -619,10 +717,22 @@ def minimal_set_size(rod_dirs) -> int:
     :func:`solve_planar_batch` there, which needs 4), or 0 when no number does (all rods
     parallel: no pose at all).
 
+    Parameters
+    ----------
+    rod_dirs : array_like, shape (M, 3)
+        Rod directions (normalised here).
+
+    Returns
+    -------
+    int
+        4, 5 or 0.
+
     Examples
     --------
     >>> minimal_set_size([[0, 1, 0], [1, 1, 0], [0, 1, 0], [1, 0, 0]])
     5
+    >>> minimal_set_size([[0, 1, 0], [1, 1, 0], [0, 0, 1]]), minimal_set_size([[0, 0, 1], [0, 0, 1]])
+    (4, 0)
     """
     return {3: 4, 2: 5}.get(family_rank(rod_dirs), 0)
 
@@ -658,6 +768,19 @@ def solve_minimal_batch(xy, rod_points, rod_dirs, *, cond_tol: float = 1e-4, per
         root of the constraints, see :func:`solve_minimal`).
     ok : ndarray of bool, shape (2K,)
         False for degenerate samples and for second roots that are not solutions.
+
+    Examples
+    --------
+    Two samples of 4 rods from one slice: each sample's best candidate is the pose.
+
+    >>> from ctbot.fiducial import builtin_design
+    >>> d = builtin_design()
+    >>> T = np.eye(4); T[:3, 3] = [-30.0, -10.0, 20.0]
+    >>> xy, _, _ = d.intersect_plane(T)
+    >>> idx = np.array([[0, 1, 2, 3], [2, 3, 4, 5]])
+    >>> cands, ok = solve_minimal_batch(xy[idx], d.starts[idx], d.directions[idx])
+    >>> cands.shape, bool(ok[0] and ok[2]), bool(np.allclose(cands[[0, 2]], T, atol=1e-6))
+    ((4, 4, 4), True, True)
     """
     xy, P, Y = _check_batch(xy, rod_points, rod_dirs, 4)
     K, ns = xy.shape[:2]

@@ -60,6 +60,24 @@ def n_patterns(design: Design) -> list[tuple[int, int, int]]:
 
     Found from the geometry: two parallel rods and a third, not parallel to them, in
     their plane. Cached per design.
+
+    Parameters
+    ----------
+    design : Design
+        The fiducial design (an N-wire phantom).
+
+    Returns
+    -------
+    list of (int, int, int)
+        Rod indices; empty for a design without N patterns.
+
+    Examples
+    --------
+    >>> from ctbot.fiducial import builtin_design
+    >>> d = builtin_design("fcal-2.0")
+    >>> pats = n_patterns(d)
+    >>> len(pats), all(len(set(p)) == 3 for p in pats), n_patterns(builtin_design("ctbot-cube"))
+    (3, True, [])
     """
     return [p for p, _, _ in _patterns(design)]
 
@@ -95,15 +113,41 @@ def _patterns(design: Design) -> list:
 def middle_points(design: Design, patterns, xy) -> np.ndarray:
     """The 3-D crossing of each pattern's diagonal, ``fid`` mm, from its three image points.
 
+    The diagonal's spot divides the outer spots in the ratio it divides the diagonal
+    between its meeting points with the outer wires.
+
     Parameters
     ----------
+    design : Design
+        The fiducial design.
     patterns : list of (a, d, c) rod indices
+        From :func:`n_patterns`.
     xy : array_like, shape (M, 2)
         The spot of each rod, slice mm (rows for the patterns' rods are used).
 
     Returns
     -------
     ndarray, shape (len(patterns), 3)
+        ``fid`` mm.
+
+    Raises
+    ------
+    DegenerateError
+        The outer wires of an N are cut at one point.
+
+    Examples
+    --------
+    The middle points are where the slice really cuts the diagonals:
+
+    >>> from ctbot.fiducial import builtin_design
+    >>> from ctbot.registration.design_check import tilted_plane
+    >>> d = builtin_design("fcal-2.0")
+    >>> T = tilted_plane([45.0, 15.0, 10.0], 8.0, 30.0, normal=[0, 1, 0])
+    >>> xy, _, lam = d.intersect_plane(T)
+    >>> pats = n_patterns(d)
+    >>> diag = [p[1] for p in pats]
+    >>> bool(np.allclose(middle_points(d, pats, xy), d.starts[diag] + lam[diag, None] * d.directions[diag]))
+    True
     """
     xy = np.asarray(xy, float)
     meets = {p: (Da, Dc) for p, Da, Dc in _patterns(design)}
@@ -138,15 +182,36 @@ def solve_nwire(design: Design, xy, spot_of_rod) -> np.ndarray:
 
     Parameters
     ----------
+    design : Design
+        The fiducial design (an N-wire phantom).
     xy : array_like, shape (N, 2)
         Spot centres, slice mm.
     spot_of_rod : array_like of int, shape (M,)
         For each rod, the index of its spot in ``xy``, or -1.
 
+    Returns
+    -------
+    ndarray, shape (4, 4)
+        ``fid_T_slice``.
+
     Raises
     ------
     DegenerateError
         Fewer than 3 complete N patterns, or their middle points are collinear.
+
+    Examples
+    --------
+    >>> from ctbot.fiducial import builtin_design
+    >>> from ctbot.registration.design_check import tilted_plane
+    >>> d = builtin_design("fcal-2.0")
+    >>> T = tilted_plane([45.0, 15.0, 10.0], 8.0, 30.0, normal=[0, 1, 0])
+    >>> xy, inside, _ = d.intersect_plane(T)
+    >>> bool(np.allclose(solve_nwire(d, xy, np.arange(len(d.rods))), T, atol=1e-9))
+    True
+    >>> solve_nwire(d, xy, np.r_[np.arange(6), [-1] * (len(d.rods) - 6)])
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.DegenerateError: 2 complete N pattern(s) in the slice; the ratio method needs 3
     """
     xy = np.asarray(xy, float)
     assign = np.asarray(spot_of_rod, int).reshape(-1)
@@ -179,6 +244,17 @@ def _twist(T_a, T_b) -> np.ndarray:
 def cross_check(design: Design, xy, spot_of_rod, slice_T_fid) -> dict | None:
     """How far the ratio method's pose is from ``slice_T_fid`` (the line fit's), same labels.
 
+    Parameters
+    ----------
+    design : Design
+        The fiducial design (an N-wire phantom).
+    xy : array_like, shape (N, 2)
+        Spot centres, slice mm.
+    spot_of_rod : array_like of int, shape (M,)
+        For each rod, the index of its spot in ``xy``, or -1.
+    slice_T_fid : array_like, shape (4, 4)
+        The line fit's pose, mm.
+
     Returns
     -------
     dict or None
@@ -188,6 +264,20 @@ def cross_check(design: Design, xy, spot_of_rod, slice_T_fid) -> dict | None:
         uses one point per N: on thin phantoms its error is many times the line fit's,
         so this is a report, not a test (the matcher refines from the ratio pose instead:
         :func:`ctbot.registration.match.match_spots`).
+
+    Examples
+    --------
+    Exact spots: both methods agree.
+
+    >>> from ctbot.fiducial import builtin_design
+    >>> from ctbot.registration.design_check import tilted_plane
+    >>> from ctbot.transforms import invert
+    >>> d = builtin_design("fcal-2.0")
+    >>> T = tilted_plane([45.0, 15.0, 10.0], 8.0, 30.0, normal=[0, 1, 0])
+    >>> xy, _, _ = d.intersect_plane(T)
+    >>> c = cross_check(d, xy, np.arange(len(d.rods)), invert(T))
+    >>> c["patterns"], c["difference_mm"] < 1e-6, c["rotation_deg"] < 1e-6
+    (3, True, True)
     """
     from ctbot.transforms import invert
 
