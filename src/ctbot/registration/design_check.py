@@ -61,7 +61,49 @@ __all__ = ["DesignReport", "check_design", "sample_slices", "slicing_normal", "t
 
 @dataclass
 class DesignReport:
-    """Outcome of :func:`check_design`; ``passed`` and ``reasons`` say it all."""
+    """Outcome of :func:`check_design`; ``passed`` and ``reasons`` say it all.
+
+    Attributes
+    ----------
+    design : str
+        The design's name.
+    n_rods : int
+        Its rods.
+    passed : bool
+        Every check passed.
+    reasons : list of str
+        Why not, one sentence each.
+    parallel, coplanar : list
+        Parallel rod pairs and coplanar rod triples (:mod:`ctbot.fiducial.analysis`).
+    symmetries : int
+        Non-trivial symmetries of the rod set.
+    well_conditioned_quads, quads : int
+        Rod 4-sets that fix a pose well, of all 4-sets.
+    seed_size : int
+        Rods in a minimal set: 4, or 5 for rods all perpendicular to one direction.
+    normal : list of float
+        The slicing direction, ``fid`` frame.
+    margin_mm, margin_sigma : float
+        Smallest RMS distance between the truth's spots and a rival's, mm and in σ.
+    margin_where : dict or None
+        The sampled slice where that margin occurs.
+    sigma_mm : float
+        Centroid noise assumed, mm.
+    target_mm : float
+        Distance of the reference target from the fiducial's centre, mm.
+    rows : list of dict
+        One per sampled slice.
+    family_normal : list of float or None
+        The direction every rod is perpendicular to (planar family), if any.
+
+    Examples
+    --------
+    >>> from ctbot.fiducial import builtin_design
+    >>> rep = check_design(builtin_design("ctbot-cube"), n_heights=2, tilts_deg=(0,))
+    >>> d = rep.to_dict()
+    >>> d["passed"], d["reasons"], d["symmetries"], d["n_rods"]
+    (True, [], 0, 6)
+    """
 
     design: str
     n_rods: int
@@ -105,6 +147,22 @@ def tilted_plane(origin, tilt_deg: float, azimuth_deg: float, normal=None) -> np
     ``tilt_deg`` from ``normal`` (default fid +z) towards azimuth ``azimuth_deg``
     (measured in :func:`~ctbot.fiducial.analysis.normal_frame`); x, y in the plane.
 
+    Parameters
+    ----------
+    origin : array_like, shape (3,)
+        A point of the plane, the slice frame's origin, ``fid`` mm.
+    tilt_deg : float
+        Angle of the plane's normal from ``normal``, degrees.
+    azimuth_deg : float
+        Direction of the tilt about ``normal``, degrees.
+    normal : array_like, shape (3,), optional
+        The untilted normal, ``fid`` (default +z).
+
+    Returns
+    -------
+    ndarray, shape (4, 4)
+        ``fid_T_slice``, rigid.
+
     Examples
     --------
     >>> T = tilted_plane([1.0, 2.0, 3.0], 0.0, 0.0)
@@ -112,6 +170,8 @@ def tilted_plane(origin, tilt_deg: float, azimuth_deg: float, normal=None) -> np
     ([0.0, 0.0, 1.0], [1.0, 2.0, 3.0])
     >>> tilted_plane([0, 0, 0], 0.0, 0.0, normal=[0, 1, 0])[:3, 2].tolist()
     [0.0, 1.0, 0.0]
+    >>> round(float(np.degrees(np.arccos(tilted_plane([0, 0, 0], 25.0, 70.0)[2, 2]))), 9)
+    25.0
     """
     t, a = math.radians(tilt_deg), math.radians(azimuth_deg)
     n = np.array([math.sin(t) * math.cos(a), math.sin(t) * math.sin(a), math.cos(t)])
@@ -127,7 +187,36 @@ def tilted_plane(origin, tilt_deg: float, azimuth_deg: float, normal=None) -> np
 
 def slicing_normal(design: Design, normal=None) -> np.ndarray:
     """The unit slicing direction: ``normal`` if given (validated), else the design's
-    :func:`~ctbot.fiducial.analysis.natural_normal`."""
+    :func:`~ctbot.fiducial.analysis.natural_normal`.
+
+    Parameters
+    ----------
+    design : Design
+        The fiducial design.
+    normal : array_like, shape (3,), optional
+        A slicing direction, ``fid`` (normalised here).
+
+    Returns
+    -------
+    ndarray, shape (3,)
+        Unit, ``fid``.
+
+    Raises
+    ------
+    InputError
+        A normal that is not 3 finite numbers, or zero.
+
+    Examples
+    --------
+    >>> from ctbot.fiducial import builtin_design
+    >>> d = builtin_design("ctbot-cube")
+    >>> slicing_normal(d).tolist(), slicing_normal(d, [0, 3.0, 4.0]).tolist()
+    ([0.0, 0.0, 1.0], [0.0, 0.6, 0.8])
+    >>> slicing_normal(d, [0, 0, 0])
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.InputError: the slicing normal must be 3 finite numbers, not all zero; got [0.0, 0.0, 0.0]
+    """
     if normal is None:
         return natural_normal(design)
     n = np.asarray(normal, float).reshape(-1)
@@ -143,7 +232,32 @@ def sample_slices(design: Design, n_heights: int = 9, tilts_deg=(0, 10, 20, 30),
     Heights run along the slicing ``normal`` (default: the design's natural one) from
     15 % to 85 % of the body's extent (or at the given fractions ``fracs``); tilts are
     measured from that normal. The slice frame's origin is on the plane at the body's
-    centre line; x, y in-plane.
+    centre line, moved ~100 mm in-plane so that the fiducial lies away from pixel (0, 0).
+
+    Parameters
+    ----------
+    design : Design
+        The fiducial design.
+    n_heights : int
+        Heights sampled (when ``fracs`` is not given).
+    tilts_deg, azimuths_deg : sequence of float
+        Tilts from the normal and their azimuths, degrees (an untilted plane once).
+    normal : array_like, shape (3,), optional
+        Slicing direction, ``fid``.
+    fracs : sequence of float, optional
+        Heights as fractions of the body's extent along the normal.
+
+    Returns
+    -------
+    list of (float, float, float, ndarray (4, 4))
+        Height (mm along the normal), tilt, azimuth, ``fid_T_slice``.
+
+    Examples
+    --------
+    >>> from ctbot.fiducial import builtin_design
+    >>> s = sample_slices(builtin_design("ctbot-cube"), n_heights=3, tilts_deg=(0, 10), azimuths_deg=(0, 90))
+    >>> len(s), [(t, a) for _, t, a, _ in s[:3]]
+    (9, [(0.0, 0.0), (10.0, 0.0), (10.0, 90.0)])
     """
     n = slicing_normal(design, normal)
     h0, h1 = height_range(design, n)
@@ -190,6 +304,24 @@ def check_design(
         Slicing direction (fid frame); default the design's natural one, the direction
         its rods cross most (:func:`~ctbot.fiducial.analysis.natural_normal`). Heights
         and tilts are measured along and from it.
+
+    Returns
+    -------
+    DesignReport
+        ``passed`` with the ``reasons`` when not.
+
+    Examples
+    --------
+    The default design passes; four parallel rods at a square's corners do not:
+
+    >>> from ctbot.fiducial import builtin_design, design_from_dict
+    >>> check_design(builtin_design(), n_heights=2, tilts_deg=(0, 20)).passed
+    True
+    >>> sq = design_from_dict({"name": "square", "rods": [{"id": k, "start": [x, y, 0], "end": [x, y, 40]}
+    ...                        for k, x, y in [("a", 0, 0), ("b", 10, 0), ("c", 10, 10), ("d", 0, 10)]]})
+    >>> rep = check_design(sq, n_heights=2, tilts_deg=(0,))
+    >>> rep.passed, len(rep.parallel), rep.symmetries > 0
+    (False, 6, True)
     """
 
     for name, v in (("sigma_px", sigma_px), ("pixel_mm", pixel_mm), ("target_mm", target_mm),

@@ -114,10 +114,24 @@ def segment_distance_bounds(a0, a1, b0, b1) -> tuple[float, float]:
     maximum is at a corner and its minimum either at the interior stationary point
     or on an edge (a point-to-segment distance).
 
+    Parameters
+    ----------
+    a0, a1 : array_like, shape (3,)
+        End points of the first segment, mm.
+    b0, b1 : array_like, shape (3,)
+        End points of the second segment, mm (same frame).
+
+    Returns
+    -------
+    (dmin, dmax) : tuple of float
+        mm.
+
     Examples
     --------
     >>> segment_distance_bounds([0, 0, 0], [1, 0, 0], [0, 1, 1], [1, 1, 1])
     (1.4142135623730951, 1.7320508075688772)
+    >>> segment_distance_bounds([-1, 0, 0], [1, 0, 0], [0, -1, 2], [0, 1, 2])[0]   # skew: the interior point
+    2.0
     """
     a0, a1, b0, b1 = (np.asarray(v, float) for v in (a0, a1, b0, b1))
     dmax = max(float(np.linalg.norm(p - q)) for p in (a0, a1) for q in (b0, b1))
@@ -217,7 +231,28 @@ def _quad_score(design: Design, quad, slices=None) -> float:
 
 
 def design_tables(design: Design) -> _Tables:
-    """Pairwise segment distance bounds and well-conditioned rod 4-sets (cached per design)."""
+    """Pairwise segment distance bounds and well-conditioned rod 4-sets (cached per design).
+
+    Parameters
+    ----------
+    design : Design
+        The fiducial design (M rods).
+
+    Returns
+    -------
+    _Tables
+        ``dmin``, ``dmax`` (M, M) mm: the distance bounds between every pair of rods
+        (:func:`segment_distance_bounds`); ``quads``: (score, rod 4-tuple) best conditioned
+        first; and the matcher's precomputed arrays. The same object for the same design.
+
+    Examples
+    --------
+    >>> from ctbot.fiducial import builtin_design
+    >>> d = builtin_design()
+    >>> tab = design_tables(d)
+    >>> tab.dmin.shape, bool((tab.dmin <= tab.dmax).all()), design_tables(d) is tab
+    ((6, 6), True, True)
+    """
     hit = _LAST.get(id(design))
     if hit is not None and hit[0] is design:  # the same object as last time: skip hashing its arrays
         return hit[1]
@@ -286,6 +321,17 @@ class Hypothesis:
         For each rod, the index of the spot that explains it, or -1.
     refinement : Refinement
         Refined pose on the matched spots (``slice_T_fid``, covariance, residuals).
+
+    Examples
+    --------
+    >>> from ctbot.fiducial import builtin_design
+    >>> from ctbot.registration.refine import predict_spots, refine_pose
+    >>> d = builtin_design()
+    >>> T = np.eye(4); T[:3, 3] = [20.0, 20.0, -18.0]
+    >>> xy = predict_spots(d, T)[0][:5]                  # rod 5 makes no spot here
+    >>> h = Hypothesis(np.array([0, 1, 2, 3, 4, -1]), refine_pose(d, xy, 0.05, np.arange(5), T))
+    >>> h.n_rods, h.rods.tolist(), h.spots.tolist()
+    (5, [0, 1, 2, 3, 4], [0, 1, 2, 3, 4])
     """
 
     assign: np.ndarray
@@ -319,7 +365,39 @@ class Hypothesis:
 
 @dataclass
 class MatchOutcome:
-    """All refined hypotheses, best first, and the search statistics."""
+    """All refined hypotheses, best first, and the search statistics.
+
+    Attributes
+    ----------
+    hypotheses : list of Hypothesis
+        Refined hypotheses, best first (:attr:`best` is the first, or None).
+    n_hypotheses : int
+        4-point hypotheses solved.
+    n_refined : int
+        Hypotheses refined.
+    stages : list of int
+        Numbers of rods (k targets) searched, in order.
+    rejected_by_prior : int
+        Hypotheses the prior dropped.
+    refine_s : float
+        Time spent refining hypotheses, s.
+    n_tuples : int
+        Spot 4-tuples generated.
+    incomplete : bool
+        The tuple budget was exhausted: the search is not exhaustive.
+
+    Examples
+    --------
+    >>> MatchOutcome([]).best is None
+    True
+    >>> from ctbot.fiducial import builtin_design
+    >>> from ctbot.registration.refine import predict_spots
+    >>> d = builtin_design()
+    >>> T = np.eye(4); T[:3, 3] = [20.0, 20.0, -18.0]
+    >>> out = match_spots(d, predict_spots(d, T)[0], np.full(6, 0.05))
+    >>> out.best is out.hypotheses[0], out.incomplete, out.n_hypotheses >= 1
+    (True, False, True)
+    """
 
     hypotheses: list[Hypothesis]
     n_hypotheses: int = 0  # 4-point hypotheses solved
@@ -625,6 +703,19 @@ def match_spots(
     MatchOutcome
         ``hypotheses`` sorted by rods explained (desc) then chi² (asc), distinct poses
         only. Empty when no hypothesis explains ``min_rods`` rods.
+
+    Examples
+    --------
+    Six spots of the default design, given in reverse order: each is matched to its rod.
+
+    >>> from ctbot.fiducial import builtin_design
+    >>> from ctbot.registration.refine import predict_spots
+    >>> d = builtin_design()
+    >>> T = np.eye(4); T[:3, 3] = [20.0, 20.0, -18.0]
+    >>> xy, _, _ = predict_spots(d, T)
+    >>> out = match_spots(d, xy[::-1], np.full(6, 0.05))
+    >>> out.best.assign.tolist(), bool(np.allclose(out.best.refinement.slice_T_fid, T, atol=1e-6))
+    ([5, 4, 3, 2, 1, 0], True)
     """
     xy = np.asarray(xy_slice, float)
     if xy.ndim != 2 or xy.shape[1] != 2:

@@ -40,7 +40,31 @@ OK, FAILED, AMBIGUOUS = "ok", "failed", "ambiguous"
 
 @dataclass
 class QualityGate:
-    """Thresholds an accepted registration must meet (defaults documented in the module)."""
+    """Thresholds an accepted registration must meet (defaults documented in the module).
+
+    Attributes
+    ----------
+    min_rods : int or None
+        Rods that must be matched; None: 5 for designs with >= 6 rods, else 4.
+    max_rms_mm, max_rms_px : float
+        Largest RMS in-plane residual, mm and px.
+    max_tre_mm : float
+        Largest predicted RMS error at ``tre_distance_mm`` from the fiducial, mm.
+    tre_distance_mm : float
+        Where the predicted error is evaluated, mm.
+    max_tre99_mm : float
+        Largest 99 % quantile of that error, mm.
+
+    Examples
+    --------
+    >>> g = QualityGate()
+    >>> g.rods_needed(6), g.rods_needed(4), QualityGate(min_rods=6).rods_needed(9)
+    (5, 4, 6)
+    >>> QualityGate(min_rods=3)
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.InputError: `min_rods` must be an integer >= 4 (a pose needs 4 rods), got 3
+    """
 
     min_rods: int | None = None  # None: 5 for designs with >= 6 rods, else 4
     max_rms_mm: float = 0.5
@@ -104,6 +128,16 @@ class RegistrationResult:
         For designs with N-wire patterns: the ratio method's pose compared with the
         line fit (:func:`ctbot.registration.nwire.cross_check`); empty otherwise.
     timing_ms : dict
+
+    Examples
+    --------
+    >>> bad = RegistrationResult("failed", "only 3 spots found; the design needs 4", input="a.dcm")
+    >>> d = bad.to_dict()
+    >>> bool(bad), d["status"], d["patient_T_fid"], d["reason"]
+    (False, 'failed', None, 'only 3 spots found; the design needs 4')
+    >>> ok = RegistrationResult("ok", patient_T_fid=np.eye(4), fid_T_slice=np.eye(4))
+    >>> bool(ok), ok.to_dict()["patient_T_fid"][3]
+    (True, [0.0, 0.0, 0.0, 1.0])
     """
 
     status: str
