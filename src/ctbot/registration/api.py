@@ -99,6 +99,16 @@ def make_prior(
     Returns
     -------
     callable or None (no prior given)
+
+    Examples
+    --------
+    A prior that the fiducial's +z points along patient +z within 30°:
+
+    >>> prior = make_prior(z_axis_patient=[0, 0, 1.0], z_angle_deg=30.0)
+    >>> prior(np.eye(4)), prior(np.diag([1.0, -1, -1, 1]))   # the second pose is flipped over
+    (True, False)
+    >>> make_prior() is None
+    True
     """
     P = np.eye(4) if patient_T_slice is None else np.asarray(patient_T_slice, float)
     if P.shape != (4, 4):
@@ -274,6 +284,21 @@ def register_spots(
     ------
     InputError, DesignError
         Malformed arguments.
+
+    Examples
+    --------
+    The six spots an axial slice at fid z = 20 mm makes, 0.5 mm pixels: the pose comes back.
+
+    >>> from ctbot.fiducial import builtin_design
+    >>> d = builtin_design()
+    >>> fid_T_slice = np.eye(4); fid_T_slice[:3, 3] = [-60.0, -60.0, 20.0]
+    >>> xy, inside, _ = d.intersect_plane(fid_T_slice)
+    >>> rc = xy[inside][:, ::-1] / 0.5                      # slice (x, y) mm -> (row, col) px
+    >>> res = register_spots(rc, (0.5, 0.5), d, sigma_px=0.05)
+    >>> res.status, res.n_rods, bool(np.allclose(res.patient_T_fid[:3, 3], [60.0, 60.0, -20.0], atol=1e-6))
+    ('ok', 6, True)
+    >>> register_spots(rc[:3], (0.5, 0.5), d).reason  # doctest: +ELLIPSIS
+    'Only 3 bright spot(s) found in the slice; at least 4 rod cross-sections of the fiducial are needed...'
     """
     t0 = time.perf_counter()
     design = load_design(design)
@@ -579,16 +604,38 @@ def merge_spot_sigma(from_file, default):
 def load_spots_json(path) -> dict:
     """Read a SPOTS.json (CONVENTIONS.md) into ``register_spots`` arguments.
 
+    Parameters
+    ----------
+    path : str or Path
+        The SPOTS.json file.
+
     Returns
     -------
-    dict with ``rc_img`` (N, 2), ``pixel_spacing``, ``patient_T_slice`` (4, 4) and
-    ``sigma_px``: (N, 2) [col, row] px, NaN for spots that give none, or None when
-    no spot carries ``"sigma_px"``.
+    dict
+        ``rc_img`` (N, 2) px, ``pixel_spacing`` (row mm, col mm), ``patient_T_slice``
+        (4, 4) from ``image_position``/``image_orientation``, and ``sigma_px``: (N, 2)
+        [col, row] px, NaN for spots that give none, or None when no spot carries
+        ``"sigma_px"``.
 
     Raises
     ------
     InputError
         The file is missing, not JSON, or not the format (naming the field).
+
+    Examples
+    --------
+    >>> import json, tempfile, pathlib
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "spots.json"
+    >>> _ = p.write_text(json.dumps({"pixel_spacing": [0.5, 0.6], "image_position": [10, 20, 30],
+    ...                              "spots": [{"col": 201.4, "row": 388.0, "sigma_px": 0.1}, {"col": 88.9, "row": 214.9}]}))
+    >>> s = load_spots_json(p)
+    >>> s["rc_img"].tolist(), s["patient_T_slice"][:3, 3].tolist(), s["sigma_px"][0].tolist()
+    ([[388.0, 201.4], [214.9, 88.9]], [10.0, 20.0, 30.0], [0.1, 0.1])
+    >>> _ = p.write_text(json.dumps({"spots": []}))
+    >>> load_spots_json(p)  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.InputError: ...spots.json: missing key 'pixel_spacing'
     """
     from ctbot.imaging.slice import patient_T_slice_from_dicom
 
@@ -633,7 +680,45 @@ def load_spots_json(path) -> dict:
 
 def register_slice(slc, design: Design | str | None = None, *, threshold: float | None = None,
                    percentile: float | None = None, timing_ms: dict | None = None, **kwargs) -> RegistrationResult:
-    """Detect the spots of a CTSlice and register (keyword arguments as :func:`register_spots`)."""
+    """Detect the spots of a CTSlice and register (keyword arguments as :func:`register_spots`).
+
+    Parameters
+    ----------
+    slc : CTSlice
+        The slice (HU for CT).
+    design : Design, path, built-in name or None
+        The fiducial (default ``ctbot-facecube``).
+    threshold : float, optional
+        Spot threshold (HU for CT); default from the design and the image.
+    percentile : float, optional
+        Or a threshold at this percentile of the pixels.
+    timing_ms : dict, optional
+        Timings measured before (``read``), carried into the result.
+    **kwargs
+        As :func:`register_spots` (``gate``, ``prior_z``, ``sigma_px``, ...).
+
+    Returns
+    -------
+    RegistrationResult
+        With ``detection`` (the threshold used and a note).
+
+    Raises
+    ------
+    InputError
+        ``slc`` is not a CTSlice, or a bad argument.
+
+    Examples
+    --------
+    A simulated axial CT slice through the default fiducial:
+
+    >>> from ctbot.fiducial import builtin_design
+    >>> from ctbot.imaging.simulate import simulate_slice
+    >>> d = builtin_design()
+    >>> ct, truth = simulate_slice(d, np.eye(4), seed=0, slice_z=20.0)
+    >>> res = register_slice(ct, d)
+    >>> res.status, res.n_rods, bool(np.abs(res.patient_T_fid - truth.patient_T_fid).max() < 0.1)
+    ('ok', 6, True)
+    """
     from ctbot.imaging.detect import detect_spots
     from ctbot.imaging.slice import CTSlice
 
@@ -746,15 +831,64 @@ def register(source, design: Design | str | None = None, **kwargs) -> Registrati
     Always one :class:`RegistrationResult`. A file with several frames (an Enhanced
     multi-frame image, a volume) is one scan: it is registered jointly over its frames
     (a :class:`~ctbot.registration.joint.JointResult`); :func:`register_frames` gives one
-    result per frame instead. Keyword arguments as :func:`register_spots` /
-    :func:`register_slice`.
+    result per frame instead.
+
+    Parameters
+    ----------
+    source : str or Path or CTSlice
+        The input.
+    design : Design, path, built-in name or None
+        The fiducial (default ``ctbot-facecube``).
+    **kwargs
+        As :func:`register_spots` / :func:`register_slice`.
+
+    Returns
+    -------
+    RegistrationResult
+
+    Examples
+    --------
+    >>> import json, tempfile, pathlib
+    >>> from ctbot.fiducial import builtin_design
+    >>> d = builtin_design()
+    >>> F = np.eye(4); F[:3, 3] = [-60.0, -60.0, 20.0]
+    >>> xy, inside, _ = d.intersect_plane(F)
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "spots.json"
+    >>> _ = p.write_text(json.dumps({"pixel_spacing": [0.5, 0.5], "spots": [
+    ...     {"col": x / 0.5, "row": y / 0.5, "sigma_px": 0.05} for x, y in xy[inside]]}))
+    >>> res = register(p, d)
+    >>> res.status, res.input == str(p), bool(np.allclose(res.patient_T_fid, np.linalg.inv(F), atol=1e-6))
+    ('ok', True, True)
     """
     out = _register_each(source, design, kwargs, joint_frames=True)
     return out[0]
 
 
 def register_frames(source, design: Design | str | None = None, **kwargs) -> list[RegistrationResult]:
-    """One :class:`RegistrationResult` per frame of ``source`` (as :func:`register`)."""
+    """One :class:`RegistrationResult` per frame of ``source`` (as :func:`register`).
+
+    Parameters
+    ----------
+    source : str or Path or CTSlice
+        The input.
+    design : Design, path, built-in name or None
+        The fiducial.
+    **kwargs
+        As :func:`register_spots` / :func:`register_slice`.
+
+    Returns
+    -------
+    list of RegistrationResult
+        One per frame (one for a single-frame file or a spots file).
+
+    Examples
+    --------
+    >>> from ctbot.fiducial import builtin_design
+    >>> from ctbot.imaging.simulate import simulate_slice
+    >>> ct, _ = simulate_slice(builtin_design(), np.eye(4), seed=0, slice_z=20.0)
+    >>> [r.status for r in register_frames(ct)]
+    ['ok']
+    """
     return _register_each(source, design, kwargs, joint_frames=False)
 
 
