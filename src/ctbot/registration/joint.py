@@ -113,6 +113,12 @@ class View:
         Spots only: refuse a slice where the pose puts a rod with no spot near it.
     note : str, optional
         The detector's note (thick slab).
+
+    Examples
+    --------
+    >>> v = View("slice.json", [[388.0, 201.4], [214.9, 88.9]], (0.5, 0.5), np.eye(4), sigma_px=0.1)
+    >>> v.name, v.check_unseen, v.image is None
+    ('slice.json', True, True)
     """
 
     name: str
@@ -137,6 +143,31 @@ class JointResult(RegistrationResult):
     slices' names), ``slices_used`` (names), ``slices_rejected`` (``{"input", "reason"}``),
     ``is_set``, ``joint`` (False: one input registered against a set, reported as one
     input), and per-slice ``views`` (``{"input", "n_rods", "rms_mm"}``).
+
+    Attributes
+    ----------
+    inputs : list of str
+        The slices' names.
+    slices_used : list of str
+        The slices the pose rests on.
+    slices_rejected : list of dict
+        ``{"input", "reason"}`` for each slice left out.
+    views : list of dict
+        Per slice: ``{"input", "n_rods", "rms_mm"}``.
+    is_set : bool
+        The fiducial is a set: the pose is ``patient_T_base``.
+    joint : bool
+        False when one input was registered against a set (``"input"`` is then a string).
+    unmatched : list
+        ``(input name, (row, col))`` of spots no rod explains.
+
+    Examples
+    --------
+    >>> r = JointResult("failed", "no slice shows 4 rods", inputs=["a.dcm", "b.dcm"],
+    ...                 slices_rejected=[{"input": "b.dcm", "reason": "3 spots"}])
+    >>> d = r.to_dict()
+    >>> d["input"], d["status"], d["slices_rejected"][0]["input"], r.patient_T_base
+    (['a.dcm', 'b.dcm'], 'failed', 'b.dcm', None)
     """
 
     inputs: list[str] = field(default_factory=list)
@@ -410,6 +441,22 @@ def register_joint(views, fiducial=None, *, gate: QualityGate | None = None, gat
     ------
     InputError, DesignError
         Malformed arguments.
+
+    Examples
+    --------
+    Two simulated slices 8 mm apart: together they fix the pose better than either alone.
+
+    >>> from ctbot.fiducial import builtin_design
+    >>> from ctbot.imaging.simulate import simulate_slice
+    >>> from ctbot.registration.api import register_slice
+    >>> d = builtin_design()
+    >>> cts = [simulate_slice(d, np.eye(4), seed=k, slice_z=z)[0] for k, z in enumerate((20.0, 12.0))]
+    >>> views = [view_from_slice(ct, d)[0] for ct in cts]
+    >>> res = register_joint(views, d)
+    >>> res.status, len(res.slices_used), bool(np.abs(res.patient_T_fid - np.eye(4)).max() < 0.1)
+    ('ok', 2, True)
+    >>> bool(res.predicted_tre_mm < register_slice(cts[0], d).predicted_tre_mm)
+    True
     """
     t0 = time.perf_counter()
     fs: FiducialSet = as_fiducial_set(fiducial)
@@ -631,7 +678,34 @@ def view_from_slice(slc, fiducial=None, *, threshold: float | None = None, perce
                     name: str | None = None, read_ms: float = 0.0) -> tuple[View, float]:
     """Detect a CTSlice's spots (for a set: with the union of its rods) and make its View.
 
-    Returns the View and the detection time, ms.
+    Parameters
+    ----------
+    slc : CTSlice
+        The slice (HU for CT).
+    fiducial : Design, FiducialSet, path, built-in name or None
+        The fiducial whose rods are looked for.
+    threshold, percentile : float, optional
+        As :func:`ctbot.imaging.detect.detect_spots`.
+    name : str, optional
+        The view's name (default the slice's ``source``).
+    read_ms : float
+        Unused; kept for callers that pass the read time.
+
+    Returns
+    -------
+    view : View
+        With the detector's spots (row, col px), their sigma and the image.
+    detect_ms : float
+        The detection time, ms.
+
+    Examples
+    --------
+    >>> from ctbot.fiducial import builtin_design
+    >>> from ctbot.imaging.simulate import simulate_slice
+    >>> ct, truth = simulate_slice(builtin_design(), np.eye(4), seed=0, slice_z=20.0)
+    >>> v, ms = view_from_slice(ct, name="axial")
+    >>> v.name, len(v.rc_img), v.pixel_spacing, v.image is ct
+    ('axial', 6, (0.5, 0.5), True)
     """
     from ctbot.imaging.detect import detect_spots
 
@@ -650,11 +724,39 @@ def views_from_files(paths, fiducial=None, *, spots: list | None = None, thresho
     """Read DICOM files (every frame of a multi-frame file: ``path#k``), NRRD volumes (every
     slice: ``path#k``) and SPOTS.json files into Views.
 
+    Parameters
+    ----------
+    paths : list of str or Path
+        DICOM or NRRD files.
+    fiducial : Design, FiducialSet, path, built-in name or None
+        The fiducial whose rods are detected.
+    spots : list of str or Path, optional
+        SPOTS.json files.
+    threshold, percentile : float, optional
+        As :func:`ctbot.imaging.detect.detect_spots`.
+    sigma_px : float, optional
+        Overrides every spot's centroid sigma, px.
+    allow_lossy : bool
+        Accept lossy-compressed DICOM.
+    missing_ok : bool
+        Spots files: do not refuse a slice where a rod has no spot.
+
     Returns
     -------
     views : list of View
-    unreadable : list of ``{"input", "reason"}`` for files that could not be read
-    timing_ms : ``{"read", "detect"}`` totals
+    unreadable : list of dict
+        ``{"input", "reason"}`` for files that could not be read.
+    timing_ms : dict
+        ``{"read", "detect"}`` totals, ms.
+
+    Examples
+    --------
+    >>> import json, tempfile, pathlib
+    >>> d = pathlib.Path(tempfile.mkdtemp())
+    >>> _ = (d / "s.json").write_text(json.dumps({"pixel_spacing": [0.5, 0.5], "spots": [{"col": 1, "row": 2}]}))
+    >>> views, bad, ms = views_from_files([d / "missing.dcm"], spots=[d / "s.json"])
+    >>> [v.rc_img.tolist() for v in views], bad[0]["input"].endswith("missing.dcm"), sorted(ms)
+    ([[[2.0, 1.0]]], True, ['detect', 'read'])
     """
     from ctbot.errors import CtbotError
     from ctbot.imaging.dicom import read_slices
