@@ -109,6 +109,12 @@ class DetectionParams:
         diameter in pixels plus one (a bloomed spot's measured width hides undersampling).
         Measured: a 1 mm rod at 0.8 mm pixels is centroided to 0.03-0.05 px on the fast
         simulator and 0.03-0.11 px on the physics chain, against 0.012 px at 0.5 mm.
+
+    Examples
+    --------
+    >>> p = DetectionParams(max_tilt_deg=45.0)
+    >>> p.max_tilt_deg, p.blur_mm == DetectionParams().blur_mm
+    (45.0, True)
     """
 
     max_tilt_deg: float = 60.0
@@ -153,6 +159,17 @@ class Spots:
     rejected_reason : list of str, length K
     note : str or None
         Why some rods may have been missed (a thick slab diluting tilted rods), if so.
+
+    Examples
+    --------
+    >>> from ctbot.imaging.slice import CTSlice
+    >>> px = np.full((64, 64), 40.0, np.float32)
+    >>> yy, xx = np.mgrid[:64, :64]
+    >>> px[(yy - 20.5) ** 2 + (xx - 30.5) ** 2 <= 4.0] = 3000.0
+    >>> ct = CTSlice(px, pixel_spacing=(0.5, 0.5), slice_thickness=1.0)
+    >>> s = detect_spots(ct)
+    >>> len(s), s.rc_img.tolist(), s.xy_slice(ct).tolist()     # (row, col) px -> (x, y) mm
+    (1, [[20.5, 30.5]], [[15.25, 10.25]])
     """
 
     rc_img: np.ndarray
@@ -181,10 +198,36 @@ class Spots:
 def resolve_threshold(slc: CTSlice, threshold: float | None = None, percentile: float | None = None) -> float:
     """The spot threshold for a slice: explicit value, percentile, or +2000 HU for CT.
 
+    Parameters
+    ----------
+    slc : CTSlice
+        The slice.
+    threshold : float, optional
+        An explicit threshold, in the image's units.
+    percentile : float, optional
+        Or the image's percentile in (0, 100) to use.
+
+    Returns
+    -------
+    float
+        The threshold, in the image's units.
+
     Raises
     ------
     InputError
-        For an image not in HU (MR, ...) with neither ``threshold`` nor ``percentile``.
+        Both given, a bad value, or an image not in HU (MR, ...) with neither
+        ``threshold`` nor ``percentile``.
+
+    Examples
+    --------
+    >>> from ctbot.imaging.slice import CTSlice
+    >>> ct = CTSlice(np.arange(100.0).reshape(10, 10))
+    >>> resolve_threshold(ct), resolve_threshold(ct, 900.0), resolve_threshold(ct, percentile=50)
+    (2000.0, 900.0, 49.5)
+    >>> resolve_threshold(ct, 900.0, 50)
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.InputError: give either a threshold or a percentile, not both
     """
     if threshold is not None and percentile is not None:
         raise InputError("give either a threshold or a percentile, not both")
@@ -217,6 +260,24 @@ def rod_peak_fraction(diameter_mm: float, slab_mm: float, tilt_deg: float, pixel
     across the slab, the image averages it over the slab, the pixel and the PSF. The
     fraction is the maximum of that average (1 for a thick upright rod, about
     ``d / (T tan θ)`` once the slide exceeds the rod), computed on a 0.05 mm grid.
+
+    Parameters
+    ----------
+    diameter_mm : float
+        Rod diameter, mm.
+    slab_mm : float
+        Slice thickness, mm.
+    tilt_deg : float
+        Angle between the rod and the slice normal, degrees.
+    pixel_mm : float
+        Pixel size, mm.
+    blur_mm : float
+        FWHM of the scanner's point-spread function, mm.
+
+    Returns
+    -------
+    float
+        In (0, 1].
 
     Examples
     --------
@@ -253,10 +314,37 @@ def design_threshold(slc: CTSlice, design=None, params: DetectionParams | None =
     deviations above the image's median. Where even the floor is above the expected peak,
     the note says that tilted rods may be lost.
 
+    Parameters
+    ----------
+    slc : CTSlice
+        A CT slice in HU (its slab thickness and pixel size matter).
+    design : Design, optional
+        Gives the rods' diameters and tilts (1 mm rods tilted 25° when omitted).
+    params : DetectionParams, optional
+        The detector's parameters.
+
     Returns
     -------
-    threshold : float, HU
+    threshold : float
+        HU.
     note : str or None
+        Why some rods may be missed.
+
+    Examples
+    --------
+    A thin slab keeps +2000 HU; a 5 mm slab lowers it to the floor (900 HU); in a 10 mm
+    slab tilted rods peak below that floor, and the note says so:
+
+    >>> from ctbot.imaging.slice import CTSlice
+    >>> from ctbot.fiducial import builtin_design
+    >>> noise = np.random.default_rng(0).normal(40.0, 10.0, (128, 128)).astype(np.float32)
+    >>> design_threshold(CTSlice(noise, pixel_spacing=(0.5, 0.5), slice_thickness=1.0), builtin_design())
+    (2000.0, None)
+    >>> design_threshold(CTSlice(noise, pixel_spacing=(0.5, 0.5), slice_thickness=5.0), builtin_design())
+    (900.0, None)
+    >>> thr, note = design_threshold(CTSlice(noise, pixel_spacing=(0.5, 0.5), slice_thickness=10.0), builtin_design())
+    >>> thr, note.startswith("rods tilted 50 deg in this 10 mm slab")
+    (900.0, True)
     """
     params = params or _DEFAULT_PARAMS
     thick = slc.slice_thickness if math.isfinite(slc.slice_thickness) and slc.slice_thickness > 0 else 1.0
@@ -728,6 +816,24 @@ def detect_spots(
     InputError
         No threshold for a non-HU image, an unknown method, or a threshold that selects
         an implausible share of the image.
+
+    Examples
+    --------
+    Two discs of 1000 HU above +2000 HU on soft tissue, centred between pixels: their
+    centres come back exactly; a third, dimmer than the threshold, is not a rod.
+
+    >>> from ctbot.imaging.slice import CTSlice
+    >>> px = np.full((64, 64), 40.0, np.float32)
+    >>> yy, xx = np.mgrid[:64, :64]
+    >>> for r, c, hu in [(20.5, 30.5, 3000.0), (40.5, 12.5, 3000.0), (50.5, 50.5, 1200.0)]:
+    ...     px[(yy - r) ** 2 + (xx - c) ** 2 <= 4.0] = hu
+    >>> s = detect_spots(CTSlice(px, pixel_spacing=(0.5, 0.5), slice_thickness=1.0))
+    >>> s.rc_img.tolist(), s.threshold
+    ([[20.5, 30.5], [40.5, 12.5]], 2000.0)
+    >>> detect_spots(CTSlice(px, modality="MR", is_hu=False))  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.InputError: this image is MR, not CT in Hounsfield units: give an explicit threshold...
     """
     if not isinstance(slc, CTSlice):
         raise InputError(f"`slc` must be a CTSlice, got {type(slc).__name__}")

@@ -98,6 +98,22 @@ class CTSlice:
     modality : str
     is_hu : bool
         True when ``pixels`` are Hounsfield units (CT with a rescale to HU).
+
+    Examples
+    --------
+    Pixel (row, col) to patient and back, on an oblique, anisotropic slice:
+
+    >>> P = patient_T_slice_from_dicom([10.0, 20.0, 30.0], [0.0, 1.0, 0.0, 0.6, 0.0, -0.8])
+    >>> s = CTSlice(np.zeros((100, 80), np.float32), pixel_spacing=(0.7, 0.5), patient_T_slice=P)
+    >>> p = s.rc_to_patient([[10.0, 4.0]])
+    >>> p.round(9).tolist()    # IPP + col * 0.5 * IOP[0:3] + row * 0.7 * IOP[3:6]
+    [[14.2, 22.0, 24.4]]
+    >>> bool(np.allclose(s.slice_to_rc(s.patient_to_slice(p)[:, :2]), [[10.0, 4.0]]))
+    True
+    >>> CTSlice(np.zeros(5))
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.InputError: `pixels` must be a 2-D array (rows, cols), got shape (5,)
     """
 
     pixels: np.ndarray
