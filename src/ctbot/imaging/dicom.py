@@ -126,6 +126,20 @@ def read_dataset(source: Source) -> Dataset:
     ------
     DicomError
         The file is missing, unreadable, or not DICOM.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> from ctbot.imaging.dicom_write import write_dicom
+    >>> ct = CTSlice(np.full((8, 8), 40.0, np.float32), pixel_spacing=(0.5, 0.5), slice_thickness=1.0)
+    >>> path = write_dicom(ct, pathlib.Path(tempfile.mkdtemp()) / "x.dcm", sidecar=False)
+    >>> ds = read_dataset(path)
+    >>> ds.Modality, ds.Rows, read_dataset(ds) is ds
+    ('CT', 8, True)
+    >>> read_dataset(path.with_name("missing.dcm"))  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.DicomError: ...missing.dcm...
     """
     if isinstance(source, Dataset):
         return source
@@ -307,10 +321,34 @@ def read_slices(
 def read_slice(source: Source, *, require_hu: bool = False, allow_lossy: bool = False) -> CTSlice:
     """Read a single-frame DICOM image (see :func:`read_slices` for the parameters).
 
+    Parameters
+    ----------
+    source : str, os.PathLike, binary file-like or pydicom.Dataset
+        The image.
+    require_hu : bool
+        Refuse an image whose values are not Hounsfield units.
+    allow_lossy : bool
+        Accept a lossy-compressed image.
+
+    Returns
+    -------
+    CTSlice
+        Pixels in HU for CT, geometry from the DICOM header.
+
     Raises
     ------
     DicomError
         As :func:`read_slices`, and when the image holds more than one frame.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> from ctbot.imaging.dicom_write import write_dicom
+    >>> P = patient_T_slice_from_dicom([10.0, 20.0, 30.0], [1, 0, 0, 0, 1, 0])
+    >>> ct = CTSlice(np.full((8, 6), 40.0, np.float32), pixel_spacing=(0.7, 0.5), slice_thickness=1.0, patient_T_slice=P)
+    >>> s = read_slice(write_dicom(ct, pathlib.Path(tempfile.mkdtemp()) / "x.dcm", sidecar=False))
+    >>> s.shape, s.pixel_spacing, float(s.pixels[0, 0]), s.is_hu, bool(np.allclose(s.patient_T_slice, P))
+    ((8, 6), (0.7, 0.5), 40.0, True, True)
     """
     slices = read_slices(source, require_hu=require_hu, allow_lossy=allow_lossy)
     if len(slices) != 1:
@@ -337,6 +375,16 @@ def check_hu_or_threshold(slice_: CTSlice, threshold: float | None) -> None:
         ``slice_.is_hu`` is False and ``threshold`` is None.
     InputError
         ``threshold`` is given but not a finite number.
+
+    Examples
+    --------
+    >>> check_hu_or_threshold(CTSlice(np.zeros((4, 4))), None)     # CT in HU: the default applies
+    >>> mr = CTSlice(np.zeros((4, 4)), modality="MR", is_hu=False, source="mr.dcm")
+    >>> check_hu_or_threshold(mr, 350.0)
+    >>> check_hu_or_threshold(mr, None)
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.DicomError: mr.dcm: the image is MR, not CT: its values are not Hounsfield units; give an explicit --threshold
     """
     if not isinstance(slice_, CTSlice):
         raise InputError(f"`slice_` must be a CTSlice, got {type(slice_).__name__}")
@@ -369,6 +417,30 @@ def is_lossy(ds: Dataset) -> bool:
     Lossy Image Compression ``01``, or a DCT JPEG transfer syntax, or a transfer
     syntax that may be lossy (JPEG-LS near-lossless, JPEG 2000, HTJ2K) unless the
     dataset states Lossy Image Compression ``00``.
+
+    Parameters
+    ----------
+    ds : pydicom.Dataset
+        The dataset (with its ``file_meta``).
+
+    Returns
+    -------
+    bool
+
+    Examples
+    --------
+    >>> from pydicom.dataset import Dataset, FileMetaDataset
+    >>> import pydicom.uid as puid
+    >>> ds = Dataset(); ds.file_meta = FileMetaDataset()
+    >>> ds.file_meta.TransferSyntaxUID = puid.ExplicitVRLittleEndian
+    >>> is_lossy(ds)
+    False
+    >>> ds.file_meta.TransferSyntaxUID = puid.JPEG2000
+    >>> is_lossy(ds)              # may be lossy: unless the file says it is not
+    True
+    >>> ds.LossyImageCompression = "00"
+    >>> is_lossy(ds)
+    False
     """
     flag = str(ds.get("LossyImageCompression", "") or "").strip()
     if flag == "01":

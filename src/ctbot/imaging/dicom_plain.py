@@ -91,6 +91,22 @@ class PlainHeader(dict):
 
     Quacks like the parts of :class:`pydicom.dataset.Dataset` that
     :mod:`ctbot.imaging.dicom` uses: ``get``, ``in``, ``file_meta["TransferSyntaxUID"]``.
+
+    Attributes
+    ----------
+    file_meta : dict
+        ``{"TransferSyntaxUID": ...}``.
+    pixels : ndarray, shape (rows, cols), or None
+        Stored pixel values (before rescale), pydicom-corrected.
+    filename : None
+        As a dataset read from bytes.
+
+    Examples
+    --------
+    >>> h = PlainHeader("1.2.840.10008.1.2.1")
+    >>> h["Rows"] = 8
+    >>> h.get("Rows"), "Columns" in h, h.file_meta["TransferSyntaxUID"]
+    (8, False, '1.2.840.10008.1.2.1')
     """
 
     filename = None
@@ -102,7 +118,32 @@ class PlainHeader(dict):
 
 
 def parse_plain(data: bytes) -> PlainHeader | None:
-    """Parse a plain single-frame uncompressed file, or None to leave it to pydicom."""
+    """Parse a plain single-frame uncompressed file, or None to leave it to pydicom.
+
+    Parameters
+    ----------
+    data : bytes
+        The whole file.
+
+    Returns
+    -------
+    PlainHeader or None
+        The values ctbot uses, by DICOM keyword, and the pixels; None for anything outside
+        the plain case (never raises).
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> from ctbot.imaging.slice import CTSlice
+    >>> from ctbot.imaging.dicom_write import write_dicom
+    >>> ct = CTSlice(np.full((8, 8), 40.0, np.float32), pixel_spacing=(0.5, 0.5), slice_thickness=1.0)
+    >>> path = write_dicom(ct, pathlib.Path(tempfile.mkdtemp()) / "x.dcm", sidecar=False)
+    >>> h = parse_plain(path.read_bytes())
+    >>> h["Rows"], h["PixelSpacing"], int(h.pixels[0, 0]) + int(h["RescaleIntercept"])
+    (8, [0.5, 0.5], 40)
+    >>> parse_plain(b"not a DICOM file") is None
+    True
+    """
     try:
         return _parse(data)
     except (_NotPlain, struct.error, ValueError, UnicodeDecodeError, IndexError):

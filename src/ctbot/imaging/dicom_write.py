@@ -54,13 +54,53 @@ STORED_MAX = 4095  # 12 bits
 
 
 def sidecar_path(path: str | os.PathLike) -> Path:
-    """The truth sidecar beside a DICOM file: its full name plus ``.json``."""
+    """The truth sidecar beside a DICOM file: its full name plus ``.json``.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The DICOM file.
+
+    Returns
+    -------
+    Path
+
+    Examples
+    --------
+    >>> sidecar_path("/data/IM0001.dcm").as_posix()
+    '/data/IM0001.dcm.json'
+    """
     p = Path(path)
     return p.with_name(p.name + ".json")
 
 
 def read_sidecar(path: str | os.PathLike) -> dict:
-    """Read the JSON sidecar of DICOM file ``path`` (or the sidecar itself)."""
+    """Read the JSON sidecar of DICOM file ``path`` (or the sidecar itself).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The DICOM file, or its ``.json`` sidecar.
+
+    Returns
+    -------
+    dict
+        The truth written with the file, plus its ``dicom`` UIDs.
+
+    Raises
+    ------
+    InputError
+        The sidecar is missing or not JSON.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> ct = CTSlice(np.zeros((4, 4), np.float32))
+    >>> path = write_dicom(ct, pathlib.Path(tempfile.mkdtemp()) / "x.dcm", truth={"seed": 7})
+    >>> side = read_sidecar(path)
+    >>> side["seed"], side["dicom"]["file"], read_sidecar(sidecar_path(path)) == side
+    (7, 'x.dcm', True)
+    """
     p = Path(path)
     side = p if p.name.endswith(".json") else sidecar_path(p)
     return read_json(side, "truth sidecar")
@@ -103,6 +143,17 @@ def write_dicom(ct: CTSlice, path: str | os.PathLike, *, truth: Any = None, side
     InputError
         Not a CT slice in HU, values out of the 12-bit range (and not ``clip``),
         non-finite values, bad geometry, or the file cannot be written.
+
+    Examples
+    --------
+    Written and read back, with the truth in its sidecar:
+
+    >>> import tempfile, pathlib
+    >>> from ctbot.imaging.dicom import read_slice
+    >>> ct = CTSlice(np.full((8, 8), 40.0, np.float32), pixel_spacing=(0.5, 0.5), slice_thickness=1.0)
+    >>> path = write_dicom(ct, pathlib.Path(tempfile.mkdtemp()) / "x.dcm", truth={"note": "flat"})
+    >>> float(read_slice(path).pixels.max()), read_sidecar(path)["note"]
+    (40.0, 'flat')
     """
     import pydicom
     from pydicom.dataset import Dataset, FileMetaDataset
@@ -263,6 +314,15 @@ def write_series(slices: Sequence, directory: str | os.PathLike, *, prefix: str 
     Returns
     -------
     list of Path
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> from ctbot.imaging.dicom import read_slices
+    >>> ct = CTSlice(np.full((8, 8), 40.0, np.float32), pixel_spacing=(0.5, 0.5), slice_thickness=1.0)
+    >>> paths = write_series([ct, ct], pathlib.Path(tempfile.mkdtemp()) / "series", sidecar=False)
+    >>> [p.name for p in paths], len({read_slices(p)[0].series_uid for p in paths})
+    (['IM0001.dcm', 'IM0002.dcm'], 1)
     """
     if "instance_number" in kwargs:
         raise InputError("write_series numbers the instances itself; do not pass `instance_number`")

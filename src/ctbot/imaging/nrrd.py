@@ -74,6 +74,22 @@ def read_nrrd_slices(path, *, modality: str = "MR", is_hu: bool | None = None) -
         File missing or not NRRD, not 3-D (2-D images and 4-D / vector volumes are
         refused), no usable geometry (``space`` / ``space directions`` missing, a
         non-patient space, in-plane axes not orthogonal), or bad keywords.
+
+    Examples
+    --------
+    A RAS volume is read into LPS: x and y change sign.
+
+    >>> import nrrd, tempfile
+    >>> path = os.path.join(tempfile.mkdtemp(), "ras.nrrd")
+    >>> nrrd.write(path, np.zeros((4, 3, 2), np.int16), {"space": "right-anterior-superior",
+    ...     "space directions": np.diag([0.5, 0.5, 1.0]), "space origin": [10.0, 20.0, 30.0]})
+    >>> s = read_nrrd_slices(path, modality="CT")
+    >>> len(s), s[1].is_hu, s[1].patient_T_slice[:3, 3].tolist()
+    (2, True, [-10.0, -20.0, 31.0])
+    >>> read_nrrd_slices(path + ".missing")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.InputError: ...ras.nrrd.missing: no such file
     """
     import nrrd
 
