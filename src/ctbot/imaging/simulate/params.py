@@ -74,6 +74,17 @@ class SliceParams:
         1 to 31, rounded up to odd.
     quantize : bool
         Round to integer HU as a scanner stores them.
+
+    Examples
+    --------
+    >>> p = SliceParams()
+    >>> q = p.replace(noise_hu=5.0)
+    >>> q.noise_hu, p.noise_hu == q.noise_hu, SliceParams(**q.to_dict()) == q
+    (5.0, False, True)
+    >>> SliceParams(noise_hu=-1)
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.InputError: `noise_hu` must be >= 0, got -1
     """
 
     noise_hu: float = 15.0

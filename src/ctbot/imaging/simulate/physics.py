@@ -195,6 +195,16 @@ class PhysicsParams:
         Round to integer HU.
     n_threads : int
         Worker threads (numpy releases the GIL in the heavy loops).
+
+    Examples
+    --------
+    >>> p = PhysicsParams(kvp=100.0, noise=False)
+    >>> p.kvp, p.noise, p.n_views
+    (100.0, False, 1000)
+    >>> PhysicsParams(kvp=10)
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.InputError: `kvp` must be a finite number in [30.0, 150.0], got 10
     """
 
     kvp: float = 120.0
@@ -383,10 +393,30 @@ def attenuation(material: str, energies_kev) -> np.ndarray:
     Total cross-section with coherent scattering (xraylib ``CS_Total_CP`` /
     ``CS_Total``) times the density.
 
+    Parameters
+    ----------
+    material : str
+        One of :data:`MATERIALS`.
+    energies_kev : array_like, shape (E,)
+        Photon energies in (1, 500] keV.
+
+    Returns
+    -------
+    ndarray, shape (E,)
+        1/mm.
+
+    Raises
+    ------
+    InputError
+        An unknown material or energies out of range.
+
     Examples
     --------
     >>> round(float(attenuation("water", [70.0])[0]), 4)
     0.0193
+    >>> mu = attenuation("steel", [40.0, 80.0, 120.0])
+    >>> bool(np.all(np.diff(mu) < 0))          # no K-edge here: falls with energy
+    True
     """
     if material not in MATERIALS:
         raise InputError(f"`material` must be one of {', '.join(MATERIALS)}, got {material!r}")
@@ -460,6 +490,12 @@ def _spectral(kvp: float, filtration: tuple, anode_deg: float, de: float, materi
 
 def water_precorrection(params: PhysicsParams | None = None):
     """The water beam-hardening precorrection of a spectrum.
+
+    Parameters
+    ----------
+    params : PhysicsParams, optional
+        The tube (``kvp``, ``filtration``, ``anode_angle_deg``, ``energy_bin_kev``);
+        default :class:`PhysicsParams`.
 
     Returns
     -------
@@ -1153,6 +1189,17 @@ def physics_slice(design: Design | str | None = None, patient_T_fid=None, *, see
     ------
     InputError
         Bad parameters, or a body placed over the fiducial block.
+
+    Examples
+    --------
+    A small, coarse scan (90 views): every rod's truth spot is bright steel, clipped at the
+    12-bit top of the HU range.
+
+    >>> ct, truth = physics_slice(seed=0, shape=(96, 96), params=PhysicsParams(n_views=90))
+    >>> len(truth.spots), ct.is_hu, ct.shape
+    (6, True, (96, 96))
+    >>> [round(float(ct.pixels[round(s["row"]), round(s["col"])])) for s in truth.spots]
+    [3071, 3071, 3071, 3071, 3071, 3071]
     """
     from ctbot.imaging.simulate import fiducial_truth, random_pose
 

@@ -46,6 +46,16 @@ class Needle:
         True attenuation (before blur and clipping).
     shaft_mm : float
         Length rendered beyond the entry point, outside the body (towards the guide).
+
+    Examples
+    --------
+    >>> n = Needle([0.0, 0.0, 50.0], [0.0, 0.0, 0.0])
+    >>> n.tip_patient.tolist(), n.diameter_mm, n.shaft_mm
+    ([0.0, 0.0, 50.0], 1.2, 40.0)
+    >>> Needle([0, 0, 0.0], [0, 0, 0.5])
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.InputError: needle tip and entry point must be at least 1 mm apart
     """
 
     tip_patient: np.ndarray

@@ -49,6 +49,19 @@ class SliceTruth:
         The control needle's truth (tip, entry, axis, where it is seen), if one was given.
     params : dict
         The simulator parameters used (JSON-serialisable).
+
+    Examples
+    --------
+    >>> from ctbot.fiducial import builtin_design
+    >>> from ctbot.imaging.simulate import random_pose, slice_geometry
+    >>> d = builtin_design()
+    >>> P = slice_geometry((128, 128), (0.5, 0.5))
+    >>> t = fiducial_truth(d, random_pose(d, 3, patient_T_slice=P, shape=(128, 128)), P, shape=(128, 128),
+    ...                    pixel_spacing=(0.5, 0.5), slice_thickness=1.0)
+    >>> t.spots_rc.shape, sorted(t.spot_rods) == sorted(d.ids)
+    ((6, 2), True)
+    >>> SliceTruth.from_dict(t.to_dict()).spots == t.spots
+    True
     """
 
     design_name: str
@@ -116,6 +129,29 @@ def fiducial_truth(design: Design | str | None, patient_T_fid, patient_T_slice, 
 
     One definition for every image chain: a rod's truth spot is where its centre line
     crosses the slab's mid-plane, inside the rod and the image (see :class:`SliceTruth`).
+
+    Parameters
+    ----------
+    design : Design, path, built-in name or None
+        The fiducial.
+    patient_T_fid : array_like, shape (4, 4)
+        Its pose, ``fid`` → patient (LPS), mm.
+    patient_T_slice : array_like, shape (4, 4)
+        The slice plane, ``slice`` → patient, mm.
+    shape : (rows, cols)
+        The image grid.
+    pixel_spacing : (row_mm, col_mm)
+        The pixel size.
+    slice_thickness : float
+        The slab, mm.
+    missing_rods : iterable of str
+        Rod ids not rendered.
+    params : dict, optional
+        The simulator's parameters, recorded in the truth.
+
+    Returns
+    -------
+    SliceTruth
 
     Examples
     --------
