@@ -116,9 +116,16 @@ class View:
 
     Examples
     --------
-    >>> v = View("slice.json", [[388.0, 201.4], [214.9, 88.9]], (0.5, 0.5), np.eye(4), sigma_px=0.1)
-    >>> v.name, v.check_unseen, v.image is None
-    ('slice.json', True, True)
+    A view of the six exact spots an axial slice at fid z = 20 mm makes, registered alone:
+
+    >>> from ctbot.fiducial import builtin_design
+    >>> d = builtin_design()
+    >>> F = np.eye(4); F[:3, 3] = [-60.0, -60.0, 20.0]                # fid_T_slice
+    >>> xy, inside, _ = d.intersect_plane(F)
+    >>> v = View("axial", xy[inside][:, ::-1] / 0.5, (0.5, 0.5), np.eye(4), sigma_px=0.05)
+    >>> res = register_joint([v], d)
+    >>> res.status, res.slices_used, bool(np.allclose(res.patient_T_fid, np.linalg.inv(F), atol=1e-6))
+    ('ok', ['axial'], True)
     """
 
     name: str

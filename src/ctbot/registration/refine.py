@@ -866,10 +866,21 @@ class JointRefinement:
 
     Examples
     --------
-    >>> jr = JointRefinement(np.eye(4), np.eye(6), [np.zeros((4, 2))], np.zeros(8), np.zeros((8, 6)),
-    ...                      0.0, 2, 0.0, True, 1)
-    >>> jr.dof == 2 * sum(len(r) for r in jr.residuals_mm) - 6
-    True
+    Two axial slices 4 mm apart, exact spots:
+
+    >>> from ctbot.fiducial import builtin_design
+    >>> d = builtin_design()
+    >>> truth = np.eye(4); truth[:3, 3] = [-15.0, -15.0, -20.0]      # patient_T_fid
+    >>> views = []
+    >>> for z in (-2.0, 2.0):
+    ...     P = np.eye(4); P[2, 3] = z
+    ...     xy, _, inside = predict_spots(d, np.linalg.inv(P) @ truth)
+    ...     views.append((P, np.flatnonzero(inside), xy[inside], np.full((int(inside.sum()), 2), 0.02)))
+    >>> jr = refine_joint(d, views, truth)
+    >>> [r.shape for r in jr.residuals_mm], jr.jacobian.shape, jr.dof == 2 * sum(len(r) for r in jr.residuals_mm) - 6
+    ([(6, 2), (6, 2)], (24, 6), True)
+    >>> jr.converged, bool(jr.rms_mm < 1e-9)
+    (True, True)
     """
 
     patient_T_x: np.ndarray

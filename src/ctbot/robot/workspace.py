@@ -47,9 +47,13 @@ class Reachability:
 
     Examples
     --------
-    >>> r = Reachability(False, "out of reach", None)
-    >>> bool(r), r.reason
-    (False, 'out of reach')
+    >>> from ctbot.robot.kinematics import ik
+    >>> g = builtin_geometry()
+    >>> r = reachable(g, [5.0, -3.0, -5.0], [0.1, 0.05, 1.0])
+    >>> bool(r), r.reason, bool(np.allclose(r.q, ik(g, [5.0, -3.0, -5.0], [0.1, 0.05, 1.0])))
+    (True, None, True)
+    >>> bool(Reachability(False, "out of reach", None))
+    False
     """
 
     ok: bool
