@@ -112,9 +112,18 @@ class DetectionParams:
 
     Examples
     --------
-    >>> p = DetectionParams(max_tilt_deg=45.0)
-    >>> p.max_tilt_deg, p.blur_mm == DetectionParams().blur_mm
-    (45.0, True)
+    A 12-pixel spot (a 1 mm rod at 0.5 mm pixels) is a rod cut by default, and too small
+    when the least area is set to 10 rod cross-sections:
+
+    >>> from ctbot.imaging.slice import CTSlice
+    >>> px = np.full((64, 64), 40.0, np.float32)
+    >>> yy, xx = np.mgrid[:64, :64]
+    >>> px[(yy - 20.5) ** 2 + (xx - 30.5) ** 2 <= 4.0] = 3000.0
+    >>> ct = CTSlice(px, pixel_spacing=(0.5, 0.5), slice_thickness=1.0)
+    >>> len(detect_spots(ct, params=DetectionParams()))
+    1
+    >>> detect_spots(ct, params=DetectionParams(min_area_frac=10.0)).rejected_reason
+    ['too small (12 px) for a rod cut']
     """
 
     max_tilt_deg: float = 60.0
