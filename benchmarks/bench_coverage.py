@@ -6,7 +6,7 @@
     .venv/bin/python benchmarks/bench_coverage.py --plot docs/img/coverage.png
 
 For every built-in design, at 0.5 and 0.8 mm pixels, 1-5 mm slabs and gantry tilt up to
-25 degrees, on three image chains (``coverage_cases.py``): the share of accepted
+25 degrees, on three image chains (``ctbot.study.cases``): the share of accepted
 registrations whose true error at a target 80 mm away lies inside the 95 % bound (goal
 93-98 %) and the 99 % bound; ``predicted_tre_mm`` (an RMS) against the RMS of the true
 error at its own points (goal ratio 0.85-1.2); the share of slices accepted; the
@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from coverage_cases import Setting, available_backgrounds, score, thick_slab, touching  # noqa: E402
+from ctbot.study.cases import Setting, available_backgrounds, score, thick_slab, touching  # noqa: E402
 
 DESIGNS = ("ctbot-facecube", "ctbot-cube", "zframe")
 _DESIGN_BLOCK = {"ctbot-cube": 0, "zframe": 1, "ctbot-facecube": 2}
