@@ -55,7 +55,7 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):  # 6x6
     os.environ.setdefault(_v, "1")
 
 import argparse
-import itertools
+import functools
 import json
 import math
 import sys
@@ -68,7 +68,10 @@ import numpy as np
 from ctbot.fiducial import builtin_design, design_from_dict
 from ctbot.imaging.detect import rod_peak_fraction
 from ctbot.registration.design_check import check_design, tilted_plane
-from ctbot.registration.refine import crb, predicted_tre
+from ctbot.registration.refine import crb as refine_crb
+from ctbot.registration.refine import predicted_tre
+from ctbot.study import crb
+from ctbot.study.crb import crossings, cut_slack, evaluate, rod_angles, spot_geometry
 from ctbot.transforms import invert
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -107,131 +110,9 @@ def max_rod_tilt_deg() -> float:
 
 # --------------------------------------------------------------------------- slices and the bound
 
-def frames(heights, tilts, azimuths, centre=CENTRE):
-    """fid_T_slice (K, 4, 4) and (h, t, a) per slice; the frame origin is on the centre line."""
-    Ts, meta = [], []
-    for h in heights:
-        for t in tilts:
-            for a in (azimuths if t else (0.0,)):
-                Ts.append(tilted_plane([centre[0], centre[1], h], t, a))
-                meta.append((h, t, a))
-    return np.array(Ts), np.array(meta)
+Grid = functools.partial(crb.Grid, centre=CENTRE, target_mm=TARGET_MM)  # the block's centre, 80 mm targets
+_IU, _TRI_SIDES = crb.pair_tables(6)
 
-
-class Grid:
-    """A set of slices, with the per-slice rotation and translation precomputed."""
-
-    def __init__(self, heights, tilts, azimuths):
-        self.F, self.meta = frames(heights, tilts, azimuths)
-        self.R = np.swapaxes(self.F[:, :3, :3], 1, 2)  # slice_R_fid
-        self.t = -np.einsum("kij,kj->ki", self.R, self.F[:, :3, 3])
-        X = CENTRE + TARGET_MM * np.vstack([np.eye(3), -np.eye(3)])
-        P = np.einsum("kij,pj->kpi", self.R, X) + self.t[:, None, :]
-        Jp = np.zeros(P.shape[:2] + (3, 6))  # dp/dxi = [-[p]x, I]
-        Jp[..., 0, 1], Jp[..., 0, 2] = P[..., 2], -P[..., 1]
-        Jp[..., 1, 0], Jp[..., 1, 2] = -P[..., 2], P[..., 0]
-        Jp[..., 2, 0], Jp[..., 2, 1] = P[..., 1], -P[..., 0]
-        Jp[..., 0, 3] = Jp[..., 1, 4] = Jp[..., 2, 5] = 1.0
-        self.Jp = Jp
-
-    def __len__(self):
-        return len(self.F)
-
-
-def crossings(S, E, grid: Grid):
-    """Where rods S->E ((B,) M, 3) cross every slice: spots q (B, K, M, 2), cut mask, the
-    full-spot slack (mm along the rod by which the whole cylinder lies in the slab; >= 0 for a
-    full spot, as the simulator's 'full' status), the rods' slice-frame directions (B, K, M, 3)."""
-    S, E = np.asarray(S, float), np.asarray(E, float)
-    L = np.linalg.norm(E - S, axis=-1)
-    Y = (E - S) / L[..., None]
-    Rt = np.swapaxes(grid.R, -1, -2)[None]  # (1, K, 3, 3)
-    p = np.matmul(S.reshape(-1, 1, *S.shape[-2:]), Rt) + grid.t[None, :, None, :]
-    d = np.matmul(Y.reshape(-1, 1, *Y.shape[-2:]), Rt)
-    L = L.reshape(-1, 1, S.shape[-2])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        lam = -p[..., 2] / d[..., 2]
-    q = p[..., :2] + lam[..., None] * d[..., :2]
-    inside = (lam >= 0) & (lam <= L)
-    # a full spot: the whole cylinder crosses a SLAB_MM slab (as the simulator's 'full' status)
-    uz = np.abs(d[..., 2])
-    reach = (SLAB_MM / 2 + ROD_D / 2 * np.sqrt(np.maximum(0.0, 1 - uz * uz))) / uz
-    slack = np.minimum(lam - reach, L - reach - lam)  # >= 0: a full spot; mm along the rod
-    return q, inside, np.where(np.isfinite(slack), slack, -1e3), d
-
-
-def evaluate(S, E, grid: Grid, sigma=SIGMA_MM, with_cov=False, spots="full"):
-    """Spots, cut masks and the CRB TRE80 (worst of the 6 targets) of rods S->E in every slice.
-
-    S, E: (M, 3) or (B, M, 3) for B designs at once (results then have a leading B axis).
-    The Jacobian is that of ``refine._crossings_and_jacobian`` (left perturbation in the
-    slice frame), for all slices at once.
-    """
-    batch = np.ndim(S) == 3
-    q, inside, slack, d = crossings(S, E, grid)
-    full = slack >= 0
-    use = full if spots == "full" else inside
-    ab = d[..., :2] / d[..., 2:3]
-    qx, qy = q[..., 0], q[..., 1]
-    B, K, M = qx.shape
-    J = np.zeros((B, K, M, 2, 6))
-    J[..., 0] = -ab * qy[..., None]
-    J[..., 1] = ab * qx[..., None]
-    J[..., 0, 2], J[..., 1, 2] = -qy, qx
-    J[..., 0, 3] = J[..., 1, 4] = 1.0
-    J[..., 5] = -ab
-    Jw = (J * (use[..., None, None] / sigma)).reshape(B, K, 2 * M, 6)
-    Fi = np.matmul(np.swapaxes(Jw, -1, -2), Jw)
-    ncut = use.sum(-1)
-    ok = ncut >= 3
-    Fi[~ok] = np.eye(6)
-    C = np.linalg.inv(Fi + 1e-9 * np.eye(6))  # an unobservable pose: a huge, finite bound
-    Jp = grid.Jp.reshape(1, K, -1, 6)
-    var = (np.matmul(Jp, C) * Jp).sum(-1).reshape(B, K, -1, 3).sum(-1)
-    tre = np.sqrt(np.maximum(var, 0.0)).max(-1)
-    tre[~ok] = np.inf
-    out = dict(tre=tre, ncut=ncut, spots=q, inside=inside, full=full, slack=slack)
-    if with_cov:
-        out["cov"] = C
-    if not batch:
-        out = {k: v[0] for k, v in out.items()}
-    return out
-
-
-_TRI = np.array(list(itertools.combinations(range(6), 3)))
-_IU = np.triu_indices(6, 1)
-
-
-# triangle (i, j, k) -> the pair indices of its sides ij, ik, jk
-_PAIR = {(int(i), int(j)): n for n, (i, j) in enumerate(zip(*_IU))}
-_TRI_SIDES = np.array([[_PAIR[(i, j)], _PAIR[(i, k)], _PAIR[(j, k)]] for i, j, k in _TRI])
-
-
-def spot_geometry(q, inside):
-    """Per slice: smallest distance between cut spots, smallest distance of a cut spot from
-    the line through two others (2 x area / longest side of each triangle), mm.
-    q: (..., 6, 2), inside: (..., 6)."""
-    dx = q[..., _IU[0], 0] - q[..., _IU[1], 0]
-    dy = q[..., _IU[0], 1] - q[..., _IU[1], 1]
-    dist = np.sqrt(dx * dx + dy * dy)  # (..., 15)
-    both = inside[..., _IU[0]] & inside[..., _IU[1]]
-    dmin = np.where(both, dist, np.inf).min(-1)
-    s = _TRI_SIDES
-    area2 = np.abs(dx[..., s[:, 0]] * dy[..., s[:, 1]] - dy[..., s[:, 0]] * dx[..., s[:, 1]])
-    longest = np.maximum(np.maximum(dist[..., s[:, 0]], dist[..., s[:, 1]]), dist[..., s[:, 2]])
-    allin = both[..., s[:, 0]] & both[..., s[:, 2]]
-    cmin = np.where(allin, area2 / np.maximum(longest, 1e-9), np.inf).min(-1)
-    return dmin, cmin
-
-
-def rod_angles(S, E):
-    """Smallest angle between two rods and the largest rod tilt from z, degrees ((B,) designs)."""
-    V = np.asarray(E, float) - np.asarray(S, float)
-    Y = V / np.linalg.norm(V, axis=-1, keepdims=True)
-    c = np.abs(np.matmul(Y, np.swapaxes(Y, -1, -2)))[..., _IU[0], _IU[1]]
-    amin = np.degrees(np.arccos(np.clip(c.max(-1), -1, 1)))
-    tmax = np.degrees(np.arccos(np.abs(Y[..., 2]).min(-1)))
-    return amin, tmax
 
 
 # --------------------------------------------------------------------------- designs
@@ -361,20 +242,6 @@ def fine_grids():
     return obj, geo, steep
 
 
-def cut_slack(S, E, grid: Grid):
-    """mm along each rod by which its crossing lies inside the rod (< 0: not cut), (B, K, 6)."""
-    S, E = np.asarray(S, float).reshape(-1, 6, 3), np.asarray(E, float).reshape(-1, 6, 3)
-    L = np.linalg.norm(E - S, axis=-1)[:, None, :]
-    Y = (E - S) / L.transpose(0, 2, 1)
-    Rt = np.swapaxes(grid.R, -1, -2)[None]
-    p = np.matmul(S[:, None], Rt) + grid.t[None, :, None, :]
-    d = np.matmul(Y[:, None], Rt)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        lam = -p[..., 2] / d[..., 2]
-    s = np.minimum(lam, L - lam)
-    return np.where(np.isfinite(s), s, -1e3)
-
-
 def start_points(seed: int, n: int) -> np.ndarray:
     """Seeded starts: six rods round the axis (60 deg apart +- noise), end radii 10-14 mm, one twist
     sense, twists 70-130 deg +- noise (a rough, irregular hyperboloid; the optimiser takes it from there)."""
@@ -456,7 +323,7 @@ def check_against_refine(design):
     X = design.centre() + TARGET_MM * np.vstack([np.eye(3), -np.eye(3)])
     for k in range(len(g)):
         S = invert(g.F[k])
-        ref = float(predicted_tre(crb(design, S, SIGMA_MM), S, X).max())
+        ref = float(predicted_tre(refine_crb(design, S, SIGMA_MM), S, X).max())
         assert abs(ref - r["tre"][k]) < 1e-6 * ref, (ref, r["tre"][k])
 
 
