@@ -7,8 +7,8 @@
                                    [--normal X Y Z]
     ctbot design study DESIGN --cases N --out DIR [--workers W | --scheduler tcp://HOST:PORT]
                                    [--seed S] [--chain fast|physics|both] [--chunk 8] [--json]
-    ctbot design optimize --rods N --block X Y Z --out design.json [--budget EVALS] [--seed S]
-                                   [--study-cases N] [--workers W]
+    ctbot design optimize --rods N --block X Y Z --out design.json [--budget 6000] [--restarts 4]
+                                   [--seed S] [--start DESIGN] [--study-cases N] [--workers W] [--compare]
 
 ``check``: exit status 0 when the design passes, 1 when it fails (the reasons are printed).
 ``study``: 0 when the study ran (whatever its success rate). ``optimize``: 0 when the
@@ -150,14 +150,17 @@ def _add_optimize(sub) -> None:
     c.add_argument("--rods", type=int, required=True, help="number of rods (4-12)")
     c.add_argument("--block", type=float, nargs=3, required=True, metavar=("X", "Y", "Z"), help="block size, mm")
     c.add_argument("--out", required=True, metavar="design.json", help="the design file to write")
-    c.add_argument("--budget", type=int, default=3000, help="objective evaluations of the CMA-ES search, in all")
-    c.add_argument("--restarts", type=int, default=2, help="independent CMA-ES runs the budget is split over")
+    c.add_argument("--budget", type=int, default=6000, help="objective evaluations of the CMA-ES search, in all")
+    c.add_argument("--restarts", type=int, default=4, help="independent CMA-ES runs the budget is split over")
+    c.add_argument("--start", metavar="DESIGN", default=None, help="start from this design (same rods, rods from "
+                   "the bottom to the top face) instead of seeded rough hyperboloids: polish a layout")
     c.add_argument("--seed", type=int, default=1, help="seed of the search")
     c.add_argument("--name", default=None, help="the design's name (default: the file's stem)")
     c.add_argument("--rod-diameter", type=float, default=1.0, help="rod diameter, mm")
     c.add_argument("--study-cases", type=int, default=0, help="then run a fast-chain study of the winner "
                    "(DIR: the design file's name without .json, + '-study')")
     c.add_argument("--workers", type=int, default=None, help="worker processes for the study")
+    c.add_argument("--compare", action="store_true", help="also judge every built-in design by the same criterion")
     c.add_argument("--json", action="store_true", help="print the result as one JSON object")
     c.set_defaults(func=run_optimize_cmd)
 
@@ -165,11 +168,12 @@ def _add_optimize(sub) -> None:
 def run_optimize_cmd(args) -> int:
     from pathlib import Path
 
-    from ctbot.study.optimize import optimize_design
+    from ctbot.study.optimize import judge, judge_table, optimize_design
 
     try:
         res = optimize_design(args.rods, args.block, budget=args.budget, seed=args.seed, restarts=args.restarts,
-                              name=args.name or Path(args.out).stem, rod_diameter=args.rod_diameter)
+                              name=args.name or Path(args.out).stem, rod_diameter=args.rod_diameter,
+                              start=args.start)
         res.write(args.out)
         summ = None
         if args.study_cases:
@@ -179,13 +183,22 @@ def run_optimize_cmd(args) -> int:
             sdir = Path(args.out).with_suffix("").as_posix() + "-study"
             run_study(args.out, args.study_cases, sdir, workers=args.workers, seed=args.seed, progress=True)
             summ = write_report(sdir)
+        table = judge([res.design] + [n for n in _builtins()]) if args.compare else None
     except CtbotError as e:
         print(f"ctbot design optimize: error: {e}", file=sys.stderr)
         return 2
     if args.json:
-        print(json.dumps({**res.to_dict(), "study": summ}))
+        print(json.dumps({**res.to_dict(), "study": summ, "compare": table}))
     else:
         print(res.text())
         if summ:
             print(f"  study: {sdir}/report.html")
+        if table:
+            print(judge_table(table))
     return 0 if res.check_passed else 1
+
+
+def _builtins():
+    from ctbot.fiducial import builtin_names
+
+    return builtin_names()

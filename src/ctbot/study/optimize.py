@@ -48,7 +48,8 @@ from ctbot.study import crb
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Constraints", "OptimizeResult", "optimize_design", "max_rod_tilt_deg", "layout_figures", "judge"]
+__all__ = ["Constraints", "OptimizeResult", "optimize_design", "max_rod_tilt_deg", "layout_figures", "judge",
+           "judge_table"]
 
 SIGMA_MM = 0.03
 TARGET_MM = 80.0
@@ -298,7 +299,8 @@ def _check(design) -> dict:
 
 
 def judge(names=None) -> list[dict]:
-    """The optimiser's figures and the design check of designs (default: every built-in)."""
+    """The optimiser's figures and the design check of designs (names, paths or Designs;
+    default: every built-in)."""
     from ctbot.fiducial import builtin_names, load_design
 
     out = []
@@ -310,10 +312,44 @@ def judge(names=None) -> list[dict]:
     return out
 
 
-def optimize_design(n_rods: int, block, *, budget: int = 3000, seed: int = 1, restarts: int = 2, name: str = "optimized",
+def judge_table(rows: list[dict]) -> str:
+    """:func:`judge`'s rows as a Markdown table."""
+    out = ["| design | rods | worst CRB TRE80 (mm) | median (mm) | slices without a pose | spots min apart (mm) | "
+           "off lines min (mm) | rods min angle (deg) | max rod tilt (deg) | rods min gap (mm) | ambiguity margin "
+           "(sigma) | design check |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        m = r["margin_sigma"]
+        out.append(f"| {r['design']} | {r['rods']} | {r['worst']:.3f} | {r['median']:.3f} | "
+                   f"{100 * r['unobservable_share']:.0f} % | {r['dmin']:.1f} | {r['cmin']:.2f} | {r['amin']:.1f} | "
+                   f"{r['tmax']:.1f} | {r['gap']:.1f} | {'-' if m is None else f'{m:.1f}'} | "
+                   f"{'PASS' if r['check_passed'] else 'FAIL: ' + '; '.join(x.split(':')[0] for x in r['reasons'])} |")
+    return "\n".join(out)
+
+
+def start_from(design, n_rods: int, block) -> np.ndarray:
+    """The layout vector of an existing design whose rods run from the bottom face (z = 0) to
+    the top face (z = Z) of the block, to start the search from (its base_T_fid is kept)."""
+    from ctbot.fiducial import load_design
+
+    d = load_design(design)
+    S, E = d.starts.copy(), d.ends.copy()
+    swap = S[:, 2] > E[:, 2]
+    S[swap], E[swap] = d.ends[swap], d.starts[swap]
+    Z = float(np.asarray(block, float)[2])
+    if len(d.rods) != n_rods or not (np.allclose(S[:, 2], 0.0, atol=1e-6) and np.allclose(E[:, 2], Z, atol=1e-6)):
+        raise InputError(f"--start {d.name}: its rods must be {n_rods} (--rods) and run from z = 0 to z = {Z:g} "
+                         f"(--block's Z); it has {len(d.rods)} rods from z = {S[:, 2].min():g} to {E[:, 2].max():g}")
+    return np.column_stack([S[:, :2], E[:, :2]]).ravel()
+
+
+def optimize_design(n_rods: int, block, *, budget: int = 6000, seed: int = 1, restarts: int = 4, name: str = "optimized",
                     rod_diameter: float = 1.0, constraints: Constraints | None = None, n_check: int = 4,
-                    base_T_fid=None) -> OptimizeResult:
+                    base_T_fid=None, start=None) -> OptimizeResult:
     """Search the best layout of ``n_rods`` rods in ``block`` (X, Y, Z mm); see the module docstring.
+
+    ``start``: a design (name, path or Design) to start every run from (with a step of
+    1 mm instead of 15 % of the block) instead of seeded rough hyperboloids; the start
+    itself is one of the candidates, so the result is never worse than it by the criterion.
 
     Raises
     ------
@@ -341,9 +377,17 @@ def optimize_design(n_rods: int, block, *, budget: int = 3000, seed: int = 1, re
     rng = np.random.default_rng(seed)
     pool: list[tuple[float, np.ndarray]] = []
     evals = 0
+    xs = None if start is None else np.clip(start_from(start, int(n_rods), b), p.lo, p.hi)
+    if xs is not None:
+        pool.append((float(p.penalised(xs[None])[0]), xs))
+        if base_T_fid is None:
+            from ctbot.fiducial import load_design
+
+            base_T_fid = load_design(start).base_T_fid
     for k in range(restarts):
-        x0 = p.start(rng)
-        es = cma.CMAEvolutionStrategy(x0, 0.15 * float(b[:2].min()), {
+        x0 = p.start(rng) if xs is None else xs
+        step = 0.15 * float(b[:2].min()) if xs is None else 1.0
+        es = cma.CMAEvolutionStrategy(x0, step, {
             "bounds": [p.lo.tolist(), p.hi.tolist()], "popsize": pop, "seed": int(rng.integers(1, 2**31 - 1)),
             "maxfevals": budget // restarts, "verbose": -9, "tolfun": 1e-6})
         while not es.stop():
@@ -369,8 +413,12 @@ def optimize_design(n_rods: int, block, *, budget: int = 3000, seed: int = 1, re
         if len(cands) >= 40:
             break
     cands.sort(key=lambda c: (c[0], c[1]))
+    chosen = cands[:max(1, n_check)]
+    if xs is not None:  # the start is always checked: the result is never worse than it
+        k0 = tuple(np.clip(np.round(xs * 2) / 2, p.lo, p.hi).tolist())
+        chosen += [c for c in cands[len(chosen):] if tuple(c[2].tolist()) == k0]
     checked = []
-    for infeasible, _, xr, t in cands[:max(1, n_check)]:
+    for infeasible, _, xr, t in chosen:
         d = _design(name, p, xr, base_T_fid=base_T_fid)
         chk = _check(d)
         m = chk.get("ambiguity_margin_sigma") or 0.0
@@ -379,6 +427,7 @@ def optimize_design(n_rods: int, block, *, budget: int = 3000, seed: int = 1, re
         checked.append(dict(design=d, figures=t, check=chk, ok=ok, score=score, feasible=not infeasible))
     best = min(checked, key=lambda c: (not c["ok"], c["score"]))
     settings = {"rods": int(n_rods), "block": b.tolist(), "rod_diameter": float(rod_diameter), "seed": int(seed),
+                "start": None if start is None else str(getattr(start, "name", start)),
                 "budget": int(budget), "restarts": int(restarts), "max_tilt_deg": p.tmax, "min_full": p.min_full,
                 "constraints": {k: v for k, v in cons.__dict__.items()}}
     return OptimizeResult(best["design"], best["figures"], best["check"], best["ok"],

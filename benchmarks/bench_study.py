@@ -1,0 +1,111 @@
+"""How ``ctbot design study`` scales (issue 15): cases per second with 1 and 2 worker
+processes, and each worker's memory over a long study.
+
+    .venv/bin/python benchmarks/bench_study.py                 # 48 cases per run, 240 for memory (~6 min)
+    .venv/bin/python benchmarks/bench_study.py --cases 24 --long 0   # quick: scaling only
+
+Scaling: the same cases (design ``ctbot-facecube``, fast chain, seed 7, chunks of 4) on a
+local cluster of 1, then 2, worker processes (one thread each). Each cluster is started
+and warmed up (every worker imports ctbot and runs one case) before the clock starts, so
+the figure is the study's own throughput, not the cluster's start-up; the study is then
+run through ``--scheduler`` (the cluster's address), as a real cluster would be. The
+baseline is 1 worker: the speed-up of 2 is printed beside the ideal 2.0 and the issue's
+aim of 1.7. The machine's load average is printed before and after: on a shared
+machine the 2-worker figure is only as good as the second core is free.
+
+Memory: a long study (``--long`` cases, 2 workers); every row records its worker's RSS
+after the case. Per worker: the median RSS of the first and the last tenth of its cases
+and the slope of a line fitted over all of them (MB per 100 cases). Flat is a slope
+within a few MB per 100 cases.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _warm(design: str) -> int:
+    from ctbot.study.run import run_chunk
+    from ctbot.fiducial import load_design
+
+    run_chunk(load_design(design).to_dict(), design, 10**6, [0], "fast")
+    return os.getpid()
+
+
+def timed_study(workers: int, cases: int, design: str, seed: int, chunk: int, out: Path) -> dict:
+    import logging
+
+    from distributed import Client, LocalCluster
+
+    from ctbot.study.run import read_results, run_study
+
+    logging.getLogger("distributed").setLevel(logging.WARNING)
+    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR) as cluster, Client(cluster) as c:
+        pids = c.run(_warm, design)
+        load0 = os.getloadavg()
+        t0 = time.perf_counter()
+        r = run_study(design, cases, out, scheduler=cluster.scheduler_address, seed=seed, chunk=chunk, progress=False)
+        secs = time.perf_counter() - t0
+        load1 = os.getloadavg()
+    rows = read_results(out)
+    return dict(workers=workers, pids=sorted(pids.values()), cases=r.ran, seconds=secs, cases_per_s=r.ran / secs,
+                load_before=load0[0], load_after=load1[0], rows=rows,
+                ok=sum(x["status"] == "ok" for x in rows), case_ms=float(np.median([x["total_ms"] for x in rows])))
+
+
+def memory_table(rows: list[dict]) -> None:
+    by = {}
+    for i, r in enumerate(sorted(rows, key=lambda r: r["case"])):
+        by.setdefault(r["worker"], []).append((i, r["worker_rss_mb"]))
+    print("| worker | cases | RSS first tenth (MB, median) | RSS last tenth (MB, median) | slope (MB per 100 cases) | max (MB) |")
+    print("|---|---|---|---|---|---|")
+    for w, v in sorted(by.items()):
+        x = np.array([a for a, _ in v], float)
+        y = np.array([b for _, b in v], float)
+        k = max(1, len(y) // 10)
+        slope = float(np.polyfit(np.arange(len(y)), y, 1)[0] * 100) if len(y) > 2 else float("nan")
+        print(f"| {w} | {len(y)} | {np.median(y[:k]):.0f} | {np.median(y[-k:]):.0f} | {slope:+.1f} | {y.max():.0f} |")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cases", type=int, default=48, help="cases per scaling run")
+    ap.add_argument("--long", type=int, default=240, help="cases of the memory run (0: none)")
+    ap.add_argument("--design", default="ctbot-facecube")
+    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--chunk", type=int, default=4)
+    a = ap.parse_args(argv)
+    print(f"# Study scaling (issue 15)\n\nmachine: {os.cpu_count()} cores; design {a.design}, fast chain, "
+          f"{a.cases} cases per run, chunks of {a.chunk}\n")
+    with tempfile.TemporaryDirectory(prefix="bench-study-") as tmp:
+        res = [timed_study(w, a.cases, a.design, a.seed, a.chunk, Path(tmp) / f"w{w}") for w in (1, 2)]
+        print("| workers | cases | seconds | cases/s | speed-up (baseline 1 worker; ideal 2.0, aim >= 1.7) | "
+              "median time per case (ms) | ok | load average before / after |")
+        print("|---|---|---|---|---|---|---|---|")
+        for r in res:
+            print(f"| {r['workers']} | {r['cases']} | {r['seconds']:.1f} | {r['cases_per_s']:.2f} | "
+                  f"{r['cases_per_s'] / res[0]['cases_per_s']:.2f} | {r['case_ms']:.0f} | {r['ok']} | "
+                  f"{r['load_before']:.2f} / {r['load_after']:.2f} |")
+        same = [{k: v for k, v in x.items() if k not in ("render_ms", "register_ms", "total_ms", "worker_rss_mb",
+                                                           "worker")} for x in res[0]["rows"]]
+        other = [{k: v for k, v in x.items() if k not in ("render_ms", "register_ms", "total_ms", "worker_rss_mb",
+                                                            "worker")} for x in res[1]["rows"]]
+        print(f"\nthe two runs gave the same rows: {str(same) == str(other)}")
+        if a.long:
+            r = timed_study(2, a.long, a.design, a.seed + 1, a.chunk, Path(tmp) / "long")
+            print(f"\n## Memory per worker over {a.long} cases (2 workers, {r['seconds']:.0f} s, "
+                  f"{r['cases_per_s']:.2f} cases/s)\n")
+            memory_table(r["rows"])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
