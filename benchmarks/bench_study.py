@@ -61,6 +61,12 @@ def timed_study(workers: int, cases: int, design: str, seed: int, chunk: int, ou
                 ok=sum(x["status"] == "ok" for x in rows), case_ms=float(np.median([x["total_ms"] for x in rows])))
 
 
+def _outcome(rows):
+    """What the cases gave, not when or where they ran (as text: NaN compares equal)."""
+    return str([{k: v for k, v in x.items() if k not in ("render_ms", "register_ms", "total_ms", "worker_rss_mb", "worker")}
+                for x in rows])
+
+
 def memory_table(rows: list[dict]) -> None:
     by = {}
     for i, r in enumerate(sorted(rows, key=lambda r: r["case"])):
@@ -82,7 +88,10 @@ def main(argv=None) -> int:
     ap.add_argument("--design", default="ctbot-facecube")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--chunk", type=int, default=4)
+    ap.add_argument("--quick", action="store_true", help="24 cases per scaling run, no memory run")
     a = ap.parse_args(argv)
+    if a.quick:
+        a.cases, a.long = 24, 0
     print(f"# Study scaling (issue 15)\n\nmachine: {os.cpu_count()} cores; design {a.design}, fast chain, "
           f"{a.cases} cases per run, chunks of {a.chunk}\n")
     with tempfile.TemporaryDirectory(prefix="bench-study-") as tmp:
@@ -94,11 +103,8 @@ def main(argv=None) -> int:
             print(f"| {r['workers']} | {r['cases']} | {r['seconds']:.1f} | {r['cases_per_s']:.2f} | "
                   f"{r['cases_per_s'] / res[0]['cases_per_s']:.2f} | {r['case_ms']:.0f} | {r['ok']} | "
                   f"{r['load_before']:.2f} / {r['load_after']:.2f} |")
-        same = [{k: v for k, v in x.items() if k not in ("render_ms", "register_ms", "total_ms", "worker_rss_mb",
-                                                           "worker")} for x in res[0]["rows"]]
-        other = [{k: v for k, v in x.items() if k not in ("render_ms", "register_ms", "total_ms", "worker_rss_mb",
-                                                            "worker")} for x in res[1]["rows"]]
-        print(f"\nthe two runs gave the same rows: {str(same) == str(other)}")
+        same = [_outcome(r["rows"]) for r in res]
+        print(f"\nthe two runs gave the same rows: {same[0] == same[1]}")
         if a.long:
             r = timed_study(2, a.long, a.design, a.seed + 1, a.chunk, Path(tmp) / "long")
             print(f"\n## Memory per worker over {a.long} cases (2 workers, {r['seconds']:.0f} s, "

@@ -157,7 +157,7 @@ def _add_optimize(sub) -> None:
     c.add_argument("--seed", type=int, default=1, help="seed of the search")
     c.add_argument("--name", default=None, help="the design's name (default: the file's stem)")
     c.add_argument("--rod-diameter", type=float, default=1.0, help="rod diameter, mm")
-    c.add_argument("--study-cases", type=int, default=0, help="then run a fast-chain study of the winner "
+    c.add_argument("--study-cases", type=int, default=100, help="then run a fast-chain study of the winner (0: none) "
                    "(DIR: the design file's name without .json, + '-study')")
     c.add_argument("--workers", type=int, default=None, help="worker processes for the study")
     c.add_argument("--compare", action="store_true", help="also judge every built-in design by the same criterion")

@@ -319,7 +319,8 @@ def judge_table(rows: list[dict]) -> str:
            "(sigma) | design check |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         m = r["margin_sigma"]
-        out.append(f"| {r['design']} | {r['rods']} | {r['worst']:.3f} | {r['median']:.3f} | "
+        worst = f"{r['worst']:.3f}" if r["worst"] < 100 else "> 100"  # unobservable slices (the Z-frame's)
+        out.append(f"| {r['design']} | {r['rods']} | {worst} | {r['median']:.3f} | "
                    f"{100 * r['unobservable_share']:.0f} % | {r['dmin']:.1f} | {r['cmin']:.2f} | {r['amin']:.1f} | "
                    f"{r['tmax']:.1f} | {r['gap']:.1f} | {'-' if m is None else f'{m:.1f}'} | "
                    f"{'PASS' if r['check_passed'] else 'FAIL: ' + '; '.join(x.split(':')[0] for x in r['reasons'])} |")

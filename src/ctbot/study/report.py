@@ -48,26 +48,28 @@ def _groups(rows, col, edges):
     return out
 
 
-def plot_settings(rows: list[dict], path: Path, title: str = "") -> Path:
-    """Success rate and TRE80 against each setting (one column per setting), PNG."""
+def plot_settings(rows: list[dict], path: Path, title: str = "", series: str = "chain") -> Path:
+    """Success rate and TRE80 against each setting (one column per setting), PNG; one line
+    per value of the rows' ``series`` key (the chain; a design, to compare studies)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    chains = sorted({r["chain"] for r in rows})
+    chains = list(dict.fromkeys(r[series] for r in rows))
     fig, axes = plt.subplots(2, len(SETTINGS), figsize=(3.0 * len(SETTINGS), 5.6), sharey="row")
     for j, (col, label, edges) in enumerate(SETTINGS):
-        for chain, mk in zip(chains, "os^"):
-            g = _groups([r for r in rows if r["chain"] == chain], col, edges)
+        for chain, mk in zip(chains, "os^Dvx<>"):
+            g = _groups([r for r in rows if r[series] == chain], col, edges)
             g = [x for x in g if x[2]]
             if not g:
                 continue
             xs = [x for x, _, _ in g]
             succ = [100 * np.mean([r["status"] == "ok" for r in rr]) for _, _, rr in g]
             axes[0, j].plot(xs, succ, marker=mk, label=f"{chain}")
-            for x, _, rr in g:
-                axes[0, j].annotate(str(len(rr)), (x, 2), fontsize=6, ha="center", color="grey")
+            if len(chains) == 1:
+                for x, _, rr in g:
+                    axes[0, j].annotate(str(len(rr)), (x, 2), fontsize=6, ha="center", color="grey")
             med, p95, xo = [], [], []
             for x, _, rr in g:
                 e = [r["err6_max_mm"] for r in rr if r["status"] == "ok" and math.isfinite(r["err6_max_mm"])]
