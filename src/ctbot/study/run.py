@@ -155,7 +155,9 @@ def run_chunk(design_data: dict, design_name: str, seed: int, indices: list[int]
     from ctbot.fiducial import design_from_dict
     from ctbot.study.cases import score
 
-    logging.getLogger("ctbot").addHandler(logging.NullHandler())  # the simulator's notes: not on the worker's stderr
+    root = logging.getLogger("ctbot")
+    if not any(isinstance(h, logging.NullHandler) for h in root.handlers):  # once per worker process
+        root.addHandler(logging.NullHandler())  # the simulator's notes: not on the worker's stderr
     design = design_from_dict(design_data, source=design_name)
     chains = ("fast", "physics") if chain == "both" else (chain,)
     rows = []
