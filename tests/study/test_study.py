@@ -193,3 +193,29 @@ def test_bad_input_is_refused_with_a_clear_message(tmp_path):
     res = subprocess.run([sys.executable, "-m", "ctbot", "design", "study", "ctbot-cube", "--cases", "1", "--seed", "3",
                           "--out", str(d)], capture_output=True, text=True, timeout=120)
     assert res.returncode == 2 and res.stderr.startswith("ctbot design study: error: ") and "seed" in res.stderr
+
+
+def test_both_chains_give_two_rows_per_case_with_the_same_setting():
+    from ctbot.fiducial import builtin_design
+    from ctbot.study.run import run_chunk
+
+    i = next(k for k in range(100) if draw_setting("ctbot-cube", 4, k, "physics").shape == 200)  # the smallest grid
+    rows = run_chunk(builtin_design("ctbot-cube").to_dict(), "ctbot-cube", 4, [i], "both")
+    assert [r["chain"] for r in rows] == ["fast", "physics"] and {r["case"] for r in rows} == {i}
+    keys = ("pixel_mm", "slab_mm", "tilt_deg", "dose", "near_end", "case_seed")
+    assert [rows[0][k] for k in keys] == [rows[1][k] for k in keys]
+    assert rows[1]["shape"] == 200 and rows[1]["n_blobs"] == 0
+    assert all(r["status"] in ("ok", "failed", "ambiguous") for r in rows), [r["reason"] for r in rows]
+
+
+def test_a_damaged_chunk_file_is_set_aside_and_its_cases_run_again(tmp_path):
+    d = tmp_path / "s"
+    run_study("ctbot-cube", 2, d, workers=1, seed=9, chunk=1, progress=False)
+    good = read_results(d)
+    part = sorted((d / "results.parquet").glob("part-*.parquet"))[1]
+    part.write_bytes(b"not parquet")  # as a disk fault would leave it
+    (d / "results.parquet" / ".part-00000007-00000007.parquet.tmp").write_bytes(b"half")  # a write cut short
+    r = run_study("ctbot-cube", 2, d, workers=1, seed=9, chunk=1, progress=False)
+    assert (r.ran, r.skipped) == (1, 1)
+    assert part.with_suffix(".damaged").read_bytes() == b"not parquet"  # kept, not deleted
+    assert _outcome(read_results(d)) == _outcome(good)

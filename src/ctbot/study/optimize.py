@@ -243,7 +243,7 @@ class OptimizeResult:
                  f"mm block; {'PASS' if self.check_passed else 'FAIL'} ({self.evaluations} evaluations, "
                  f"{self.seconds:.0f} s)",
                  f"  worst CRB TRE80 {f['worst']:.3f} mm (median {f['median']:.3f}) at {SIGMA_MM} mm centroid noise; "
-                 f"ambiguity margin {self.check.get('ambiguity_margin_sigma')} sigma",
+                 f"ambiguity margin {self.check.get('ambiguity_margin_sigma') or 0:.1f} sigma",
                  f"  spots >= {f['dmin']:.1f} mm apart, >= {f['cmin']:.2f} mm off lines through two others; rods >= "
                  f"{f['amin']:.1f} deg from parallel, <= {f['tmax']:.1f} deg tilted, >= {f['gap']:.1f} mm apart"]
         for r in self.check.get("reasons", []):
@@ -255,14 +255,16 @@ class OptimizeResult:
 
 def _describe(res: OptimizeResult) -> str:
     f, s = res.figures, res.settings
+    m = res.check.get("ambiguity_margin_sigma")
+    start = f", from {s['start']}" if s.get("start") else ""
     return (f"{len(res.design.rods)} straight {s['rod_diameter']:g} mm rods from the bottom face to the top face of a "
             f"{' x '.join(f'{v:g}' for v in s['block'])} mm block, found by `ctbot design optimize` (CMA-ES, seed "
-            f"{s['seed']}, {res.evaluations} evaluations): worst Cramer-Rao error (RMS) of a target 80 mm from the block "
+            f"{s['seed']}, {res.evaluations} evaluations{start}): worst Cramer-Rao error (RMS) of a target 80 mm from the block "
             f"centre over slice heights 15-85 % and tilts 0-20 deg {f['worst']:.3f} mm (median {f['median']:.3f}) at "
             f"{SIGMA_MM} mm centroid noise; spots >= {f['dmin']:.1f} mm apart and >= {f['cmin']:.1f} mm off any line "
             f"through two others (heights 10-90 %, tilts <= 20 deg); rods >= {f['amin']:.0f} deg from parallel, <= "
             f"{f['tmax']:.1f} deg from the z axis, >= {f['gap']:.1f} mm apart; ambiguity margin "
-            f"{res.check.get('ambiguity_margin_sigma')} sigma. End points on a 0.5 mm grid.")
+            f"{'-' if m is None else f'{m:.1f}'} sigma. End points on a 0.5 mm grid.")
 
 
 def layout_figures(design, constraints: Constraints | None = None) -> dict:
