@@ -1,7 +1,7 @@
 """How ``ctbot design study`` scales (issue 15): cases per second with 1 and 2 worker
 processes, and each worker's memory over a long study.
 
-    .venv/bin/python benchmarks/bench_study.py                 # 48 cases per run, 240 for memory (~6 min)
+    .venv/bin/python benchmarks/bench_study.py                 # 48 cases per run, 400 for memory (~6 min)
     .venv/bin/python benchmarks/bench_study.py --cases 24 --long 0   # quick: scaling only
 
 Scaling: the same cases (design ``ctbot-facecube``, fast chain, seed 7, chunks of 4) on a
@@ -14,9 +14,11 @@ aim of 1.7. The machine's load average is printed before and after: on a shared
 machine the 2-worker figure is only as good as the second core is free.
 
 Memory: a long study (``--long`` cases, 2 workers); every row records its worker's RSS
-after the case. Per worker: the median RSS of the first and the last tenth of its cases
-and the slope of a line fitted over all of them (MB per 100 cases). Flat is a slope
-within a few MB per 100 cases.
+after the case. Per worker: the median RSS of the first, middle and last tenth of its
+cases and the slope of a line fitted over the second half (MB per 100 cases): the
+first ~100 cases of a worker grow it by ~15 MB (imports, caches of the design's tables,
+the allocator's arenas), after that it should stay flat, within the allocator's
+fluctuation of ~10 MB.
 """
 
 from __future__ import annotations
@@ -69,22 +71,23 @@ def _outcome(rows):
 
 def memory_table(rows: list[dict]) -> None:
     by = {}
-    for i, r in enumerate(sorted(rows, key=lambda r: r["case"])):
-        by.setdefault(r["worker"], []).append((i, r["worker_rss_mb"]))
-    print("| worker | cases | RSS first tenth (MB, median) | RSS last tenth (MB, median) | slope (MB per 100 cases) | max (MB) |")
-    print("|---|---|---|---|---|---|")
+    for r in sorted(rows, key=lambda r: r["case"]):
+        by.setdefault(r["worker"], []).append(r["worker_rss_mb"])
+    print("| worker | cases | RSS first tenth (MB, median) | RSS middle tenth | RSS last tenth | slope over the "
+          "second half (MB per 100 cases) | max (MB) |")
+    print("|---|---|---|---|---|---|---|")
     for w, v in sorted(by.items()):
-        x = np.array([a for a, _ in v], float)
-        y = np.array([b for _, b in v], float)
-        k = max(1, len(y) // 10)
-        slope = float(np.polyfit(np.arange(len(y)), y, 1)[0] * 100) if len(y) > 2 else float("nan")
-        print(f"| {w} | {len(y)} | {np.median(y[:k]):.0f} | {np.median(y[-k:]):.0f} | {slope:+.1f} | {y.max():.0f} |")
+        y = np.array(v, float)
+        k, h = max(1, len(y) // 10), len(y) // 2
+        slope = float(np.polyfit(np.arange(len(y) - h), y[h:], 1)[0] * 100) if len(y) - h > 2 else float("nan")
+        print(f"| {w} | {len(y)} | {np.median(y[:k]):.0f} | {np.median(y[h - k // 2:h + k - k // 2]):.0f} | "
+              f"{np.median(y[-k:]):.0f} | {slope:+.1f} | {y.max():.0f} |")
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cases", type=int, default=48, help="cases per scaling run")
-    ap.add_argument("--long", type=int, default=240, help="cases of the memory run (0: none)")
+    ap.add_argument("--long", type=int, default=400, help="cases of the memory run (0: none)")
     ap.add_argument("--design", default="ctbot-facecube")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--chunk", type=int, default=4)

@@ -14,6 +14,7 @@ import base64
 import html
 import json
 import math
+import re
 from collections import Counter
 from pathlib import Path
 
@@ -88,9 +89,12 @@ def plot_settings(rows: list[dict], path: Path, title: str = "", series: str = "
         axes[0, j].grid(alpha=0.3)
         axes[1, j].grid(alpha=0.3)
     axes[0, 0].set_ylabel("registered ok (%)")
-    axes[1, 0].set_ylabel("TRE at 80 mm, ok cases (mm)")
-    axes[0, 0].legend(fontsize=7)
-    axes[1, 0].legend(fontsize=7)
+    axes[1, 0].set_ylabel("TRE at 80 mm, ok cases (mm, log)")
+    if any(ln.get_xydata().size for ln in axes[1, 0].get_lines()):
+        axes[1, 0].set_yscale("log")  # shared by the row; a rare gross error does not flatten the rest
+    for ax in axes[:, 0]:
+        if ax.get_legend_handles_labels()[0]:  # (no line: no case was accepted)
+            ax.legend(fontsize=7)
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
@@ -107,11 +111,11 @@ def _fmt(v, nd=3, pct=False):
 
 
 def reasons(rows: list[dict], k: int = 8) -> dict[str, list[tuple[str, int]]]:
-    """The most frequent reasons (first clause) cases were not accepted, per chain."""
+    """The most frequent reasons (first sentence, numbers as N) cases were not accepted, per chain."""
     out = {}
     for chain in sorted({r["chain"] for r in rows}):
-        c = Counter(f"{r['status']}: " + (r["reason"] or "").split(". ")[0].split("(")[0].strip()[:110]
-                    for r in rows if r["chain"] == chain and r["status"] != "ok")
+        c = Counter(f"{r['status']}: " + re.sub(r"\d+(\.\d+)?", "N", (r["reason"] or "").split(". ")[0].split("(")[0])
+                    .strip()[:110] for r in rows if r["chain"] == chain and r["status"] != "ok")
         out[chain] = c.most_common(k)
     return out
 
