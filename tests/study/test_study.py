@@ -176,6 +176,11 @@ def test_bad_input_is_refused_with_a_clear_message(tmp_path):
         run_study("ctbot-cube", 2, f, workers=1, progress=False)
     with pytest.raises(StudyError, match="cannot create the study directory"):
         run_study("ctbot-cube", 2, f / "sub", workers=1, progress=False)
+    (tmp_path / "home").mkdir()
+    (tmp_path / "home" / "notes.txt").write_text("mine")
+    with pytest.raises(StudyError, match="holds other files and no manifest.json"):
+        run_study("ctbot-cube", 2, tmp_path / "home", workers=1, progress=False)
+    assert sorted(p.name for p in (tmp_path / "home").iterdir()) == ["notes.txt"]
     with pytest.raises(StudyError, match="--cases must be a whole number >= 1"):
         run_study("ctbot-cube", 0, tmp_path / "b", workers=1, progress=False)
     with pytest.raises(StudyError, match="--scheduler must be an address"):

@@ -240,6 +240,10 @@ def _check_dir(out_dir: Path, manifest: dict) -> None:
     """Create the study directory or check the one there is the same study."""
     if out_dir.exists() and not out_dir.is_dir():
         raise StudyError(f"--out {out_dir}: exists and is not a directory")
+    mf = out_dir / MANIFEST
+    if out_dir.is_dir() and not mf.exists() and any(out_dir.iterdir()):
+        raise StudyError(f"--out {out_dir}: a directory that holds other files and no {MANIFEST}: not a study "
+                         "this command can resume; give a new or empty directory")
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / RESULTS).mkdir(exist_ok=True)
@@ -247,11 +251,7 @@ def _check_dir(out_dir: Path, manifest: dict) -> None:
         raise StudyError(f"--out {out_dir}: cannot create the study directory ({e.strerror or e})") from None
     if not os.access(out_dir, os.W_OK) or not os.access(out_dir / RESULTS, os.W_OK):
         raise StudyError(f"--out {out_dir}: not writable")
-    mf = out_dir / MANIFEST
     if not mf.exists():
-        if any((out_dir / RESULTS).glob("part-*.parquet")):
-            raise StudyError(f"--out {out_dir}: holds results but no {MANIFEST}: not a study this command can "
-                             "resume; give a new directory")
         tmp = out_dir / f".{MANIFEST}.tmp"
         tmp.write_text(json.dumps(manifest, indent=1) + "\n")
         os.replace(tmp, mf)
@@ -287,6 +287,14 @@ def _client(workers: int | None, scheduler: str | None):
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
                            dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR)
     return Client(cluster), cluster
+
+
+def _n_workers(client) -> int:
+    try:
+        info = client.scheduler_info(n_workers=-1)  # recent distributed lists only some workers by default
+    except TypeError:
+        info = client.scheduler_info()
+    return len(info.get("workers", {}))
 
 
 def _progress(total: int, initial: int, enabled: bool):
@@ -356,20 +364,31 @@ def run_study(design, n_cases: int, out_dir, *, workers: int | None = None, sche
     if chunks:
         client, cluster = _client(workers, scheduler)
         try:
-            n_workers = len(client.scheduler_info(n_workers=-1).get("workers", {})) if scheduler else (workers or 0)
+            n_workers = _n_workers(client) if scheduler else (workers or min(2, os.cpu_count() or 1))
             if scheduler and n_workers == 0:
-                client.wait_for_workers(1, timeout=30)
-                n_workers = len(client.scheduler_info(n_workers=-1)["workers"])
+                try:
+                    client.wait_for_workers(1, timeout=60)
+                except TimeoutError:
+                    raise StudyError(f"--scheduler {scheduler}: no worker joined in 60 s (start one: "
+                                     f"dask worker {scheduler})") from None
+                n_workers = _n_workers(client)
             from distributed import as_completed
 
             data = design.to_dict()
             futs = [client.submit(run_chunk, data, design.name, seed, c, chain, pure=False,
                                   key=f"study-{design_digest(design)}-{seed}-{chain}-{c[0]}") for c in chunks]
+            first = {f.key: c[0] for f, c in zip(futs, chunks)}
             bar = _progress(int(n_cases), skipped, progress)
             written = 0
             try:
                 for fut in as_completed(futs):
-                    rows = fut.result()
+                    try:
+                        rows = fut.result()
+                    except Exception as e:  # noqa: BLE001 - the cluster's failure (a case's own is a row)
+                        raise StudyError(
+                            f"the chunk from case {first[fut.key]} failed on the cluster ({type(e).__name__}: {e}); "
+                            "is ctbot installed on every worker (pip install 'ctbot[study]')? The chunks written "
+                            "are kept: run the same command again to resume") from e
                     _write_chunk(results, rows)
                     n = len({r["case"] for r in rows})
                     ran += n
