@@ -10,8 +10,10 @@ and warmed up (every worker imports ctbot and runs one case) before the clock st
 the figure is the study's own throughput, not the cluster's start-up; the study is then
 run through ``--scheduler`` (the cluster's address), as a real cluster would be. The
 baseline is 1 worker: the speed-up of 2 is printed beside the ideal 2.0 and the issue's
-aim of 1.7. The machine's load average is printed before and after: on a shared
-machine the 2-worker figure is only as good as the second core is free.
+aim of 1.7. The machine's load average is printed before and after, and the median CPU
+time per case beside its wall time: on a shared machine the 2-worker figure is only as
+good as the second core is free; the CPU time shows whether a case costs the same work
+in both runs (the loss is then waiting for a core, not the study's overhead).
 
 Memory: a long study (``--long`` cases, 2 workers); every row records its worker's RSS
 after the case. Per worker: the median RSS of the first, middle and last tenth of its
@@ -60,13 +62,14 @@ def timed_study(workers: int, cases: int, design: str, seed: int, chunk: int, ou
     rows = read_results(out)
     return dict(workers=workers, pids=sorted(pids.values()), cases=r.ran, seconds=secs, cases_per_s=r.ran / secs,
                 load_before=load0[0], load_after=load1[0], rows=rows,
-                ok=sum(x["status"] == "ok" for x in rows), case_ms=float(np.median([x["total_ms"] for x in rows])))
+                ok=sum(x["status"] == "ok" for x in rows), case_ms=float(np.median([x["total_ms"] for x in rows])),
+                cpu_ms=float(np.median([x["cpu_ms"] for x in rows])))
 
 
 def _outcome(rows):
     """What the cases gave, not when or where they ran (as text: NaN compares equal)."""
-    return str([{k: v for k, v in x.items() if k not in ("render_ms", "register_ms", "total_ms", "worker_rss_mb", "worker")}
-                for x in rows])
+    return str([{k: v for k, v in x.items()
+                 if k not in ("render_ms", "register_ms", "total_ms", "cpu_ms", "worker_rss_mb", "worker")} for x in rows])
 
 
 def memory_table(rows: list[dict]) -> None:
@@ -100,11 +103,11 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="bench-study-") as tmp:
         res = [timed_study(w, a.cases, a.design, a.seed, a.chunk, Path(tmp) / f"w{w}") for w in (1, 2)]
         print("| workers | cases | seconds | cases/s | speed-up (baseline 1 worker; ideal 2.0, aim >= 1.7) | "
-              "median time per case (ms) | ok | load average before / after |")
-        print("|---|---|---|---|---|---|---|---|")
+              "median time per case (ms) | median CPU time per case (ms) | ok | load average before / after |")
+        print("|---|---|---|---|---|---|---|---|---|")
         for r in res:
             print(f"| {r['workers']} | {r['cases']} | {r['seconds']:.1f} | {r['cases_per_s']:.2f} | "
-                  f"{r['cases_per_s'] / res[0]['cases_per_s']:.2f} | {r['case_ms']:.0f} | {r['ok']} | "
+                  f"{r['cases_per_s'] / res[0]['cases_per_s']:.2f} | {r['case_ms']:.0f} | {r['cpu_ms']:.0f} | {r['ok']} | "
                   f"{r['load_before']:.2f} / {r['load_after']:.2f} |")
         same = [_outcome(r["rows"]) for r in res]
         print(f"\nthe two runs gave the same rows: {same[0] == same[1]}")

@@ -23,7 +23,7 @@ from ctbot.study.run import StudyError, draw_setting, read_results, run_study  #
 
 BIN = Path(sys.executable).parent
 # what a case's outcome is (not when or where it ran)
-VOLATILE = ("render_ms", "register_ms", "total_ms", "worker_rss_mb", "worker")
+VOLATILE = ("render_ms", "register_ms", "total_ms", "cpu_ms", "worker_rss_mb", "worker")
 
 
 def _outcome(rows):

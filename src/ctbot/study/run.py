@@ -102,7 +102,7 @@ _COLUMNS = [  # name, pyarrow type name; the Parquet schema of one row
     ("err_mm", "float64"), ("err6_max_mm", "float64"), ("err_at_pred_mm", "float64"),
     ("predicted_tre_mm", "float64"), ("bound95_mm", "float64"), ("bound99_mm", "float64"),
     ("sigma_px", "float64"), ("render_ms", "float64"), ("register_ms", "float64"), ("total_ms", "float64"),
-    ("worker_rss_mb", "float64"), ("worker", "string"),
+    ("cpu_ms", "float64"), ("worker_rss_mb", "float64"), ("worker", "string"),
 ]
 
 
@@ -130,7 +130,7 @@ def _rss_mb() -> float:
         return float("nan")
 
 
-def _row(i: int, seed: int, s, out: dict, total_ms: float) -> dict:
+def _row(i: int, seed: int, s, out: dict, total_ms: float, cpu_ms: float) -> dict:
     return {
         "case": i, "chain": s.chain, "design": s.design, "seed": seed, "case_seed": s.seed,
         "pixel_mm": s.pixel_mm, "slab_mm": s.slab_mm, "tilt_deg": s.tilt_deg, "dose": s.dose,
@@ -140,7 +140,8 @@ def _row(i: int, seed: int, s, out: dict, total_ms: float) -> dict:
         "n_truth": int(out.get("n_truth") or 0), "n_candidates": int(out.get("n_candidates") or 0),
         **{k: _f(out.get(k)) for k in ("err_mm", "err6_max_mm", "err_at_pred_mm", "predicted_tre_mm", "bound95_mm",
                                        "bound99_mm", "sigma_px", "render_ms", "register_ms")},
-        "total_ms": total_ms, "worker_rss_mb": _rss_mb(), "worker": f"{os.uname().nodename}:{os.getpid()}",
+        "total_ms": total_ms, "cpu_ms": cpu_ms, "worker_rss_mb": _rss_mb(),
+        "worker": f"{os.uname().nodename}:{os.getpid()}",
     }
 
 
@@ -164,12 +165,12 @@ def run_chunk(design_data: dict, design_name: str, seed: int, indices: list[int]
     for i in indices:
         for c in chains:
             s = draw_setting(design_name, seed, i, c)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             try:
                 out = score(s, design=design)
             except Exception as e:  # noqa: BLE001 - a case that cannot be rendered is counted and said
                 out = {"status": "error", "reason": f"{type(e).__name__}: {e}"}
-            rows.append(_row(i, seed, s, out, (time.perf_counter() - t0) * 1e3))
+            rows.append(_row(i, seed, s, out, (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3))
     return rows
 
 
