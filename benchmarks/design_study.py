@@ -72,6 +72,7 @@ from ctbot.registration.refine import crb as refine_crb
 from ctbot.registration.refine import predicted_tre
 from ctbot.study import crb
 from ctbot.study.crb import crossings, cut_slack, evaluate, rod_angles, spot_geometry
+from ctbot.study.optimize import max_rod_tilt_deg  # largest rod tilt a 3 mm slab tilted 20 deg more still shows
 from ctbot.transforms import invert
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -97,18 +98,7 @@ MAX_SLICE_TILT = 20.0
 CHECK_ALL = False  # run the design check on every feasible start, not only until one passes
 
 
-def max_rod_tilt_deg() -> float:
-    """Largest rod tilt whose spot in a 3 mm slab tilted a further 20 deg keeps 30 % of its peak."""
-    lo, hi = 10.0, 40.0
-    if rod_peak_fraction(ROD_D, 3.0, hi + MAX_SLICE_TILT, 0.5) >= 0.3:
-        return hi
-    for _ in range(30):
-        mid = (lo + hi) / 2
-        lo, hi = (mid, hi) if rod_peak_fraction(ROD_D, 3.0, mid + MAX_SLICE_TILT, 0.5) >= 0.3 else (lo, mid)
-    return lo
-
-
-# --------------------------------------------------------------------------- slices and the bound
+# --------------------------------------------------------------------------- slices and the bound (ctbot.study.crb)
 
 Grid = functools.partial(crb.Grid, centre=CENTRE, target_mm=TARGET_MM)  # the block's centre, 80 mm targets
 _IU, _TRI_SIDES = crb.pair_tables(6)
