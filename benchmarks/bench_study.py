@@ -10,7 +10,8 @@ and warmed up (every worker imports ctbot and runs one case) before the clock st
 the figure is the study's own throughput, not the cluster's start-up; the study is then
 run through ``--scheduler`` (the cluster's address), as a real cluster would be. The
 baseline is 1 worker: the speed-up of 2 is printed beside the ideal 2.0 and the issue's
-aim of 1.7. The machine's load average is printed before and after, and the median CPU
+aim of 1.7, and beside a plain process pool running the same chunks (no Dask, no
+Parquet): the machine's own limit for two processes. The machine's load average is printed before and after, and the median CPU
 time per case beside its wall time: on a shared machine the 2-worker figure is only as
 good as the second core is free; the CPU time shows whether a case costs the same work
 in both runs (the loss is then waiting for a core, not the study's overhead).
@@ -72,6 +73,25 @@ def _outcome(rows):
                  if k not in ("render_ms", "register_ms", "total_ms", "cpu_ms", "worker_rss_mb", "worker")} for x in rows])
 
 
+def plain_pool(workers: int, cases: int, design: str, seed: int, chunk: int) -> dict:
+    """The machine's own limit: the same chunks on a plain process pool (no Dask, no Parquet)."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from ctbot.fiducial import load_design
+    from ctbot.study.run import run_chunk
+
+    data = load_design(design).to_dict()
+    chunks = [list(range(k, min(k + chunk, cases))) for k in range(0, cases, chunk)]
+    with ProcessPoolExecutor(workers) as ex:
+        list(ex.map(_warm, [design] * workers))
+        t0 = time.perf_counter()
+        rows = [r for rr in ex.map(run_chunk, [data] * len(chunks), [design] * len(chunks), [seed] * len(chunks),
+                                   chunks, ["fast"] * len(chunks)) for r in rr]
+        secs = time.perf_counter() - t0
+    return dict(workers=workers, cases=cases, seconds=secs, cases_per_s=cases / secs,
+                cpu_ms=float(np.median([x["cpu_ms"] for x in rows])))
+
+
 def memory_table(rows: list[dict]) -> None:
     by = {}
     for r in sorted(rows, key=lambda r: r["case"]):
@@ -109,6 +129,11 @@ def main(argv=None) -> int:
             print(f"| {r['workers']} | {r['cases']} | {r['seconds']:.1f} | {r['cases_per_s']:.2f} | "
                   f"{r['cases_per_s'] / res[0]['cases_per_s']:.2f} | {r['case_ms']:.0f} | {r['cpu_ms']:.0f} | {r['ok']} | "
                   f"{r['load_before']:.2f} / {r['load_after']:.2f} |")
+        pool = [plain_pool(w, a.cases, a.design, a.seed, a.chunk) for w in (1, 2)]
+        print(f"| baseline: plain process pool, no Dask, 1 / 2 processes | {a.cases} | {pool[0]['seconds']:.1f} / "
+              f"{pool[1]['seconds']:.1f} | {pool[0]['cases_per_s']:.2f} / {pool[1]['cases_per_s']:.2f} | "
+              f"{pool[1]['cases_per_s'] / pool[0]['cases_per_s']:.2f} | | {pool[0]['cpu_ms']:.0f} / {pool[1]['cpu_ms']:.0f} "
+              f"| | {os.getloadavg()[0]:.2f} |")
         same = [_outcome(r["rows"]) for r in res]
         print(f"\nthe two runs gave the same rows: {same[0] == same[1]}")
         if a.long:
