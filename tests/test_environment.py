@@ -22,7 +22,8 @@ def test_real_peer_installed(what):
 
 
 @pytest.mark.skipif(not os.environ.get("CI"), reason="only enforced in CI (CI=true)")
-@pytest.mark.parametrize("module", ["playwright.sync_api", "SimpleITK", "pyigtl", "hypothesis"])
+@pytest.mark.parametrize("module", ["playwright.sync_api", "SimpleITK", "pyigtl", "hypothesis",
+                                    "distributed", "pyarrow", "cma"])  # the last three: the design-study tests
 def test_test_oracles_installed(module):
     __import__(module)
 
