@@ -441,20 +441,27 @@ class Intake:
             self.store.append_event(case_id, "joint_registration", joint, actor="registration")
             self._emit("registration", case_id=case_id, joint=True, status=res.get("status"), applied=False)
             return
-        # the slice shown with the registration: the one with the most matched spots
+        # the slice shown with the registration: the current registration's, if the joint one used
+        # it (the window does not jump to another slice), else the one with the most matched spots
         counts: dict[str, int] = {}
         for m in res.get("matches") or []:
             counts[m["input"]] = counts.get(m["input"], 0) + 1
-        shown = where(max(counts, key=counts.get)) if counts else where(res["slices_used"][0])
-        cand = registration_summary(shown["sop_instance_uid"], series_uid, shown["frame"], res)
-        cand["joint"] = joint
-        cand["series_order"] = series_order(self.store.instance_path(shown["sop_instance_uid"]))
+        used = [where(n) for n in res.get("slices_used") or []]
+        shown = where(max(counts, key=counts.get)) if counts else used[0]
+        order = series_order(self.store.instance_path(shown["sop_instance_uid"]))
 
         def decide_and_store() -> str | None:
+            nonlocal cand
             case = self.store.case(case_id)
             if case["phase"] not in REG_PHASES or case["closed"]:
                 return None
             cur = case["data"].get("registration")
+            at = shown
+            if cur and {"sop_instance_uid": cur.get("sop_instance_uid"), "frame": cur.get("frame") or 0} in used:
+                at = {"sop_instance_uid": cur["sop_instance_uid"], "frame": cur.get("frame") or 0}
+            cand = registration_summary(at["sop_instance_uid"], series_uid, at["frame"], res)
+            cand["joint"] = joint
+            cand["series_order"] = order
             if not _better(cand, cur):
                 self.store.append_event(case_id, "joint_registration", {**joint, "applied": False},
                                         actor="registration")
@@ -468,16 +475,17 @@ class Intake:
                                               "registration"))
                 return "offered"
             data = {"registration": cand, "registration_alert": None, "registration_offer": None}
-            update = self.workflow.update_for(case, "registered", {"sop_instance_uid": shown["sop_instance_uid"],
-                                                                   "frame": shown["frame"], "joint": joint},
+            update = self.workflow.update_for(case, "registered", {"sop_instance_uid": at["sop_instance_uid"],
+                                                                   "frame": at["frame"], "joint": joint},
                                               actor="registration", data=data)
             self.store.update_case(case_id, **update)
             return f"the joint registration of its series ({joint['n_slices']} slices) replaced it"
 
+        cand: dict = {}
         outcome = retry_on_conflict(decide_and_store, f"joint registration of series {series_uid}")
         if outcome and outcome != "offered":
             self._on_pose_change(case_id, outcome)
-        self._emit("registration", case_id=case_id, sop_instance_uid=shown["sop_instance_uid"], joint=True,
+        self._emit("registration", case_id=case_id, sop_instance_uid=cand.get("sop_instance_uid"), joint=True,
                    status="ok", applied=bool(outcome and outcome != "offered"), offered=outcome == "offered")
 
     def _process_control(self, inst: dict, path) -> None:
