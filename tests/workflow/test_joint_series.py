@@ -110,3 +110,45 @@ def test_a_plan_made_before_the_joint_registration_is_kept_and_the_joint_one_off
     finally:
         nav.close()
         store.close()
+
+
+def test_the_server_registers_a_fiducial_set_as_patient_T_base(tmp_path, wf):
+    """`ctbot serve --fiducial SET.json`: each slice and the series give the base's pose; the
+    plan uses it (the set's union design: base_T_fid the identity)."""
+    from ctbot.cli.demo import SCAN, scene
+    from ctbot.fiducial.fiducial_set import fiducial_set_from_dict
+    from ctbot.imaging.dicom_write import write_series
+    from ctbot.imaging.simulate import simulate_series
+
+    m2 = np.eye(4)
+    m2[:3, 3] = [45.0, 0.0, 0.0]
+    fs = fiducial_set_from_dict({"name": "two", "fiducials": [
+        {"design": "ctbot-facecube", "base_T_fid": np.eye(4).tolist()},
+        {"design": "ctbot-cube", "base_T_fid": m2.tolist()}]})
+    sc = scene(3)
+    truth = np.array(sc["patient_T_fid"], float)  # the base where the demo puts its one cube
+    truth[:3, 3] -= truth[:3, :3] @ np.array([22.5, 0.0, 0.0])
+    vol = simulate_series(fs.union, truth, n_slices=3, spacing_mm=2.0, seed=3, supersample=2,
+                          patient_T_slice=sc["patient_T_slice"], **SCAN)
+    assert all(len(t.spots) >= 10 for _, t in vol)
+    files = write_series(vol, tmp_path / "set", sidecar=False)
+    store = CaseStore(tmp_path / "st")
+    nav = Navigator(store, fs).start()
+    try:
+        insts = [wf.receive(nav, f) for f in files]
+        assert nav.wait_idle(120)
+        cid = insts[0]["case_id"]
+        frames = [store.registration(i["sop_uid"])["frames"][0] for i in insts]
+        assert all(f["status"] == "ok" and f["pose_frame"] == "base" for f in frames), [f["reason"] for f in frames]
+        reg = store.case(cid)["data"]["registration"]
+        assert reg["joint"]["status"] == "ok" and reg["pose_frame"] == "base"
+        assert _tre80(fs.union, np.array(reg["patient_T_fid"]), truth) < 0.2
+        # the overlay of one slice: every member's rods predicted
+        assert len(frames[0]["matches"]) >= 10 and np.asarray(frames[0]["fid_T_slice"]).shape == (4, 4)
+        assert {m["rod"] for m in frames[0]["matches"]} <= set(fs.union.ids)
+        c = truth[:3, :3] @ fs.union.centre() + truth[:3, 3]
+        plan = nav.plan(cid, (c + [0.0, -60.0, 0.0]).tolist(), (c + [0.0, 20.0, 10.0]).tolist())
+        assert plan["status"] in ("ok", "unreachable") and "digest" in plan
+    finally:
+        nav.close()
+        store.close()

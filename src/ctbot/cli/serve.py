@@ -43,7 +43,7 @@ def add_parser(sub) -> None:
                    help="BRP robot (ctbot robot-sim or a real one), default 127.0.0.1:18944; 'none' for no robot")
     p.add_argument("--robot-wire-frame", choices=("RAS", "LPS"), default="RAS",
                    help="frame of the robot link's transforms (default RAS, as 3D Slicer; see docs/robot-protocol.md)")
-    p.add_argument("--fiducial", default=DEFAULT_DESIGN, help=f"fiducial design (built-in name or JSON; default {DEFAULT_DESIGN})")
+    p.add_argument("--fiducial", default=DEFAULT_DESIGN, help=f"fiducial design (built-in name or JSON) or fiducial set file (default {DEFAULT_DESIGN})")
     p.add_argument("--geometry", default=None, help="robot geometry JSON (default built-in ctbot-5dof)")
     p.add_argument("--series-quiet-s", type=float, default=None, metavar="S",
                    help="a registration series counts as complete, and is registered jointly, when no slice of it "
@@ -106,21 +106,17 @@ def run(args: argparse.Namespace) -> int:
 
     import uvicorn
 
-    from ctbot.errors import DesignError, InputError
-    from ctbot.fiducial import load_design
-    from ctbot.fiducial.fiducial_set import FiducialSet, load_fiducial
+    from ctbot.errors import InputError
+    from ctbot.fiducial.fiducial_set import load_fiducial
     from ctbot.net.tls import server_context
     from ctbot.robot import builtin_geometry, load_geometry
     from ctbot.web.app import create_app
     from ctbot.web.stack import NavigationStack
 
     log = logging.getLogger("ctbot.serve")
-    if isinstance(load_fiducial(args.fiducial), FiducialSet):
-        raise DesignError(f"{args.fiducial} is a fiducial set: ctbot serve registers one fiducial design for now; "
-                          "register a set with `ctbot register --joint IMAGE... --fiducial SET.json`")
     if args.series_quiet_s is not None and not (0 < args.series_quiet_s <= 600):
         raise InputError(f"--series-quiet-s must be in (0, 600] seconds, got {args.series_quiet_s}")
-    design = load_design(args.fiducial)
+    design = load_fiducial(args.fiducial)  # a design, or a fiducial set (the pose is then patient_T_base)
     geometry = load_geometry(args.geometry) if args.geometry else builtin_geometry()
     token, token_src = load_token(args.token_file)
     robot_connect = None

@@ -66,7 +66,7 @@ def _without_path(reason: str, path, sop_uid: str) -> str:
 def registration_summary(sop_uid: str, series_uid: str | None, frame: int, result: dict) -> dict:
     """The part of a registration result kept in the case (what planning needs)."""
     keys = ("status", "reason", "patient_T_fid", "pose_covariance", "rms_residual_mm", "rms_residual_px",
-            "n_rods", "rods_expected", "predicted_tre_mm")
+            "n_rods", "rods_expected", "predicted_tre_mm", "pose_frame")
     out = {k: result.get(k) for k in keys}
     if out.get("patient_T_fid") is not None:
         # the registration's JSON keeps full precision: a pose that is not rigid is an error, not rounding

@@ -72,6 +72,25 @@ def _psd(cov) -> np.ndarray:
     return (V * np.clip(w, 0.0, None)) @ V.T
 
 
+def _as_union_result(d: dict, view=None) -> dict:
+    """A fiducial set's result in the server's terms: the pose of its union design (the base
+    frame) under the key every consumer reads, ``patient_T_fid`` (``pose_frame`` says "base"),
+    and, for one slice, ``fid_T_slice`` (the overlay of every member's rods); rods are named
+    as the union design names them (``"2:a"``)."""
+    if "patient_T_base" in d:
+        d["patient_T_fid"] = d.pop("patient_T_base")
+        d["pose_frame"] = "base"
+        for m in d.get("matches") or []:  # rods named as the union design names them ("2:a")
+            if "fiducial" in m:
+                m["rod"] = f"{m['fiducial']}:{m['rod']}"
+        if view is not None and d["patient_T_fid"] is not None:
+            from ctbot.transforms import invert
+
+            d["fid_T_slice"] = (invert(np.asarray(d["patient_T_fid"], float))
+                                @ np.asarray(view.patient_T_slice, float)).tolist()
+    return d
+
+
 def _motion_of(plan: dict) -> dict | None:
     """The digest's extra content for a displacement plan: the clicks and the pose it starts from."""
     if plan.get("kind") != "displacement":
@@ -116,13 +135,19 @@ class Navigator:
                  robot_backoff_s: tuple[float, float] = (0.25, 5.0)):
         from ctbot.robot import builtin_geometry
 
+        from ctbot.fiducial.fiducial_set import FiducialSet
+
         self.store = store
         self.workflow = Workflow(store)
-        self.design = design
+        # a fiducial set is one rigid object in the base frame: its union design (base_T_fid the
+        # identity), so that the registration's pose is patient_T_base and everything downstream
+        # (planning, the move, the overlay) works as for one design
+        self.fiducial = design
+        self.design = design.union if isinstance(design, FiducialSet) else design
         self.geometry = builtin_geometry() if geometry is None else geometry
         self._listeners: list[Callable[[dict], None]] = []
         self._llock = threading.Lock()
-        self.intake = Intake(store, design, register=register or self._default_register,
+        self.intake = Intake(store, self.fiducial, register=register or self._default_register,
                              measure=measure_control or self._default_measure, emit=self._emit,
                              on_pose_change=self.invalidate,
                              register_series=register_series if register_series is not None
@@ -246,9 +271,19 @@ class Navigator:
 
     @staticmethod
     def _default_register(path, design) -> list[dict]:
+        from ctbot.fiducial.fiducial_set import FiducialSet
         from ctbot.registration.api import register_frames
 
-        return [r.to_dict() for r in register_frames(path, design)]
+        if not isinstance(design, FiducialSet):
+            return [r.to_dict() for r in register_frames(path, design)]
+        from ctbot.errors import CtbotError
+        from ctbot.registration.joint import register_joint, views_from_files
+
+        views, unreadable, timing = views_from_files([path], design)
+        if unreadable and not views:
+            raise CtbotError(unreadable[0]["reason"])
+        return [_as_union_result(register_joint([v], design, joint=False, timing_ms=timing).to_dict(), v)
+                for v in views]
 
     @staticmethod
     def _default_register_series(paths, design) -> dict:
@@ -258,7 +293,7 @@ class Navigator:
         if not views:
             return {"status": "failed", "reason": "no slice of the series could be read", "slices_used": [],
                     "slices_rejected": unreadable}
-        d = register_joint(views, design, timing_ms=timing).to_dict()
+        d = _as_union_result(register_joint(views, design, timing_ms=timing).to_dict())
         d["slices_rejected"] = d["slices_rejected"] + unreadable
         return d
 
