@@ -568,10 +568,16 @@ def _describe(res, design, hyp, rc, cand, sp, P, gate) -> None:
     res.unmatched_rc = rc[unmatched]
     Ad = adjoint(P)
     res.pose_cov_patient = Ad @ ref.cov @ Ad.T
-    c = design.centre()
-    pts = c + gate.tre_distance_mm * np.vstack([np.eye(3), -np.eye(3)])
-    res.predicted_tre_mm = float(np.max(predicted_tre(ref.cov, S, pts)))
-    res.predicted_tre99_mm = float(max(radial_quantile(C, 0.99) for C in point_covariance(ref.cov, S, pts)))
+    res.predicted_tre_mm, res.predicted_tre99_mm = error_bounds(ref.cov, S, design, gate.tre_distance_mm)
+
+
+def error_bounds(cov, x_T_fid, design: Design, distance_mm: float) -> tuple[float, float]:
+    """The gate's two numbers for a pose and its covariance (both in frame ``x``): the RMS
+    error predicted at the targets ``distance_mm`` from the design's centre along ±x, ±y,
+    ±z of its frame, and the 99 % radial quantile, each the worst of the six (mm)."""
+    pts = design.centre() + distance_mm * np.vstack([np.eye(3), -np.eye(3)])
+    return (float(np.max(predicted_tre(cov, x_T_fid, pts))),
+            float(max(radial_quantile(C, 0.99) for C in point_covariance(cov, x_T_fid, pts))))
 
 
 def _spot_sigma(value, where: str) -> tuple[float, float]:

@@ -70,13 +70,12 @@ from scipy.stats import chi2 as chi2_dist
 
 from ctbot.errors import InputError, RegistrationError
 from ctbot.fiducial.fiducial_set import FiducialSet, as_fiducial_set
-from ctbot.registration.api import (AMBIGUITY_DELTA_CHI2, MISSING_OK_HINT, MAX_SIGMA_PX, load_spots_json,
+from ctbot.registration.api import (AMBIGUITY_DELTA_CHI2, MISSING_OK_HINT, MAX_SIGMA_PX, error_bounds, load_spots_json,
                                     make_prior, merge_spot_sigma, prepare_spots, unseen_in_image, unseen_in_spots)
 from ctbot.registration.match import match_spots
-from ctbot.registration.refine import (_crossings_and_jacobian, adjoint, block_deleted_residuals, point_covariance,
-                                       predict_spots, predicted_tre, refine_joint)
+from ctbot.registration.refine import (_crossings_and_jacobian, adjoint, block_deleted_residuals, predict_spots,
+                                       refine_joint)
 from ctbot.registration.result import AMBIGUOUS, FAILED, OK, QualityGate, RegistrationResult, _mat, _r
-from ctbot.stats import radial_quantile
 from ctbot.transforms import invert
 
 __all__ = ["View", "JointResult", "register_joint", "views_from_files", "view_from_slice", "SLICE_ALPHA"]
@@ -564,7 +563,7 @@ def register_joint(views, fiducial=None, *, gate: QualityGate | None = None, gat
     # 3. a different pose explaining as much as well: ambiguous
     rivals = [f for f, u in zip(fits[1:], unseen[1:]) if (u > 0) == (unseen[0] > 0)
               and f.n == best.n and f.chi2 <= best.chi2 + ambiguity_delta_chi2
-              and not _same_pose(U, f.B, best.B, max(1.0, 3 * _tre(U, best.ref.cov, best.B)))]
+              and not _same_pose(U, f.B, best.B, max(1.0, 3 * error_bounds(best.ref.cov, best.B, U, 80.0)[0]))]
     if rivals:
         _describe(res, U, fs, pvs, best, gate)
         res.status = AMBIGUOUS
@@ -637,14 +636,6 @@ def register_joint(views, fiducial=None, *, gate: QualityGate | None = None, gat
     return finish(res)
 
 
-def _targets(U, tre_distance_mm: float) -> np.ndarray:
-    return U.centre() + tre_distance_mm * np.vstack([np.eye(3), -np.eye(3)])
-
-
-def _tre(U, cov, B, tre_distance_mm: float = 80.0) -> float:
-    return float(np.max(predicted_tre(cov, B, _targets(U, tre_distance_mm))))
-
-
 def _describe(res: JointResult, U, fs: FiducialSet, pvs, fit: _Fit, gate: QualityGate) -> None:
     ref = fit.ref
     res.patient_T_fid = fit.B
@@ -673,9 +664,7 @@ def _describe(res: JointResult, U, fs: FiducialSet, pvs, fit: _Fit, gate: Qualit
                           "rms_mm": float(np.sqrt(np.mean(np.sum(r**2, axis=1)))) if len(r) else float("nan")})
     res.unmatched_rc = np.vstack(unmatched_rc) if unmatched_rc else np.zeros((0, 2))
     res.rods_expected = expected
-    pts = _targets(U, gate.tre_distance_mm)
-    res.predicted_tre_mm = float(np.max(predicted_tre(ref.cov, fit.B, pts)))
-    res.predicted_tre99_mm = float(max(radial_quantile(C, 0.99) for C in point_covariance(ref.cov, fit.B, pts)))
+    res.predicted_tre_mm, res.predicted_tre99_mm = error_bounds(ref.cov, fit.B, U, gate.tre_distance_mm)
     notes = [pv.view.note for pv in pvs if pv.view.note]
     if notes:
         res.detection = {"note": notes[0]}
