@@ -7,6 +7,9 @@ fiducial in every slice); for each slice the time is taken just before its C-STO
 request is sent and again when the server's ``registration`` event for that SOP Instance
 reaches the client — what a radiologist waits for.
 
+The server is started 3 s before the first slice (its registration worker warms up at
+start). 
+
 - **paced**: one slice every ``--pace-ms`` (a scanner reconstructing as it goes): the
   pipeline's own latency;
 - **burst**: the whole series back to back (a series pushed from the console after the
@@ -104,7 +107,7 @@ def _run(info, paths, pace_s: float, listener: _Listener, timeout_s: float = 300
     end = time.perf_counter() + timeout_s
     while time.perf_counter() < end and not all(u in listener.seen for u in sent):
         time.sleep(0.05)
-    lat = np.array([listener.seen[u] - t for u, t in sent.items() if u in listener.seen])
+    lat = np.array([listener.seen[u] - t for u, t in sent.items() if u in listener.seen])  # in sending order
     done = max(listener.seen[u] for u in sent if u in listener.seen)
     return lat, rtt, len(sent) - len(lat), done - t_start
 
@@ -132,6 +135,7 @@ def main(argv=None) -> int:
         listener = _Listener(info["web"].replace("http://", "ws://") + "/ws", info["token"])
         listener.start()
         assert listener.ready.wait(30), "the WebSocket was not authenticated"
+        time.sleep(3.0)  # a scanner sends long after the server started: its warm-up is done
         for name, paths, pace in (("paced", paced, a.pace_ms / 1e3), ("burst", burst, 0.0)):
             if not paths:
                 continue
@@ -142,11 +146,12 @@ def main(argv=None) -> int:
         srv.stop()
         sim.stop()
     print(f"\n| mode | slices | C-STORE round trip p50 / p99, ms (baseline: stored, not yet registered) | "
-          f"C-STORE → pose on the WebSocket p50 / p99, ms | missing | stored + registered, slices/s |")
-    print("|---|---|---|---|---|---|")
+          f"C-STORE → pose on the WebSocket p50 / p99, ms | first slice (a new case), ms | missing | "
+          f"stored + registered, slices/s |")
+    print("|---|---|---|---|---|---|---|")
     for name, n, lat, rtt, lost, span in rows:
         print(f"| {name} | {n} | {_q(rtt, 50):.1f} / {_q(rtt, 99):.1f} | **{_q(lat, 50):.1f} / {_q(lat, 99):.1f}** | "
-              f"{lost} | {n / span:.1f} ({span:.2f} s) |")
+              f"{lat[0] * 1e3:.0f} | {lost} | {n / span:.1f} ({span:.2f} s) |")
     return 0
 
 

@@ -296,7 +296,31 @@ class Intake:
         else:
             self._queue.put(("joint", *key))  # counted in _pending since scheduling
 
+    def _warm_up(self) -> None:
+        """Pay the registration path's one-time costs (imports, the design's match tables, the
+        DICOM and detection code) before the first slice comes, not with it: the first slice
+        of a case took about 1 s more than the others (benchmarks/bench_edge.py)."""
+        t0 = time.perf_counter()
+        try:
+            import numpy as np
+
+            import ctbot.imaging.detect  # noqa: F401
+            import ctbot.imaging.dicom  # noqa: F401  (pydicom and its pixel decoders)
+            from ctbot.fiducial.fiducial_set import as_fiducial_set
+            from ctbot.registration.api import register_spots
+            from ctbot.registration.refine import predict_spots
+
+            for d in as_fiducial_set(self.design).designs:
+                S = np.eye(4)
+                S[:3, 3] = -(d.centre())  # the block's centre at the slice origin: every rod cut
+                xy, _, inside = predict_spots(d, S)
+                register_spots(xy[inside][:, ::-1] + 100.0, (1.0, 1.0), d, sigma_px=0.05)
+        except Exception:  # noqa: BLE001 - a warm-up that fails costs time later, nothing else
+            log.debug("registration warm-up failed", exc_info=True)
+        log.info("registration path warmed up in %.0f ms", (time.perf_counter() - t0) * 1e3)
+
     def _work(self) -> None:
+        self._warm_up()
         while True:
             sop = self._queue.get()
             if sop is None:
