@@ -86,13 +86,16 @@ def ours_file(path, design, **kw):
                "refine": r.timing_ms["refine"], "total": (t3 - t0) * 1e3}, s, sp
 
 
-def baseline_file(path, design, seed):
+def baseline_file(path, design, seed, method=None):
+    """The paper's method on one file (``method``: ``pb.ransac_register``, the plain one, or
+    ``pb.adaptive_ransac_register``); returns (patient_T_fid or None, ms, hypotheses/samples)."""
     from ctbot.imaging.dicom import read_slice
 
+    method = pb.ransac_register if method is None else method
     t0 = time.perf_counter()
     s = read_slice(path)
     rc = pb.detect_binary(s.pixels)
-    T, matches, nh = pb.ransac_register(s.rc_to_slice(rc), design, rng=np.random.default_rng(seed))
+    T, matches, nh = method(s.rc_to_slice(rc), design, rng=np.random.default_rng(seed))
     dt = (time.perf_counter() - t0) * 1e3
     P = None if T is None else s.patient_T_slice @ invert(T)
     return P, dt, nh
@@ -138,15 +141,25 @@ def section_a(design, n, root, n_base):
         S = invert(truth.patient_T_slice) @ truth.patient_T_fid
         C = crb(design, S, sig_xy)
         crbs.append(predicted_tre(C, S, targets_fid(design, truth.patient_T_fid, truth.patient_T_slice)))
-    for k, (p, truth) in enumerate(files[:n_base]):
-        P, dt, nh = baseline_file(p, design, k)
-        base_t.append(dt)
-        if P is not None:
-            base_err.append(target_errors(design, P, truth.patient_T_fid, truth.patient_T_slice)[0])
-        else:
-            base_err.append(np.inf)
+    seed_medians = []  # the plain baseline's time depends on its RANSAC draws: 3 seeds per slice
+    for rep in range(3):
+        ts = []
+        for k, (p, truth) in enumerate(files[:n_base]):
+            P, dt, nh = baseline_file(p, design, 100 * rep + k)
+            ts.append(dt)
+            if rep == 0:
+                base_t.append(dt)
+                base_err.append(target_errors(design, P, truth.patient_T_fid, truth.patient_T_slice)[0]
+                                if P is not None else np.inf)
+        seed_medians.append(float(np.median(ts)))
+    ad_t, ad_err = [], []  # the harder baseline: vectorised, adaptive RANSAC, on every slice
+    for k, (p, truth) in enumerate(files):
+        P, dt, nh = baseline_file(p, design, k, method=pb.adaptive_ransac_register)
+        ad_t.append(dt)
+        ad_err.append(target_errors(design, P, truth.patient_T_fid, truth.patient_T_slice)[0] if P is not None else np.inf)
     med = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
     bt = float(np.median(base_t))
+    at = float(np.median(ad_t))
     errs = np.array(errs)
     crbs = np.array(crbs)
     print("\n| method | read | detect | match | refine | total (median ms) | correct |")
@@ -154,7 +167,12 @@ def section_a(design, n, root, n_base):
     print(f"| ctbot | {fmt(med['read'])} | {fmt(med['detect'])} | {fmt(med['match'])} | {fmt(med['refine'])} | "
           f"**{fmt(med['total'])}** | {ok}/{n} |")
     base_ok = sum(e < 1.0 for e in base_err)
-    print(f"| paper (plain, RANSAC) | | | | | **{fmt(bt, 1)}** | {base_ok}/{len(base_err)} |")
+    print(f"| paper (plain, RANSAC) | | | | | **{fmt(bt, 1)}** (medians of 3 RANSAC seeds: "
+          f"{', '.join(fmt(x, 0) for x in seed_medians)}; p10-p90 over slices {np.percentile(base_t, 10):.0f}-"
+          f"{np.percentile(base_t, 90):.0f}) | {base_ok}/{len(base_err)} |")
+    print(f"| paper's method, vectorised + adaptive RANSAC | | | | | **{fmt(at, 1)}** (p90 {np.percentile(ad_t, 90):.1f}) | "
+          f"{sum(e < 1.0 for e in ad_err)}/{len(ad_err)} |")
+    print(f"\nspeed-up against the vectorised adaptive baseline: **{at / med['total']:.1f}x**")
     print(f"\nspeed-up end to end (median): **{bt / med['total']:.0f}x** (goal >= 100x); "
           f"ctbot p90 total {np.percentile([r['total'] for r in rows], 90):.2f} ms; "
           f"registration alone (match + refine) {med['match'] + med['refine']:.2f} ms")

@@ -177,3 +177,74 @@ def ransac_register(xy, design, *, tol_mm=1.0, rng=None, confidence=0.99, max_sa
     rods = sorted(matches)
     T = solveN(xy[[matches[r] for r in rods]], Y[rods], W[rods])
     return T, matches, n_hyp
+
+
+def adaptive_ransac_register(xy, design, *, tol_mm=1.0, rng=None, confidence=0.99, max_samples=2000):
+    """A second, harder baseline: the paper's method as a competent engineer would write it.
+
+    The same hypothesise-and-verify scheme (random 4-spot samples × every ordered
+    arrangement of 4 rods, validation by predicted spots, N-point refit), but
+
+    - **vectorised**: all P(m, 4) arrangements of a sample are solved in one batch
+      (ctbot's batched minimal solver, :func:`ctbot.registration.linear.solve_minimal_batch`:
+      the same linear model) and validated in one batch (every rod's predicted spot of
+      every candidate pose at once);
+    - **adaptive** (Fischler & Bolles; Hartley & Zisserman §4.7): the sample count
+      ``log(1 - p) / log(1 - w⁴)`` is re-estimated from the best inlier ratio found so
+      far, so a clean slice stops after a handful of samples;
+    - it stops at once when every rod is matched.
+
+    Returns (fid_T_slice or None, matches {rod: spot}, n_samples).
+    """
+    from ctbot.registration.linear import solve_minimal_batch
+    from ctbot.registration.refine import predict_spots
+
+    rng = np.random.default_rng(0) if rng is None else rng
+    n, m = len(xy), len(design.rods)
+    if n < 4:
+        return None, {}, 0
+    arr = np.array(list(itertools.permutations(range(m), 4)))  # (A, 4)
+    S, Y = design.starts, design.directions
+    best = (-1, np.inf, None)
+    need, k = math.comb(n, 4), 0
+    seen = set()
+    while k < min(need, max_samples):
+        quad = tuple(sorted(rng.choice(n, 4, replace=False)))
+        if quad in seen:
+            continue
+        seen.add(quad)
+        k += 1
+        pts = np.broadcast_to(xy[list(quad)], (len(arr), 4, 2))
+        T, ok = solve_minimal_batch(pts, S[arr], Y[arr])
+        T = T[ok]
+        if len(T):
+            pxy, _, inside = predict_spots(design, invert_batch(T))  # (K, m, 2)
+            D = np.linalg.norm(pxy[:, :, None, :] - xy[None, None, :, :], axis=3)  # (K, m, n)
+            dmin = np.where(inside, np.nanmin(np.where(np.isfinite(D), D, np.inf), axis=2), np.inf)
+            hit = dmin < tol_mm
+            count = hit.sum(axis=1)
+            err = np.where(hit, dmin**2, 0.0).sum(axis=1)
+            i = int(np.lexsort((err, -count))[0])
+            if count[i] > best[0] or (count[i] == best[0] and err[i] < best[1]):
+                best = (int(count[i]), float(err[i]), T[i])
+        if best[0] >= m:
+            break
+        w = max(best[0], 1) / n
+        need = min(math.comb(n, 4), math.ceil(math.log(1 - confidence) / math.log(max(1e-12, 1 - w**4))))
+    count, _, T = best
+    if T is None or count < 4:
+        return None, {}, k
+    _, _, matches = _validate((design.starts, Y, design.lengths), T, xy, tol_mm)
+    rods = sorted(matches)
+    T = solveN(xy[[matches[r] for r in rods]], Y[rods], design.moments[rods])
+    return T, matches, k
+
+
+def invert_batch(T):
+    """Inverses of rigid (K, 4, 4) transforms."""
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    out = np.zeros_like(T)
+    out[:, :3, :3] = R.transpose(0, 2, 1)
+    out[:, :3, 3] = -np.einsum("kji,kj->ki", R, t)
+    out[:, 3, 3] = 1.0
+    return out
