@@ -12,7 +12,9 @@ def test_headless_run_through(servers):
 
     lines = []
     res = run_through(servers, servers["files"], seed=3, n_slices=5, log=lines.append)
-    assert res["registration"]["n_rods"] == 6
+    # planned on the joint registration of the series: all 5 slices, all 6 rods in each
+    assert res["registration"]["joint_slices"] == 5 and res["registration"]["n_rods"] == 30
+    assert any(line.startswith("registration: joint, 5 of 5 slices") for line in lines)
     # the needle tip the server measured in the control scan agrees with the simulator's truth
     # (the saturated needle's tip is found up to ~1 px = 0.5 mm beyond its end: docs/server.md)
     assert res["tip_measurement_error_mm"] < 0.8

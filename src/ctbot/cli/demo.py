@@ -226,7 +226,20 @@ def run_through(info: dict, out_dir: Path, seed: int = 7, n_slices: int = 5, blo
     case_id = api.wait(lambda: api("GET", "/api/status")["active_case"], "a case")
     view = api.wait(lambda: (lambda v: v if v["case"]["phase"] == "planning" and v["n_registered"] == v["n_instances"]
                              else None)(api("GET", f"/api/cases/{case_id}")), "the registration")
+
+    def series_done():  # the series registered jointly (or tried: a joint_registration event)
+        v = api("GET", f"/api/cases/{case_id}")
+        if (v["case"]["data"].get("registration") or {}).get("joint"):
+            return v
+        return v if any(e["kind"] == "joint_registration" for e in api("GET", f"/api/cases/{case_id}/events")) else None
+
+    try:
+        view = api.wait(series_done, "the joint registration of the series", timeout=30.0)
+    except RuntimeError:
+        log("the series was not registered jointly in time: planning on its best slice")
     r = view["case"]["data"]["registration"]
+    if r.get("joint"):
+        log(f"registration: joint, {r['joint']['n_slices']} of {r['joint']['n_inputs']} slices of the series")
     E = np.asarray(r["patient_T_fid"]) @ np.linalg.inv(reg["patient_T_fid"])
     reg_err_target = float(np.linalg.norm(E[:3, :3] @ reg["target"] + E[:3, 3] - reg["target"]))
     log(f"registration: {r['n_rods']} rods, residual {r['rms_residual_px']:.3f} px, predicted error at 80 mm "
@@ -254,8 +267,9 @@ def run_through(info: dict, out_dir: Path, seed: int = 7, n_slices: int = 5, blo
     true_err = float(np.linalg.norm(tip_true - np.asarray(reg["target"])))
     if accept:
         api("POST", f"/api/cases/{case_id}/event/accept")
-    result = {"case_id": case_id, "gui": info["gui"], "registration": {k: r[k] for k in ("n_rods", "rms_residual_px",
-                                                                                         "predicted_tre_mm")},
+    result = {"case_id": case_id, "gui": info["gui"],
+              "registration": {**{k: r[k] for k in ("n_rods", "rms_residual_px", "predicted_tre_mm")},
+                               "joint_slices": (r.get("joint") or {}).get("n_slices")},
               "registration_error_at_target_mm": round(reg_err_target, 4), "plan_id": plan["plan_id"], "insertion_depth_mm": plan["insertion_depth_mm"],
               "predicted_error_rms_mm": plan["predicted_error"]["rms_mm"],
               "measured_tip_error_mm": ctl["tip_error_mm"], "measured_lateral_error_mm": ctl["lateral_error_mm"],
