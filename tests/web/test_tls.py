@@ -15,6 +15,7 @@ import ssl
 import subprocess
 import sys
 import threading
+import time
 import urllib.error
 import urllib.request
 
@@ -183,7 +184,11 @@ def test_plain_and_certificate_less_peers_are_refused_on_the_tls_port(tls_server
                        capture_output=True, text=True, timeout=60)
     assert r.returncode != 0, r.stderr
     assert not _stored(tls_server["store"], sop)
-    refusals = _tls_refusals(tls_server["store"])[n0:]  # each refusal is in the audit log, with its reason
+    # each refusal is in the audit log, with its reason (written by the association's own thread,
+    # which may finish after the peer has given up: wait for it, do not race it)
+    end = time.monotonic() + 15
+    while len(refusals := _tls_refusals(tls_server["store"])[n0:]) < 2 and time.monotonic() < end:
+        time.sleep(0.05)
     assert len(refusals) == 2 and all(x.startswith("TLS handshake failed") for x in refusals), refusals
 
 
