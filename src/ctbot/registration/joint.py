@@ -182,6 +182,7 @@ class JointResult(RegistrationResult):
     views: list[dict] = field(default_factory=list)
     is_set: bool = False
     joint: bool = True
+    unmatched: list = field(default_factory=list)  # (input name, (row, col)) of spots no rod explains
 
     @property
     def patient_T_base(self):
@@ -203,8 +204,6 @@ class JointResult(RegistrationResult):
         d["slices_rejected"] = [dict(x) for x in self.slices_rejected]
         d["views"] = [{"input": v["input"], "n_rods": v["n_rods"], "rms_mm": _r(v["rms_mm"])} for v in self.views]
         return d
-
-    unmatched: list = field(default_factory=list)  # (input name, (row, col)) of spots no rod explains
 
 
 @dataclass
@@ -242,7 +241,12 @@ class _Fit:
         return self.ref.patient_T_x
 
     def signature(self):
-        return tuple((tuple(r.tolist()), tuple(s.tolist())) for r, s in self.pairs)
+        return _signature(self.pairs)
+
+
+def _signature(pairs) -> tuple:
+    """An association as a hashable value (per slice: its rods and spots)."""
+    return tuple((tuple(r.tolist()), tuple(s.tolist())) for r, s in pairs)
 
 
 def _prepare(v: View) -> _Prepared:
@@ -302,7 +306,7 @@ def _fit_from_seed(U, pvs, B, cov, gate_sigma):
     fit, seen = None, None
     for _ in range(_MAX_ROUNDS):
         pairs = _associate(U, pvs, B, cov, gate_sigma)
-        sig = tuple((tuple(r.tolist()), tuple(s.tolist())) for r, s in pairs)
+        sig = _signature(pairs)
         if sig == seen:
             break
         if sum(len(r) for r, _ in pairs) < 4:
@@ -356,7 +360,7 @@ def _robust(U, pvs, fit, need: int, rejected: dict, dropped: list):
             # single-spot test's to leave out; a slice whose other spots disagree too is off itself
             labels = _slice_blocks(fit.pairs)
             start = 0
-            for b, k in enumerate(used):
+            for k in used:
                 m = len(fit.pairs[k][0])
                 if m > 1:
                     w = start + int(np.argmax(np.where(np.isfinite(t_spot[start:start + m]), t_spot[start:start + m], np.inf)))
@@ -490,12 +494,12 @@ def register_joint(views, fiducial=None, *, gate: QualityGate | None = None, gat
     # 1. seeds: every slice matched to every member on its own
     t1 = time.perf_counter()
     seeds, incomplete = [], []
+    keys = [repr(d.to_dict()["rods"]) for d in fs.designs]  # alike members (two cubes of one design)
     for pv in pvs:
         if len(pv.xy) < 4:
             continue
-        matched: dict = {}  # alike members (two cubes of one design) are matched once
-        for j, (d, F) in enumerate(fs.members):
-            key = repr(d.to_dict()["rods"])
+        matched: dict = {}  # ... are matched once per slice
+        for (d, F), key in zip(fs.members, keys):
             if key not in matched:
                 matched[key] = match_spots(d, pv.xy, pv.sig, min_rods=4, gate_sigma=gate_sigma)
             out = matched[key]
@@ -561,9 +565,10 @@ def register_joint(views, fiducial=None, *, gate: QualityGate | None = None, gat
     best = fits[0]
 
     # 3. a different pose explaining as much as well: ambiguous
+    distinct_mm = max(1.0, 3 * error_bounds(best.ref.cov, best.B, U, 80.0)[0])
     rivals = [f for f, u in zip(fits[1:], unseen[1:]) if (u > 0) == (unseen[0] > 0)
               and f.n == best.n and f.chi2 <= best.chi2 + ambiguity_delta_chi2
-              and not _same_pose(U, f.B, best.B, max(1.0, 3 * error_bounds(best.ref.cov, best.B, U, 80.0)[0]))]
+              and not _same_pose(U, f.B, best.B, distinct_mm)]
     if rivals:
         _describe(res, U, fs, pvs, best, gate)
         res.status = AMBIGUOUS
@@ -671,7 +676,7 @@ def _describe(res: JointResult, U, fs: FiducialSet, pvs, fit: _Fit, gate: Qualit
 
 
 def view_from_slice(slc, fiducial=None, *, threshold: float | None = None, percentile: float | None = None,
-                    name: str | None = None, read_ms: float = 0.0) -> tuple[View, float]:
+                    name: str | None = None) -> tuple[View, float]:
     """Detect a CTSlice's spots (for a set: with the union of its rods) and make its View.
 
     Parameters
@@ -684,8 +689,6 @@ def view_from_slice(slc, fiducial=None, *, threshold: float | None = None, perce
         As :func:`ctbot.imaging.detect.detect_spots`.
     name : str, optional
         The view's name (default the slice's ``source``).
-    read_ms : float
-        Unused; kept for callers that pass the read time.
 
     Returns
     -------
