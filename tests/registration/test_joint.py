@@ -245,5 +245,8 @@ def test_register_gives_one_result_per_scan_a_multiframe_one_jointly(tmp_path):
     frames = register_frames(path, d)
     assert len(frames) == 3 and all(not isinstance(f, JointResult) for f in frames)
     assert _tre80(d, r.patient_T_fid, truth) < min(_tre80(d, f.patient_T_fid, truth) for f in frames if f.ok)
+    with pytest.raises(InputError, match="spot_extent_mm: not an option of the joint registration"):
+        register(path, d, spot_extent_mm=np.zeros((6, 2)))  # named, not silently dropped
+    assert register(path, d, sigma_px=0.05).sigma_px == 0.05  # an explicit sigma reaches every frame
     one = register(vol[1][0], d)  # a CTSlice: one result, not a list
     assert one.status == "ok" and not isinstance(one, list)

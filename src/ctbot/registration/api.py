@@ -910,7 +910,7 @@ def _register_each(source, design, kwargs: dict, *, joint_frames: bool) -> list[
         kwargs.pop("threshold", None)
         kwargs.pop("percentile", None)
         return [register_spots(args["rc_img"], args["pixel_spacing"], design, patient_T_slice=args["patient_T_slice"],
-                               input_name=str(path), **{k: v for k, v in kwargs.items()})]
+                               input_name=str(path), **kwargs)]
     from ctbot.imaging.dicom import read_slices
 
     t0 = time.perf_counter()
@@ -926,14 +926,19 @@ def _register_each(source, design, kwargs: dict, *, joint_frames: bool) -> list[
 
         from ctbot.registration.joint import register_joint, view_from_slice
 
+        kw = dict(kwargs)
+        threshold, percentile, sigma = kw.pop("threshold", None), kw.pop("percentile", None), kw.pop("sigma_px", None)
+        other = sorted(set(kw) - (set(inspect.signature(register_joint).parameters) - {"views", "fiducial", "joint"}))
+        if other:  # named, not dropped: a caller must not believe an option was applied
+            raise InputError(f"{', '.join(other)}: not an option of the joint registration a multi-frame image gets "
+                             f"({path}, {len(slices)} frames); register_frames() registers each frame on its own")
         views, detect_ms = [], 0.0
         for k, s in enumerate(slices):
-            v, ms = view_from_slice(s, design, threshold=kwargs.get("threshold"), percentile=kwargs.get("percentile"),
-                                    name=f"{path}#{k}")
+            v, ms = view_from_slice(s, design, threshold=threshold, percentile=percentile, name=f"{path}#{k}")
+            if sigma is not None:  # an explicit value overrides the detector's estimate, as for one slice
+                v.sigma_px = sigma
             views.append(v)
             detect_ms += ms
-        accepted = set(inspect.signature(register_joint).parameters)
-        return [register_joint(views, design, timing_ms={"read": read_ms, "detect": detect_ms},
-                               **{k: v for k, v in kwargs.items() if k in accepted})]
+        return [register_joint(views, design, timing_ms={"read": read_ms, "detect": detect_ms}, **kw)]
     return [register_slice(s, design, timing_ms={"read": read_ms / len(slices)}, input_name=str(path), **kwargs)
             for s in slices]
