@@ -260,6 +260,7 @@ def main(argv=None) -> int:
     if a.touching:
         tc = settings("fast", a.touching, 800_000)
         touching_table(run(tc, a.workers, _run_touching))
+    wr = []
     if a.wrong:
         w = settings("fast", a.wrong // 2, 400_000) + (settings("real", a.wrong - a.wrong // 2, 500_000, backgrounds=bgs) if bgs else [])
         t0 = time.perf_counter()
@@ -281,7 +282,7 @@ def main(argv=None) -> int:
     if a.plot:
         plot(res, a.plot)
     if a.save:
-        a.save.write_text("".join(json.dumps(r) + "\n" for r in res))
+        a.save.write_text("".join(json.dumps(r) + "\n" for r in res + wr))
     return 0
 
 

@@ -68,6 +68,7 @@ log = logging.getLogger(__name__)
 
 DEFAULT_SIGMA_PX = 0.15
 SIGMA_FLOOR_PX = 0.02
+FOOTPRINT_SIGMA_FLOOR_PX = 0.01  # a footprint fit's centre (ctbot.imaging.footprint): its model error
 MAX_SIGMA_PX = 0.25  # spots less precise than this are not rod cuts (fragments of bone, streaks)
 NOISE_RESCALE_CHI2 = 4.0  # reduced chi² above which the detector's sigma is rescaled from the data
 NOISE_RESCALE_MAX = 20.0  # ... by at most this factor
@@ -234,6 +235,7 @@ def register_spots(
     max_sigma_px: float | None = None,
     input_name: str = "",
     timing_ms: dict | None = None,
+    respot: Callable | None = None,
 ) -> RegistrationResult:
     """Register from spot centres.
 
@@ -274,6 +276,11 @@ def register_spots(
         high-contrast spot: ~0.01-0.05 px; fragments of bone edges or streaks come at
         0.3-1 px). Spots given with their own sigma (ultrasound, MR, another detector)
         are all considered by default: what is precise depends on the modality.
+    respot : callable, optional
+        ``respot(slice_T_fid, rods, spot_indices) -> FootprintFit``: re-estimate the matched
+        spots once a pose is fitted (:func:`register_slice` fits each rod's predicted
+        footprint to the image, :mod:`ctbot.imaging.footprint`); the pose is refitted on the
+        new centres and sigmas, spots cut by the image edge or a rod's end are left out.
 
     Returns
     -------
@@ -416,6 +423,13 @@ def register_spots(
                       f"the fiducial's z axis, or an approximate pose) to choose.")
         res.patient_T_fid = None
         return finish(res)
+    if respot is not None and hyp.n_rods >= need:
+        hyp, rc, xy, sig_xy, more, res.sigma_px = _respot(design, hyp, respot, rc, cand, xy, sig_xy, sp,
+                                                         slice_thickness, need, res.sigma_px)
+        res.stats["respot"] = True
+        dropped = dropped + more
+        if not more:
+            _describe(res, design, hyp, rc, cand, sp, P, gate)
     if dropped:
         res.stats["dropped_spots"] = dropped
         _describe(res, design, hyp, rc, cand, sp, P, gate)
@@ -528,6 +542,75 @@ def _drop_misshapen(design, hyp, ext, xy, sig_xy, slice_thickness, sp, need: int
         return Hypothesis(assign, hyp.refinement), dropped
     ref = refine_pose(design, xy[spots[keep]], sig_xy[spots[keep]], rods[keep], S)
     return Hypothesis(assign, ref), dropped
+
+
+def cut_ends(design, S, rods, slice_thickness) -> np.ndarray:
+    """Mask of ``rods`` whose cylinder the slab does not cross whole at pose ``S`` (the
+    slab holds a rod's end: its spot is a partial, biased footprint).
+
+    Parameters
+    ----------
+    design : Design
+    S : (4, 4) slice_T_fid
+    rods : (K,) rod indices
+    slice_thickness : float or None (1 mm when unknown)
+
+    Returns
+    -------
+    ndarray of bool (K,)
+
+    Examples
+    --------
+    >>> from ctbot.fiducial import builtin_design
+    >>> d = builtin_design()                       # rods along z from 0 to 40 mm
+    >>> S = np.eye(4); S[:3, 3] = [-15.0, -15.0, -20.0]   # the slice at fid z = 20
+    >>> cut_ends(d, S, np.arange(6), 1.0).tolist()
+    [False, False, False, False, False, False]
+    >>> S[2, 3] = -0.3                             # at fid z = 0.3: every rod's end in the slab
+    >>> bool(cut_ends(d, S, np.arange(6), 1.0).all())
+    True
+    """
+    _, lam, _ = predict_spots(design, S)
+    d_s = design.directions[rods] @ S[:3, :3].T
+    cz = np.clip(np.abs(d_s[:, 2]), 1e-6, 1.0)
+    T = slice_thickness if slice_thickness is not None and np.isfinite(slice_thickness) and slice_thickness > 0 else 1.0
+    reach = T / 2 / cz + design.diameters[rods] / 2 * np.sqrt(1 - cz**2) / cz
+    length = np.array([design.rods[i].length for i in rods])
+    return ~((lam[rods] - reach >= 0) & (lam[rods] + reach <= length))
+
+
+def _respot(design, hyp, respot, rc, cand, xy, sig_xy, sp, slice_thickness, need, sigma_px):
+    """Re-estimate the matched spots with their predicted footprints (``respot``), leave
+    out the truncated ones, refit, and run the leave-one-out test on the new centres.
+    Returns (hypothesis, rc, xy, sig_xy, dropped, median sigma px)."""
+    from ctbot.registration.match import Hypothesis
+    from ctbot.registration.refine import refine_pose
+
+    S = hyp.refinement.slice_T_fid
+    rods, spots = hyp.rods, hyp.spots
+    fit = respot(S, rods, cand[spots])
+    rc, xy, sig_xy = rc.copy(), xy.copy(), sig_xy.copy()
+    spacing_xy = np.array([sp[1], sp[0]])
+    ok = fit.ok & ~fit.truncated
+    rc[cand[spots[ok]]] = fit.rc[ok]
+    xy[spots[ok]] = fit.rc[ok][:, ::-1] * spacing_xy
+    measured = ok & np.all(np.isfinite(fit.sigma_px), axis=1)  # else the detector's sigma stays
+    sig_xy[spots[measured]] = np.maximum(fit.sigma_px[measured], FOOTPRINT_SIGMA_FLOOR_PX) * spacing_xy
+    ends = cut_ends(design, S, rods, slice_thickness)
+    bad = fit.truncated | ends
+    dropped = [{"rod": design.rods[rods[i]].id,
+                "why": "its spot is cut by the image's edge" if fit.truncated[i] else
+                       "the slab holds the rod's end: its spot is partial"} for i in np.flatnonzero(bad)]
+    assign = hyp.assign.copy()
+    assign[rods[bad]] = -1
+    keep = ~bad
+    sig_med = float(np.median(np.max(sig_xy[spots[keep]] / spacing_xy, axis=1))) if keep.any() else sigma_px
+    if keep.sum() < max(need, 4):
+        return Hypothesis(assign, hyp.refinement), rc, xy, sig_xy, dropped, sig_med
+    ref = refine_pose(design, xy[spots[keep]], sig_xy[spots[keep]], rods[keep], S)
+    hyp = Hypothesis(assign, ref)
+    hyp, more = _drop_inconsistent(design, hyp, xy, sig_xy, need)
+    return hyp, rc, xy, sig_xy, dropped + more, sig_med
 
 
 def _uncertainty_advice(res, m_rods: int, sp, slice_thickness) -> str:
@@ -741,6 +824,13 @@ def register_slice(slc, design: Design | str | None = None, *, threshold: float 
     kwargs.setdefault("spot_extent_mm", np.column_stack([spots.length_mm, spots.width_mm]))
     kwargs.setdefault("check_unseen", False)  # checked on the image below
     kwargs.setdefault("max_sigma_px", MAX_SIGMA_PX)  # the CT detector's own sigma: fragments are imprecise
+    # CT in HU: each matched spot re-estimated with its rod's predicted footprint (a uniform
+    # metal cylinder). Not for MR (fluid-filled tubes, coil shading) nor with an explicit
+    # sigma (the caller's own centroid model, kept as given).
+    if sigma is None and slc.is_hu and kwargs.get("respot", True) is not None:
+        kwargs["respot"] = footprint_respot(slc, design, spots.rc_img, float(spots.threshold))
+    else:
+        kwargs.pop("respot", None)
     res = register_spots(spots.rc_img, slc.pixel_spacing, design, patient_T_slice=slc.patient_T_slice,
                          sigma_px=spots.sigma_px if sigma is None else sigma, timing_ms=timing, **kwargs)
     res.detection = {"threshold_hu": round(float(spots.threshold), 1), "note": spots.note}
@@ -749,6 +839,72 @@ def register_slice(slc, design: Design | str | None = None, *, threshold: float 
     if not res.ok and spots.note and res.n_rods < len(design.rods):
         res.reason = f"{res.reason} Note: {spots.note}."
     return res
+
+
+def footprint_respot(slc, design: Design, rc_img, threshold: float):
+    """The ``respot`` callback of :func:`register_spots` for an image: each matched spot's
+    predicted footprint fitted to the pixels (:func:`ctbot.imaging.footprint.fit_footprints`),
+    with every other rod the pose puts across the slab, and the plastic block's cut, modelled
+    where they reach the spot's window.
+
+    Parameters
+    ----------
+    slc : CTSlice
+        The image the spots ``rc_img`` (row, col px) were detected in, at ``threshold``.
+    design : Design
+    rc_img : (N, 2)
+    threshold : float
+
+    Returns
+    -------
+    callable
+        ``respot(slice_T_fid, rods, spot_indices) -> FootprintFit``.
+
+    Examples
+    --------
+    >>> from ctbot.fiducial import builtin_design
+    >>> from ctbot.imaging.detect import detect_spots
+    >>> from ctbot.imaging.simulate import simulate_slice
+    >>> d = builtin_design()
+    >>> ct, truth = simulate_slice(d, np.eye(4), seed=0, slice_z=20.0)
+    >>> sp = detect_spots(ct, d)
+    >>> S = np.linalg.inv(truth.patient_T_slice) @ truth.patient_T_fid
+    >>> near = [int(np.argmin(np.linalg.norm(sp.rc_img - t, axis=1))) for t in truth.spots_rc]  # rod k's spot
+    >>> fit = footprint_respot(ct, d, sp.rc_img, sp.threshold)(S, np.arange(6), np.array(near))
+    >>> bool(fit.ok.all()), bool(np.abs(fit.rc - truth.spots_rc).max() < 0.02)
+    (True, True)
+    """
+    from ctbot.imaging.footprint import CEILING as HU_CEILING, OUTSIDE_FOV, fit_footprints
+
+    def respot(S, rods, spot_idx):
+        xy, _, inside = predict_spots(design, S)
+        d_s = design.directions @ S[:3, :3].T
+        sr, sc = slc.pixel_spacing
+        others = np.setdiff1d(np.flatnonzero(inside & np.all(np.isfinite(xy), axis=1)), rods)
+        orc = xy[others][:, ::-1] / np.array([sr, sc])
+        return fit_footprints(slc.pixels, slc.pixel_spacing, np.asarray(rc_img)[spot_idx], d_s[rods],
+                              design.diameters[rods], slab, others_rc=orc, others_dir=d_s[others],
+                              others_diam=design.diameters[others], threshold=float(threshold),
+                              ceiling=HU_CEILING if slc.is_hu else np.inf,
+                              outside=OUTSIDE_FOV if slc.is_hu else -np.inf, nuisance=None if design.body_size is None else lambda *w: [_block_cut(S, *w)])
+
+    t = slc.slice_thickness
+    slab = float(t) if t is not None and np.isfinite(t) and t > 0 else 1.0
+    lo, size = design.body_box()
+    sub = np.array([-0.25, 0.25])
+    depth = (np.arange(5) + 0.5) / 5 - 0.5
+
+    def _block_cut(S, r0, c0, h, w):
+        """Share of each window pixel's slab inside the plastic block at pose S."""
+        sr, sc = slc.pixel_spacing
+        rr = (np.arange(r0, r0 + h)[:, None] + sub[None, :]).reshape(-1) * sr
+        cc = (np.arange(c0, c0 + w)[:, None] + sub[None, :]).reshape(-1) * sc
+        Y, X, Z = np.meshgrid(rr, cc, depth * slab, indexing="ij")
+        fid_T_slice = invert(S)
+        p = np.stack([X, Y, Z], axis=-1) @ fid_T_slice[:3, :3].T + fid_T_slice[:3, 3]
+        inside = np.all((p >= lo) & (p <= lo + size), axis=-1)
+        return inside.reshape(h, 2, w, 2, len(depth)).mean(axis=(1, 3, 4))
+    return respot
 
 
 def _expected_unmatched(design: Design, slice_T_fid, matched, slice_thickness):

@@ -399,6 +399,41 @@ def _robust(U, pvs, fit, need: int, rejected: dict, dropped: list):
     return fit
 
 
+def _respot(U, pvs, fit, need: int, rejected: dict, dropped: list):
+    """Each CT view's matched spots re-estimated with their rods' footprints at the joint
+    pose (as a single slice's are, :func:`ctbot.registration.api.footprint_respot`); spots
+    cut by the image's edge or holding a rod's end left out; refitted and tested again.
+    The views' ``xy``/``sig`` are updated in place (``pvs`` is this registration's own)."""
+    from ctbot.registration.api import FOOTPRINT_SIGMA_FLOOR_PX, cut_ends, footprint_respot
+
+    pairs, changed = [], False
+    for pv, (r, s) in zip(pvs, fit.pairs):
+        img = pv.view.image
+        if not len(r) or img is None or not getattr(img, "is_hu", False):
+            pairs.append((r, s))
+            continue
+        S = pv.Pinv @ fit.B
+        f = footprint_respot(img, U, pv.rc, pv.view.threshold)(S, r, pv.cand[s])
+        spacing_xy = np.array([pv.sp[1], pv.sp[0]])
+        ok = f.ok & ~f.truncated
+        pv.xy[s[ok]] = f.rc[ok][:, ::-1] * spacing_xy
+        meas = ok & np.all(np.isfinite(f.sigma_px), axis=1)
+        pv.sig[s[meas]] = np.maximum(f.sigma_px[meas], FOOTPRINT_SIGMA_FLOOR_PX) * spacing_xy
+        bad = f.truncated | cut_ends(U, S, r, pv.view.slice_thickness)
+        for i in np.flatnonzero(bad):
+            dropped.append({"input": pv.view.name, "rod": U.rods[int(r[i])].id,
+                            "why": "its spot is cut by the image's edge" if f.truncated[i] else
+                                   "the slab holds the rod's end: its spot is partial"})
+        pairs.append((r[~bad], s[~bad]))
+        changed = changed or bool(ok.any() or bad.any())
+    if not changed:
+        return fit
+    new = _refit(U, pvs, pairs, fit.B) if sum(len(r) for r, _ in pairs) >= 4 else None
+    if new is None or new.n < need:
+        return new
+    return _robust(U, pvs, new, need, rejected, dropped)
+
+
 def _locate(pairs, i: int) -> tuple[int, int]:
     for k, (r, _) in enumerate(pairs):
         if i < len(r):
@@ -584,6 +619,8 @@ def register_joint(views, fiducial=None, *, gate: QualityGate | None = None, gat
     rejected: dict[int, str] = {}
     dropped: list = []
     fit = _robust(U, pvs, best, need, rejected, dropped)
+    if fit is not None:
+        fit = _respot(U, pvs, fit, need, rejected, dropped)
     while fit is not None:
         bad = {}
         for k, (r, _) in enumerate(fit.pairs):

@@ -1,0 +1,480 @@
+"""Re-estimate rod spots once the pose is known: a fit of each rod's predicted footprint.
+
+The detector's centroid (:mod:`ctbot.imaging.detect`) knows nothing of the fiducial; it is
+exact for a point-symmetric spot on a flat background and biased otherwise: a spot on a
+bone edge or a block face (a background step or gradient under it), a spot merged with
+another rod's (the Z-frame's corners), a spot cut by the image edge or the
+reconstruction circle. Once a pose is fitted, each rod's footprint in the slice is
+known up to its position: the cylinder of diameter *d* along the rod's direction
+**u** (slice frame), averaged over the slab's thickness *T* (a box profile), integrated
+over each pixel and blurred by the scanner's point-spread function (a Gaussian whose
+width is fitted too). This module fits that footprint to the pixels:
+
+    I(p) = b0 + bx·x + by·y + Σ_j A_j · F_j(p − c_j; σ)
+
+over a window holding the spot, where the sum runs over the spot's rod and every other
+rod whose footprint reaches the window (the merged neighbour is modelled, not left to
+bias the centre). Pixels at the scanner's 12-bit ceiling are censored (left out), and
+the fit is iteratively reweighted (Huber) so that structure the model does not hold (a
+blob, a streak) does not pull the centre. Gauss–Newton on the centres and σ, with the
+amplitudes and the background plane solved linearly at each step.
+
+The centre's uncertainty is measured on the image, as the detector's is: the fit is
+linear in the data near its solution, so the shift any additive background causes is
+the fit's linear operator applied to it. The operator is applied to windows of the
+image's own background around the spot (12 positions, those free of bright objects and
+edges), and the trimmed RMS shift is the spot's sigma. Where fewer than 4 clean windows
+exist (a rod at the block's face, a crowded corner) no sigma is claimed: the noise
+propagated through the fit knows nothing of streaks and kernel texture, so the caller
+keeps the detector's own (more conservative) estimate.
+
+A spot whose footprint leaves the image or the reconstructed field is *truncated*: its
+centre is not measurable and :func:`fit_footprints` says so (the registration leaves it
+out).
+
+Examples
+--------
+A vertical 1 mm rod in a 1 mm slab on a background ramp (a bone edge's gradient),
+0.5 mm pixels; the detector's centroid is pulled up the ramp, the footprint fit is not:
+
+>>> import numpy as np
+>>> from ctbot.imaging.footprint import fit_footprints, render_footprint
+>>> yy, xx = np.mgrid[0:40, 0:40].astype(float)
+>>> rod = render_footprint((40, 40), (0.5, 0.5), np.array([[20.3, 19.6]]), np.array([[0.0, 0.0, 1.0]]),
+...                        np.array([1.0]), 1.0, psf_mm=0.35)
+>>> img = -20.0 + 40.0 * xx + 4000.0 * rod      # 80 HU/mm ramp along the columns
+>>> fit = fit_footprints(img, (0.5, 0.5), np.array([[20.0, 20.0]]), np.array([[0.0, 0.0, 1.0]]),
+...                      np.array([1.0]), 1.0)
+>>> np.round(fit.rc[0], 3).tolist(), bool(fit.ok[0])
+([20.3, 19.6], True)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+__all__ = ["FootprintFit", "fit_footprints", "render_footprint", "footprint_extent_mm"]
+
+CEILING = 3071.0  # a 12-bit scanner's highest stored value: pixels at it are censored
+OUTSIDE_FOV = -1500.0  # below any tissue or air: outside the reconstruction circle (padding)
+SUBSAMPLES = 3  # per pixel and axis: the footprint integrated over each pixel
+PSF0_MM = 0.4  # starting blur (Gaussian sigma, mm): fitted per window
+PSF_MIN_PX = 0.2  # the fitted blur is kept above this (px): the pixel's own integration is modelled apart
+HUBER_K = 2.0  # robust weights: residuals beyond K robust sigmas are down-weighted
+_ANGLES = np.radians(np.arange(0, 360, 30))
+# E[mean of the n-2 smallest of n chi-square(1) values], n = 4..12: the texture trim's rescale
+_TRIM = {4: 0.2646, 5: 0.3246, 6: 0.3712, 7: 0.413, 8: 0.4474, 9: 0.4775, 10: 0.5032, 11: 0.5272, 12: 0.5479}
+
+
+@dataclass
+class FootprintFit:
+    """Result of :func:`fit_footprints` for K spots.
+
+    Attributes
+    ----------
+    rc : ndarray (K, 2)
+        Re-estimated centres (row, col), px; the input centre where ``ok`` is False.
+    sigma_px : ndarray (K, 2)
+        Their standard deviations along [col, row], px, measured on the image's background
+        (NaN where not ``ok`` or where fewer than 4 clean background windows exist).
+    ok : ndarray of bool (K,)
+        The fit converged inside the window.
+    truncated : ndarray of bool (K,)
+        The footprint leaves the image or the reconstructed field: not measurable.
+    psf_mm : ndarray (K,)
+        The fitted blur (Gaussian sigma, mm) of each window.
+    """
+
+    rc: np.ndarray
+    sigma_px: np.ndarray
+    ok: np.ndarray
+    truncated: np.ndarray
+    psf_mm: np.ndarray
+
+
+def footprint_extent_mm(direction, diameter_mm: float, slab_mm: float) -> tuple[float, float]:
+    """Half-length (along the rod's in-plane direction) and half-width of a rod's cut, mm,
+    before blur: the ellipse of axes d and d/cos θ smeared by T tan θ.
+
+    Parameters
+    ----------
+    direction : (3,) unit vector of the rod in the slice frame (z: the slice normal)
+    diameter_mm, slab_mm : float
+
+    Returns
+    -------
+    (half_length, half_width) : float, float
+
+    Examples
+    --------
+    >>> footprint_extent_mm([0.0, 0.0, 1.0], 1.0, 2.0)
+    (0.5, 0.5)
+    >>> [round(v, 3) for v in footprint_extent_mm([0.0, np.sin(np.pi / 4), np.cos(np.pi / 4)], 1.0, 2.0)]
+    [1.707, 0.5]
+    """
+    u = np.asarray(direction, float)
+    cz = max(abs(float(u[2])), 1e-3)
+    tan = math.sqrt(max(1.0 - cz * cz, 0.0)) / cz
+    return 0.5 * diameter_mm / cz + 0.5 * slab_mm * tan, 0.5 * diameter_mm
+
+
+def _fraction(x, y, u, radius: float, slab: float) -> np.ndarray:
+    """Share of the slab's thickness over which in-plane point (x, y) (mm, relative to the
+    rod's crossing of the slab's middle plane) lies inside the rod's cylinder."""
+    ux, uy, uz = u
+    s = x * ux + y * uy
+    a = 1.0 - uz * uz
+    c = x * x + y * y - s * s - radius * radius
+    h = 0.5 * slab
+    if a < 1e-9:  # the rod along the normal: inside over the whole slab or not at all
+        return (c <= 0).astype(float)
+    b = -2.0 * uz * s
+    disc = b * b - 4.0 * a * c
+    root = np.sqrt(np.clip(disc, 0.0, None))
+    z1 = (-b - root) / (2.0 * a)
+    z2 = (-b + root) / (2.0 * a)
+    lo = np.maximum(z1, -h)
+    hi = np.minimum(z2, h)
+    return np.where(disc > 0, np.clip(hi - lo, 0.0, None), 0.0) / slab
+
+
+FINE = 4  # template cells per pixel and axis
+
+
+class _Template:
+    """One rod's footprint on a fine grid anchored at its crossing (so its shape does not
+    depend on where the crossing falls between pixels), blurred by the pixel's box and the
+    PSF, and sampled at pixel centres by cubic-spline interpolation: smooth in the centre,
+    which the Gauss–Newton steps need."""
+
+    def __init__(self, u, diameter: float, slab: float, sp, half_rc_px):
+        self.sp = np.asarray(sp, float)
+        pad = int(math.ceil(3.0 * 3.0 / self.sp.min())) + 2  # room for the widest blur fitted (3 mm)
+        self.n = (np.ceil(np.asarray(half_rc_px, float)).astype(int) + pad) * FINE
+        g = self.sp / FINE
+        sub = (np.arange(2) + 0.5) / 2 - 0.5  # 2 x 2 points per cell
+        ry = ((np.arange(-self.n[0], self.n[0] + 1)[:, None] + sub[None, :]) * g[0]).reshape(-1)
+        cx = ((np.arange(-self.n[1], self.n[1] + 1)[:, None] + sub[None, :]) * g[1]).reshape(-1)
+        f = _fraction(cx[None, :], ry[:, None], u, 0.5 * diameter, slab)
+        self.raw = f.reshape(2 * self.n[0] + 1, 2, 2 * self.n[1] + 1, 2).mean(axis=(1, 3))
+        box = np.r_[0.5, np.ones(FINE - 1), 0.5] / FINE  # the pixel's own area: a centred 1-px box
+        self.raw = ndimage.convolve1d(ndimage.convolve1d(self.raw, box, axis=0, mode="constant"), box, axis=1,
+                                      mode="constant")
+        self._psf = None
+
+    def _blurred(self, psf_mm: float):
+        if self._psf != psf_mm:
+            sig = psf_mm / (self.sp / FINE)
+            b = ndimage.gaussian_filter(self.raw, sig, mode="constant", truncate=3.5)
+            self._coef = ndimage.spline_filter(b, order=3, mode="constant")
+            self._psf = psf_mm
+        return self._coef
+
+    def sample(self, rr, cc, centre_rc, psf_mm: float) -> np.ndarray:
+        """Values at pixel centres (rr, cc) (arrays, px) of the footprint crossing at centre_rc."""
+        q = np.stack([(rr - centre_rc[0]) * FINE + self.n[0], (cc - centre_rc[1]) * FINE + self.n[1]])
+        return ndimage.map_coordinates(self._blurred(psf_mm), q.reshape(2, -1), order=3, mode="constant",
+                                       prefilter=False).reshape(np.shape(rr))
+
+
+def render_footprint(shape, pixel_spacing, rc, directions, diameters, slab_mm: float, psf_mm: float = PSF0_MM):
+    """The footprints of rods crossing the slab's middle plane at ``rc`` (row, col px), on
+    a whole image of ``shape`` (1 where a pixel is filled by rod over the whole slab).
+
+    Parameters
+    ----------
+    shape : (rows, cols)
+    pixel_spacing : (row mm, col mm)
+    rc : (J, 2) crossings, px
+    directions : (J, 3) unit rod directions in the slice frame (x along cols, y along rows,
+        z the normal)
+    diameters : (J,) mm
+    slab_mm : float
+    psf_mm : float
+        Gaussian blur sigma, mm.
+
+    Returns
+    -------
+    ndarray (rows, cols)
+
+    Examples
+    --------
+    >>> f = render_footprint((21, 21), (0.5, 0.5), np.array([[10.0, 10.0]]), np.array([[0.0, 0.0, 1.0]]),
+    ...                      np.array([2.0]), 1.0, psf_mm=0.0)
+    >>> abs(float(f.sum() * 0.25) - np.pi) < 0.05         # the area of a 2 mm disc, mm^2
+    True
+    """
+    sp = np.asarray(pixel_spacing, float)
+    rr, cc = np.mgrid[0:shape[0], 0:shape[1]].astype(float)
+    out = np.zeros(tuple(shape))
+    for c, u, d in zip(np.asarray(rc, float).reshape(-1, 2), np.asarray(directions, float).reshape(-1, 3),
+                       np.asarray(diameters, float).reshape(-1)):
+        hl, hw = footprint_extent_mm(u, d, slab_mm)
+        t = _Template(u, d, slab_mm, sp, (hl / sp.min() + 2, hl / sp.min() + 2))
+        out += t.sample(rr, cc, c, max(float(psf_mm), PSF_MIN_PX * sp.min()))
+    return out
+
+
+def _huber(r: np.ndarray) -> np.ndarray:
+    s = 1.4826 * np.median(np.abs(r - np.median(r)))
+    s = max(s, 1e-6)
+    a = np.abs(r) / (HUBER_K * s)
+    return np.where(a <= 1, 1.0, 1.0 / np.maximum(a, 1e-12))
+
+
+def _solve(J: np.ndarray, z: np.ndarray, wts: np.ndarray):
+    """Weighted least squares: coefficients, the operator M (coef = M z) and (JᵀWJ)⁻¹."""
+    scale = np.sqrt((J * J).sum(axis=0))
+    if not np.all(scale > 0):
+        return None, None, None
+    Js = J / scale
+    Jw = Js * wts[:, None]
+    N = Js.T @ Jw
+    if np.linalg.cond(N) > 1e12:
+        return None, None, None
+    Ninv = np.linalg.inv(N) / np.outer(scale, scale)
+    M = Ninv @ (J * wts[:, None]).T
+    return M @ z, M, Ninv
+
+
+def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float, *,
+                   others_rc=None, others_dir=None, others_diam=None, threshold: float | None = None,
+                   ceiling: float = CEILING, outside: float = OUTSIDE_FOV, nuisance=None,
+                   max_iter: int = 8) -> FootprintFit:
+    """Fit each spot's predicted footprint to the image (see the module's description).
+
+    Parameters
+    ----------
+    pix : ndarray (rows, cols)
+        The slice, HU for CT (any linear intensity; ``ceiling`` and ``threshold`` in its unit).
+    pixel_spacing : (row mm, col mm)
+    rc : (K, 2)
+        Starting centres (row, col) px: the detector's centroids.
+    directions : (K, 3)
+        Each spot's rod direction in the slice frame (x along columns, y along rows, z the
+        slice normal), from the fitted pose.
+    diameters : (K,)
+        Rod diameters, mm.
+    slab_mm : float
+        Slice thickness, mm.
+    others_rc, others_dir, others_diam : optional (J, 2), (J, 3), (J,)
+        The other rods the pose puts across the slab (predicted crossings): modelled where
+        their footprints reach a window.
+    threshold : float, optional
+        Above it a pixel is bright (a background window holding one is not used for sigma);
+        default: half-way from the image's median to the ceiling.
+    ceiling : float
+        The scanner's highest value; pixels at it are left out of the fit (``inf`` for
+        images that are not CT in HU).
+    outside : float
+        Pixels below it are outside the reconstructed field (``-inf`` when not CT in HU).
+    nuisance : callable, optional
+        ``nuisance(r0, c0, h, w) -> list of (h, w) arrays``: more background shapes for the
+        window of rows r0..r0+h-1, cols c0..c0+w-1, each fitted with its own amplitude
+        (the registration gives the plastic block's cut at the pose: its face's step).
+    max_iter : int
+
+    Returns
+    -------
+    FootprintFit
+
+    Raises
+    ------
+    ValueError
+        Shapes that do not agree.
+
+    Examples
+    --------
+    Two 6 mm rods 4.5 mm apart, their spots merged into one blob (0.8 mm pixels, 2 mm
+    slab, one of them at 45°): each centre comes back.
+
+    >>> import numpy as np
+    >>> u = np.array([[0.0, 0.0, 1.0], [0.0, np.sin(np.pi / 4), np.cos(np.pi / 4)]])
+    >>> true = np.array([[30.0, 30.0], [35.6, 30.2]])
+    >>> img = 40.0 + 3000.0 * render_footprint((64, 64), (0.8, 0.8), true, u, np.array([6.0, 6.0]), 2.0, 0.5)
+    >>> fit = fit_footprints(img, (0.8, 0.8), np.array([[31.5, 30.0], [34.0, 30.0]]), u, np.array([6.0, 6.0]), 2.0,
+    ...                      others_rc=np.zeros((0, 2)))
+    >>> np.round(fit.rc, 2).tolist()
+    [[30.0, 30.0], [35.6, 30.2]]
+    """
+    pix = np.asarray(pix)
+    H, W = pix.shape
+    if not (np.isfinite(slab_mm) and slab_mm > 0):
+        raise ValueError(f"slab_mm must be a positive number, got {slab_mm!r}")
+    sp = np.asarray(pixel_spacing, float)
+    rc = np.asarray(rc, float).reshape(-1, 2)
+    K = len(rc)
+    dirs = np.asarray(directions, float).reshape(K, 3)
+    diams = np.asarray(diameters, float).reshape(K)
+    orc = np.zeros((0, 2)) if others_rc is None else np.asarray(others_rc, float).reshape(-1, 2)
+    odir = np.zeros((0, 3)) if others_dir is None else np.asarray(others_dir, float).reshape(-1, 3)
+    odiam = np.zeros(0) if others_diam is None else np.asarray(others_diam, float).reshape(-1)
+    if not (len(orc) == len(odir) == len(odiam)):
+        raise ValueError("others_rc, others_dir and others_diam must have the same length")
+    if threshold is None:
+        threshold = 0.5 * (float(np.median(pix)) + ceiling)
+    out = FootprintFit(rc.copy(), np.full((K, 2), np.nan), np.zeros(K, bool), np.zeros(K, bool),
+                       np.full(K, np.nan))
+    all_rc = np.vstack([rc, orc])
+    all_dir = np.vstack([dirs, odir])
+    all_diam = np.concatenate([diams, odiam])
+    ext = np.array([footprint_extent_mm(u, d, slab_mm) for u, d in zip(all_dir, all_diam)])  # (half L, half W)
+    uxy = all_dir[:, :2] / np.maximum(np.linalg.norm(all_dir[:, :2], axis=1, keepdims=True), 1e-12)
+    # a footprint's half-extent along rows and columns (mm): the rotated rectangle's box
+    half_y = np.abs(uxy[:, 1]) * ext[:, 0] + np.abs(uxy[:, 0]) * ext[:, 1]
+    half_x = np.abs(uxy[:, 0]) * ext[:, 0] + np.abs(uxy[:, 1]) * ext[:, 1]
+    half_y = np.where(np.linalg.norm(all_dir[:, :2], axis=1) < 1e-9, ext[:, 1], half_y)
+    half_x = np.where(np.linalg.norm(all_dir[:, :2], axis=1) < 1e-9, ext[:, 1], half_x)
+    margin = 3.0 * PSF0_MM + 2.0 * sp.max()
+    for k in range(K):
+        hr = int(math.ceil((half_y[k] + margin) / sp[0]))
+        hc = int(math.ceil((half_x[k] + margin) / sp[1]))
+        r0, c0 = int(round(rc[k, 0])) - hr, int(round(rc[k, 1])) - hc
+        r1, c1 = r0 + 2 * hr + 1, c0 + 2 * hc + 1
+        # the footprint itself (blur included) must lie inside the image and the field
+        fr = (half_y[k] + 2 * PSF0_MM) / sp[0]
+        fc = (half_x[k] + 2 * PSF0_MM) / sp[1]
+        if rc[k, 0] - fr < 0 or rc[k, 0] + fr > H - 1 or rc[k, 1] - fc < 0 or rc[k, 1] + fc > W - 1:
+            out.truncated[k] = True
+            continue
+        r0c, c0c, r1c, c1c = max(r0, 0), max(c0, 0), min(r1, H), min(c1, W)
+        z = pix[r0c:r1c, c0c:c1c].astype(np.float64)
+        core = np.zeros_like(z, bool)  # pixels within the footprint: must all be in the field
+        cr = slice(max(int(rc[k, 0] - fr) - r0c, 0), int(rc[k, 0] + fr) - r0c + 1)
+        cc = slice(max(int(rc[k, 1] - fc) - c0c, 0), int(rc[k, 1] + fc) - c0c + 1)
+        core[cr, cc] = True
+        if (z[core] < outside).any():
+            out.truncated[k] = True
+            continue
+        hh, ww = z.shape
+        # the rods modelled in this window: this one, and any other reaching it
+        lo_y, hi_y = (r0c - all_rc[:, 0]) * sp[0], (r1c - 1 - all_rc[:, 0]) * sp[0]
+        lo_x, hi_x = (c0c - all_rc[:, 1]) * sp[1], (c1c - 1 - all_rc[:, 1]) * sp[1]
+        reach = 3.0 * PSF0_MM
+        near = (lo_y <= half_y + reach) & (hi_y >= -half_y - reach) & (lo_x <= half_x + reach) & (hi_x >= -half_x - reach)
+        near[k] = True
+        idx = np.concatenate([[k], np.flatnonzero(near & (np.arange(len(all_rc)) != k))])
+        cen = all_rc[idx].copy()
+        psf = PSF0_MM
+        use = (z < ceiling - 0.5) & (z > outside)
+        yy, xx = np.mgrid[0:hh, 0:ww]
+        yy = (yy - hh / 2) / max(hh, 1)
+        xx = (xx - ww / 2) / max(ww, 1)
+        wts = np.ones(use.sum())
+        zu = z[use]
+        amp = np.full(len(idx), max(float(z.max() - np.median(z)), 1.0))
+        base = [np.ones(use.sum()), yy[use], xx[use]]
+        nb = 3
+        if nuisance is not None:
+            for extra in nuisance(r0c, c0c, hh, ww):
+                e = np.asarray(extra, float)[use]
+                if np.ptp(e) > 1e-3:  # a shape that varies over the window (a constant is the offset)
+                    base.append(e)
+            nb = len(base)
+        tpl = [_Template(all_dir[i], all_diam[i], slab_mm, sp, (half_y[i] / sp[0] + 2, half_x[i] / sp[1] + 2))
+               for i in idx]
+        pr, pc = np.mgrid[r0c:r1c, c0c:c1c].astype(float)
+
+        def render(c, s):
+            return np.stack([t.sample(pr, pc, cj, s) for t, cj in zip(tpl, c)])
+
+        def cost(c, s, wv):
+            F = render(c, s)
+            A = np.column_stack(base + [F[j][use] for j in range(len(idx))])
+            co, _, _ = _solve(A, zu, wv)
+            if co is None:
+                return np.inf
+            r = zu - A @ co
+            return float((wv * r * r).sum())
+
+        converged = False
+        M = Ninv = None
+        h = 0.05  # px: finite-difference step of the centres
+        current = None
+        for it in range(max_iter):
+            F0 = render(cen, psf)
+            Fr = render(cen + [h, 0.0], psf)
+            Fc = render(cen + [0.0, h], psf)
+            dpsf = 0.05 * psf
+            Fs = render(cen, psf + dpsf)
+            # (the psf is fitted as one blur for the window's rods)
+            cols = list(base)
+            for j in range(len(idx)):
+                cols += [F0[j][use], ((Fr[j] - F0[j]) / h)[use], ((Fc[j] - F0[j]) / h)[use]]
+            cols.append((((Fs - F0) / dpsf) * amp[:, None, None]).sum(axis=0)[use])
+            J = np.column_stack(cols)
+            coef, M, Ninv = _solve(J, zu, wts)
+            if coef is None:
+                break
+            a = coef[nb:nb + 3 * len(idx):3]
+            if a[0] <= 0:
+                break
+            amp = np.where(a > 0, a, amp)
+            if current is None:
+                current = cost(cen, psf, wts)
+            step = np.column_stack([coef[nb + 1:nb + 3 * len(idx):3], coef[nb + 2:nb + 3 * len(idx):3]]) / amp[:, None]
+            step = np.clip(step, -0.5, 0.5)
+            dps = float(np.clip(coef[-1], -0.5 * psf, psf))
+            t = 1.0
+            for _ in range(5):  # a step that does not lower the cost is halved
+                new = cost(cen + t * step, max(psf + t * dps, PSF_MIN_PX * sp.min()), wts)
+                if new <= current:
+                    break
+                t *= 0.5
+            else:
+                t = 0.0
+            cen = cen + t * step
+            psf = max(psf + t * dps, PSF_MIN_PX * sp.min())
+            moved = t * float(np.abs(step).max())
+            wts_new = _huber(zu - J @ coef)
+            if moved < 2e-3 and it >= 1:
+                converged = True
+                break
+            wts = wts_new
+            current = cost(cen, psf, wts)
+        if not converged or M is None:
+            continue
+        if np.linalg.norm(cen[0] - rc[k]) > max(2.0, 0.5 * max(half_x[k] / sp[1], half_y[k] / sp[0])):
+            continue  # wandered off: not this spot
+        out.rc[k] = cen[0]
+        out.ok[k] = True
+        out.psf_mm[k] = psf
+        # sigma: the fit's operator on the image's own background around the window
+        rows_r, rows_c = M[nb + 1] / amp[0], M[nb + 2] / amp[0]  # coef rows of A·δ (row, col) for this spot
+        tex = _texture(pix, (r0c, c0c, hh, ww), use, rows_r, rows_c, threshold, outside)
+        out.sigma_px[k] = tex if tex is not None else np.nan  # not measurable here: the caller's own
+    return out
+
+
+def _texture(pix, box, use, rows_r, rows_c, threshold, outside):
+    """[col, row] sigma from the fit's operator applied to clean background windows around
+    the window ``box`` (r0, c0, h, w); None if fewer than 4 are clean."""
+    H, W = pix.shape
+    r0, c0, h, w = box
+    dist_r, dist_c = h + 1, w + 1
+    shifts = []
+    for a in _ANGLES:
+        rr = int(round(r0 + math.sin(a) * dist_r))
+        cc = int(round(c0 + math.cos(a) * dist_c))
+        if rr < 0 or cc < 0 or rr + h > H or cc + w > W:
+            continue
+        b = pix[rr:rr + h, cc:cc + w].astype(np.float64)
+        if b.max() >= threshold or b.min() < outside:
+            continue
+        dnoise = 1.4826 * np.median(np.abs(np.diff(b, axis=1))) / math.sqrt(2)
+        med = np.median(b)
+        if np.abs(b - med).max() > 8.0 * dnoise + 30.0:  # an edge, not texture
+            continue
+        n = (b - med)[use]
+        shifts.append((float(rows_c @ n), float(rows_r @ n)))
+    if len(shifts) < 4:
+        return None
+    s = np.asarray(shifts)
+    cnt = len(s)
+    sq = np.sort(s**2, axis=0)[: max(cnt - 2, 1)]
+    var = sq.mean(axis=0) / _TRIM.get(cnt, 1.0)
+    return np.sqrt(var)
