@@ -63,6 +63,7 @@ CEILING = 3071.0  # a 12-bit scanner's highest stored value: pixels at it are ce
 OUTSIDE_FOV = -1500.0  # below any tissue or air: outside the reconstruction circle (padding)
 SUBSAMPLES = 3  # per pixel and axis: the footprint integrated over each pixel
 PSF0_MM = 0.4  # starting blur (Gaussian sigma, mm): fitted per window
+PSF_MAX_MM = 1.5  # the widest blur fitted (Gaussian sigma, mm)
 PSF_MIN_PX = 0.2  # the fitted blur is kept above this (px): the pixel's own integration is modelled apart
 HUBER_K = 2.0  # robust weights: residuals beyond K robust sigmas are down-weighted
 _ANGLES = np.radians(np.arange(0, 360, 30))
@@ -153,16 +154,16 @@ class _Template:
 
     def __init__(self, u, diameter: float, slab: float, sp, half_rc_px):
         self.sp = np.asarray(sp, float)
-        pad = int(math.ceil(3.0 * 3.0 / self.sp.min())) + 2  # room for the widest blur fitted (3 mm)
+        pad = int(math.ceil(3.5 * PSF_MAX_MM / self.sp.min())) + 1  # room for the widest blur fitted
         self.n = (np.ceil(np.asarray(half_rc_px, float)).astype(int) + pad) * FINE
         g = self.sp / FINE
-        sub = (np.arange(2) + 0.5) / 2 - 0.5  # 2 x 2 points per cell
-        ry = ((np.arange(-self.n[0], self.n[0] + 1)[:, None] + sub[None, :]) * g[0]).reshape(-1)
-        cx = ((np.arange(-self.n[1], self.n[1] + 1)[:, None] + sub[None, :]) * g[1]).reshape(-1)
+        sub = np.array([-0.25, 0.25])  # 2 x 2 points per cell
+        ry = ((np.arange(-self.n[0], self.n[0] + 1)[:, None] + sub) * g[0]).reshape(-1)
+        cx = ((np.arange(-self.n[1], self.n[1] + 1)[:, None] + sub) * g[1]).reshape(-1)
         f = _fraction(cx[None, :], ry[:, None], u, 0.5 * diameter, slab)
-        self.raw = f.reshape(2 * self.n[0] + 1, 2, 2 * self.n[1] + 1, 2).mean(axis=(1, 3))
+        f = f.reshape(2 * self.n[0] + 1, 2, 2 * self.n[1] + 1, 2).mean(axis=(1, 3))
         box = np.r_[0.5, np.ones(FINE - 1), 0.5] / FINE  # the pixel's own area: a centred 1-px box
-        self.raw = ndimage.convolve1d(ndimage.convolve1d(self.raw, box, axis=0, mode="constant"), box, axis=1,
+        self.raw = ndimage.convolve1d(ndimage.convolve1d(f, box, axis=0, mode="constant"), box, axis=1,
                                       mode="constant")
         self._psf = None
 
@@ -226,19 +227,26 @@ def _huber(r: np.ndarray) -> np.ndarray:
     return np.where(a <= 1, 1.0, 1.0 / np.maximum(a, 1e-12))
 
 
-def _solve(J: np.ndarray, z: np.ndarray, wts: np.ndarray):
-    """Weighted least squares: coefficients, the operator M (coef = M z) and (JᵀWJ)⁻¹."""
+def _solve(J: np.ndarray, z: np.ndarray, wts: np.ndarray, operator: bool = False):
+    """Weighted least squares by Cholesky on the column-scaled normal equations: the
+    coefficients, and with ``operator`` the matrix M with coef = M z (None if singular)."""
     scale = np.sqrt((J * J).sum(axis=0))
     if not np.all(scale > 0):
-        return None, None, None
+        return None, None
     Js = J / scale
     Jw = Js * wts[:, None]
     N = Js.T @ Jw
-    if np.linalg.cond(N) > 1e12:
-        return None, None, None
-    Ninv = np.linalg.inv(N) / np.outer(scale, scale)
-    M = Ninv @ (J * wts[:, None]).T
-    return M @ z, M, Ninv
+    try:
+        L = np.linalg.cholesky(N)
+    except np.linalg.LinAlgError:
+        return None, None
+    if np.diag(L).min() < 1e-7 * np.diag(L).max():  # nearly singular: two shapes alike
+        return None, None
+    Linv = np.linalg.inv(L)
+    Ninv = Linv.T @ Linv
+    coef = Ninv @ (Jw.T @ z) / scale
+    M = (Ninv @ Jw.T) / scale[:, None] if operator else None
+    return coef, M
 
 
 def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float, *,
@@ -330,6 +338,8 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
     half_y = np.where(np.linalg.norm(all_dir[:, :2], axis=1) < 1e-9, ext[:, 1], half_y)
     half_x = np.where(np.linalg.norm(all_dir[:, :2], axis=1) < 1e-9, ext[:, 1], half_x)
     margin = 3.0 * PSF0_MM + 2.0 * sp.max()
+    cache: dict[int, _Template] = {}
+    psf_image = None
     for k in range(K):
         hr = int(math.ceil((half_y[k] + margin) / sp[0]))
         hc = int(math.ceil((half_x[k] + margin) / sp[1]))
@@ -359,83 +369,89 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
         near[k] = True
         idx = np.concatenate([[k], np.flatnonzero(near & (np.arange(len(all_rc)) != k))])
         cen = all_rc[idx].copy()
-        psf = PSF0_MM
         use = (z < ceiling - 0.5) & (z > outside)
         yy, xx = np.mgrid[0:hh, 0:ww]
         yy = (yy - hh / 2) / max(hh, 1)
         xx = (xx - ww / 2) / max(ww, 1)
-        wts = np.ones(use.sum())
         zu = z[use]
+        wts = np.ones(zu.size)
         amp = np.full(len(idx), max(float(z.max() - np.median(z)), 1.0))
-        base = [np.ones(use.sum()), yy[use], xx[use]]
-        nb = 3
+        base = [np.ones(zu.size), yy[use], xx[use]]
         if nuisance is not None:
             for extra in nuisance(r0c, c0c, hh, ww):
                 e = np.asarray(extra, float)[use]
                 if np.ptp(e) > 1e-3:  # a shape that varies over the window (a constant is the offset)
                     base.append(e)
-            nb = len(base)
-        tpl = [_Template(all_dir[i], all_diam[i], slab_mm, sp, (half_y[i] / sp[0] + 2, half_x[i] / sp[1] + 2))
-               for i in idx]
+        nb = len(base)
+        for i in idx:
+            if i not in cache:
+                cache[i] = _Template(all_dir[i], all_diam[i], slab_mm, sp, (half_y[i] / sp[0] + 2, half_x[i] / sp[1] + 2))
+        tpl = [cache[i] for i in idx]
         pr, pc = np.mgrid[r0c:r1c, c0c:c1c].astype(float)
+        fit_psf = True  # per window: held at one value for the image, the centres come out worse
 
-        def render(c, s):
-            return np.stack([t.sample(pr, pc, cj, s) for t, cj in zip(tpl, c)])
+        def render(c, s_):
+            return np.stack([t.sample(pr, pc, cj, s_) for t, cj in zip(tpl, c)])
 
-        def cost(c, s, wv):
-            F = render(c, s)
-            A = np.column_stack(base + [F[j][use] for j in range(len(idx))])
-            co, _, _ = _solve(A, zu, wv)
-            if co is None:
-                return np.inf
-            r = zu - A @ co
-            return float((wv * r * r).sum())
-
+        psf = PSF0_MM if psf_image is None else psf_image  # the previous window's: fewer steps
         converged = False
-        M = Ninv = None
+        M = None
         h = 0.05  # px: finite-difference step of the centres
-        current = None
+        prev_cost, prev = np.inf, None
+        step = np.zeros_like(cen)
+        dps = 0.0
         for it in range(max_iter):
             F0 = render(cen, psf)
+            cols = list(base) + [F0[j][use] for j in range(len(idx))]
+            A0 = np.column_stack(cols)
+            co0, _ = _solve(A0, zu, wts)
+            cost = np.inf if co0 is None else float((wts * (zu - A0 @ co0) ** 2).sum())
+            if cost > prev_cost * (1 + 1e-9) and prev is not None:  # the step overshot: halve it
+                step, dps = 0.5 * step, 0.5 * dps
+                cen, psf = prev[0] + step, max(prev[1] + dps, PSF_MIN_PX * sp.min())
+                if np.abs(step).max() < 1e-3:
+                    cen, psf = prev
+                    converged = True
+                    break
+                continue
+            prev_cost, prev = cost, (cen.copy(), psf)
             Fr = render(cen + [h, 0.0], psf)
             Fc = render(cen + [0.0, h], psf)
-            dpsf = 0.05 * psf
-            Fs = render(cen, psf + dpsf)
-            # (the psf is fitted as one blur for the window's rods)
             cols = list(base)
             for j in range(len(idx)):
                 cols += [F0[j][use], ((Fr[j] - F0[j]) / h)[use], ((Fc[j] - F0[j]) / h)[use]]
-            cols.append((((Fs - F0) / dpsf) * amp[:, None, None]).sum(axis=0)[use])
+            if fit_psf:
+                dpsf = 0.05 * psf
+                Fs = render(cen, psf + dpsf)
+                cols.append((((Fs - F0) / dpsf) * amp[:, None, None]).sum(axis=0)[use])
             J = np.column_stack(cols)
-            coef, M, Ninv = _solve(J, zu, wts)
+            coef, _ = _solve(J, zu, wts)
             if coef is None:
                 break
             a = coef[nb:nb + 3 * len(idx):3]
             if a[0] <= 0:
                 break
             amp = np.where(a > 0, a, amp)
-            if current is None:
-                current = cost(cen, psf, wts)
             step = np.column_stack([coef[nb + 1:nb + 3 * len(idx):3], coef[nb + 2:nb + 3 * len(idx):3]]) / amp[:, None]
             step = np.clip(step, -0.5, 0.5)
-            dps = float(np.clip(coef[-1], -0.5 * psf, psf))
-            t = 1.0
-            for _ in range(5):  # a step that does not lower the cost is halved
-                new = cost(cen + t * step, max(psf + t * dps, PSF_MIN_PX * sp.min()), wts)
-                if new <= current:
-                    break
-                t *= 0.5
-            else:
-                t = 0.0
-            cen = cen + t * step
-            psf = max(psf + t * dps, PSF_MIN_PX * sp.min())
-            moved = t * float(np.abs(step).max())
-            wts_new = _huber(zu - J @ coef)
-            if moved < 2e-3 and it >= 1:
+            dps = float(np.clip(coef[-1], -0.5 * psf, psf)) if fit_psf else 0.0
+            if np.abs(step).max() < 2e-3 and it >= 1:
                 converged = True
+                M = _solve(J, zu, wts, operator=True)[1]
                 break
-            wts = wts_new
-            current = cost(cen, psf, wts)
+            wts = _huber(zu - J @ coef)
+            prev_cost = float((wts * (zu - A0 @ co0) ** 2).sum())  # here, under the new weights
+            cen = cen + step
+            psf = float(np.clip(psf + dps, PSF_MIN_PX * sp.min(), PSF_MAX_MM))
+        if converged and M is None:  # ended on a halved step: the operator at the final centres
+            F0, Fr, Fc = render(cen, psf), render(cen + [h, 0.0], psf), render(cen + [0.0, h], psf)
+            cols = list(base)
+            for j in range(len(idx)):
+                cols += [F0[j][use], ((Fr[j] - F0[j]) / h)[use], ((Fc[j] - F0[j]) / h)[use]]
+            J = np.column_stack(cols)
+            coef, M = _solve(J, zu, wts, operator=True)
+            if coef is not None:
+                amp = np.where(coef[nb:nb + 3 * len(idx):3] > 0, coef[nb:nb + 3 * len(idx):3], amp)
         if not converged or M is None:
             continue
         if np.linalg.norm(cen[0] - rc[k]) > max(2.0, 0.5 * max(half_x[k] / sp[1], half_y[k] / sp[0])):
@@ -443,6 +459,7 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
         out.rc[k] = cen[0]
         out.ok[k] = True
         out.psf_mm[k] = psf
+        psf_image = psf
         # sigma: the fit's operator on the image's own background around the window
         rows_r, rows_c = M[nb + 1] / amp[0], M[nb + 2] / amp[0]  # coef rows of A·δ (row, col) for this spot
         tex = _texture(pix, (r0c, c0c, hh, ww), use, rows_r, rows_c, threshold, outside)
