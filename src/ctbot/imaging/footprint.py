@@ -252,7 +252,7 @@ def _solve(J: np.ndarray, z: np.ndarray, wts: np.ndarray, operator: bool = False
 def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float, *,
                    others_rc=None, others_dir=None, others_diam=None, threshold: float | None = None,
                    ceiling: float = CEILING, outside: float = OUTSIDE_FOV, nuisance=None,
-                   max_iter: int = 8) -> FootprintFit:
+                   metal_bands: bool = True, max_iter: int = 12) -> FootprintFit:
     """Fit each spot's predicted footprint to the image (see the module's description).
 
     Parameters
@@ -281,9 +281,14 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
     outside : float
         Pixels below it are outside the reconstructed field (``-inf`` when not CT in HU).
     nuisance : callable, optional
-        ``nuisance(r0, c0, h, w) -> list of (h, w) arrays``: more background shapes for the
-        window of rows r0..r0+h-1, cols c0..c0+w-1, each fitted with its own amplitude
+        ``nuisance(k, r0, c0, h, w) -> list of (h, w) arrays``: more background shapes for
+        spot k's window of rows r0..r0+h-1, cols c0..c0+w-1, each fitted with its own amplitude
         (the registration gives the plastic block's cut at the pose: its face's step).
+    metal_bands : bool
+        Model the dark band beam hardening draws between two metal objects: for each other
+        rod in the slice, a band from this spot towards it (Gaussian across, a quarter of
+        the thinner rod's diameter; starting over this rod's radius), amplitude fitted. The
+        band is one-sided, so left out it pushes the centre away from the neighbour.
     max_iter : int
 
     Returns
@@ -378,9 +383,28 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
         amp = np.full(len(idx), max(float(z.max() - np.median(z)), 1.0))
         base = [np.ones(zu.size), yy[use], xx[use]]
         if nuisance is not None:
-            for extra in nuisance(r0c, c0c, hh, ww):
+            for extra in nuisance(k, r0c, c0c, hh, ww):
                 e = np.asarray(extra, float)[use]
                 if np.ptp(e) > 1e-3:  # a shape that varies over the window (a constant is the offset)
+                    base.append(e)
+        if metal_bands:
+            pr0, pc0 = np.mgrid[r0c:r1c, c0c:c1c].astype(float)
+            for j in range(len(all_rc)):
+                if j == k:
+                    continue
+                v = (all_rc[j] - rc[k]) * sp  # mm, (row, col)
+                L = float(np.hypot(*v))
+                if L < 1e-6:
+                    continue
+                v = v / L
+                dy, dx = (pr0 - rc[k, 0]) * sp[0], (pc0 - rc[k, 1]) * sp[1]
+                along = dy * v[0] + dx * v[1]
+                perp = -dy * v[1] + dx * v[0]
+                wid = max(0.25 * min(all_diam[k], all_diam[j]), 0.5 * sp.min())
+                ramp = max(0.5 * all_diam[k], sp.min())
+                band = np.exp(-0.5 * (perp / wid) ** 2) * np.clip(along / ramp, 0.0, 1.0) * (along < L)
+                e = band[use]
+                if e.max() > 0.05:
                     base.append(e)
         nb = len(base)
         for i in idx:
@@ -454,7 +478,7 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
                 amp = np.where(coef[nb:nb + 3 * len(idx):3] > 0, coef[nb:nb + 3 * len(idx):3], amp)
         if not converged or M is None:
             continue
-        if np.linalg.norm(cen[0] - rc[k]) > max(2.0, 0.5 * max(half_x[k] / sp[1], half_y[k] / sp[0])):
+        if np.linalg.norm(cen[0] - rc[k]) > max(2.0, ext[k, 1] / sp.min() + 1.0):  # beyond the rod's radius + 1 px
             continue  # wandered off: not this spot
         out.rc[k] = cen[0]
         out.ok[k] = True

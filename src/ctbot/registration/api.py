@@ -886,7 +886,7 @@ def footprint_respot(slc, design: Design, rc_img, threshold: float):
                               design.diameters[rods], slab, others_rc=orc, others_dir=d_s[others],
                               others_diam=design.diameters[others], threshold=float(threshold),
                               ceiling=HU_CEILING if slc.is_hu else np.inf,
-                              outside=OUTSIDE_FOV if slc.is_hu else -np.inf, nuisance=None if design.body_size is None else lambda *w: [_block_cut(S, *w)])
+                              outside=OUTSIDE_FOV if slc.is_hu else -np.inf, nuisance=None if design.body_size is None else lambda k, *w: [_block_cut(S, *w)])
 
     t = slc.slice_thickness
     slab = float(t) if t is not None and np.isfinite(t) and t > 0 else 1.0
