@@ -11,7 +11,7 @@ import ctbot
 
 # lowest first; a package may import its own layer and any below it
 LAYERS = [
-    {"errors", "transforms", "stats"},
+    {"errors", "transforms", "stats", "schemas"},  # schemas: the JSON files users give ctbot (pydantic)
     {"fiducial"},
     {"imaging"},
     {"registration", "robot"},

@@ -151,11 +151,11 @@ def test_spots_json_roundtrip_and_register(tmp_path):
         ("not json", "not valid JSON"),
         ("[]", "must be a JSON object"),
         ('{"spots": []}', "missing key 'pixel_spacing'"),
-        ('{"pixel_spacing": [0.5], "spots": []}', "'pixel_spacing' must be 2 positive"),
-        ('{"pixel_spacing": [0.5, 0.5], "spots": {}}', "'spots' must be a list"),
-        ('{"pixel_spacing": [0.5, 0.5], "spots": [{"col": 1}]}', "spot 0 must be an object with 'col' and 'row'"),
-        ('{"pixel_spacing": [0.5, 0.5], "spots": [{"col": "a", "row": 2}]}', "must be numbers"),
-        ('{"pixel_spacing": [0.5, 0.5], "image_orientation": [1, 0, 0, 1, 0, 0], "spots": []}', "not two orthogonal"),
+        ('{"pixel_spacing": [0.5], "spots": []}', r"s.json: pixel_spacing: must be 2 positive numbers \[row mm, col mm\], got \[0.5\]"),
+        ('{"pixel_spacing": [0.5, 0.5], "spots": {}}', "s.json: spots: must be a list, got an object"),
+        ('{"pixel_spacing": [0.5, 0.5], "spots": [{"col": 1}]}', r"s.json: spots\[0\]: missing key 'row'"),
+        ('{"pixel_spacing": [0.5, 0.5], "spots": [{"col": "a", "row": 2}]}', r"s.json: spots\[0\]\.col: must be a number, got 'a'"),
+        ('{"pixel_spacing": [0.5, 0.5], "image_orientation": [1, 0, 0, 1, 0, 0], "spots": []}', "s.json: image_orientation: .*not two orthogonal"),
     ],
 )
 def test_spots_json_validation(tmp_path, content, message):

@@ -161,11 +161,11 @@ def test_joint_bad_input_is_named():
         register_joint([np.zeros((4, 2))], d)
     with pytest.raises(InputError, match="pixel_spacing"):
         register_joint([View("x", np.zeros((4, 2)), (0.5, -1), np.eye(4))], d)
-    with pytest.raises(DesignError, match="fiducial 2: design 'nope'"):
+    with pytest.raises(DesignError, match=r"fiducial set: fiducials\[1\]\.design: 'nope' is neither a file"):
         fiducial_set_from_dict({"fiducials": [{"design": "ctbot-cube"}, {"design": "nope"}]})
-    with pytest.raises(DesignError, match="non-empty list"):
+    with pytest.raises(DesignError, match=r"fiducial set: fiducials: must be a non-empty list"):
         fiducial_set_from_dict({"fiducials": []})
-    with pytest.raises(DesignError, match="fiducial 1: `base_T_fid`"):
+    with pytest.raises(DesignError, match=r"fiducials\[0\]\.base_T_fid: must be a rigid transform"):
         fiducial_set_from_dict({"fiducials": [{"design": "ctbot-cube", "base_T_fid": [[2, 0, 0, 0]] * 4}]})
     with pytest.raises(DesignError, match="same design at the same place"):
         fiducial_set_from_dict({"fiducials": [{"design": "ctbot-cube"}, {"design": "ctbot-cube"}]})
@@ -224,7 +224,7 @@ def test_cli_joint_one_line_for_the_series_and_set_per_input(tmp_path):
     (tmp_path / "bad_set.json").write_text(json.dumps({"fiducials": [{"design": "nope"}]}))
     out = subprocess.run([sys.executable, "-m", "ctbot", "register", "--joint", files[0], "--fiducial",
                           str(tmp_path / "bad_set.json")], capture_output=True, text=True, timeout=120)
-    assert out.returncode == 2 and "design 'nope'" in out.stderr
+    assert out.returncode == 2 and "fiducials[0].design: 'nope' is neither a file" in out.stderr and out.stderr.count("\n") == 1
 
 
 def test_register_gives_one_result_per_scan_a_multiframe_one_jointly(tmp_path):

@@ -237,7 +237,7 @@ def test_spots_json_sigma_per_spot(tmp_path):
     for bad in (-1, 0, [1, 2, 3], "x", True, [1, float("nan")]):
         data["spots"][1]["sigma_px"] = bad
         p.write_text(json.dumps(data))
-        with pytest.raises(InputError, match="spot 1: 'sigma_px' must be a positive number"):
+        with pytest.raises(InputError, match=r"spots\[1\]\.sigma_px: must be a positive number of pixels or \[col, row\]"):
             load_spots_json(p)
     with pytest.raises(InputError, match=r"\(3, 2\) \[col, row\]"):
         register_spots(np.zeros((3, 2)), (0.1, 0.1), FCAL, sigma_px=np.ones((3, 3)))

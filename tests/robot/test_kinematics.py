@@ -185,7 +185,7 @@ def test_geometry_file_roundtrip_and_validation(tmp_path):
         geometry_from_dict(bad)
     bad = json.loads(json.dumps(data))
     bad["extension_mm"] = [60, 20]
-    with pytest.raises(InputError, match=r"'extension_mm' must be \[min, max\] with min < max, got \[60.0, 20.0\]"):
+    with pytest.raises(InputError, match=r"geometry: extension_mm: must be \[min, max\] with min < max, got \[60.0, 20.0\]"):
         geometry_from_dict(bad)
     bad = json.loads(json.dumps(data))
     del bad["stages"][1]["distal_mm"]

@@ -27,7 +27,6 @@ True
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass, field
 from functools import cached_property
 from importlib import resources
@@ -37,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from ctbot.errors import DesignError
+from ctbot.schemas import DesignFile, parse
 from ctbot.transforms import as_rigid, invert, read_json
 
 __all__ = [
@@ -47,11 +47,9 @@ __all__ = [
     "builtin_design",
     "builtin_names",
     "design_from_dict",
+    "design_from_model",
     "plucker",
 ]
-
-_MIN_ROD_LENGTH_MM = 1.0
-_DUPLICATE_TOL_MM = 1e-3
 
 
 def plucker(start, end) -> tuple[np.ndarray, np.ndarray]:
@@ -139,7 +137,7 @@ class Design:
     name : str
         The design's name.
     rods : tuple of Rod
-        M >= 4 rods (checked by :func:`design_from_dict`).
+        M >= 4 rods (checked by :class:`~ctbot.schemas.DesignFile`).
     base_T_fid : ndarray, shape (4, 4)
         Mounting on the robot base (mm); identity by default.
     body_size : ndarray, shape (3,), optional
@@ -259,20 +257,37 @@ class Design:
         return xy, inside, lam
 
 
-def _vec3(value: Any, where: str) -> np.ndarray:
-    try:
-        v = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise DesignError(f"{where} must be 3 numbers [x, y, z] in mm, got {value!r}") from None
-    if v.shape != (3,):
-        raise DesignError(f"{where} must be 3 numbers [x, y, z] in mm, got {value!r}")
-    if not np.all(np.isfinite(v)):
-        raise DesignError(f"{where} contains NaN or infinite values: {value!r}")
-    return v
+def design_from_model(model: DesignFile, source: str = "design") -> Design:
+    """Build a :class:`Design` from a validated :class:`~ctbot.schemas.DesignFile`.
+
+    Parameters
+    ----------
+    model : DesignFile
+        The validated file.
+    source : str
+        Where it came from: its stem names a design that has no ``name``.
+
+    Returns
+    -------
+    Design
+
+    Examples
+    --------
+    >>> from ctbot.schemas import DesignFile
+    >>> rods = [{"start": [i, 0, 0], "end": [0, i, 40]} for i in range(1, 5)]
+    >>> d = design_from_model(DesignFile.model_validate({"rods": rods}), "four.json")
+    >>> d.name, d.ids, d.diameters.tolist()
+    ('four', ['0', '1', '2', '3'], [1.0, 1.0, 1.0, 1.0])
+    """
+    name = model.name if model.name is not None else (Path(source).stem if source != "design" else "design")
+    rods = tuple(Rod(rid, np.array(r.start), np.array(r.end), r.diameter) for rid, r in zip(model.ids, model.rods))
+    body = model.body
+    return Design(name, rods, np.array(model.base_T_fid),
+                  None if body is None else np.array(body.size), None if body is None else np.array(body.origin))
 
 
 def design_from_dict(data: Any, source: str = "design") -> Design:
-    """Validate a design JSON object and build a :class:`Design`.
+    """Validate a design JSON object (:class:`~ctbot.schemas.DesignFile`) and build a :class:`Design`.
 
     Parameters
     ----------
@@ -289,8 +304,9 @@ def design_from_dict(data: Any, source: str = "design") -> Design:
     Raises
     ------
     DesignError
-        Naming the problem: missing keys, fewer than 4 rods, zero-length, duplicate
-        or non-finite rods, duplicate ids, bad ``base_T_fid``.
+        Naming the file, the field (``rods[3].start``) and the problem: missing keys,
+        fewer than 4 rods, zero-length, duplicate or non-finite rods, duplicate ids, bad
+        ``base_T_fid``.
 
     Examples
     --------
@@ -300,71 +316,13 @@ def design_from_dict(data: Any, source: str = "design") -> Design:
     >>> design_from_dict({"rods": rods[:3]}, "my.json")
     Traceback (most recent call last):
     ...
-    ctbot.errors.DesignError: my.json: a design needs at least 4 rods, got 3
+    ctbot.errors.DesignError: my.json: rods: a design needs at least 4 rods, got 3
+    >>> design_from_dict({"rods": rods[:3] + [dict(rods[3], end=[1, "x", 2])]}, "my.json")
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.DesignError: my.json: rods[3].end: must be 3 numbers [x, y, z] in mm, got [1, 'x', 2]
     """
-    if not isinstance(data, dict):
-        raise DesignError(f"{source}: a design must be a JSON object, got {type(data).__name__}")
-    if "rods" not in data:
-        raise DesignError(f"{source}: missing key 'rods'")
-    rods_in = data["rods"]
-    if not isinstance(rods_in, list):
-        raise DesignError(f"{source}: 'rods' must be a list, got {type(rods_in).__name__}")
-    if len(rods_in) < 4:
-        raise DesignError(f"{source}: a design needs at least 4 rods, got {len(rods_in)}")
-    name = data.get("name", Path(source).stem if source != "design" else "design")
-    if not isinstance(name, str) or not name:
-        raise DesignError(f"{source}: 'name' must be a non-empty string, got {name!r}")
-    rods: list[Rod] = []
-    for i, r in enumerate(rods_in):
-        where = f"{source}: rod {i}"
-        if not isinstance(r, dict):
-            raise DesignError(f"{where} must be an object with 'start' and 'end'")
-        for key in ("start", "end"):
-            if key not in r:
-                raise DesignError(f"{where}: missing key '{key}'")
-        rid = r.get("id", str(i))
-        if not isinstance(rid, (str, int)) or isinstance(rid, bool):
-            raise DesignError(f"{where}: 'id' must be a string, got {rid!r}")
-        rid = str(rid)
-        where = f"{source}: rod '{rid}'"
-        start = _vec3(r["start"], f"{where} 'start'")
-        end = _vec3(r["end"], f"{where} 'end'")
-        diameter = r.get("diameter", 1.0)
-        if isinstance(diameter, bool) or not isinstance(diameter, (int, float)) or not math.isfinite(diameter) or diameter <= 0:
-            raise DesignError(f"{where}: 'diameter' must be a positive number of mm, got {diameter!r}")
-        length = float(np.linalg.norm(end - start))
-        if length < _MIN_ROD_LENGTH_MM:
-            raise DesignError(
-                f"{where} has length {length:.3g} mm: start and end must be at least "
-                f"{_MIN_ROD_LENGTH_MM} mm apart"
-            )
-        rods.append(Rod(rid, start, end, float(diameter)))
-    ids = [r.id for r in rods]
-    dup_ids = sorted({i for i in ids if ids.count(i) > 1})
-    if dup_ids:
-        raise DesignError(f"{source}: rod ids must be unique, repeated: {', '.join(dup_ids)}")
-    for i in range(len(rods)):
-        for j in range(i + 1, len(rods)):
-            a, b = rods[i], rods[j]
-            same = np.allclose(a.start, b.start, atol=_DUPLICATE_TOL_MM) and np.allclose(a.end, b.end, atol=_DUPLICATE_TOL_MM)
-            flipped = np.allclose(a.start, b.end, atol=_DUPLICATE_TOL_MM) and np.allclose(a.end, b.start, atol=_DUPLICATE_TOL_MM)
-            if same or flipped:
-                raise DesignError(f"{source}: rods '{a.id}' and '{b.id}' are duplicates (same segment)")
-    base = data.get("base_T_fid", np.eye(4).tolist())
-    try:
-        base_T_fid = as_rigid(base, "base_T_fid", error=DesignError)
-    except DesignError as e:
-        raise DesignError(f"{source}: {e}") from None
-    body_size = body_origin = None
-    if "body" in data:
-        body = data["body"]
-        if not isinstance(body, dict) or "size" not in body:
-            raise DesignError(f"{source}: 'body' must be an object with 'size' [x, y, z] mm")
-        body_size = _vec3(body["size"], f"{source}: body 'size'")
-        if np.any(body_size <= 0):
-            raise DesignError(f"{source}: body 'size' must be positive, got {body_size.tolist()}")
-        body_origin = _vec3(body.get("origin", [0, 0, 0]), f"{source}: body 'origin'")
-    return Design(name, tuple(rods), base_T_fid, body_size, body_origin)
+    return design_from_model(parse(DesignFile, data, source, what="a design", error=DesignError), source)
 
 
 #: The fiducial used when none is named: six 1 mm rods over the faces of a 30 x 30 x 40 mm

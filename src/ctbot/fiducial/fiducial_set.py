@@ -40,8 +40,9 @@ from typing import Any
 import numpy as np
 
 from ctbot.errors import DesignError
-from ctbot.fiducial.design import Design, Rod, builtin_names, design_from_dict, load_design
-from ctbot.transforms import as_rigid, read_json
+from ctbot.fiducial.design import Design, Rod, builtin_names, design_from_dict, design_from_model, load_design
+from ctbot.schemas import DesignFile, FiducialSetFile, parse
+from ctbot.transforms import read_json
 
 __all__ = ["FiducialSet", "fiducial_set_from_dict", "load_fiducial", "as_fiducial_set"]
 
@@ -122,7 +123,8 @@ def fiducial_set_from_dict(data: Any, source: str = "fiducial set", root: Path |
     Parameters
     ----------
     data : dict
-        The set object (CONVENTIONS.md); each ``base_T_fid`` a rigid 4 x 4 in mm.
+        The set object (CONVENTIONS.md, :class:`~ctbot.schemas.FiducialSetFile`); each
+        ``base_T_fid`` a rigid 4 x 4 in mm.
     source : str
         Its name in messages.
     root : Path, optional
@@ -136,7 +138,7 @@ def fiducial_set_from_dict(data: Any, source: str = "fiducial set", root: Path |
     Raises
     ------
     DesignError
-        Naming the entry and the problem.
+        Naming the file, the entry (``fiducials[1].design``) and the problem.
 
     Examples
     --------
@@ -146,51 +148,34 @@ def fiducial_set_from_dict(data: Any, source: str = "fiducial set", root: Path |
     >>> fiducial_set_from_dict({"fiducials": [{"design": "ctbot-cube"}, {"design": "ctbot-cube"}]}, "two.json")
     Traceback (most recent call last):
     ...
-    ctbot.errors.DesignError: two.json: fiducials 1 and 2 are the same design at the same place
+    ctbot.errors.DesignError: two.json: fiducials[0] and fiducials[1] are the same design at the same place
     """
-    if not isinstance(data, dict):
-        raise DesignError(f"{source}: a fiducial set must be a JSON object, got {type(data).__name__}")
-    members = data.get("fiducials")
-    if not isinstance(members, list) or not members:
-        raise DesignError(f"{source}: 'fiducials' must be a non-empty list of {{\"design\": ..., \"base_T_fid\": ...}}")
-    name = data.get("name", Path(source).stem)
-    if not isinstance(name, str) or not name:
-        raise DesignError(f"{source}: 'name' must be a non-empty string, got {name!r}")
+    model = parse(FiducialSetFile, data, source, what="a fiducial set", error=DesignError)
+    name = model.name if model.name is not None else Path(source).stem
     designs, mounts = [], []
-    for i, m in enumerate(members):
-        where = f"{source}: fiducial {i + 1}"
-        if not isinstance(m, dict) or "design" not in m:
-            raise DesignError(f"{where} must be an object with 'design' (a built-in name, a path or a design object)")
-        spec = m["design"]
-        if isinstance(spec, dict):
-            d = design_from_dict(spec, source=f"{where} (inline design)")
-        elif isinstance(spec, str) and spec:
+    for i, m in enumerate(model.fiducials):
+        where = f"{source}: fiducials[{i}].design"
+        if isinstance(m.design, DesignFile):
+            d = design_from_model(m.design, source=f"{source}: fiducial {i + 1} (inline design)")
+        else:
+            spec = m.design
             p = Path(spec)
             if not p.is_absolute() and root is not None and (root / p).exists():
                 p = root / p
             if not p.exists() and spec not in builtin_names():
-                raise DesignError(f"{where}: design {spec!r} is neither a file (relative to the set file) nor a "
+                raise DesignError(f"{where}: {spec!r} is neither a file (relative to the set file) nor a "
                                   f"built-in design ({', '.join(builtin_names())})")
             try:
                 d = load_design(p if p.exists() else spec)
             except DesignError as e:
                 raise DesignError(f"{where}: {e}") from None
-        else:
-            raise DesignError(f"{where}: 'design' must be a built-in name, a path or a design object, got {spec!r}")
-        if "base_T_fid" in m:
-            try:
-                F = as_rigid(m["base_T_fid"], "base_T_fid", error=DesignError)
-            except DesignError as e:
-                raise DesignError(f"{where}: {e}") from None
-        else:
-            F = np.asarray(d.base_T_fid, float)
         designs.append(d)
-        mounts.append(F)
+        mounts.append(np.array(m.base_T_fid) if m.base_T_fid is not None else np.asarray(d.base_T_fid, float))
     for a in range(len(mounts)):
         for b in range(a):
             if designs[a] is designs[b] or (designs[a].to_dict()["rods"] == designs[b].to_dict()["rods"]
                                             and np.allclose(mounts[a], mounts[b], atol=1e-6)):
-                raise DesignError(f"{source}: fiducials {b + 1} and {a + 1} are the same design at the same place")
+                raise DesignError(f"{source}: fiducials[{b}] and fiducials[{a}] are the same design at the same place")
     return FiducialSet(name, tuple(designs), tuple(mounts))
 
 

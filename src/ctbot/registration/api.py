@@ -45,6 +45,7 @@ import numpy as np
 
 from ctbot.errors import InputError
 from ctbot.fiducial.design import Design, load_design
+from ctbot.schemas import SpotsFile, parse
 from ctbot.transforms import invert, read_json
 from ctbot.registration.match import match_spots
 from ctbot.registration.refine import adjoint, point_covariance, predict_spots, predicted_tre
@@ -580,23 +581,6 @@ def error_bounds(cov, x_T_fid, design: Design, distance_mm: float) -> tuple[floa
             float(max(radial_quantile(C, 0.99) for C in point_covariance(cov, x_T_fid, pts))))
 
 
-def _spot_sigma(value, where: str) -> tuple[float, float]:
-    """A spot's ``"sigma_px"``: absent, one number or [col, row]; (NaN, NaN) when absent."""
-    if value is None:
-        return (math.nan, math.nan)
-    bad = InputError(f"{where}: 'sigma_px' must be a positive number of pixels or [col, row], got {value!r}")
-    if isinstance(value, bool):
-        raise bad
-    if isinstance(value, (int, float)):
-        value = [value, value]
-    if not isinstance(value, list) or len(value) != 2 or any(isinstance(v, bool) or not isinstance(v, (int, float))
-                                                               for v in value):
-        raise bad
-    if not all(math.isfinite(v) and v > 0 for v in value):
-        raise bad
-    return (float(value[0]), float(value[1]))
-
-
 def merge_spot_sigma(from_file, default):
     """The sigma of a spots file's spots: a spot's own ``"sigma_px"`` wins, ``default``
     (a number or None) fills the others."""
@@ -626,7 +610,8 @@ def load_spots_json(path) -> dict:
     Raises
     ------
     InputError
-        The file is missing, not JSON, or not the format (naming the field).
+        The file is missing, not JSON, or not the format (:class:`~ctbot.schemas.SpotsFile`;
+        naming the field, ``spots[3].row``).
 
     Examples
     --------
@@ -642,46 +627,26 @@ def load_spots_json(path) -> dict:
     Traceback (most recent call last):
     ...
     ctbot.errors.InputError: ...spots.json: missing key 'pixel_spacing'
+    >>> _ = p.write_text(json.dumps({"pixel_spacing": [0.5, 0.5], "spots": [{"col": 1, "row": 2, "sigma_px": -1}]}))
+    >>> load_spots_json(p)  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.InputError: ...spots.json: spots[0].sigma_px: must be a positive number of pixels or [col, row], got -1
     """
     from ctbot.imaging.slice import patient_T_slice_from_dicom
 
     p = Path(path)
-    data = read_json(p, "spots file")
-    if not isinstance(data, dict):
-        raise InputError(f"{p}: a spots file must be a JSON object, got {type(data).__name__}")
-    for key in ("pixel_spacing", "spots"):
-        if key not in data:
-            raise InputError(f"{p}: missing key '{key}'")
+    m = parse(SpotsFile, read_json(p, "spots file"), str(p), what="a spots file")
     try:
-        sp = np.asarray(data["pixel_spacing"], float).reshape(-1)
-    except (TypeError, ValueError):
-        sp = np.zeros(0)
-    if sp.shape != (2,) or not np.all(np.isfinite(sp)) or np.any(sp <= 0):
-        raise InputError(f"{p}: 'pixel_spacing' must be 2 positive numbers [row mm, col mm], got {data['pixel_spacing']!r}")
-    spots = data["spots"]
-    if not isinstance(spots, list):
-        raise InputError(f"{p}: 'spots' must be a list of {{\"col\": .., \"row\": ..}}, got {type(spots).__name__}")
-    rc, sig = [], []
-    for i, s in enumerate(spots):
-        if not isinstance(s, dict) or "col" not in s or "row" not in s:
-            raise InputError(f"{p}: spot {i} must be an object with 'col' and 'row', got {s!r}")
-        try:
-            r, c = float(s["row"]), float(s["col"])
-        except (TypeError, ValueError):
-            raise InputError(f"{p}: spot {i}: 'row' and 'col' must be numbers, got {s!r}") from None
-        if not (np.isfinite(r) and np.isfinite(c)):
-            raise InputError(f"{p}: spot {i}: 'row' and 'col' must be finite, got {s!r}")
-        rc.append((r, c))
-        sig.append(_spot_sigma(s.get("sigma_px"), f"{p}: spot {i}"))
-    try:
-        ipp = data.get("image_position", [0, 0, 0])
-        iop = data.get("image_orientation", [1, 0, 0, 0, 1, 0])
-        P = patient_T_slice_from_dicom(ipp, iop)
-    except (TypeError, ValueError) as e:
-        raise InputError(f"{p}: {e}") from None
-    sigma = np.asarray(sig, float).reshape(-1, 2) if any(np.isfinite(v).any() for v in sig) else None
-    return {"rc_img": np.asarray(rc, float).reshape(-1, 2), "pixel_spacing": (float(sp[0]), float(sp[1])),
-            "patient_T_slice": P, "sigma_px": sigma}
+        P = patient_T_slice_from_dicom(m.image_position, m.image_orientation)
+    except InputError as e:  # the orientation's orthonormality, the position's range
+        field = "image_position" if "ImagePositionPatient" in str(e) else "image_orientation"
+        raise InputError(f"{p}: {field}: {e}") from None
+    rc = np.array([(s.row, s.col) for s in m.spots], float).reshape(-1, 2)
+    given = [s.sigma_px is not None for s in m.spots]
+    sigma = (np.array([s.sigma_px if s.sigma_px is not None else (math.nan, math.nan) for s in m.spots], float)
+             if any(given) else None)
+    return {"rc_img": rc, "pixel_spacing": m.pixel_spacing, "patient_T_slice": P, "sigma_px": sigma}
 
 
 def register_slice(slc, design: Design | str | None = None, *, threshold: float | None = None,

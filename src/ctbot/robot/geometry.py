@@ -46,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from ctbot.errors import InputError
+from ctbot.schemas import GeometryFile, StageSpec, parse
 from ctbot.transforms import read_json
 
 __all__ = ["FiveBarStage", "NeedleDriver", "RobotGeometry", "load_geometry", "builtin_geometry", "geometry_from_dict"]
@@ -226,54 +226,11 @@ class RobotGeometry:
         return np.r_[self.lower.joint_max, self.upper.joint_max, self.extension_range[1]]
 
 
-def _num(d: dict, key: str, where: str, *, positive: bool = False) -> float:
-    if key not in d:
-        raise InputError(f"{where}: missing key '{key}'")
-    try:
-        v = float(d[key])
-    except (TypeError, ValueError):
-        raise InputError(f"{where}: '{key}' must be a number, got {d[key]!r}") from None
-    if not math.isfinite(v):
-        raise InputError(f"{where}: '{key}' must be finite, got {v}")
-    if positive and v <= 0:
-        raise InputError(f"{where}: '{key}' must be > 0, got {v}")
-    return v
-
-
-def _vec(d: dict, key: str, n: int, where: str) -> np.ndarray:
-    if key not in d:
-        raise InputError(f"{where}: missing key '{key}'")
-    try:
-        v = np.asarray(d[key], float)
-    except (TypeError, ValueError):
-        raise InputError(f"{where}: '{key}' must be a list of {n} numbers, got {d[key]!r}") from None
-    if v.shape != (n,) or not np.all(np.isfinite(v)):
-        raise InputError(f"{where}: '{key}' must be a list of {n} finite numbers, got {d[key]!r}")
-    return v
-
-
-def _range(d: dict, key: str, where: str) -> np.ndarray:
-    v = _vec(d, key, 2, where)
-    if not v[0] < v[1]:
-        raise InputError(f"{where}: '{key}' must be [min, max] with min < max, got {v.tolist()}")
-    return v
-
-
-def _stage(d: Any, where: str) -> FiveBarStage:
-    if not isinstance(d, dict):
-        raise InputError(f"{where}: must be an object, got {type(d).__name__}")
-    name = str(d.get("name", where))
-    a = _num(d, "pivot_half_spacing_mm", where, positive=True)
-    c = _num(d, "pivot_offset_mm", where)
-    l1 = _num(d, "proximal_mm", where, positive=True)
-    l2 = _num(d, "distal_mm", where, positive=True)
-    jmin = np.radians(_vec(d, "joint_min_deg", 2, where))
-    jmax = np.radians(_vec(d, "joint_max_deg", 2, where))
-    if np.any(jmin >= jmax) or np.any(jmax - jmin > 2 * math.pi):
-        raise InputError(f"{where}: joint limits must satisfy min < max <= min + 360 deg, got "
-                         f"min {np.degrees(jmin).tolist()} max {np.degrees(jmax).tolist()}")
-    return FiveBarStage(name, _num(d, "z_mm", where), _vec(d, "origin_mm", 2, where),
-                        math.radians(_num(d, "yaw_deg", where)), a, c, l1, l2, jmin, jmax)
+def _stage(m: StageSpec, default_name: str) -> FiveBarStage:
+    name = str(m.name) if "name" in m.model_fields_set else default_name
+    return FiveBarStage(name, m.z_mm, np.array(m.origin_mm), math.radians(m.yaw_deg), m.pivot_half_spacing_mm,
+                        m.pivot_offset_mm, m.proximal_mm, m.distal_mm, np.radians(m.joint_min_deg),
+                        np.radians(m.joint_max_deg))
 
 
 def geometry_from_dict(data: Any, source: str = "geometry") -> RobotGeometry:
@@ -282,8 +239,8 @@ def geometry_from_dict(data: Any, source: str = "geometry") -> RobotGeometry:
     Parameters
     ----------
     data : dict
-        The parsed JSON (keys as in ``src/ctbot/robot/ctbot-5dof.json``; lengths in mm,
-        angles in degrees).
+        The parsed JSON (:class:`~ctbot.schemas.GeometryFile`, keys as in
+        ``src/ctbot/robot/ctbot-5dof.json``; lengths in mm, angles in degrees).
     source : str
         Where it came from, for the messages and :attr:`RobotGeometry.source`.
 
@@ -294,8 +251,9 @@ def geometry_from_dict(data: Any, source: str = "geometry") -> RobotGeometry:
     Raises
     ------
     InputError
-        Missing or non-numeric keys, inverted ranges, stages not stacked (the lower stage
-        must have the larger base z), non-unit home direction...
+        Naming the file, the field (``stages[1].distal_mm``) and the problem: missing or
+        non-numeric keys, inverted ranges, stages not stacked (the lower stage must have
+        the larger base z), non-unit home direction...
 
     Examples
     --------
@@ -310,55 +268,20 @@ def geometry_from_dict(data: Any, source: str = "geometry") -> RobotGeometry:
     ...
     ctbot.errors.InputError: my.json: stages[0] ('lower', nearer the patient) must have a larger base z than stages[1]; ...
     """
-    if not isinstance(data, dict):
-        raise InputError(f"{source}: a robot geometry must be a JSON object, got {type(data).__name__}")
-    st = data.get("stages")
-    if not isinstance(st, list) or len(st) != 2:
-        raise InputError(f"{source}: 'stages' must be a list of 2 five-bar stages (lower, upper), got {st!r:.80}")
-    lower, upper = _stage(st[0], f"{source}: stages[0]"), _stage(st[1], f"{source}: stages[1]")
-    if not lower.z > upper.z:
-        raise InputError(f"{source}: stages[0] ('lower', nearer the patient) must have a larger base z than "
-                         f"stages[1]; got z = {lower.z} and {upper.z} mm")
-    nd = data.get("needle_driver")
-    if not isinstance(nd, dict):
-        raise InputError(f"{source}: missing object 'needle_driver'")
-    w = f"{source}: needle_driver"
-    needle = NeedleDriver(
-        _range(nd, "depth_mm", w), np.radians(_range(nd, "spin_deg", w)),
-        _num(nd, "depth_velocity_mm_s", w, positive=True), _num(nd, "depth_acceleration_mm_s2", w, positive=True),
-        math.radians(_num(nd, "spin_velocity_deg_s", w, positive=True)),
-        math.radians(_num(nd, "spin_acceleration_deg_s2", w, positive=True)),
-    )
-    ext = _range(data, "extension_mm", source)
-    if ext[0] <= 0:
-        raise InputError(f"{source}: 'extension_mm' must be positive, got {ext.tolist()}")
-    tilt = math.radians(_num(data, "max_tilt_deg", source, positive=True))
-    if tilt >= math.pi / 2:
-        raise InputError(f"{source}: 'max_tilt_deg' must be < 90, got {math.degrees(tilt)}")
-    kmin = _num(data, "min_inverse_condition", source)
-    if not 0 <= kmin < 1:
-        raise InputError(f"{source}: 'min_inverse_condition' must be in [0, 1), got {kmin}")
+    m = parse(GeometryFile, data, source, what="a robot geometry")
+    lower, upper = (_stage(st, f"{source}: stages[{i}]") for i, st in enumerate(m.stages))
+    nd = m.needle_driver
+    needle = NeedleDriver(np.array(nd.depth_mm), np.radians(nd.spin_deg), nd.depth_velocity_mm_s,
+                          nd.depth_acceleration_mm_s2, math.radians(nd.spin_velocity_deg_s),
+                          math.radians(nd.spin_acceleration_deg_s2))
     conv = np.r_[np.radians(np.ones(4)), 1.0]
-    vel = _vec(data, "joint_velocity_limits", 5, source)
-    acc = _vec(data, "joint_acceleration_limits", 5, source)
-    if np.any(vel <= 0) or np.any(acc <= 0):
-        raise InputError(f"{source}: joint velocity and acceleration limits must be > 0, got {vel.tolist()} and {acc.tolist()}")
-    home = data.get("home")
-    if not isinstance(home, dict):
-        raise InputError(f"{source}: missing object 'home' with 'entry_mm' and 'direction'")
-    he = _vec(home, "entry_mm", 3, f"{source}: home")
-    hd = _vec(home, "direction", 3, f"{source}: home")
-    if abs(np.linalg.norm(hd) - 1) > 1e-6:
-        raise InputError(f"{source}: home 'direction' must be a unit vector, got norm {np.linalg.norm(hd):.6f}")
-    tol = data.get("target_tolerance", {"position_mm": 0.5, "angle_deg": 0.5})
-    if not isinstance(tol, dict):
-        raise InputError(f"{source}: 'target_tolerance' must be an object with 'position_mm' and 'angle_deg'")
-    tol_mm = _num(tol, "position_mm", f"{source}: target_tolerance", positive=True)
-    tol_deg = _num(tol, "angle_deg", f"{source}: target_tolerance", positive=True)
     fingerprint = hashlib.sha256(json.dumps(data, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
     return RobotGeometry(
-        str(data.get("name", source)), (lower, upper), ext, tilt, kmin, _num(data, "guide_exit_z_mm", source),
-        needle, vel * conv, acc * conv, he, hd, source, tol_mm, tol_deg, fingerprint,
+        str(m.name) if "name" in m.model_fields_set else source, (lower, upper), np.array(m.extension_mm),
+        math.radians(m.max_tilt_deg), m.min_inverse_condition, m.guide_exit_z_mm, needle,
+        np.array(m.joint_velocity_limits) * conv, np.array(m.joint_acceleration_limits) * conv,
+        np.array(m.home.entry_mm), np.array(m.home.direction), source,
+        m.target_tolerance.position_mm, m.target_tolerance.angle_deg, fingerprint,
     )
 
 
