@@ -14,7 +14,12 @@ B. 35 clutter objects (30 blobs, 3 needle-like, 2 large regions): time and corre
 C. scaling: 0-60 outliers x 4-12 rods, spots only (no image), time and correctness;
 D. safety: many slices with 0-40 outliers and 0-3 missing rods: no `ok` result may
    have a target error above 2 mm;
-E. the real Z-frame MR: agreement of the poses from slices 5-11.
+E. the real Z-frame MR: agreement of the poses from slices 5-11 (with the MR gate of the
+   tests, ``max_tre99_mm=6``: 0.7 mm pixels put the 99 % bound over the default 2 mm).
+
+Section C loosens the quality gate to ``min_rods=4, max_tre_mm=10`` so that designs of 4-5
+rods can pass at all; its 6-rod row is the default design, the others seeded hyperboloid
+rulings like ``ctbot-cube``.
 
 "Correct" means status ok and the target 80 mm away within 1 mm of the truth.
 """
@@ -356,20 +361,31 @@ def section_e():
     from ctbot.imaging.nrrd import read_nrrd_slices
     from ctbot.registration import register_slice
 
+    from ctbot.registration.result import QualityGate
+
     d = builtin_design("zframe")
     sl = read_nrrd_slices(path)
-    print("\n## E. Real Z-frame MR (7 rods, 0.70 mm pixels, slices 2.4 mm apart), threshold 300, prior +z along the slice normal")
-    print("\n| slice | status | rods | RMS residual mm | predicted error at 80 mm | frame centre (patient, mm) |")
-    print("|---|---|---|---|---|---|")
+    # 0.7 mm MR pixels: the default gate (99 % bound <= 2 mm at 80 mm) refuses every slice
+    # (bounds 2.3-6.2 mm); the MR gate of tests/registration/test_zframe_mr.py, as a user
+    # would set it with --max-tre99-mm, and the default gate's verdict beside it
+    mr_gate = QualityGate(max_tre99_mm=6.0, max_tre_mm=2.5)
+    print("\n## E. Real Z-frame MR (7 rods, 0.70 mm pixels, slices 2.4 mm apart), threshold 300, prior +z along the slice "
+          "normal, gate loosened to max_tre99_mm=6, max_tre_mm=2.5")
+    print("\n| slice | status | default gate | rods | RMS residual mm | predicted error at 80 mm (99 %) | frame centre (patient, mm) |")
+    print("|---|---|---|---|---|---|---|")
     Ts = []
     for k in range(5, 12):
-        plain = register_slice(sl[k], d, threshold=300)
-        r = register_slice(sl[k], d, threshold=300, prior_z="normal")
+        plain = register_slice(sl[k], d, threshold=300, gate=mr_gate)
+        r = register_slice(sl[k], d, threshold=300, prior_z="normal", gate=mr_gate)
+        strict = register_slice(sl[k], d, threshold=300, prior_z="normal")
         c = (r.patient_T_fid @ np.append(d.centre(), 1))[:3] if r.ok else None
         if r.ok:
             Ts.append(r.patient_T_fid)
-        print(f"| {k} | {r.status} (without prior: {plain.status}) | {r.n_rods} | {fmt(r.rms_mm, 3)} | "
-              f"{fmt(r.predicted_tre_mm)} | {'-' if c is None else np.round(c, 2).tolist()} |")
+        print(f"| {k} | {r.status} (without prior: {plain.status}) | {strict.status} | {r.n_rods} | {fmt(r.rms_mm, 3)} | "
+              f"{fmt(r.predicted_tre_mm)} ({fmt(r.predicted_tre99_mm)}) | {'-' if c is None else np.round(c, 2).tolist()} |")
+    if not Ts:
+        print("\nno slice ok: no agreement to measure")
+        return
     T = np.array(Ts)
     c = (T @ np.append(d.centre(), 1))[:, :3]
     z = T[:, :3, 2]
