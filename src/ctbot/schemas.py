@@ -60,6 +60,14 @@ _IDENTITY = ((1.0, 0.0, 0.0, 0.0), (0.0, 1.0, 0.0, 0.0), (0.0, 0.0, 1.0, 0.0), (
 # sentence the message ends with; pydantic gives the path.
 
 
+class _At(ValueError):
+    """A model-level problem at a field below the model (``rods[4].id``)."""
+
+    def __init__(self, path: str, text: str):
+        super().__init__(f"{path}: {text}")
+        self.path, self.text = path, text
+
+
 def _got(value: Any) -> str:
     r = repr(value)
     return r if len(r) <= 80 else r[:77] + "..."
@@ -243,7 +251,7 @@ class DesignFile(_Spec):
         first: dict[str, int] = {}
         for j, rid in enumerate(ids):
             if rid in first:
-                raise ValueError(f"rods[{j}].id: rod ids must be unique, {rid!r} repeats rods[{first[rid]}]")
+                raise _At(f"rods[{j}].id", f"rod ids must be unique, {rid!r} repeats rods[{first[rid]}]")
             first[rid] = j
         S, E = np.array([r.start for r in self.rods]), np.array([r.end for r in self.rods])
         for j in range(1, len(ids)):
@@ -251,7 +259,7 @@ class DesignFile(_Spec):
             flip = (np.abs(S[:j] - E[j]).max(1) <= DUPLICATE_TOL_MM) & (np.abs(E[:j] - S[j]).max(1) <= DUPLICATE_TOL_MM)
             if (same | flip).any():
                 i = int(np.flatnonzero(same | flip)[0])
-                raise ValueError(f"rods[{j}]: rods {ids[i]!r} and {ids[j]!r} are duplicates (the same segment)")
+                raise _At(f"rods[{j}]", f"rods {ids[i]!r} and {ids[j]!r} are duplicates (the same segment)")
         return self
 
 
@@ -466,7 +474,11 @@ def _sentence(err: dict) -> str:
         return f"{where + ': ' if where else ''}missing key '{loc[-1]}'"
     where = _path(loc)
     if kind in ("value_error", "assertion_error"):
-        text = str(err["ctx"]["error"])
+        e = err["ctx"]["error"]
+        if isinstance(e, _At):  # a model's check naming a field below it
+            where, text = (f"{where}.{e.path}" if where and not e.path.startswith("[") else where + e.path), e.text
+        else:
+            text = str(e)
     elif kind in ("model_type", "model_attributes_type", "dict_type"):
         text = f"must be an object, got {_json_type(value)}"
     elif kind in ("list_type", "tuple_type"):
@@ -475,7 +487,6 @@ def _sentence(err: dict) -> str:
         text = f"{err['msg']}, got {_got(value)}"
     else:  # not reached by the formats above; pydantic's sentence, still with its path
         text = f"{err['msg'][0].lower()}{err['msg'][1:]}, got {_got(value)}"
-    # a model-level check already names its field(s) at the start of its sentence
     return f"{where}: {text}" if where else text
 
 
