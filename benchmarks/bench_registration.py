@@ -33,6 +33,7 @@ import sys
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -199,6 +200,11 @@ def section_a(design, n, root, n_base):
 def section_b(design, n, root, n_base):
     print(f"\n## B. Clutter: 30 blobs (half rod-sized), 3 needle-like, 2 large regions ({n} DICOM slices)")
     files = make_files(design, n, root, 2000, n_blobs=30, n_needles=3, n_regions=2)
+    # warm up on a slice of its own, not counted (imports, the design's match tables: ~0.5 s
+    # once per process, as the server's registration worker does at start), so that the
+    # figures do not depend on whether section A ran before
+    (warm, _), = make_files(design, 1, root, 2999, n_blobs=30, n_needles=3, n_regions=2)
+    cold = ours_file(warm, design)[1]["total"]
     tt, ok, nspots, status = [], 0, [], {}
     for p, truth in files:
         r, t, s, sp = ours_file(p, design)
@@ -207,7 +213,8 @@ def section_b(design, n, root, n_base):
         status[r.status] = status.get(r.status, 0) + 1
         if r.ok and target_errors(design, r.patient_T_fid, truth.patient_T_fid, truth.patient_T_slice)[0] < 1.0:
             ok += 1
-    print(f"\nspots per slice after detection: median {np.median(nspots):.0f}, max {max(nspots)}; statuses {status}")
+    print(f"\nspots per slice after detection: median {np.median(nspots):.0f}, max {max(nspots)}; statuses {status}; "
+          f"the warm-up slice (not counted) took {cold:.0f} ms")
     print(f"ctbot: median {np.median(tt):.2f} ms, p90 {np.percentile(tt, 90):.2f} ms, max {max(tt):.2f} ms (goal <= 20 ms); "
           f"correct **{100 * ok / n:.1f} %** (goal >= 99 %)")
     if n_base:
@@ -275,14 +282,14 @@ def synthetic_case(design, rng, n_out, sigma_px=0.02, spacing=0.5, fov=256.0):
     return allp[perm][:, ::-1] / spacing, invert(F)  # (row, col) px
 
 
-def section_c(trials):
+def section_c(trials, design):
     print(f"\n## C. Scaling: spots only, outliers anywhere in a 256 mm field of view ({trials} poses per cell)")
     outs = [0, 10, 20, 40, 60]
     print("\nmedian / max time (ms), correct % — and the paper's hypothesis count C(n,4)·P(m,4) for scale")
     print("\n| rods \\ outliers | " + " | ".join(str(o) for o in outs) + " |")
     print("|---|" + "---|" * len(outs))
     for m in (4, 6, 8, 12):
-        d = builtin_design() if m == 6 else ruled_design(m, m)
+        d = design if m == 6 else ruled_design(m, m)
         from ctbot.registration.match import design_tables
 
         design_tables(d)  # built once per design (cached): not part of the per-slice time
@@ -309,10 +316,10 @@ def section_c(trials):
 # ---------------------------------------------------------------------------- D
 
 
-def _safety_one(seed):
+def _safety_one(seed, design_name=None):
     from ctbot.imaging.simulate import simulate_slice
 
-    d = builtin_design()
+    d = builtin_design(design_name)
     rng = np.random.default_rng(seed)
     n_out = int(rng.integers(0, 41))
     nb = int(rng.integers(0, n_out + 1))
@@ -329,10 +336,10 @@ def _safety_one(seed):
     return r.status, err, len(miss), r.timing_ms["total"]
 
 
-def section_d(n):
+def section_d(n, design_name=None):
     print(f"\n## D. Safety: {n} simulated slices, 0-40 clutter objects, 0-3 missing rods")
     with ProcessPoolExecutor(max_workers=min(2, os.cpu_count() or 1)) as ex:
-        res = list(ex.map(_safety_one, range(50000, 50000 + n), chunksize=8))
+        res = list(ex.map(partial(_safety_one, design_name=design_name), range(50000, 50000 + n), chunksize=8))
     st = {}
     for s, _, _, _ in res:
         st[s] = st.get(s, 0) + 1
@@ -399,19 +406,22 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="small sample sizes (about a minute)")
     ap.add_argument("--sections", default="ABCDE")
+    ap.add_argument("--design", default=None, help="built-in design of sections A, B, D and C's 6-rod row "
+                    "(default: the default design, ctbot-facecube)")
     a = ap.parse_args(argv)
     q = a.quick
-    design = builtin_design()
-    print(f"# ctbot registration benchmark ({'quick' if q else 'full'}), numpy {np.__version__}, {os.cpu_count()} CPU(s)")
+    design = builtin_design(a.design)
+    print(f"# ctbot registration benchmark ({'quick' if q else 'full'}), design {design.name}, numpy {np.__version__}, "
+          f"{os.cpu_count()} CPU(s), load average {os.getloadavg()[0]:.1f}")
     with tempfile.TemporaryDirectory() as root:
         if "A" in a.sections:
             section_a(design, 12 if q else 60, root, 3 if q else 10)
         if "B" in a.sections:
             section_b(design, 12 if q else 100, root, 1 if q else 3)
     if "C" in a.sections:
-        section_c(4 if q else 20)
+        section_c(4 if q else 20, design)
     if "D" in a.sections:
-        section_d(120 if q else 1000)
+        section_d(120 if q else 1000, a.design)
     if "E" in a.sections:
         section_e()
 
