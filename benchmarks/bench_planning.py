@@ -5,7 +5,9 @@ slice → real registration → plan → kinematic robot + drawn robot error →
 scan → needle detection → error report. Prints, per control-scan mode, the tip detection
 error (vs simulator truth), the true and reported placement errors, and how often they fall
 within the predicted 95 % bound; the baseline in the same run is the naive "tip = last
-bright voxel" reading (the far end of the thresholded needle), which the estimator must beat.
+bright voxel" reading (the far end of the thresholded needle). The estimator beats it at the
+median in both modes; in series mode not at the 95th percentile: its partial-volume reading
+of the last slab falls short of the tip (``bench_planning_tip.py`` measures why).
 
     .venv/bin/python benchmarks/bench_planning.py [N]
 """
