@@ -85,7 +85,7 @@ def main(argv=None) -> int:
     print(f"{'estimator':<36} {'RMS err px':>10} {'max px':>8} {'missed':>7}")
     labels = {
         "weighted": "ctbot weighted (clip-level) centroid",
-        "fit": "Gaussian model fit",
+        "fit": f"Gaussian fit, first {min(n, max(4, n // 3))} slices only",
         "binary": "binary threshold centroid (paper)",
         "baseline": "ndimage.label + center_of_mass",
     }
