@@ -14,7 +14,12 @@ B. 35 clutter objects (30 blobs, 3 needle-like, 2 large regions): time and corre
 C. scaling: 0-60 outliers x 4-12 rods, spots only (no image), time and correctness;
 D. safety: many slices with 0-40 outliers and 0-3 missing rods: no `ok` result may
    have a target error above 2 mm;
-E. the real Z-frame MR: agreement of the poses from slices 5-11.
+E. the real Z-frame MR: agreement of the poses from slices 5-11 (with the MR gate of the
+   tests, ``max_tre99_mm=6``: 0.7 mm pixels put the 99 % bound over the default 2 mm).
+
+Section C loosens the quality gate to ``min_rods=4, max_tre_mm=10`` so that designs of 4-5
+rods can pass at all; its 6-rod row is the default design, the others seeded hyperboloid
+rulings like ``ctbot-cube``.
 
 "Correct" means status ok and the target 80 mm away within 1 mm of the truth.
 """
@@ -28,6 +33,7 @@ import sys
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -194,6 +200,11 @@ def section_a(design, n, root, n_base):
 def section_b(design, n, root, n_base):
     print(f"\n## B. Clutter: 30 blobs (half rod-sized), 3 needle-like, 2 large regions ({n} DICOM slices)")
     files = make_files(design, n, root, 2000, n_blobs=30, n_needles=3, n_regions=2)
+    # warm up on a slice of its own, not counted (imports, the design's match tables: ~0.5 s
+    # once per process, as the server's registration worker does at start), so that the
+    # figures do not depend on whether section A ran before
+    (warm, _), = make_files(design, 1, root, 2999, n_blobs=30, n_needles=3, n_regions=2)
+    cold = ours_file(warm, design)[1]["total"]
     tt, ok, nspots, status = [], 0, [], {}
     for p, truth in files:
         r, t, s, sp = ours_file(p, design)
@@ -202,7 +213,8 @@ def section_b(design, n, root, n_base):
         status[r.status] = status.get(r.status, 0) + 1
         if r.ok and target_errors(design, r.patient_T_fid, truth.patient_T_fid, truth.patient_T_slice)[0] < 1.0:
             ok += 1
-    print(f"\nspots per slice after detection: median {np.median(nspots):.0f}, max {max(nspots)}; statuses {status}")
+    print(f"\nspots per slice after detection: median {np.median(nspots):.0f}, max {max(nspots)}; statuses {status}; "
+          f"the warm-up slice (not counted) took {cold:.0f} ms")
     print(f"ctbot: median {np.median(tt):.2f} ms, p90 {np.percentile(tt, 90):.2f} ms, max {max(tt):.2f} ms (goal <= 20 ms); "
           f"correct **{100 * ok / n:.1f} %** (goal >= 99 %)")
     if n_base:
@@ -270,14 +282,14 @@ def synthetic_case(design, rng, n_out, sigma_px=0.02, spacing=0.5, fov=256.0):
     return allp[perm][:, ::-1] / spacing, invert(F)  # (row, col) px
 
 
-def section_c(trials):
+def section_c(trials, design):
     print(f"\n## C. Scaling: spots only, outliers anywhere in a 256 mm field of view ({trials} poses per cell)")
     outs = [0, 10, 20, 40, 60]
     print("\nmedian / max time (ms), correct % — and the paper's hypothesis count C(n,4)·P(m,4) for scale")
     print("\n| rods \\ outliers | " + " | ".join(str(o) for o in outs) + " |")
     print("|---|" + "---|" * len(outs))
     for m in (4, 6, 8, 12):
-        d = builtin_design() if m == 6 else ruled_design(m, m)
+        d = design if m == 6 else ruled_design(m, m)
         from ctbot.registration.match import design_tables
 
         design_tables(d)  # built once per design (cached): not part of the per-slice time
@@ -304,10 +316,10 @@ def section_c(trials):
 # ---------------------------------------------------------------------------- D
 
 
-def _safety_one(seed):
+def _safety_one(seed, design_name=None):
     from ctbot.imaging.simulate import simulate_slice
 
-    d = builtin_design()
+    d = builtin_design(design_name)
     rng = np.random.default_rng(seed)
     n_out = int(rng.integers(0, 41))
     nb = int(rng.integers(0, n_out + 1))
@@ -324,10 +336,10 @@ def _safety_one(seed):
     return r.status, err, len(miss), r.timing_ms["total"]
 
 
-def section_d(n):
+def section_d(n, design_name=None):
     print(f"\n## D. Safety: {n} simulated slices, 0-40 clutter objects, 0-3 missing rods")
     with ProcessPoolExecutor(max_workers=min(2, os.cpu_count() or 1)) as ex:
-        res = list(ex.map(_safety_one, range(50000, 50000 + n), chunksize=8))
+        res = list(ex.map(partial(_safety_one, design_name=design_name), range(50000, 50000 + n), chunksize=8))
     st = {}
     for s, _, _, _ in res:
         st[s] = st.get(s, 0) + 1
@@ -356,20 +368,31 @@ def section_e():
     from ctbot.imaging.nrrd import read_nrrd_slices
     from ctbot.registration import register_slice
 
+    from ctbot.registration.result import QualityGate
+
     d = builtin_design("zframe")
     sl = read_nrrd_slices(path)
-    print("\n## E. Real Z-frame MR (7 rods, 0.70 mm pixels, slices 2.4 mm apart), threshold 300, prior +z along the slice normal")
-    print("\n| slice | status | rods | RMS residual mm | predicted error at 80 mm | frame centre (patient, mm) |")
-    print("|---|---|---|---|---|---|")
+    # 0.7 mm MR pixels: the default gate (99 % bound <= 2 mm at 80 mm) refuses every slice
+    # (bounds 2.3-6.2 mm); the MR gate of tests/registration/test_zframe_mr.py, as a user
+    # would set it with --max-tre99-mm, and the default gate's verdict beside it
+    mr_gate = QualityGate(max_tre99_mm=6.0, max_tre_mm=2.5)
+    print("\n## E. Real Z-frame MR (7 rods, 0.70 mm pixels, slices 2.4 mm apart), threshold 300, prior +z along the slice "
+          "normal, gate loosened to max_tre99_mm=6, max_tre_mm=2.5")
+    print("\n| slice | status | default gate | rods | RMS residual mm | predicted error at 80 mm (99 %) | frame centre (patient, mm) |")
+    print("|---|---|---|---|---|---|---|")
     Ts = []
     for k in range(5, 12):
-        plain = register_slice(sl[k], d, threshold=300)
-        r = register_slice(sl[k], d, threshold=300, prior_z="normal")
+        plain = register_slice(sl[k], d, threshold=300, gate=mr_gate)
+        r = register_slice(sl[k], d, threshold=300, prior_z="normal", gate=mr_gate)
+        strict = register_slice(sl[k], d, threshold=300, prior_z="normal")
         c = (r.patient_T_fid @ np.append(d.centre(), 1))[:3] if r.ok else None
         if r.ok:
             Ts.append(r.patient_T_fid)
-        print(f"| {k} | {r.status} (without prior: {plain.status}) | {r.n_rods} | {fmt(r.rms_mm, 3)} | "
-              f"{fmt(r.predicted_tre_mm)} | {'-' if c is None else np.round(c, 2).tolist()} |")
+        print(f"| {k} | {r.status} (without prior: {plain.status}) | {strict.status} | {r.n_rods} | {fmt(r.rms_mm, 3)} | "
+              f"{fmt(r.predicted_tre_mm)} ({fmt(r.predicted_tre99_mm)}) | {'-' if c is None else np.round(c, 2).tolist()} |")
+    if not Ts:
+        print("\nno slice ok: no agreement to measure")
+        return
     T = np.array(Ts)
     c = (T @ np.append(d.centre(), 1))[:, :3]
     z = T[:, :3, 2]
@@ -383,19 +406,22 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="small sample sizes (about a minute)")
     ap.add_argument("--sections", default="ABCDE")
+    ap.add_argument("--design", default=None, help="built-in design of sections A, B, D and C's 6-rod row "
+                    "(default: the default design, ctbot-facecube)")
     a = ap.parse_args(argv)
     q = a.quick
-    design = builtin_design()
-    print(f"# ctbot registration benchmark ({'quick' if q else 'full'}), numpy {np.__version__}, {os.cpu_count()} CPU(s)")
+    design = builtin_design(a.design)
+    print(f"# ctbot registration benchmark ({'quick' if q else 'full'}), design {design.name}, numpy {np.__version__}, "
+          f"{os.cpu_count()} CPU(s), load average {os.getloadavg()[0]:.1f}")
     with tempfile.TemporaryDirectory() as root:
         if "A" in a.sections:
             section_a(design, 12 if q else 60, root, 3 if q else 10)
         if "B" in a.sections:
             section_b(design, 12 if q else 100, root, 1 if q else 3)
     if "C" in a.sections:
-        section_c(4 if q else 20)
+        section_c(4 if q else 20, design)
     if "D" in a.sections:
-        section_d(120 if q else 1000)
+        section_d(120 if q else 1000, a.design)
     if "E" in a.sections:
         section_e()
 
