@@ -1,32 +1,37 @@
-"""Re-estimate rod spots once the pose is known: a fit of each rod's predicted footprint.
+"""Re-estimate rod spots once the pose is known: what surrounds each rod, modelled and removed.
 
-The detector's centroid (:mod:`ctbot.imaging.detect`) knows nothing of the fiducial; it is
-exact for a point-symmetric spot on a flat background and biased otherwise: a spot on a
-bone edge or a block face (a background step or gradient under it), a spot merged with
-another rod's (the Z-frame's corners), a spot cut by the image edge or the
-reconstruction circle. Once a pose is fitted, each rod's footprint in the slice is
-known up to its position: the cylinder of diameter *d* along the rod's direction
-**u** (slice frame), averaged over the slab's thickness *T* (a box profile), integrated
-over each pixel and blurred by the scanner's point-spread function (a Gaussian whose
-width is fitted too). This module fits that footprint to the pixels:
+The detector's centroid (:mod:`ctbot.imaging.detect`, the centroid of max(I − t, 0) at a
+local clip level t) knows nothing of the fiducial. It is exact for a point-symmetric spot
+on a flat background, whatever the spot's shape — how metal blooms, clips at 12 bits and
+streaks in a real reconstruction included — and biased by what is *not* symmetric about
+the rod: a bone edge or the block's face under the spot (a gradient, a step), another
+rod's spot merged with it (the Z-frame's corners), the image's edge or the
+reconstruction circle cutting it.
 
-    I(p) = b0 + bx·x + by·y + Σ_j A_j · F_j(p − c_j; σ)
+Once a pose is fitted, most of that is predictable. Each rod's footprint is known up to
+its position (the cylinder of diameter *d* along the rod's direction **u**, averaged over
+the slab's thickness *T*, integrated over each pixel, blurred by a Gaussian PSF whose
+width is fitted), and so are the block's cut and where every other rod is. This module
+fits, over a window holding the spot,
 
-over a window holding the spot, where the sum runs over the spot's rod and every other
-rod whose footprint reaches the window (the merged neighbour is modelled, not left to
-bias the centre). Pixels at the scanner's 12-bit ceiling are censored (left out), and
-the fit is iteratively reweighted (Huber) so that structure the model does not hold (a
-blob, a streak) does not pull the centre. Gauss–Newton on the centres and σ, with the
-amplitudes and the background plane solved linearly at each step.
+    I(p) = b0 + bx·x + by·y + a_B·B(p) + Σ_j A_j · F_j(p − c_j; σ)
 
-The centre's uncertainty is measured on the image, as the detector's is: the fit is
-linear in the data near its solution, so the shift any additive background causes is
-the fit's linear operator applied to it. The operator is applied to windows of the
-image's own background around the spot (12 positions, those free of bright objects and
-edges), and the trimmed RMS shift is the spot's sigma. Where fewer than 4 clean windows
-exist (a rod at the block's face, a crowded corner) no sigma is claimed: the noise
-propagated through the fit knows nothing of streaks and kernel texture, so the caller
-keeps the detector's own (more conservative) estimate.
+(B the block's cut at the pose, F_j the footprints of this rod and of any other reaching
+the window; censoring the pixels at the 12-bit ceiling; Huber-reweighted; Gauss–Newton on
+the centres and σ, the rest linear) — and then takes **the detector's clip-level centroid of
+the window with the fitted surround removed** (everything but this rod's own footprint).
+The footprint model only has to be right where it is subtracted; the centre itself keeps
+the detector's robustness to the rod's own appearance. Where another rod's footprint
+overlaps this one's (merged spots), no centroid can separate them, and the model's own
+centre is taken: the footprints split them. (Taking the model's own centre
+instead was tried: better on ctbot's renderer, 1.4× worse on the independent physics
+chain, whose blooming and streaks no uniform-cylinder footprint reproduces. So was a
+one-sided dark band towards each other rod, the beam-hardening band: it mended the
+Z-frame on ctbot's renderer, whose bands are drawn that way, and hurt on the physics
+chain; it is not modelled.)
+
+The re-estimated centre uses the same estimator as the detector's, so the detector's own
+uncertainty (measured on the image's background) stays its sigma.
 
 A spot whose footprint leaves the image or the reconstructed field is *truncated*: its
 centre is not measurable and :func:`fit_footprints` says so (the registration leaves it
@@ -35,18 +40,21 @@ out).
 Examples
 --------
 A vertical 1 mm rod in a 1 mm slab on a background ramp (a bone edge's gradient),
-0.5 mm pixels; the detector's centroid is pulled up the ramp, the footprint fit is not:
+0.5 mm pixels; the detector's centroid is pulled up the ramp, the re-estimate is not:
 
 >>> import numpy as np
 >>> from ctbot.imaging.footprint import fit_footprints, render_footprint
 >>> yy, xx = np.mgrid[0:40, 0:40].astype(float)
 >>> rod = render_footprint((40, 40), (0.5, 0.5), np.array([[20.3, 19.6]]), np.array([[0.0, 0.0, 1.0]]),
 ...                        np.array([1.0]), 1.0, psf_mm=0.35)
->>> img = -20.0 + 40.0 * xx + 4000.0 * rod      # 80 HU/mm ramp along the columns
->>> fit = fit_footprints(img, (0.5, 0.5), np.array([[20.0, 20.0]]), np.array([[0.0, 0.0, 1.0]]),
-...                      np.array([1.0]), 1.0)
->>> np.round(fit.rc[0], 3).tolist(), bool(fit.ok[0])
-([20.3, 19.6], True)
+>>> img = -20.0 + 20.0 * xx + 4000.0 * rod      # 40 HU/mm ramp along the columns
+>>> from ctbot.imaging.detect import detect_spots
+>>> from ctbot.imaging.slice import CTSlice
+>>> det = detect_spots(CTSlice(img.astype(np.float32), pixel_spacing=(0.5, 0.5)), threshold=1500.0)
+>>> fit = fit_footprints(img, (0.5, 0.5), det.rc_img, np.array([[0.0, 0.0, 1.0]]), np.array([1.0]), 1.0)
+>>> err = lambda rc: round(float(np.hypot(*(rc - [20.3, 19.6]))), 3)
+>>> err(det.rc_img[0]), err(fit.rc[0]) < 0.015, bool(fit.ok[0])
+(0.035, True, True)
 """
 
 from __future__ import annotations
@@ -61,14 +69,11 @@ __all__ = ["FootprintFit", "fit_footprints", "render_footprint", "footprint_exte
 
 CEILING = 3071.0  # a 12-bit scanner's highest stored value: pixels at it are censored
 OUTSIDE_FOV = -1500.0  # below any tissue or air: outside the reconstruction circle (padding)
-SUBSAMPLES = 3  # per pixel and axis: the footprint integrated over each pixel
 PSF0_MM = 0.4  # starting blur (Gaussian sigma, mm): fitted per window
 PSF_MAX_MM = 1.5  # the widest blur fitted (Gaussian sigma, mm)
 PSF_MIN_PX = 0.2  # the fitted blur is kept above this (px): the pixel's own integration is modelled apart
+CLIP_SIGMA, CLIP_FRAC = 4.0, 0.10  # the detector's clip level (DetectionParams): t = max(4 noise, 0.1 peak)
 HUBER_K = 2.0  # robust weights: residuals beyond K robust sigmas are down-weighted
-_ANGLES = np.radians(np.arange(0, 360, 30))
-# E[mean of the n-2 smallest of n chi-square(1) values], n = 4..12: the texture trim's rescale
-_TRIM = {4: 0.2646, 5: 0.3246, 6: 0.3712, 7: 0.413, 8: 0.4474, 9: 0.4775, 10: 0.5032, 11: 0.5272, 12: 0.5479}
 
 
 @dataclass
@@ -79,19 +84,28 @@ class FootprintFit:
     ----------
     rc : ndarray (K, 2)
         Re-estimated centres (row, col), px; the input centre where ``ok`` is False.
-    sigma_px : ndarray (K, 2)
-        Their standard deviations along [col, row], px, measured on the image's background
-        (NaN where not ``ok`` or where fewer than 4 clean background windows exist).
+    model_rc : ndarray (K, 2)
+        The footprint model's own centres (NaN where not ``ok``): for comparison; the
+        centres given in ``rc`` are the clip-level centroids with the modelled surround
+        removed.
     ok : ndarray of bool (K,)
         The fit converged inside the window.
     truncated : ndarray of bool (K,)
         The footprint leaves the image or the reconstructed field: not measurable.
     psf_mm : ndarray (K,)
         The fitted blur (Gaussian sigma, mm) of each window.
+
+    Examples
+    --------
+    >>> u = np.array([[0.0, 0.0, 1.0]])
+    >>> img = 3000.0 * render_footprint((30, 30), (0.5, 0.5), np.array([[15.2, 14.7]]), u, np.array([1.0]), 1.0)
+    >>> f = fit_footprints(img, (0.5, 0.5), np.array([[15.0, 15.0]]), u, np.array([1.0]), 1.0)
+    >>> bool(f.ok[0]), bool(f.truncated[0]), bool(np.abs(f.rc[0] - [15.2, 14.7]).max() < 0.02)
+    (True, False, True)
     """
 
     rc: np.ndarray
-    sigma_px: np.ndarray
+    model_rc: np.ndarray
     ok: np.ndarray
     truncated: np.ndarray
     psf_mm: np.ndarray
@@ -252,7 +266,7 @@ def _solve(J: np.ndarray, z: np.ndarray, wts: np.ndarray, operator: bool = False
 def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float, *,
                    others_rc=None, others_dir=None, others_diam=None, threshold: float | None = None,
                    ceiling: float = CEILING, outside: float = OUTSIDE_FOV, nuisance=None,
-                   metal_bands: bool = True, max_iter: int = 12) -> FootprintFit:
+                   psf_mm: float | None = None, max_iter: int = 12) -> FootprintFit:
     """Fit each spot's predicted footprint to the image (see the module's description).
 
     Parameters
@@ -284,11 +298,10 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
         ``nuisance(k, r0, c0, h, w) -> list of (h, w) arrays``: more background shapes for
         spot k's window of rows r0..r0+h-1, cols c0..c0+w-1, each fitted with its own amplitude
         (the registration gives the plastic block's cut at the pose: its face's step).
-    metal_bands : bool
-        Model the dark band beam hardening draws between two metal objects: for each other
-        rod in the slice, a band from this spot towards it (Gaussian across, a quarter of
-        the thinner rod's diameter; starting over this rod's radius), amplitude fitted. The
-        band is one-sided, so left out it pushes the centre away from the neighbour.
+    psf_mm : float, optional
+        The scanner's blur (Gaussian sigma, mm). By default it is the image's: fitted in each
+        window, then every window refitted with the median of those (one blur for one
+        reconstruction; a blur free per window absorbs whatever else is off in it).
     max_iter : int
 
     Returns
@@ -381,141 +394,116 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
         zu = z[use]
         wts = np.ones(zu.size)
         amp = np.full(len(idx), max(float(z.max() - np.median(z)), 1.0))
-        base = [np.ones(zu.size), yy[use], xx[use]]
+        full = [np.ones((hh, ww)), yy, xx]  # the background's shapes over the whole window
         if nuisance is not None:
             for extra in nuisance(k, r0c, c0c, hh, ww):
-                e = np.asarray(extra, float)[use]
-                if np.ptp(e) > 1e-3:  # a shape that varies over the window (a constant is the offset)
-                    base.append(e)
-        if metal_bands:
-            pr0, pc0 = np.mgrid[r0c:r1c, c0c:c1c].astype(float)
-            for j in range(len(all_rc)):
-                if j == k:
-                    continue
-                v = (all_rc[j] - rc[k]) * sp  # mm, (row, col)
-                L = float(np.hypot(*v))
-                if L < 1e-6:
-                    continue
-                v = v / L
-                dy, dx = (pr0 - rc[k, 0]) * sp[0], (pc0 - rc[k, 1]) * sp[1]
-                along = dy * v[0] + dx * v[1]
-                perp = -dy * v[1] + dx * v[0]
-                wid = max(0.25 * min(all_diam[k], all_diam[j]), 0.5 * sp.min())
-                ramp = max(0.5 * all_diam[k], sp.min())
-                band = np.exp(-0.5 * (perp / wid) ** 2) * np.clip(along / ramp, 0.0, 1.0) * (along < L)
-                e = band[use]
-                if e.max() > 0.05:
-                    base.append(e)
-        nb = len(base)
+                e = np.asarray(extra, float)
+                if np.ptp(e[use]) > 1e-3:  # a shape that varies over the window (a constant is the offset)
+                    full.append(e)
         for i in idx:
             if i not in cache:
                 cache[i] = _Template(all_dir[i], all_diam[i], slab_mm, sp, (half_y[i] / sp[0] + 2, half_x[i] / sp[1] + 2))
         tpl = [cache[i] for i in idx]
         pr, pc = np.mgrid[r0c:r1c, c0c:c1c].astype(float)
-        fit_psf = True  # per window: held at one value for the image, the centres come out worse
 
         def render(c, s_):
             return np.stack([t.sample(pr, pc, cj, s_) for t, cj in zip(tpl, c)])
 
-        psf = PSF0_MM if psf_image is None else psf_image  # the previous window's: fewer steps
-        converged = False
-        M = None
-        h = 0.05  # px: finite-difference step of the centres
-        prev_cost, prev = np.inf, None
-        step = np.zeros_like(cen)
-        dps = 0.0
-        for it in range(max_iter):
-            F0 = render(cen, psf)
-            cols = list(base) + [F0[j][use] for j in range(len(idx))]
-            A0 = np.column_stack(cols)
-            co0, _ = _solve(A0, zu, wts)
-            cost = np.inf if co0 is None else float((wts * (zu - A0 @ co0) ** 2).sum())
-            if cost > prev_cost * (1 + 1e-9) and prev is not None:  # the step overshot: halve it
-                step, dps = 0.5 * step, 0.5 * dps
-                cen, psf = prev[0] + step, max(prev[1] + dps, PSF_MIN_PX * sp.min())
-                if np.abs(step).max() < 1e-3:
-                    cen, psf = prev
-                    converged = True
+        def jacobian(base_, cen_, psf_, amp_, with_psf):
+            F0_ = render(cen_, psf_)
+            Fr_, Fc_ = render(cen_ + [h, 0.0], psf_), render(cen_ + [0.0, h], psf_)
+            cols_ = list(base_)
+            for j in range(len(idx)):
+                cols_ += [F0_[j][use], ((Fr_[j] - F0_[j]) / h)[use], ((Fc_[j] - F0_[j]) / h)[use]]
+            if with_psf:  # the blur is fitted per window (held at one value per image, centres came out worse)
+                dpsf = 0.05 * psf_
+                Fs_ = render(cen_, psf_ + dpsf)
+                cols_.append((((Fs_ - F0_) / dpsf) * amp_[:, None, None]).sum(axis=0)[use])
+            return np.column_stack(cols_)
+
+        def gauss_newton(base_, cen_, psf_, amp_, wts_):
+            """Centres and blur by Gauss-Newton (halving steps that raise the cost), amplitudes
+            and background linear; returns (converged, centres, psf, amplitudes, weights,
+            Jacobian at the solution, its coefficients)."""
+            nb_ = len(base_)
+            prev_cost, prev = np.inf, None
+            step, dps = np.zeros_like(cen_), 0.0
+            for it in range(max_iter):
+                A0 = np.column_stack(list(base_) + [f[use] for f in render(cen_, psf_)])
+                co0, _ = _solve(A0, zu, wts_)
+                cost = np.inf if co0 is None else float((wts_ * (zu - A0 @ co0) ** 2).sum())
+                if cost > prev_cost * (1 + 1e-9) and prev is not None:  # the step overshot: halve it
+                    step, dps = 0.5 * step, 0.5 * dps
+                    cen_, psf_ = prev[0] + step, max(prev[1] + dps, PSF_MIN_PX * sp.min())
+                    if np.abs(step).max() < 1e-3:
+                        cen_, psf_ = prev
+                        J_ = jacobian(base_, cen_, psf_, amp_, False)
+                        coef_, _ = _solve(J_, zu, wts_)
+                        return coef_ is not None, cen_, psf_, amp_, wts_, J_, coef_
+                    continue
+                prev_cost, prev = cost, (cen_.copy(), psf_)
+                J_ = jacobian(base_, cen_, psf_, amp_, psf_mm is None)
+                coef_, _ = _solve(J_, zu, wts_)
+                if coef_ is None:
                     break
-                continue
-            prev_cost, prev = cost, (cen.copy(), psf)
-            Fr = render(cen + [h, 0.0], psf)
-            Fc = render(cen + [0.0, h], psf)
-            cols = list(base)
-            for j in range(len(idx)):
-                cols += [F0[j][use], ((Fr[j] - F0[j]) / h)[use], ((Fc[j] - F0[j]) / h)[use]]
-            if fit_psf:
-                dpsf = 0.05 * psf
-                Fs = render(cen, psf + dpsf)
-                cols.append((((Fs - F0) / dpsf) * amp[:, None, None]).sum(axis=0)[use])
-            J = np.column_stack(cols)
-            coef, _ = _solve(J, zu, wts)
-            if coef is None:
-                break
-            a = coef[nb:nb + 3 * len(idx):3]
-            if a[0] <= 0:
-                break
-            amp = np.where(a > 0, a, amp)
-            step = np.column_stack([coef[nb + 1:nb + 3 * len(idx):3], coef[nb + 2:nb + 3 * len(idx):3]]) / amp[:, None]
-            step = np.clip(step, -0.5, 0.5)
-            dps = float(np.clip(coef[-1], -0.5 * psf, psf)) if fit_psf else 0.0
-            if np.abs(step).max() < 2e-3 and it >= 1:
-                converged = True
-                M = _solve(J, zu, wts, operator=True)[1]
-                break
-            wts = _huber(zu - J @ coef)
-            prev_cost = float((wts * (zu - A0 @ co0) ** 2).sum())  # here, under the new weights
-            cen = cen + step
-            psf = float(np.clip(psf + dps, PSF_MIN_PX * sp.min(), PSF_MAX_MM))
-        if converged and M is None:  # ended on a halved step: the operator at the final centres
-            F0, Fr, Fc = render(cen, psf), render(cen + [h, 0.0], psf), render(cen + [0.0, h], psf)
-            cols = list(base)
-            for j in range(len(idx)):
-                cols += [F0[j][use], ((Fr[j] - F0[j]) / h)[use], ((Fc[j] - F0[j]) / h)[use]]
-            J = np.column_stack(cols)
-            coef, M = _solve(J, zu, wts, operator=True)
-            if coef is not None:
-                amp = np.where(coef[nb:nb + 3 * len(idx):3] > 0, coef[nb:nb + 3 * len(idx):3], amp)
-        if not converged or M is None:
+                a = coef_[nb_:nb_ + 3 * len(idx):3]
+                if a[0] <= 0:
+                    break
+                amp_ = np.where(a > 0, a, amp_)
+                step = np.column_stack([coef_[nb_ + 1:nb_ + 3 * len(idx):3],
+                                        coef_[nb_ + 2:nb_ + 3 * len(idx):3]]) / amp_[:, None]
+                step = np.clip(step, -0.5, 0.5)
+                dps = float(np.clip(coef_[-1], -0.5 * psf_, psf_)) if psf_mm is None else 0.0
+                if np.abs(step).max() < 2e-3 and it >= 1:
+                    return True, cen_, psf_, amp_, wts_, J_, coef_
+                wts_ = _huber(zu - J_ @ coef_)
+                prev_cost = float((wts_ * (zu - A0 @ co0) ** 2).sum())  # here, under the new weights
+                cen_ = cen_ + step
+                psf_ = float(np.clip(psf_ + dps, PSF_MIN_PX * sp.min(), PSF_MAX_MM))
+            return False, cen_, psf_, amp_, None, None, None
+
+        h = 0.05  # px: finite-difference step of the centres
+        psf0 = psf_mm if psf_mm is not None else (PSF0_MM if psf_image is None else psf_image)
+        base = [f[use] for f in full]
+        converged, cen, psf, amp, wts, J, coef = gauss_newton(base, cen, psf0, amp, wts)
+        if not converged:
             continue
-        if np.linalg.norm(cen[0] - rc[k]) > max(2.0, ext[k, 1] / sp.min() + 1.0):  # beyond the rod's radius + 1 px
+        nb = len(base)
+        # the centre: the detector's clip-level centroid (exact for any point-symmetric spot,
+        # and robust to how metal blooms and clips in a real reconstruction, which no simple
+        # footprint reproduces) of the window *without* what the fit explains around the rod:
+        # the background plane, the block's face, the other rods
+        bg = sum(c * f for c, f in zip(coef[:nb], full))
+        F = render(cen, psf)
+        for j in range(1, len(idx)):
+            bg = bg + coef[nb + 3 * j] * F[j]
+        spot = z - bg
+        resid = (zu - J @ coef)
+        noise = 1.4826 * float(np.median(np.abs(resid - np.median(resid))))
+        t = max(CLIP_SIGMA * noise, CLIP_FRAC * float(spot.max()))
+        w = np.clip(spot - t, 0.0, None)
+        tot = float(w.sum())
+        if tot <= 0:
+            continue
+        rr, cc = np.mgrid[r0c:r1c, c0c:c1c]
+        centre = np.array([(w * rr).sum() / tot, (w * cc).sum() / tot])
+        if len(idx) > 1 and (F[1:].max(axis=0) > 0.02 * F[0].max())[F[0] > 0.02 * F[0].max()].any():
+            # another rod's footprint overlaps this one's (merged spots): no centroid can
+            # separate them (and where they clip at the ceiling nothing can be subtracted);
+            # the footprint model's centre splits them
+            centre = cen[0]
+        if np.linalg.norm(centre - rc[k]) > max(2.0, ext[k, 1] / sp.min() + 1.0):  # beyond the rod's radius + 1 px
             continue  # wandered off: not this spot
-        out.rc[k] = cen[0]
+        out.rc[k] = centre
+        out.model_rc[k] = cen[0]
         out.ok[k] = True
         out.psf_mm[k] = psf
         psf_image = psf
-        # sigma: the fit's operator on the image's own background around the window
-        rows_r, rows_c = M[nb + 1] / amp[0], M[nb + 2] / amp[0]  # coef rows of A·δ (row, col) for this spot
-        tex = _texture(pix, (r0c, c0c, hh, ww), use, rows_r, rows_c, threshold, outside)
-        out.sigma_px[k] = tex if tex is not None else np.nan  # not measurable here: the caller's own
+    if psf_mm is None and out.ok.any():  # again, with the image's one blur
+        again = fit_footprints(pix, pixel_spacing, np.where(out.ok[:, None], out.rc, rc), dirs, diams, slab_mm,
+                               others_rc=orc, others_dir=odir, others_diam=odiam, threshold=threshold,
+                               ceiling=ceiling, outside=outside, nuisance=nuisance,
+                               psf_mm=float(np.median(out.psf_mm[out.ok])), max_iter=max_iter)
+        again.truncated |= out.truncated
+        return again
     return out
-
-
-def _texture(pix, box, use, rows_r, rows_c, threshold, outside):
-    """[col, row] sigma from the fit's operator applied to clean background windows around
-    the window ``box`` (r0, c0, h, w); None if fewer than 4 are clean."""
-    H, W = pix.shape
-    r0, c0, h, w = box
-    dist_r, dist_c = h + 1, w + 1
-    shifts = []
-    for a in _ANGLES:
-        rr = int(round(r0 + math.sin(a) * dist_r))
-        cc = int(round(c0 + math.cos(a) * dist_c))
-        if rr < 0 or cc < 0 or rr + h > H or cc + w > W:
-            continue
-        b = pix[rr:rr + h, cc:cc + w].astype(np.float64)
-        if b.max() >= threshold or b.min() < outside:
-            continue
-        dnoise = 1.4826 * np.median(np.abs(np.diff(b, axis=1))) / math.sqrt(2)
-        med = np.median(b)
-        if np.abs(b - med).max() > 8.0 * dnoise + 30.0:  # an edge, not texture
-            continue
-        n = (b - med)[use]
-        shifts.append((float(rows_c @ n), float(rows_r @ n)))
-    if len(shifts) < 4:
-        return None
-    s = np.asarray(shifts)
-    cnt = len(s)
-    sq = np.sort(s**2, axis=0)[: max(cnt - 2, 1)]
-    var = sq.mean(axis=0) / _TRIM.get(cnt, 1.0)
-    return np.sqrt(var)

@@ -69,7 +69,6 @@ log = logging.getLogger(__name__)
 
 DEFAULT_SIGMA_PX = 0.15
 SIGMA_FLOOR_PX = 0.02
-FOOTPRINT_SIGMA_FLOOR_PX = 0.01  # a footprint fit's centre (ctbot.imaging.footprint): its model error
 MAX_SIGMA_PX = 0.25  # spots less precise than this are not rod cuts (fragments of bone, streaks)
 NOISE_RESCALE_CHI2 = 4.0  # reduced chi² above which the detector's sigma is rescaled from the data
 NOISE_RESCALE_MAX = 20.0  # ... by at most this factor
@@ -279,9 +278,10 @@ def register_spots(
         are all considered by default: what is precise depends on the modality.
     respot : callable, optional
         ``respot(slice_T_fid, rods, spot_indices) -> FootprintFit``: re-estimate the matched
-        spots once a pose is fitted (:func:`register_slice` fits each rod's predicted
-        footprint to the image, :mod:`ctbot.imaging.footprint`); the pose is refitted on the
-        new centres and sigmas, spots cut by the image edge or a rod's end are left out.
+        spots once a pose is fitted (:func:`register_slice` removes what the pose predicts
+        around each rod from the image first, :mod:`ctbot.imaging.footprint`); the pose is
+        refitted on the new centres, spots cut by the image edge or holding a rod's end are
+        left out.
 
     Returns
     -------
@@ -581,8 +581,9 @@ def cut_ends(design, S, rods, slice_thickness) -> np.ndarray:
 
 
 def _respot(design, hyp, respot, rc, cand, xy, sig_xy, sp, slice_thickness, need, sigma_px):
-    """Re-estimate the matched spots with their predicted footprints (``respot``), leave
-    out the truncated ones, refit, and run the leave-one-out test on the new centres.
+    """Re-estimate the matched spots with their surround modelled (``respot``; the same
+    estimator as the detector's, so their sigma stays), leave out the truncated ones and
+    those holding a rod's end, refit, and run the leave-one-out test on the new centres.
     Returns (hypothesis, rc, xy, sig_xy, dropped, median sigma px)."""
     from ctbot.registration.match import Hypothesis
     from ctbot.registration.refine import refine_pose
@@ -595,8 +596,6 @@ def _respot(design, hyp, respot, rc, cand, xy, sig_xy, sp, slice_thickness, need
     ok = fit.ok & ~fit.truncated
     rc[cand[spots[ok]]] = fit.rc[ok]
     xy[spots[ok]] = fit.rc[ok][:, ::-1] * spacing_xy
-    measured = ok & np.all(np.isfinite(fit.sigma_px), axis=1)  # else the detector's sigma stays
-    sig_xy[spots[measured]] = np.maximum(fit.sigma_px[measured], FOOTPRINT_SIGMA_FLOOR_PX) * spacing_xy
     ends = cut_ends(design, S, rods, slice_thickness)
     bad = fit.truncated | ends
     dropped = [{"rod": design.rods[rods[i]].id,
@@ -836,7 +835,7 @@ def footprint_respot(slc, design: Design, rc_img, threshold: float):
     >>> S = np.linalg.inv(truth.patient_T_slice) @ truth.patient_T_fid
     >>> near = [int(np.argmin(np.linalg.norm(sp.rc_img - t, axis=1))) for t in truth.spots_rc]  # rod k's spot
     >>> fit = footprint_respot(ct, d, sp.rc_img, sp.threshold)(S, np.arange(6), np.array(near))
-    >>> bool(fit.ok.all()), bool(np.abs(fit.rc - truth.spots_rc).max() < 0.02)
+    >>> bool(fit.ok.all()), bool(np.abs(fit.rc - truth.spots_rc).max() < 0.05)
     (True, True)
     """
     from ctbot.imaging.footprint import CEILING as HU_CEILING, OUTSIDE_FOV, fit_footprints

@@ -400,11 +400,11 @@ def _robust(U, pvs, fit, need: int, rejected: dict, dropped: list):
 
 
 def _respot(U, pvs, fit, need: int, rejected: dict, dropped: list):
-    """Each CT view's matched spots re-estimated with their rods' footprints at the joint
+    """Each CT view's matched spots re-estimated with their surround modelled at the joint
     pose (as a single slice's are, :func:`ctbot.registration.api.footprint_respot`); spots
     cut by the image's edge or holding a rod's end left out; refitted and tested again.
     The views' ``xy``/``sig`` are updated in place (``pvs`` is this registration's own)."""
-    from ctbot.registration.api import FOOTPRINT_SIGMA_FLOOR_PX, cut_ends, footprint_respot
+    from ctbot.registration.api import cut_ends, footprint_respot
 
     pairs, changed = [], False
     for pv, (r, s) in zip(pvs, fit.pairs):
@@ -417,8 +417,6 @@ def _respot(U, pvs, fit, need: int, rejected: dict, dropped: list):
         spacing_xy = np.array([pv.sp[1], pv.sp[0]])
         ok = f.ok & ~f.truncated
         pv.xy[s[ok]] = f.rc[ok][:, ::-1] * spacing_xy
-        meas = ok & np.all(np.isfinite(f.sigma_px), axis=1)
-        pv.sig[s[meas]] = np.maximum(f.sigma_px[meas], FOOTPRINT_SIGMA_FLOOR_PX) * spacing_xy
         bad = f.truncated | cut_ends(U, S, r, pv.view.slice_thickness)
         for i in np.flatnonzero(bad):
             dropped.append({"input": pv.view.name, "rod": U.rods[int(r[i])].id,
