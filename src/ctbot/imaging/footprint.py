@@ -394,7 +394,7 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
         zu = z[use]
         wts = np.ones(zu.size)
         amp = np.full(len(idx), max(float(z.max() - np.median(z)), 1.0))
-        full = [np.ones((hh, ww)), yy, xx]  # the background's shapes over the whole window
+        full = [np.ones((hh, ww)), yy, xx, yy * yy, yy * xx, xx * xx]  # the background: a quadratic surface
         if nuisance is not None:
             for extra in nuisance(k, r0c, c0c, hh, ww):
                 e = np.asarray(extra, float)
