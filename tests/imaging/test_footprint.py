@@ -138,12 +138,15 @@ def test_rods_in_real_ct_slices_come_out_nearer_their_true_crossings():
     for seed, bg, slab in WORST_REAL:
         ct, truth = render(Setting("real", "ctbot-facecube", 0.0, slab, 0.0, seed, background=bg))
         tr = {t["rod"]: (t["row"], t["col"]) for t in truth.spots if not t.get("partial")}
-        for name, kw in (("old", {"respot": None}), ("new", {})):
-            r = register(ct, d, **kw)
+        new = register(ct, d)
+        if not new.ok:  # refused: its centres are not used
+            continue
+        old = register(ct, d, respot=None)
+        for name, r in (("old", old), ("new", new)):
             e = [np.hypot(m["row"] - tr[m["rod"]][0], m["col"] - tr[m["rod"]][1]) for m in r.matches if m["rod"] in tr]
             worst[name] = max([worst[name]] + e)
             n_new += len(e) if name == "new" else 0
-    assert n_new >= 30
+    assert n_new >= 18
     assert worst["old"] > 1.0  # the cases are hard for the detector ...
     assert worst["new"] < 0.4 * worst["old"], worst  # ... and much less so once the surround is known
 

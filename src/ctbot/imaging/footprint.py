@@ -394,7 +394,9 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
         zu = z[use]
         wts = np.ones(zu.size)
         amp = np.full(len(idx), max(float(z.max() - np.median(z)), 1.0))
-        full = [np.ones((hh, ww)), yy, xx, yy * yy, yy * xx, xx * xx]  # the background: a quadratic surface
+        full = [np.ones((hh, ww)), yy, xx]  # the background: a plane, ...
+        if len(idx) == 1:  # ... curved (bone edges) where no other rod shares the window: a quadratic
+            full += [yy * yy, yy * xx, xx * xx]  # surface would trade with a neighbour's footprint
         if nuisance is not None:
             for extra in nuisance(k, r0c, c0c, hh, ww):
                 e = np.asarray(extra, float)

@@ -84,7 +84,7 @@ from ctbot.fiducial.analysis import normal_frame
 from ctbot.fiducial.design import Design
 from ctbot.transforms import invert
 from ctbot.registration.linear import family_normal, perpendicular_basis, solve_minimal_batch, solve_planar_batch
-from ctbot.registration.refine import Refinement, point_covariance, predict_spots, refine_pose
+from ctbot.registration.refine import Refinement, deleted_residuals, point_covariance, predict_spots, refine_pose
 
 __all__ = ["Hypothesis", "MatchOutcome", "match_spots", "segment_distance_bounds", "design_tables"]
 
@@ -538,11 +538,13 @@ def _claim_losers(assign, score):
     return (same & beaten).any(axis=-1)
 
 
-def _refine_assignment(design, xy, sig, sig_gate, assign, start_T, gate_sigma, margin, max_rounds=4):
+def _refine_assignment(design, xy, sig, sig_gate, assign, start_T, gate_sigma, margin, max_rounds=4,
+                       exclude=None):
     """Refine, re-gate every rod with the refined pose, repeat until the assignment is stable.
 
     ``sig`` (n, 2) weighs the residuals; ``sig_gate`` (n, 2) is the spot noise used in
-    the gate (``sig`` plus the model tolerance).
+    the gate (``sig`` plus the model tolerance). ``exclude`` (rod, spot): a pairing the
+    re-gating may not restore.
     """
     T = start_T
     ref = None
@@ -561,6 +563,8 @@ def _refine_assignment(design, xy, sig, sig_gate, assign, start_T, gate_sigma, m
             return None
         T = ref.slice_T_fid
         new = _regate(design, xy, sig_gate, ref, gate_sigma, margin)
+        if exclude is not None and new[exclude[0]] == exclude[1]:
+            new[exclude[0]] = -1
         if np.array_equal(new, assign):
             break
         assign = new
@@ -576,6 +580,36 @@ def _refine_assignment(design, xy, sig, sig_gate, assign, start_T, gate_sigma, m
     if not ref.extents_ok:
         return None
     return Hypothesis(assign.copy(), ref)
+
+
+OUTLIER_ALPHA = 1e-3  # a refined labelling's worst spot beyond this (Bonferroni χ²₂) gets a rival without it
+
+
+def _without_outlier(design, xy, sig, sig_gate, hyp, gate_sigma, margin) -> list:
+    """The labelling with its worst spot left out, refined and re-gated, when that spot's
+    deleted residual fails a χ²₂ test: a rival the re-gating cannot reach by itself.
+
+    Re-gating is greedy: a spot merged with a neighbour, kept on its rod, can pull the pose
+    so that a good spot falls out of its gate instead (the Z-frame's corners). The
+    labelling without the bad spot may then explain as many rods, and fit far better, and
+    it must be among the hypotheses for the matcher's guarantee (every assignment that
+    could beat or tie the winner is compared) to hold. Returns [] or [Hypothesis].
+    """
+    if hyp is None or hyp.n_rods < 5:
+        return []
+    rods, spots = hyp.rods, hyp.spots
+    t = deleted_residuals(design, hyp.refinement.slice_T_fid, rods, xy[spots], sig[spots])
+    ok = np.isfinite(t)
+    if not ok.any():
+        return []
+    i = int(np.argmax(np.where(ok, t, -1.0)))
+    if t[i] <= 2.0 * np.log(len(rods) / OUTLIER_ALPHA):
+        return []
+    assign = hyp.assign.copy()
+    assign[rods[i]] = -1
+    alt = _refine_assignment(design, xy, sig, sig_gate, assign, hyp.refinement.slice_T_fid, gate_sigma, margin,
+                             exclude=(int(rods[i]), int(spots[i])))
+    return [] if alt is None else [alt]
 
 
 def _other_optima(design, xy, sig, hyps_in) -> list:
@@ -892,10 +926,11 @@ def _stage(design, xy, sig, sig_gate, spot_idx, rod_idx, tol_verify, gate_sigma,
         out.n_refined += 1
         if hyp is None:
             continue
-        if prior is not None and not prior(hyp.slice_T_fid):
-            out.rejected_by_prior += 1
-            continue
-        _store(design, hyps, hyp)
+        for hh in [hyp] + _without_outlier(design, xy, sig, sig_gate, hyp, gate_sigma, margin):
+            if prior is not None and not prior(hh.slice_T_fid):
+                out.rejected_by_prior += 1
+                continue
+            _store(design, hyps, hh)
 
 
 def _store(design, hyps, hyp) -> None:
