@@ -54,7 +54,7 @@ A vertical 1 mm rod in a 1 mm slab on a background ramp (a bone edge's gradient)
 >>> fit = fit_footprints(img, (0.5, 0.5), det.rc_img, np.array([[0.0, 0.0, 1.0]]), np.array([1.0]), 1.0)
 >>> err = lambda rc: round(float(np.hypot(*(rc - [20.3, 19.6]))), 3)
 >>> err(det.rc_img[0]), err(fit.rc[0]) < 0.015, bool(fit.ok[0])
-(0.035, True, True)
+(0.034, True, True)
 """
 
 from __future__ import annotations
@@ -70,9 +70,11 @@ __all__ = ["FootprintFit", "fit_footprints", "render_footprint", "footprint_exte
 CEILING = 3071.0  # a 12-bit scanner's highest stored value: pixels at it are censored
 OUTSIDE_FOV = -1500.0  # below any tissue or air: outside the reconstruction circle (padding)
 PSF0_MM = 0.4  # starting blur (Gaussian sigma, mm): fitted per window
-PSF_MAX_MM = 1.5  # the widest blur fitted (Gaussian sigma, mm)
+PSF_MAX_MM = 1.0  # the widest blur fitted (Gaussian sigma, mm)
 PSF_MIN_PX = 0.2  # the fitted blur is kept above this (px): the pixel's own integration is modelled apart
 CLIP_SIGMA, CLIP_FRAC = 4.0, 0.10  # the detector's clip level (DetectionParams): t = max(4 noise, 0.1 peak)
+PSF_PROBES = 3  # spots the image's blur is fitted on
+_FREE = object()  # psf_mm sentinel: the blur fitted in each window (the probe pass)
 HUBER_K = 2.0  # robust weights: residuals beyond K robust sigmas are down-weighted
 
 
@@ -163,8 +165,8 @@ FINE = 4  # template cells per pixel and axis
 class _Template:
     """One rod's footprint on a fine grid anchored at its crossing (so its shape does not
     depend on where the crossing falls between pixels), blurred by the pixel's box and the
-    PSF, and sampled at pixel centres by cubic-spline interpolation: smooth in the centre,
-    which the Gauss–Newton steps need."""
+    PSF, and sampled at pixel centres by interpolation on that grid: continuous in the
+    centre, which the Gauss–Newton steps need."""
 
     def __init__(self, u, diameter: float, slab: float, sp, half_rc_px):
         self.sp = np.asarray(sp, float)
@@ -172,10 +174,12 @@ class _Template:
         self.n = (np.ceil(np.asarray(half_rc_px, float)).astype(int) + pad) * FINE
         g = self.sp / FINE
         sub = np.array([-0.25, 0.25])  # 2 x 2 points per cell
-        ry = ((np.arange(-self.n[0], self.n[0] + 1)[:, None] + sub) * g[0]).reshape(-1)
-        cx = ((np.arange(-self.n[1], self.n[1] + 1)[:, None] + sub) * g[1]).reshape(-1)
+        inner = (np.ceil(np.asarray(half_rc_px, float)).astype(int) + 1) * FINE  # the footprint: zero beyond
+        ry = ((np.arange(-inner[0], inner[0] + 1)[:, None] + sub) * g[0]).reshape(-1)
+        cx = ((np.arange(-inner[1], inner[1] + 1)[:, None] + sub) * g[1]).reshape(-1)
         f = _fraction(cx[None, :], ry[:, None], u, 0.5 * diameter, slab)
-        f = f.reshape(2 * self.n[0] + 1, 2, 2 * self.n[1] + 1, 2).mean(axis=(1, 3))
+        f = f.reshape(2 * inner[0] + 1, 2, 2 * inner[1] + 1, 2).mean(axis=(1, 3))
+        f = np.pad(f, [(self.n[0] - inner[0],) * 2, (self.n[1] - inner[1],) * 2])
         box = np.r_[0.5, np.ones(FINE - 1), 0.5] / FINE  # the pixel's own area: a centred 1-px box
         self.raw = ndimage.convolve1d(ndimage.convolve1d(f, box, axis=0, mode="constant"), box, axis=1,
                                       mode="constant")
@@ -184,15 +188,16 @@ class _Template:
     def _blurred(self, psf_mm: float):
         if self._psf != psf_mm:
             sig = psf_mm / (self.sp / FINE)
-            b = ndimage.gaussian_filter(self.raw, sig, mode="constant", truncate=3.5)
-            self._coef = ndimage.spline_filter(b, order=3, mode="constant")
+            self._b = ndimage.gaussian_filter(self.raw, sig, mode="constant", truncate=3.5)
             self._psf = psf_mm
-        return self._coef
+        return self._b
 
     def sample(self, rr, cc, centre_rc, psf_mm: float) -> np.ndarray:
-        """Values at pixel centres (rr, cc) (arrays, px) of the footprint crossing at centre_rc."""
+        """Values at pixel centres (rr, cc) (arrays, px) of the footprint crossing at centre_rc
+        (bilinear on the fine grid, a quarter pixel: the blurred footprint is smooth at that
+        scale, and the steps' finite differences stay exact within a cell)."""
         q = np.stack([(rr - centre_rc[0]) * FINE + self.n[0], (cc - centre_rc[1]) * FINE + self.n[1]])
-        return ndimage.map_coordinates(self._blurred(psf_mm), q.reshape(2, -1), order=3, mode="constant",
+        return ndimage.map_coordinates(self._blurred(psf_mm), q.reshape(2, -1), order=1, mode="constant",
                                        prefilter=False).reshape(np.shape(rr))
 
 
@@ -356,6 +361,21 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
     half_y = np.where(np.linalg.norm(all_dir[:, :2], axis=1) < 1e-9, ext[:, 1], half_y)
     half_x = np.where(np.linalg.norm(all_dir[:, :2], axis=1) < 1e-9, ext[:, 1], half_x)
     margin = 3.0 * PSF0_MM + 2.0 * sp.max()
+    if psf_mm is None and K:
+        # the image's blur: fitted on up to PSF_PROBES spots (the most isolated first), its
+        # median then held for every window (one blur for one reconstruction; a blur free
+        # per window absorbs whatever else is off in it, and costs a re-blur per step)
+        far = np.array([np.min(np.linalg.norm(all_rc[np.arange(len(all_rc)) != k] - rc[k], axis=1), initial=np.inf)
+                        for k in range(K)])
+        probe = np.argsort(-far)[:PSF_PROBES]
+        kw = dict(others_rc=np.vstack([orc, np.delete(rc, probe, axis=0)]),
+                  others_dir=np.vstack([odir, np.delete(dirs, probe, axis=0)]),
+                  others_diam=np.concatenate([odiam, np.delete(diams, probe)]),
+                  threshold=threshold, ceiling=ceiling, outside=outside, nuisance=nuisance, max_iter=max_iter)
+        first = fit_footprints(pix, sp, rc[probe], dirs[probe], diams[probe], slab_mm, psf_mm=_FREE, **kw)
+        psf_mm = float(np.median(first.psf_mm[first.ok])) if first.ok.any() else PSF0_MM
+    if psf_mm is _FREE:
+        psf_mm = None
     cache: dict[int, _Template] = {}
     psf_image = None
     for k in range(K):
@@ -501,11 +521,4 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
         out.ok[k] = True
         out.psf_mm[k] = psf
         psf_image = psf
-    if psf_mm is None and out.ok.any():  # again, with the image's one blur
-        again = fit_footprints(pix, pixel_spacing, np.where(out.ok[:, None], out.rc, rc), dirs, diams, slab_mm,
-                               others_rc=orc, others_dir=odir, others_diam=odiam, threshold=threshold,
-                               ceiling=ceiling, outside=outside, nuisance=nuisance,
-                               psf_mm=float(np.median(out.psf_mm[out.ok])), max_iter=max_iter)
-        again.truncated |= out.truncated
-        return again
     return out
