@@ -246,10 +246,10 @@ def _huber(r: np.ndarray) -> np.ndarray:
     return np.where(a <= 1, 1.0, 1.0 / np.maximum(a, 1e-12))
 
 
-def _solve(J: np.ndarray, z: np.ndarray, wts: np.ndarray, operator: bool = False):
-    """Weighted least squares by Cholesky on the column-scaled normal equations: the
-    coefficients, and with ``operator`` the matrix M with coef = M z (None if singular)."""
-    scale = np.sqrt((J * J).sum(axis=0))
+def _solve(J: np.ndarray, z: np.ndarray, wts: np.ndarray):
+    """Weighted least squares on the column-scaled normal equations: (coefficients, None),
+    or (None, None) if they are singular or nearly so."""
+    scale = np.sqrt(np.einsum("ij,ij->j", J, J))
     if not np.all(scale > 0):
         return None, None
     Js = J / scale
@@ -259,13 +259,10 @@ def _solve(J: np.ndarray, z: np.ndarray, wts: np.ndarray, operator: bool = False
         L = np.linalg.cholesky(N)
     except np.linalg.LinAlgError:
         return None, None
-    if np.diag(L).min() < 1e-7 * np.diag(L).max():  # nearly singular: two shapes alike
+    d = np.diag(L)
+    if d.min() < 1e-7 * d.max():  # nearly singular: two shapes alike
         return None, None
-    Linv = np.linalg.inv(L)
-    Ninv = Linv.T @ Linv
-    coef = Ninv @ (Jw.T @ z) / scale
-    M = (Ninv @ Jw.T) / scale[:, None] if operator else None
-    return coef, M
+    return np.linalg.solve(N, Jw.T @ z) / scale, None
 
 
 def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float, *,
