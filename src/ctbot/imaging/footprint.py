@@ -73,6 +73,7 @@ PSF0_MM = 0.4  # starting blur (Gaussian sigma, mm): fitted per window
 PSF_MAX_MM = 1.0  # the widest blur fitted (Gaussian sigma, mm)
 PSF_MIN_PX = 0.2  # the fitted blur is kept above this (px): the pixel's own integration is modelled apart
 CLIP_SIGMA, CLIP_FRAC = 4.0, 0.10  # the detector's clip level (DetectionParams): t = max(4 noise, 0.1 peak)
+STEP_TOL_PX = 0.005  # the model's centres converged (the centre given is the centroid after removal)
 PSF_PROBES = 3  # spots the image's blur is fitted on
 _FREE = object()  # psf_mm sentinel: the blur fitted in each window (the probe pass)
 HUBER_K = 2.0  # robust weights: residuals beyond K robust sigmas are down-weighted
@@ -454,7 +455,7 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
                 if cost > prev_cost * (1 + 1e-9) and prev is not None:  # the step overshot: halve it
                     step, dps = 0.5 * step, 0.5 * dps
                     cen_, psf_ = prev[0] + step, max(prev[1] + dps, PSF_MIN_PX * sp.min())
-                    if np.abs(step).max() < 1e-3:
+                    if np.abs(step).max() < STEP_TOL_PX / 2:
                         cen_, psf_ = prev
                         J_ = jacobian(base_, cen_, psf_, amp_, False)
                         coef_, _ = _solve(J_, zu, wts_)
@@ -473,7 +474,7 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
                                         coef_[nb_ + 2:nb_ + 3 * len(idx):3]]) / amp_[:, None]
                 step = np.clip(step, -0.5, 0.5)
                 dps = float(np.clip(coef_[-1], -0.5 * psf_, psf_)) if psf_mm is None else 0.0
-                if np.abs(step).max() < 2e-3 and it >= 1:
+                if np.abs(step).max() < STEP_TOL_PX and it >= 1:
                     return True, cen_, psf_, amp_, wts_, J_, coef_
                 wts_ = _huber(zu - J_ @ coef_)
                 prev_cost = float((wts_ * (zu - A0 @ co0) ** 2).sum())  # here, under the new weights
