@@ -27,6 +27,11 @@ Reported, in one run:
   error at 80 mm beside ctbot's. PLUS uses one point per N (the diagonal's, from the
   ratio); ctbot fits all nine wires.
 
+With ``--baseline-rev REV`` (e.g. ``35d9187``) the same frames also go through ctbot as it
+was at that git revision (its ``src/`` extracted to a temporary directory, run in a child
+process), in alternating chunks of frames so both see the same machine load; its figures are
+printed beside these and the ratio of the times is the speed-up.
+
 The gate is an ultrasound one (``US_GATE``: no pixel RMS limit, 99 % bound 80 mm away under
 10 mm) and spots may be missing (``check_unseen=False``, the CLI's ``--missing-ok``); how
 many frames would pass the default CT gate is printed too.
@@ -35,7 +40,12 @@ many frames would pass the default CT gate is printed too.
 from __future__ import annotations
 
 import argparse
+import os
+import pickle
+import subprocess
 import sys
+import tarfile
+import tempfile
 import time
 from pathlib import Path
 
@@ -186,6 +196,92 @@ def summarise(rows) -> dict:
             "cross_check_mm": [r["cross_check"] for r in ok if r.get("cross_check") is not None]}
 
 
+def _extract_rev(rev: str, into: str) -> str:
+    """``src/`` of git revision ``rev`` of this repository, extracted under ``into``."""
+    root = Path(__file__).resolve().parent.parent
+    tar = os.path.join(into, "src.tar")
+    with open(tar, "wb") as fh:
+        subprocess.run(["git", "-C", str(root), "archive", "--format=tar", rev, "src"], stdout=fh, check=True)
+    with tarfile.open(tar) as tf:
+        tf.extractall(into, filter="data")
+    return os.path.join(into, "src")
+
+
+class _Child:
+    """``evaluate`` in a child process whose ``ctbot`` is the one under ``src`` (frames sent once)."""
+
+    def __init__(self, src: str, frames, repeat: int):
+        env = dict(os.environ, PYTHONPATH=src + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        self.p = subprocess.Popen([sys.executable, __file__, "--_worker"], stdin=subprocess.PIPE,
+                                  stdout=subprocess.PIPE, env=env)
+        self.call(("frames", frames, repeat))
+        self.where = self.call(("where",))
+
+    def call(self, msg):
+        pickle.dump(msg, self.p.stdin)
+        self.p.stdin.flush()
+        return pickle.load(self.p.stdout)
+
+    def close(self):
+        self.p.stdin.close()
+        self.p.wait()
+
+
+def _worker() -> int:
+    """The child's loop: ("frames", frames, repeat), then ("run", lo, hi) -> rows of those frames."""
+    import ctbot
+
+    out = sys.stdout.buffer
+    sys.stdout = sys.stderr  # nothing but pickles on the pipe
+    d = builtin_design("fcal-2.0")
+    frames, repeat = [], 1
+    while True:
+        try:
+            msg = pickle.load(sys.stdin.buffer)
+        except EOFError:
+            return 0
+        if msg[0] == "frames":
+            frames, repeat = msg[1], msg[2]
+            register_spots(frames[0]["rc"], SPACING, d, sigma_px=frames[0]["sigma_px"])  # warm-up
+            reply = True
+        elif msg[0] == "where":
+            reply = str(Path(ctbot.__file__).resolve().parent)
+        else:
+            reply = evaluate(d, frames[msg[1]:msg[2]], repeat=repeat)
+        pickle.dump(reply, out)
+        out.flush()
+
+
+def evaluate_beside(design, frames, rev: str, repeat: int, chunk: int = 10):
+    """Rows of this ctbot and of ctbot at ``rev`` on the same frames, in alternating chunks."""
+    with tempfile.TemporaryDirectory(prefix="bench_nwire_") as tmp:
+        child = _Child(_extract_rev(rev, tmp), frames, repeat)
+        print(f"  (baseline {rev}: ctbot from {child.where})", file=sys.stderr)
+        mine, base = [], []
+        try:
+            for i, lo in enumerate(range(0, len(frames), chunk)):
+                hi = min(lo + chunk, len(frames))
+                first, second = (mine, base) if i % 2 == 0 else (base, mine)
+                for rows in (first, second):
+                    if rows is mine:
+                        rows += evaluate(design, frames[lo:hi], repeat=repeat)
+                    else:
+                        rows += child.call(("run", lo, hi))
+        finally:
+            child.close()
+    return mine, base
+
+
+def _time_lines(rows_all) -> list:
+    ms = np.array([r["ms"] for r in rows_all])
+    out = [("all", ms)]
+    for vis in (9, 8, 7):
+        t = np.array([r["ms"] for r in rows_all if r["visible"] == vis])
+        if len(t):
+            out.append((f"{vis} wires", t))
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=2000)
@@ -193,11 +289,19 @@ def main(argv=None) -> int:
     ap.add_argument("--tilt", type=float, default=20.0, help="largest tilt of the image plane from the y axis, deg")
     ap.add_argument("--repeat", type=int, default=3, help="time each frame this many times and keep the best "
                                                             "(a shared machine's noise; the result is the same)")
+    ap.add_argument("--baseline-rev", metavar="REV", help="also run ctbot as of this git revision on the same "
+                    "frames (alternating chunks, same machine load) and print its figures and the time ratios")
+    ap.add_argument("--_worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args._worker:
+        return _worker()
     d = builtin_design("fcal-2.0")
     frames = make_frames(d, args.frames, args.seed, tilt_deg=args.tilt)
     register_spots(frames[0]["rc"], SPACING, d, sigma_px=frames[0]["sigma_px"])  # warm-up: design tables, imports
-    rows_all = evaluate(d, frames, repeat=args.repeat)
+    if args.baseline_rev:
+        rows_all, rows_base = evaluate_beside(d, frames, args.baseline_rev, args.repeat)
+    else:
+        rows_all, rows_base = evaluate(d, frames, repeat=args.repeat), None
     s = summarise(rows_all)
     print(f"fCal 2.0, {s['frames']} simulated ultrasound frames (noise 0.05-0.1 mm, 0-2 missing, 0-3 extra "
           f"spots, tilt <= {args.tilt:g} deg)")
@@ -231,6 +335,18 @@ def main(argv=None) -> int:
               f"({len(E)} frames with all nine wires)")
     print(f"  {'ctbot, all nine wires (ML fit)':34s} error at 80 mm: RMS {np.sqrt(np.mean(E_ct**2)):.2f} mm, 95 % "
           f"{np.percentile(E_ct, 95):.2f} mm ({len(E_ct)} of those frames ok)")
+    if rows_base is not None:
+        b = summarise(rows_base)
+        print(f"baseline: ctbot at {args.baseline_rev}, the same frames, timed in alternating chunks of 10 frames")
+        print(f"  every spot on its own wire: {b['labels_right_any']} of {b['frames']}; ok: {b['ok']}, of which "
+              f"labelled right {b['labels_right']}, wrong {b['wrong']}; RMS / predicted {b['rms_over_predicted']:.2f}; "
+              f"inside the 95 % bound {100 * b['coverage95']:.1f} %")
+        same = sum(r["status"] == q["status"] for r, q in zip(rows_all, rows_base))
+        print(f"  same status as now: {same} of {len(rows_all)} frames")
+        print(f"  {'time per frame':16s} {'now median / 95 %':>22s} {'baseline median / 95 %':>26s} {'ratio (median)':>15s}")
+        for (what, t), (_, tb) in zip(_time_lines(rows_all), _time_lines(rows_base)):
+            print(f"  {what:16s} {np.median(t):10.2f} / {np.percentile(t, 95):6.2f} ms {np.median(tb):13.2f} / "
+                  f"{np.percentile(tb, 95):6.2f} ms {np.median(tb) / np.median(t):14.2f}x")
     return 0
 
 
