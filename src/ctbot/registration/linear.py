@@ -526,23 +526,32 @@ def _circle_minima(h11, h12, h22, g1, g2):
     co = co / np.maximum(np.abs(co).max(axis=1), 1e-300)[:, None]
     t = _quartic_roots_real_parts(co)
     th = np.concatenate([2 * np.arctan(t), np.broadcast_to([np.pi, 0.0, np.pi / 2, -np.pi / 2], (K, 4))], axis=1)
-    hd, h12, g1, g2, h11c = (v[:, None] for v in (h22 - h11, h12, g1, g2, h11))
+    # f′ = hd sin 2θ + 2 h12 cos 2θ + 2 g1 sin θ − 2 g2 cos θ, f″ its derivative (hd = h22 − h11)
+    P, Q2, Q4, G1, G2 = (v[:, None] for v in (h22 - h11, 2 * h12, 4 * h12, 2 * g1, 2 * g2))
+    P2 = 2 * P
     for _ in range(6):  # Newton on f′ (the closed form loses digits near double roots)
         c, s = np.cos(th), np.sin(th)
-        d1 = 2 * hd * s * c + 2 * h12 * (c * c - s * s) + 2 * g1 * s - 2 * g2 * c
-        d2 = 2 * hd * (c * c - s * s) - 8 * h12 * s * c + 2 * g1 * c + 2 * g2 * s
-        th = np.where(d2 > 0, th - np.clip(d1 / np.where(d2 > 0, d2, 1.0), -0.2, 0.2), th)
+        s2 = 2 * s * c
+        c2 = c * c - s * s
+        d1 = P * s2 + Q2 * c2 + G1 * s - G2 * c
+        d2 = P2 * c2 - Q4 * s2 + G1 * c + G2 * s
+        pos = d2 > 0
+        step = np.minimum(np.maximum(d1 / np.where(pos, d2, 1.0), -0.2), 0.2)
+        th = np.where(pos, th - step, th)
     c, s = np.cos(th), np.sin(th)
-    f = h11c * c * c + 2 * h12 * c * s + (hd + h11c) * s * s - 2 * g1 * c - 2 * g2 * s
-    d1 = 2 * hd * s * c + 2 * h12 * (c * c - s * s) + 2 * g1 * s - 2 * g2 * c
-    d2 = 2 * hd * (c * c - s * s) - 8 * h12 * s * c + 2 * g1 * c + 2 * g2 * s
-    scale = np.abs(hd) + np.abs(h12) + np.abs(g1) + np.abs(g2) + 1e-300
+    s2 = 2 * s * c
+    c2 = c * c - s * s
+    h11c = h11[:, None]
+    f = h11c * c * c + Q2 * c * s + (P + h11c) * s * s - G1 * c - G2 * s
+    d1 = P * s2 + Q2 * c2 + G1 * s - G2 * c
+    d2 = P2 * c2 - Q4 * s2 + G1 * c + G2 * s
+    scale = np.abs(P) + np.abs(Q2) / 2 + np.abs(G1) / 2 + np.abs(G2) / 2 + 1e-300
     f = np.where((d2 > 0) & (np.abs(d1) <= 1e-6 * scale), f, np.inf)  # converged minima only
     order = np.argsort(f, axis=1)
     th = np.take_along_axis(th, order, axis=1)
     f = np.take_along_axis(f, order, axis=1)
     # the second minimum: the lowest candidate distinct from the first
-    far = (np.abs(np.angle(np.exp(1j * (th - th[:, :1])))) > 1e-4) & np.isfinite(f)
+    far = (np.abs(np.remainder(th - th[:, :1] + np.pi, 2 * np.pi) - np.pi) > 1e-4) & np.isfinite(f)
     j2 = np.argmax(far, axis=1)
     rows = np.arange(K)
     valid = np.stack([np.isfinite(f[:, 0]), far[rows, j2]], axis=1)
@@ -611,69 +620,108 @@ def solve_planar_batch(xy, rod_points, rod_dirs, normal, *, cond_tol: float = 1e
         from ctbot.fiducial.analysis import normal_frame
 
         Rn = normal_frame(normal)  # columns: in-plane e1, e2, n (fid)
+    # Everything below is per-sample 2 x 2 algebra written out on (K, s) arrays (no batched
+    # LAPACK calls, einsums or 4-D intermediates): 1.5-2x faster than the matrix form.
+    eps = 1e-12
+    tol2 = cond_tol**2
     c = xy.mean(axis=1)  # (K, 2)
-    sc = np.maximum(np.sqrt(np.mean(np.sum((xy - c[:, None]) ** 2, axis=2), axis=1)), 1e-9)
-    u = (xy - c[:, None]) / sc[:, None, None]  # (K, s, 2)
-    Pp = P @ Rn  # rod points in the frame (e1, e2, n)
+    d = xy - c[:, None]
+    sc = np.maximum(np.sqrt(np.einsum("ksi,ksi->k", d, d) / ns), 1e-9)
+    isc = 1.0 / sc
+    ux, uy = d[..., 0] * isc[:, None], d[..., 1] * isc[:, None]  # (K, s), centred
+    Pp = P @ Rn
     o = Pp.mean(axis=1)
-    p = (Pp - o[:, None]) / sc[:, None, None]
+    p = (Pp - o[:, None]) * isc[:, None, None]
+    px, py, ph = p[..., 0], p[..., 1], p[..., 2]
     Yp = Y @ Rn
-    # 1. heights along n: [u v 1] (a b c) = h
-    A1 = np.concatenate([u, np.ones((K, ns, 1))], axis=2)  # (K, s, 3)
-    M1 = A1.transpose(0, 2, 1) @ A1
-    sv1 = np.linalg.svd(M1, compute_uv=False)
-    ok = sv1[:, 2] > cond_tol**2 * sv1[:, 0]
-    M1 = M1 + 1e-12 * np.eye(3)
-    abc = np.linalg.solve(M1, (A1.transpose(0, 2, 1) @ p[..., 2, None]))[..., 0]  # (K, 3)
-    a, b = abc[:, 0], abc[:, 1]
+    # 1. heights along n: [u v 1] (a b c) = h; its normal matrix is block diagonal (u, v are
+    #    centred): the 2 x 2 block's eigenvalues and s, the conditioning test on them
+    suu, suv, svv = (ux * ux).sum(1), (ux * uy).sum(1), (uy * uy).sum(1)
+    suh, svh, sh = (ux * ph).sum(1), (uy * ph).sum(1), ph.sum(1)
+    half = 0.5 * (suu + svv)
+    rad = np.sqrt(0.25 * (suu - svv) ** 2 + suv * suv)
+    lp = half + rad
+    lm = (suu * svv - suv * suv) / np.maximum(lp, 1e-300)
+    ok = np.minimum(lm, ns) > tol2 * np.maximum(lp, ns)
+    a11, a22 = suu + eps, svv + eps
+    det = a11 * a22 - suv * suv
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a = (a22 * suh - suv * svh) / det
+        b = (a11 * svh - suv * suh) / det
+    cc = sh / (ns + eps)
     nrm = np.hypot(a, b)
-    shrink = np.where(nrm > 1 - 1e-9, (1 - 1e-9) / np.maximum(nrm, 1e-300), 1.0)  # a² + b² <= 1 (|n·r3| real)
+    shrink = np.where(nrm > 1 - 1e-9, (1 - 1e-9) / np.maximum(nrm, 1e-300), 1.0)
     a, b = a * shrink, b * shrink
-    # 2. Q = U G^½
+    # 2. Q = U G^½ (S = G^½, symmetric)
     g11, g12, g22 = 1 - a * a, -a * b, 1 - b * b
     sd = np.sqrt(np.maximum(g11 * g22 - g12 * g12, 0.0))
     st = np.sqrt(np.maximum(g11 + g22 + 2 * sd, 1e-300))
-    S = np.stack([np.stack([g11 + sd, g12], -1), np.stack([g12, g22 + sd], -1)], -2) / st[:, None, None]  # (K, 2, 2)
-    w = u @ S.transpose(0, 2, 1)  # (K, s, 2): S [x, y]
-    # 3. across each rod: m · (U w + t) = m · p
-    m = np.stack([-Yp[..., 1], Yp[..., 0]], axis=-1)
-    m = m / np.maximum(np.linalg.norm(m, axis=-1, keepdims=True), 1e-300)
-    r = np.sum(m * p[..., :2], axis=-1)  # (K, s)
-    B = m  # (K, s, 2): coefficients of t_⊥
-    BtB = B.transpose(0, 2, 1) @ B
-    svB = np.linalg.svd(BtB, compute_uv=False)
-    ok &= svB[:, 1] > cond_tol**2 * np.maximum(svB[:, 0], 1e-300)
-    Binv = np.linalg.inv(BtB + 1e-12 * np.eye(2))
-    # both branches at once: w for the rotation, F w for the reflection U = R(θ) diag(1, -1)
-    wb = np.stack([w, w * np.array([1.0, -1.0])], axis=1)  # (K, 2, s, 2)
-    mb = m[:, None]
-    A = np.stack([np.sum(mb * wb, -1), mb[..., 1] * wb[..., 0] - mb[..., 0] * wb[..., 1]], axis=-1)  # (K, 2, s, 2)
-    # eliminate t: residual (I - B B⁺)(A z - r); B⁺ = (BᵀB)⁻¹ Bᵀ
-    Bp = Binv @ B.transpose(0, 2, 1)  # (K, 2, s)
-    At = A - np.einsum("ksi,kij,kbjc->kbsc", B, Bp, A, optimize=False)
-    rt = r - np.einsum("ksi,kij,kj->ks", B, Bp, r)
-    H = np.einsum("kbsi,kbsj->kbij", At, At)  # (K, 2, 2, 2)
-    g = np.einsum("kbsi,ks->kbi", At, rt)
-    th, valid = _circle_minima(H[..., 0, 0].ravel(), H[..., 0, 1].ravel(), H[..., 1, 1].ravel(),
-                               g[..., 0].ravel(), g[..., 1].ravel())
-    th, valid = th.reshape(K, 2, 2), valid.reshape(K, 2, 2)  # (sample, branch, minimum)
-    c_, s_ = np.cos(th), np.sin(th)
-    z = np.stack([c_, s_], -1)  # (K, 2, 2, 2)
-    tp = np.einsum("kis,kbjs->kbji", Bp, r[:, None, None, :] - np.einsum("kbsi,kbji->kbjs", A, z))  # (K, 2, 2, 2)
-    U = np.stack([np.stack([c_, -s_], -1), np.stack([s_, c_], -1)], -2)  # (K, 2, 2, 2, 2)
-    U[:, 1] = U[:, 1] * np.array([1.0, -1.0])  # reflection branch: R(θ) diag(1, -1)
-    Q = U @ S[:, None, None]  # columns: in-plane parts of r1, r2
-    ab = np.broadcast_to(np.stack([a, b], -1)[:, None, None, None, :], Q.shape[:3] + (1, 2))
-    Rl = _orthonormal_pairs(np.concatenate([Q, ab], axis=3)[..., 0], np.concatenate([Q, ab], axis=3)[..., 1])
-    tl = (o[:, None, None] + sc[:, None, None, None] * np.concatenate(
-        [tp, np.broadcast_to(abc[:, None, None, 2:3], tp.shape[:3] + (1,))], axis=3)
+    S00, S01, S11 = (g11 + sd) / st, g12 / st, (g22 + sd) / st
+    wx = S00[:, None] * ux + S01[:, None] * uy
+    wy = S01[:, None] * ux + S11[:, None] * uy
+    # 3. across each rod: m · (U w + t) = m · p; B = m (the coefficients of t_⊥), BᵀB 2 x 2
+    mx, my = -Yp[..., 1], Yp[..., 0]
+    mn = np.maximum(np.sqrt(mx * mx + my * my), 1e-300)
+    mx, my = mx / mn, my / mn
+    r = mx * px + my * py
+    bxx, bxy, byy = (mx * mx).sum(1), (mx * my).sum(1), (my * my).sum(1)
+    hb = 0.5 * (bxx + byy)
+    rb = np.sqrt(0.25 * (bxx - byy) ** 2 + bxy * bxy)
+    lbp = hb + rb
+    lbm = (bxx * byy - bxy * bxy) / np.maximum(lbp, 1e-300)
+    ok &= lbm > tol2 * np.maximum(lbp, 1e-300)
+    b11, b22 = bxx + eps, byy + eps
+    with np.errstate(divide="ignore", invalid="ignore"):
+        idet = 1.0 / (b11 * b22 - bxy * bxy)
+    i00, i01, i11 = b22 * idet, -bxy * idet, b11 * idet
+    Bpx = i00[:, None] * mx + i01[:, None] * my  # (K, s): rows of B⁺
+    Bpy = i01[:, None] * mx + i11[:, None] * my
+    sgn = np.array([1.0, -1.0])[None, :, None]  # branch: rotation, reflection
+    mxb, myb, Bpxb, Bpyb = mx[:, None], my[:, None], Bpx[:, None], Bpy[:, None]
+    wyb = wy[:, None] * sgn  # (K, 2, s)
+    wxb = wx[:, None]
+    A0 = mxb * wxb + myb * wyb
+    A1 = myb * wxb - mxb * wyb
+
+    # eliminate t: residual (I - B B⁺)(A z - r), B⁺ = (BᵀB)⁻¹ Bᵀ; A (K, branch, s) per column
+
+    def proj_out(v):  # (I - B B⁺) v along the spot axis
+        ex = (Bpxb * v).sum(-1, keepdims=True)
+        ey = (Bpyb * v).sum(-1, keepdims=True)
+        return v - mxb * ex - myb * ey
+
+    At0, At1 = proj_out(A0), proj_out(A1)
+    rt = proj_out(r[:, None])[:, 0]
+    H00, H01, H11 = (At0 * At0).sum(-1), (At0 * At1).sum(-1), (At1 * At1).sum(-1)  # (K, 2)
+    G0, G1 = (At0 * rt[:, None]).sum(-1), (At1 * rt[:, None]).sum(-1)
+    th, valid = _circle_minima(H00.ravel(), H01.ravel(), H11.ravel(), G0.ravel(), G1.ravel())
+    th, valid = th.reshape(K, 2, 2), valid.reshape(K, 2, 2)
+    c_, s_ = np.cos(th), np.sin(th)  # (K, 2, 2)
+    res = r[:, None, None, :] - A0[:, :, None] * c_[..., None] - A1[:, :, None] * s_[..., None]  # (K, 2, 2, s)
+    tpx = (Bpx[:, None, None] * res).sum(-1)
+    tpy = (Bpy[:, None, None] * res).sum(-1)
+    # U = R(θ) (branch 0) or R(θ) diag(1, -1) (branch 1); Q = U S
+    sg = np.array([1.0, -1.0])[None, :, None]
+    u00, u01, u10, u11 = c_, -s_ * sg, s_, c_ * sg
+    S00b, S01b, S11b = S00[:, None, None], S01[:, None, None], S11[:, None, None]
+    q00 = u00 * S00b + u01 * S01b
+    q01 = u00 * S01b + u01 * S11b
+    q10 = u10 * S00b + u11 * S01b
+    q11 = u10 * S01b + u11 * S11b
+    ab = np.broadcast_to(a[:, None, None], q00.shape)
+    bb = np.broadcast_to(b[:, None, None], q00.shape)
+    r1 = np.stack([q00, q10, ab], -1)
+    r2 = np.stack([q01, q11, bb], -1)
+    Rl = _orthonormal_pairs(r1, r2)  # (K, 2, 2, 3, 3)
+    tl = (o[:, None, None] + sc[:, None, None, None] * np.stack(
+        [tpx, tpy, np.broadcast_to(cc[:, None, None], tpx.shape)], -1)
         - c[:, None, None, 0, None] * Rl[..., 0] - c[:, None, None, 1, None] * Rl[..., 1])
     T = np.zeros((K, 2, 2, 4, 4))
     T[..., :3, :3] = Rn @ Rl
     T[..., :3, 3] = tl @ Rn.T
     T[..., 3, 3] = 1.0
     T = T.reshape(4 * K, 4, 4)
-    oks = (ok[:, None, None] & valid).reshape(4 * K) & np.all(np.isfinite(T.reshape(4 * K, -1)), axis=1)
+    oks = (ok[:, None, None] & valid).reshape(4 * K) & np.isfinite(T.reshape(4 * K, -1)).all(axis=1)
     return T, oks
 
 
