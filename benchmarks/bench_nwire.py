@@ -61,7 +61,7 @@ from ctbot.registration.design_check import tilted_plane  # noqa: E402
 from ctbot.registration.nwire import n_patterns  # noqa: E402
 from ctbot.registration.refine import point_covariance  # noqa: E402
 from ctbot.registration.result import QualityGate  # noqa: E402
-from ctbot.stats import radial_quantile  # noqa: E402
+from ctbot.stats import radial_quantiles  # noqa: E402
 from ctbot.transforms import invert  # noqa: E402
 
 SPACING = (0.080, 0.074)  # row mm, col mm
@@ -140,7 +140,7 @@ def evaluate(design, frames, gate=US_GATE, repeat=1):
             err = np.linalg.norm((S_est @ ph.T - S_true @ ph.T)[:3], axis=0)
             C = point_covariance(r.pose_cov_patient, S_est, pts)  # patient = slice frame here
             pred = np.sqrt(np.trace(C, axis1=1, axis2=2))
-            b95 = np.array([radial_quantile(c, 0.95) for c in C])
+            b95 = radial_quantiles(C, 0.95)
             row.update(err=err, pred=pred, inside95=err <= b95,
                        default_gate=r.predicted_tre99_mm <= QualityGate().max_tre99_mm,
                        cross_check=r.cross_check.get("difference_mm"))

@@ -2,7 +2,8 @@
 
 :func:`radial_quantile`: the radius that contains a zero-mean Gaussian error with a
 given probability — the "within X mm with 95 % probability" bound a radiologist sees
-and the 99 % bound the registration's quality gate checks.
+and the 99 % bound the registration's quality gate checks. :func:`radial_quantiles`: the
+same for a stack of covariances at once (the registration's six target points).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import numpy as np
 
 from ctbot.errors import InputError
 
-__all__ = ["radial_quantile"]
+__all__ = ["radial_quantile", "radial_quantiles"]
 
 _SAMPLES: dict = {}
 
@@ -73,6 +74,74 @@ def radial_quantile(cov, prob: float = 0.95) -> float:
     v = np.partition(z2 @ lam, [lo, min(lo + 1, len(z2) - 1)])
     q = v[lo] + (h - lo) * (v[min(lo + 1, len(z2) - 1)] - v[lo])
     return float(math.sqrt(q * top))
+
+
+
+def radial_quantiles(covs, prob: float = 0.95) -> np.ndarray:
+    """:func:`radial_quantile` of each covariance of a stack, in one pass.
+
+    The same numbers as calling :func:`radial_quantile` on each (the same fixed sample,
+    the same interpolation): one batched eigenvalue call, and one product and one
+    partition per group of matrices of equal rank instead of one per matrix.
+
+    Parameters
+    ----------
+    covs : array_like, shape (P, k, k)
+        Covariances (mm²), each symmetric positive semi-definite.
+    prob : float
+        Probability in (0, 1).
+
+    Returns
+    -------
+    ndarray, shape (P,)
+        The radii, mm.
+
+    Raises
+    ------
+    ctbot.errors.InputError
+        ``covs`` not a finite stack of square matrices, or ``prob`` outside (0, 1).
+
+    Examples
+    --------
+    >>> C = np.stack([np.diag([4.0, 4.0]), np.diag([1.0, 0.0]), np.zeros((2, 2))])   # Rayleigh 95 %: 4.895
+    >>> r = radial_quantiles(C, 0.95)
+    >>> [round(float(x), 3) for x in r], bool(r[0] == radial_quantile(C[0], 0.95))
+    ([4.898, 1.96, 0.0], True)
+    """
+    C = np.asarray(covs, float)
+    if C.ndim != 3 or C.shape[1] != C.shape[2] or not np.all(np.isfinite(C)):
+        raise InputError(f"`covs` must be a finite stack of square matrices (P, k, k), got shape {C.shape}")
+    if not 0 < prob < 1:
+        raise InputError(f"`prob` must be in (0, 1), got {prob!r}")
+    out = np.zeros(len(C))
+    if not len(C) or not C.shape[1]:
+        return out
+    lam_all = np.linalg.eigvalsh((C + np.swapaxes(C, 1, 2)) / 2)  # ascending, per matrix
+    top = lam_all[:, -1]
+    keep = lam_all > 1e-12 * top[:, None]
+    rank = np.where(top > 0, keep.sum(axis=1), 0)
+    for k in np.unique(rank):
+        idx = np.flatnonzero(rank == k)
+        if k == 0:
+            continue
+        if k == 1:
+            from scipy.stats import norm
+
+            out[idx] = norm.ppf(0.5 + prob / 2) * np.sqrt(top[idx])
+            continue
+        # the k largest eigenvalues, in the order radial_quantile keeps them (ascending)
+        lam = lam_all[idx][:, -k:] / top[idx, None]
+        z2, n_all, n_below = _upper_tail(int(k), prob)
+        h = prob * (n_all - 1) - n_below
+        lo = int(math.floor(h))
+        if lo < 0:  # cannot happen for the cached tails; kept as a guard
+            out[idx] = [radial_quantile(c, prob) for c in C[idx]]
+            continue
+        hi = min(lo + 1, len(z2) - 1)
+        v = np.partition(lam @ z2.T, [lo, hi], axis=1)  # (matrices, rows): contiguous rows
+        q = v[:, lo] + (h - lo) * (v[:, hi] - v[:, lo])
+        out[idx] = np.sqrt(q * top[idx])
+    return out
 
 
 _TAILS: dict = {}

@@ -49,7 +49,7 @@ from ctbot.transforms import invert, read_json
 from ctbot.registration.match import match_spots
 from ctbot.registration.refine import adjoint, point_covariance, predict_spots, predicted_tre
 from ctbot.registration.nwire import cross_check, n_patterns
-from ctbot.stats import radial_quantile
+from ctbot.stats import radial_quantiles
 from ctbot.registration.result import AMBIGUOUS, FAILED, OK, QualityGate, RegistrationResult
 
 __all__ = [
@@ -577,7 +577,7 @@ def error_bounds(cov, x_T_fid, design: Design, distance_mm: float) -> tuple[floa
     ±z of its frame, and the 99 % radial quantile, each the worst of the six (mm)."""
     pts = design.centre() + distance_mm * np.vstack([np.eye(3), -np.eye(3)])
     return (float(np.max(predicted_tre(cov, x_T_fid, pts))),
-            float(max(radial_quantile(C, 0.99) for C in point_covariance(cov, x_T_fid, pts))))
+            float(np.max(radial_quantiles(point_covariance(cov, x_T_fid, pts), 0.99))))
 
 
 def _spot_sigma(value, where: str) -> tuple[float, float]:

@@ -726,6 +726,17 @@ def block_deleted_residuals(A, e, block) -> np.ndarray:
     except np.linalg.LinAlgError:
         return np.full(B, np.inf)
     out = np.full(B, np.inf)
+    n = len(block)
+    if B and n % B == 0 and np.array_equal(block, np.repeat(np.arange(B), n // B)):
+        # equal, consecutive blocks (a spot's two rows): all blocks in one batched pass
+        s = n // B
+        Ab = A.reshape(B, s, -1)
+        eb = e.reshape(B, s)
+        M = np.eye(s) - Ab @ G @ np.swapaxes(Ab, 1, 2)
+        ok = np.linalg.cond(M) < 1e8
+        if ok.any():
+            out[ok] = np.einsum("bi,bi->b", eb[ok], np.linalg.solve(M[ok], eb[ok][..., None])[..., 0])
+        return out
     for b in range(B):
         rows = block == b
         Ab = A[rows]
