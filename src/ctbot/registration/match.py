@@ -460,16 +460,22 @@ def _layer_consistent(design, quad, t, xy, s_spot):
     """
     if design.family_normal is None or len(t) == 0:
         return t
-    h = design.heights[list(quad)]  # (4,)
-    x, y = xy[t, 0], xy[t, 1]  # (T, 4) each
+    h0, h1, h2, h3 = design.heights[list(quad)]
+    x, y = xy[:, 0], xy[:, 1]
+    x0, y0 = x[t[:, 0]], y[t[:, 0]]
+    dx1, dy1 = x[t[:, 1]] - x0, y[t[:, 1]] - y0
+    dx2, dy2 = x[t[:, 2]] - x0, y[t[:, 2]] - y0
+    dx3, dy3 = x[t[:, 3]] - x0, y[t[:, 3]] - y0
     # the residual lies along w, the null vector of [x y 1]ᵀ: w_i = (-1)^i det(rows j != i),
-    # i.e. ± twice the signed area of the triangle of the other three spots
-    w = np.empty_like(x)
-    for i, (j, k, l) in enumerate(((1, 2, 3), (0, 2, 3), (0, 1, 3), (0, 1, 2))):
-        area = (x[:, k] - x[:, j]) * (y[:, l] - y[:, j]) - (x[:, l] - x[:, j]) * (y[:, k] - y[:, j])
-        w[:, i] = area if i % 2 == 0 else -area
-    res = np.abs(w @ h) / np.maximum(np.linalg.norm(w, axis=1), 1e-300)
-    tol = 4.0 * np.sqrt(2.0 * np.sum(s_spot[t] ** 2, axis=1))
+    # i.e. ± twice the signed area of the triangle of the other three spots (w sums to 0)
+    w1 = -(dx2 * dy3 - dx3 * dy2)
+    w2 = dx1 * dy3 - dx3 * dy1
+    w3 = -(dx1 * dy2 - dx2 * dy1)
+    w0 = -(w1 + w2 + w3)
+    res = np.abs(w0 * h0 + w1 * h1 + w2 * h2 + w3 * h3) / np.maximum(
+        np.sqrt(w0 * w0 + w1 * w1 + w2 * w2 + w3 * w3), 1e-300)
+    s2 = s_spot * s_spot
+    tol = 4.0 * np.sqrt(2.0 * (s2[t[:, 0]] + s2[t[:, 1]] + s2[t[:, 2]] + s2[t[:, 3]]))
     return t[res <= tol]
 
 
@@ -485,25 +491,31 @@ def _extension_count(comp, quad, t, m):
     compatible spot, but no compatible pair): 18 % of the hypotheses in the clutter
     benchmark, with the same results.
     """
-    others = [r for r in range(m) if r not in quad]
-    cand = {}
-    for r in others:  # (T, n) each
-        c = comp[quad[0], r][t[:, 0]]
-        for j in range(1, len(quad)):
-            c = c & comp[quad[j], r][t[:, j]]
-        cand[r] = c
-    has = {r: cand[r].any(axis=1) for r in others}
-    ext = sum((has[r].astype(int) for r in others), np.zeros(len(t), int))
-    if len(others) < 2 or not np.any(ext >= 2):
+    others = np.array([r for r in range(m) if r not in quad], int)
+    R = len(others)
+    if R == 0:
+        return np.zeros(len(t), int)
+    cand = comp[quad[0], others][:, t[:, 0]]  # (R, T, n): spots compatible with all the seed spots
+    for j in range(1, len(quad)):
+        cand = cand & comp[quad[j], others][:, t[:, j]]
+    has = cand.any(axis=2)  # (R, T)
+    ext = has.sum(axis=0)
+    if R < 2 or not np.any(ext >= 2):
         return ext
-    degree = {r: np.zeros(len(t), int) for r in others}
-    for x, r1 in enumerate(others):
-        f1 = cand[r1].astype(np.float32)
-        for r2 in others[x + 1:]:
-            linked = ((f1 @ comp[r1, r2].astype(np.float32)) * cand[r2]).any(axis=1)  # a compatible pair exists
-            degree[r1] += linked
-            degree[r2] += linked
-    clique = 1 + np.max(np.stack([np.where(has[r], degree[r], -1) for r in others]), axis=0)
+    # rods r1 != r2 are linked when some candidate of r1 and some of r2 are compatible: for
+    # each r1, one product against all the other rods at once
+    n = comp.shape[-1]
+    Cf = cand.astype(np.float32)  # (R, T, n)
+    CfT = np.ascontiguousarray(Cf.transpose(1, 0, 2))  # (T, R, n)
+    degree = np.zeros((R, len(t)), int)
+    for x in range(R - 1):
+        r1 = others[x]
+        rest = others[x + 1:]
+        Co = comp[r1, rest].astype(np.float32).transpose(1, 0, 2).reshape(n, -1)  # (n, R' n)
+        linked = ((Cf[x] @ Co).reshape(len(t), len(rest), n) * CfT[:, x + 1:]).any(axis=2)  # (T, R')
+        degree[x] += linked.sum(axis=1)
+        degree[x + 1:] += linked.T
+    clique = 1 + np.max(np.where(has, degree, -1), axis=0)
     return np.minimum(ext, np.maximum(clique, 0))
 
 
