@@ -50,6 +50,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg.lapack import dposv as _dposv
 
 from ctbot.errors import InputError, RegistrationError
 from ctbot.transforms import invert, skew
@@ -373,6 +374,24 @@ def whitened_terms(r, J, lam, Jlam, inv_sig, lo, hi, sig_lam):
     return cost, H, g, w, Jw, r, lam
 
 
+def _damped_step(H, DH, mu, g):
+    """``-(H + mu DH)⁻¹ g``, or None when that matrix is singular.
+
+    The damped matrix is symmetric positive definite unless H is degenerate: a Cholesky
+    solve (LAPACK ``dposv``, a few µs less per call than ``np.linalg.solve``, which runs
+    in every LM iteration of every hypothesis); where Cholesky fails, the LU solve decides
+    as before.
+    """
+    A = H + mu * DH
+    c, x, info = _dposv(A, g, lower=1, overwrite_a=1)
+    if info == 0:
+        return -x
+    try:
+        return -np.linalg.solve(H + mu * DH, g)
+    except np.linalg.LinAlgError:
+        return None
+
+
 def levenberg_marquardt(T, terms, cost_terms, max_iter: int):
     """Levenberg-Marquardt over SE(3) with left perturbations (:func:`se3_exp_update`).
 
@@ -419,17 +438,16 @@ def levenberg_marquardt(T, terms, cost_terms, max_iter: int):
     rel = np.inf
     for it in range(1, max_iter + 1):
         # scale-invariant damping (Marquardt): mu * diag(H)
-        dH = np.maximum(np.diag(H), 1e-12)
+        DH = np.diag(np.maximum(H.diagonal(), 1e-12))
         improved = False
         small_step = False
         for _ in range(10):
-            try:
-                step = -np.linalg.solve(H + np.diag(mu * dH), g)
-            except np.linalg.LinAlgError:
+            step = _damped_step(H, DH, mu, g)
+            if step is None:
                 mu *= 10
                 continue
             # predicted decrease of the quadratic model; negligible: we are at the optimum
-            pred = -(g @ step) - 0.5 * (step @ H @ step)
+            pred = -(g @ step) - 0.5 * (step @ (H @ step))
             if pred <= _CONVERGED * cost + 1e-300 or 100 * math.sqrt(step[:3] @ step[:3]) + math.sqrt(step[3:] @ step[3:]) < 1e-7:
                 small_step = True
                 break
@@ -569,13 +587,13 @@ def refine_pose(
         raise InputError(f"refinement needs at least 3 matched spots, got {K}")
     if len(set(rods.tolist())) != K:
         raise InputError("`rods` must be distinct: one spot per rod")
-    if np.any(rods < 0) or np.any(rods >= len(design.rods)):
+    if rods.min() < 0 or rods.max() >= len(design.rods):
         raise InputError(f"`rods` must index the design's {len(design.rods)} rods, got {rods.tolist()}")
     sig = np.broadcast_to(np.asarray(sigma_xy, float).reshape(-1, 1) if np.ndim(sigma_xy) == 1 else np.asarray(sigma_xy, float), (K, 2)).astype(float)
-    if not np.all(np.isfinite(xy)) or not np.all(np.isfinite(sig)) or np.any(sig <= 0):
+    if not np.isfinite(xy).all() or not np.isfinite(sig).all() or (sig <= 0).any():
         raise InputError("`xy_obs` must be finite and `sigma_xy` finite and positive")
     T = np.asarray(slice_T_fid0, float).copy()
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+    if T.shape != (4, 4) or not np.isfinite(T).all():
         raise InputError(f"`slice_T_fid0` must be a finite (4, 4) transform, got shape {T.shape}")
     # Work in the slice frame shifted to the spots' centroid (still z = 0): rotations then
     # turn about the fiducial, not about pixel (0, 0) 100-200 mm away, which decouples
@@ -592,12 +610,36 @@ def refine_pose(
     S, Y = design.starts[rods], design.directions[rods]
     inv_sig = 1.0 / sig
     lo, hi = -margin, L + margin
+    isx, isy = inv_sig[:, 0], inv_sig[:, 1]
+    Jw = np.zeros((K, 2, 6))  # the whitened Jacobian, filled in place at every evaluation
+    Jw[:, 0, 3], Jw[:, 1, 4] = isx, isy
 
     def cost_terms(T):
-        r, J, lam, Jlam = _crossings_and_jacobian(T, S, Y, xy)
-        if r is None:
+        # _crossings_and_jacobian and whitened_terms fused (the same numbers), writing the
+        # whitened rows directly; the extent hinge (rare) through whitened_terms
+        R = T[:3, :3]
+        p = S @ R.T + T[:3, 3]
+        d = Y @ R.T
+        dz = d[:, 2]
+        if np.abs(dz).min() < _MIN_DZ:
             return None
-        return whitened_terms(r, J, lam, Jlam, inv_sig, lo, hi, sig_lam)
+        lam = -p[:, 2] / dz
+        q = p[:, :2] + lam[:, None] * d[:, :2]
+        if ((lam > hi) | (lam < lo)).any():
+            r, J, lam, Jlam = _crossings_and_jacobian(T, S, Y, xy)
+            return whitened_terms(r, J, lam, Jlam, inv_sig, lo, hi, sig_lam)
+        ab = d[:, :2] / dz[:, None]
+        qx, qy = q[:, 0], q[:, 1]
+        abw = ab * inv_sig
+        Jw[:, :, 0] = abw * -qy[:, None]
+        Jw[:, :, 1] = abw * qx[:, None]
+        Jw[:, 0, 2] = -qy * isx
+        Jw[:, 1, 2] = qx * isy
+        Jw[:, :, 5] = -abw
+        r = q - xy
+        w = (r * inv_sig).reshape(-1)
+        J2 = Jw.reshape(-1, 6).copy()
+        return float(w @ w), J2.T @ J2, J2.T @ w, w, J2, r, lam
 
     terms = cost_terms(T)
     if terms is None:
@@ -612,13 +654,12 @@ def refine_pose(
     # back to the slice frame: the pose, and the covariance of the perturbation about its origin
     T = shift @ T
     Ad = adjoint(shift)
-    cov = Ad @ cov @ Ad.T if np.all(np.isfinite(cov)) else np.full((6, 6), np.inf)  # singular: unknown pose
+    cov = Ad @ cov @ Ad.T if np.isfinite(cov).all() else np.full((6, 6), np.inf)  # singular: unknown pose
     dof = 2 * K - 6
     chi2 = float(w @ w)
     if scale_cov_by_residual and dof > 0:
         cov = cov * max(1.0, chi2 / dof)
-    extents_ok = bool(np.all((lam >= -margin - 1e-9) & (lam <= L + margin + 1e-9)))
-    dist = np.linalg.norm(r, axis=1)
+    extents_ok = bool(((lam >= -margin - 1e-9) & (lam <= L + margin + 1e-9)).all())
     return Refinement(
         slice_T_fid=T,
         cov=cov,
@@ -626,7 +667,7 @@ def refine_pose(
         whitened=(r / sig),
         chi2=chi2,
         dof=dof,
-        rms_mm=float(np.sqrt(np.mean(dist**2))),
+        rms_mm=math.sqrt(float(np.einsum("ij,ij->", r, r)) / K),
         lam=lam,
         extents_ok=extents_ok,
         converged=converged,
