@@ -61,7 +61,13 @@ from ctbot.registration.design_check import tilted_plane  # noqa: E402
 from ctbot.registration.nwire import n_patterns  # noqa: E402
 from ctbot.registration.refine import point_covariance  # noqa: E402
 from ctbot.registration.result import QualityGate  # noqa: E402
-from ctbot.stats import radial_quantiles  # noqa: E402
+try:
+    from ctbot.stats import radial_quantiles  # noqa: E402
+except ImportError:  # a --baseline-rev older than it (the child process runs this file on that ctbot)
+    from ctbot.stats import radial_quantile  # noqa: E402
+
+    def radial_quantiles(covs, prob):
+        return np.array([radial_quantile(c, prob) for c in covs])
 from ctbot.transforms import invert  # noqa: E402
 
 SPACING = (0.080, 0.074)  # row mm, col mm
