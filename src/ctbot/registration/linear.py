@@ -529,15 +529,33 @@ def _circle_minima(h11, h12, h22, g1, g2):
     # f′ = hd sin 2θ + 2 h12 cos 2θ + 2 g1 sin θ − 2 g2 cos θ, f″ its derivative (hd = h22 − h11)
     P, Q2, Q4, G1, G2 = (v[:, None] for v in (h22 - h11, 2 * h12, 4 * h12, 2 * g1, 2 * g2))
     P2 = 2 * P
-    for _ in range(6):  # Newton on f′ (the closed form loses digits near double roots)
+    # Newton on f′ (the closed form loses digits near double roots): two steps on every
+    # candidate, then the four others only on those still moving (a step is taken only
+    # where f″ > 0, so one that did not move never will; one whose step fell below 1e-13 rad
+    # has converged) — the same angles to ~1e-13 rad, at a third of the sines and cosines
+    for _ in range(2):
         c, s = np.cos(th), np.sin(th)
         s2 = 2 * s * c
         c2 = c * c - s * s
         d1 = P * s2 + Q2 * c2 + G1 * s - G2 * c
         d2 = P2 * c2 - Q4 * s2 + G1 * c + G2 * s
         pos = d2 > 0
-        step = np.minimum(np.maximum(d1 / np.where(pos, d2, 1.0), -0.2), 0.2)
-        th = np.where(pos, th - step, th)
+        step = np.where(pos, np.minimum(np.maximum(d1 / np.where(pos, d2, 1.0), -0.2), 0.2), 0.0)
+        th = th - step
+    live = np.nonzero(np.abs(step) > 1e-13)
+    if len(live[0]):
+        tl = th[live]
+        rows = live[0]
+        Pl, Ql, G1l, G2l = P[rows, 0], Q2[rows, 0], G1[rows, 0], G2[rows, 0]
+        for _ in range(4):
+            c, s = np.cos(tl), np.sin(tl)
+            s2 = 2 * s * c
+            c2 = c * c - s * s
+            d1 = Pl * s2 + Ql * c2 + G1l * s - G2l * c
+            d2 = 2 * Pl * c2 - 2 * Ql * s2 + G1l * c + G2l * s
+            pos = d2 > 0
+            tl = tl - np.where(pos, np.minimum(np.maximum(d1 / np.where(pos, d2, 1.0), -0.2), 0.2), 0.0)
+        th[live] = tl
     c, s = np.cos(th), np.sin(th)
     s2 = 2 * s * c
     c2 = c * c - s * s
