@@ -74,6 +74,7 @@ from __future__ import annotations
 
 import itertools
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -170,6 +171,8 @@ class _FastDesign:
         self.family_normal = family_normal(self.directions)
         self.heights = None if self.family_normal is None else self.starts @ self.family_normal
         self.family_frame = None if self.family_normal is None else normal_frame(self.family_normal)
+        P = np.vstack([self.starts, self.ends])
+        self.end_points_h = np.column_stack([P, np.ones(len(P))]).T  # (4, 2M), for _pose_distance_mm
 
     def solve_batch(self, xy, rod_idx):
         """Pose hypotheses for spot tuples xy (K, 4, 2) on rods rod_idx (K, 4):
@@ -671,9 +674,12 @@ def _regate(design, xy, sig_gate, ref, gate_sigma, margin):
 
 def _pose_distance_mm(design, T1, T2) -> float:
     """Largest displacement of a rod end point between two poses slice_T_fid, mm."""
-    P = np.vstack([design.starts, design.ends])
-    P = np.column_stack([P, np.ones(len(P))])
-    return float(np.max(np.linalg.norm((T1 @ P.T - T2 @ P.T)[:3], axis=0)))
+    P = getattr(design, "end_points_h", None)
+    if P is None:
+        P = np.vstack([design.starts, design.ends])
+        P = np.column_stack([P, np.ones(len(P))]).T
+    D = (np.asarray(T1)[:3] - np.asarray(T2)[:3]) @ P
+    return math.sqrt(float(np.max(np.einsum("ij,ij->j", D, D))))
 
 
 def match_spots(
