@@ -576,8 +576,18 @@ def error_bounds(cov, x_T_fid, design: Design, distance_mm: float) -> tuple[floa
     error predicted at the targets ``distance_mm`` from the design's centre along ±x, ±y,
     ±z of its frame, and the 99 % radial quantile, each the worst of the six (mm)."""
     pts = design.centre() + distance_mm * np.vstack([np.eye(3), -np.eye(3)])
-    return (float(np.max(predicted_tre(cov, x_T_fid, pts))),
-            float(np.max(radial_quantiles(point_covariance(cov, x_T_fid, pts), 0.99))))
+    C = point_covariance(cov, x_T_fid, pts)
+    rms = float(np.max(np.sqrt(np.maximum(np.trace(C, axis1=1, axis2=2), 0.0))))
+    if not np.all(np.isfinite(C)):
+        return rms, float(np.max(radial_quantiles(C, 0.99)))  # (raises the InputError it always did)
+    # Only the worst radius is wanted: with λ the largest eigenvalue of a point's covariance,
+    # its 99 % radius lies between sqrt(λ) z (one axis: z = 2.576) and sqrt(λ χ²₃) (χ²₃ = 11.34),
+    # so a point whose upper bound is below another's lower bound cannot be the worst and
+    # is skipped (the same maximum; 1 % margins cover the fixed sample's 0.3 % error)
+    lam = np.maximum(np.linalg.eigvalsh((C + np.swapaxes(C, 1, 2)) / 2)[:, -1], 0.0)
+    worst_low = 0.99 * np.sqrt(lam.max()) * 2.5758293035489004
+    cand = 1.01 * np.sqrt(lam * 11.344866730144373) >= worst_low
+    return rms, float(np.max(radial_quantiles(C[cand], 0.99)))
 
 
 def _spot_sigma(value, where: str) -> tuple[float, float]:

@@ -612,19 +612,26 @@ def _other_optima(design, xy, sig, hyps_in) -> list:
         return []
     from ctbot.registration.nwire import solve_nwire
 
-    R = np.array([h.rods for h in hyps_in])
-    Sp = np.array([h.spots for h in hyps_in])
+    # one labelling may come with several of its optima: its starts are computed and refined
+    # once, and a start within _SAME_BASIN_MM of any optimum already known for it is skipped
+    groups: dict = {}
+    for h in hyps_in:
+        groups.setdefault(tuple(h.assign.tolist()), []).append(h)
+    firsts = [g[0] for g in groups.values()]
+    R = np.array([h.rods for h in firsts])
+    Sp = np.array([h.spots for h in firsts])
     T, ok = solve_planar_batch(xy[Sp], design.starts[R], design.directions[R], design.family_frame)
-    per = len(T) // len(hyps_in)
+    per = len(T) // len(firsts)
     out = []
-    for k, hyp in enumerate(hyps_in):
+    for k, known in enumerate(groups.values()):
+        hyp = known[0]
         rods, spots = hyp.rods, hyp.spots
         starts = [F for F, g in zip(T[k * per:(k + 1) * per], ok[k * per:(k + 1) * per]) if g]
         try:  # the N-wire ratio method's pose, a start from a different method
             starts.append(solve_nwire(design.design, xy, hyp.assign))
         except (DegenerateError, InputError):
             pass
-        mine, tried = [], [hyp.slice_T_fid]
+        mine, tried = [], [h.slice_T_fid for h in known]
         for F in starts:
             S0 = invert(F)
             if any(_pose_distance_mm(design, S0, x) < _SAME_BASIN_MM for x in tried):
@@ -636,7 +643,7 @@ def _other_optima(design, xy, sig, hyps_in) -> list:
                 continue
             if not ref.extents_ok:
                 continue
-            if all(_pose_distance_mm(design, ref.slice_T_fid, x.slice_T_fid) >= 1.0 for x in [hyp] + mine):
+            if all(_pose_distance_mm(design, ref.slice_T_fid, x.slice_T_fid) >= 1.0 for x in known + mine):
                 mine.append(Hypothesis(hyp.assign.copy(), ref))
         out += mine
     return out
