@@ -46,6 +46,7 @@ __all__ = ["n_patterns", "middle_points", "solve_nwire", "cross_check"]
 _PARALLEL_DEG = 1.0  # outer wires this close to parallel
 _COPLANAR_MM = 0.05  # the diagonal's end points this close to the outer wires' plane
 _CACHE: dict = {}
+_LAST: dict = {}  # "design" -> (the design object used last, its patterns)
 
 
 def _line_meet(p0, u, q0, v):
@@ -84,8 +85,12 @@ def n_patterns(design: Design) -> list[tuple[int, int, int]]:
 
 def _patterns(design: Design) -> list:
     """(pattern, D_a, D_c) per N: the diagonal's line meets the outer wires' lines at D_a, D_c."""
+    last = _LAST.get("design")
+    if last is not None and last[0] is design:  # the same object as last time: skip hashing its arrays
+        return last[1]
     key = (design.name, design.starts.tobytes(), design.ends.tobytes())
     if key in _CACHE:
+        _LAST["design"] = (design, _CACHE[key])
         return _CACHE[key]
     S, Y = design.starts, design.directions
     m = len(S)
@@ -107,6 +112,7 @@ def _patterns(design: Design) -> list:
     if len(_CACHE) > 32:
         _CACHE.clear()
     _CACHE[key] = out
+    _LAST["design"] = (design, out)
     return out
 
 
