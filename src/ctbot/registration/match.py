@@ -779,6 +779,26 @@ def match_spots(
     hyps: dict[tuple, list[Hypothesis]] = {}  # assignment -> its distinct refined poses
     done: dict = {}  # rod 4-set -> smallest extension level already enumerated
     k_best = 0
+    # A rod 4-set of the cover for k + 1 is in the cover for k too: its spot tuples (and their
+    # extension bounds) are enumerated once per search, not once per stage. The tuple budget
+    # is checked as _quads_for checks it, against what is left at each use.
+    enumerated: dict = {}  # rod 4-set -> [raw tuple count, layer-consistent tuples, extension bound or None]
+
+    def tuples_of(q):
+        left = max_tuples - out.n_tuples
+        hit = enumerated.get(q)
+        if hit is None:
+            raw = _quads_for(comp, q, left)
+            hit = enumerated[q] = [len(raw), _layer_consistent(design, q, raw, xy, s_spot), None]
+        elif hit[0] > left:
+            raise _Budget()
+        return hit
+
+    def extension_of(q):
+        hit = enumerated[q]
+        if hit[2] is None:
+            hit[2] = _extension_count(comp, q, hit[1], m)
+        return hit[2]
     try:
         for k in range(min(m, n), min_rods - 1, -1):  # no assignment explains more rods than there are spots
             out.stages.append(k)
@@ -791,7 +811,7 @@ def match_spots(
                 cands = [q for _, q in tab.quads[: (8 if n > 12 else 1)]]
                 for q in cands:
                     try:
-                        tup[q] = _layer_consistent(design, q, _quads_for(comp, q, max_tuples - out.n_tuples), xy, s_spot)
+                        tup[q] = tuples_of(q)[1]
                     except _Budget:
                         continue
                 if not tup:
@@ -802,10 +822,9 @@ def match_spots(
                 hi = done.get(q, np.inf)
                 if hi <= lo:
                     continue
-                t = tup[q] if q in tup else _layer_consistent(design, q, _quads_for(comp, q, max_tuples - out.n_tuples),
-                                                              xy, s_spot)
+                t = tup[q] if q in tup else tuples_of(q)[1]
                 if len(t) > _EXT_MIN_TUPLES:  # (few tuples: cheaper to solve them than to bound them)
-                    ext = _extension_count(comp, q, t, m)
+                    ext = extension_of(q)
                     t = t[(ext >= lo) & (ext < hi)]
                 done[q] = lo
                 if out.n_tuples + len(t) > max_tuples:
