@@ -46,7 +46,7 @@ __all__ = ["n_patterns", "middle_points", "solve_nwire", "cross_check"]
 _PARALLEL_DEG = 1.0  # outer wires this close to parallel
 _COPLANAR_MM = 0.05  # the diagonal's end points this close to the outer wires' plane
 _CACHE: dict = {}
-_LAST: dict = {}  # "design" -> (the design object used last, its patterns)
+_LAST: dict = {}  # "design" -> (the design object used last, its patterns); "solve" -> the last solve_nwire
 
 
 def _line_meet(p0, u, q0, v):
@@ -223,6 +223,18 @@ def solve_nwire(design: Design, xy, spot_of_rod) -> np.ndarray:
     assign = np.asarray(spot_of_rod, int).reshape(-1)
     if assign.shape != (len(design.rods),):
         raise InputError(f"`spot_of_rod` must have one entry per rod ({len(design.rods)}), got {assign.shape}")
+    # the matcher (a start for the refinement) and then the result's cross-check ask for the
+    # same labelling of the same spots: the last answer is kept
+    key = (xy.tobytes(), assign.tobytes())
+    last = _LAST.get("solve")
+    if last is not None and last[0] is design and last[1] == key:
+        return last[2].copy()
+    T = _solve_nwire(design, xy, assign)
+    _LAST["solve"] = (design, key, T)
+    return T.copy()
+
+
+def _solve_nwire(design: Design, xy, assign) -> np.ndarray:
     pats = [p for p in n_patterns(design) if all(assign[r] >= 0 for r in p)]
     if len(pats) < 3:
         raise DegenerateError(f"{len(pats)} complete N pattern(s) in the slice; the ratio method needs 3")
