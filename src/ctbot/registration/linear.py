@@ -529,11 +529,12 @@ def _circle_minima(h11, h12, h22, g1, g2):
     # f′ = hd sin 2θ + 2 h12 cos 2θ + 2 g1 sin θ − 2 g2 cos θ, f″ its derivative (hd = h22 − h11)
     P, Q2, Q4, G1, G2 = (v[:, None] for v in (h22 - h11, 2 * h12, 4 * h12, 2 * g1, 2 * g2))
     P2 = 2 * P
-    # Newton on f′ (the closed form loses digits near double roots): two steps on every
-    # candidate, then the four others only on those still moving (a step is taken only
+    # Newton on f′ (the closed form loses digits near double roots): one step on every
+    # candidate, then the five others only on those still moving (a step is taken only
     # where f″ > 0, so one that did not move never will; one whose step fell below 1e-13 rad
-    # has converged) — the same angles to ~1e-13 rad, at a third of the sines and cosines
-    for _ in range(2):
+    # has converged; about a third move) — the same minima (to ~1e-9 rad, then refined) at
+    # well under half the sines and cosines
+    for _ in range(1):
         c, s = np.cos(th), np.sin(th)
         s2 = 2 * s * c
         c2 = c * c - s * s
@@ -547,7 +548,7 @@ def _circle_minima(h11, h12, h22, g1, g2):
         tl = th[live]
         rows = live[0]
         Pl, Ql, G1l, G2l = P[rows, 0], Q2[rows, 0], G1[rows, 0], G2[rows, 0]
-        for _ in range(4):
+        for _ in range(5):
             c, s = np.cos(tl), np.sin(tl)
             s2 = 2 * s * c
             c2 = c * c - s * s
