@@ -253,8 +253,9 @@ def _monic_cubic_roots(a) -> np.ndarray:
     """
     B, C, D = a[:, 0], a[:, 1], a[:, 2]
     p = C - B * B / 3
-    q = 2 * B**3 / 27 - B * C / 3 + D
-    disc = (q / 2) ** 2 + (p / 3) ** 3
+    q = 2 * (B * B * B) / 27 - B * C / 3 + D
+    p3 = p / 3
+    disc = (q / 2) ** 2 + p3 * p3 * p3
     shift = -B / 3
     # three real roots (disc <= 0): trigonometric form
     m = 2 * np.sqrt(np.maximum(-p / 3, 0.0))
@@ -486,8 +487,9 @@ def _quartic_roots_real_parts(co) -> np.ndarray:
     a, b, c, d = (co[:, i] / lead for i in range(1, 5))
     # depressed quartic y⁴ + p y² + q y + r, t = y - a/4
     p = b - 3 * a * a / 8
-    q = c - a * b / 2 + a**3 / 8
-    r = d - a * c / 4 + a * a * b / 16 - 3 * a**4 / 256
+    a2 = a * a
+    q = c - a * b / 2 + a2 * a / 8
+    r = d - a * c / 4 + a2 * b / 16 - 3 * (a2 * a2) / 256
     # resolvent cubic 8m³ + 8p m² + (2p² − 8r) m − q² = 0: its largest real root m >= 0
     m = _monic_cubic_roots(np.stack([p, (p * p / 4 - r), -q * q / 8], axis=1)).max(axis=1)
     m = np.maximum(m, 0.0)
@@ -570,7 +572,8 @@ def _circle_minima(h11, h12, h22, g1, g2):
     th = np.take_along_axis(th, order, axis=1)
     f = np.take_along_axis(f, order, axis=1)
     # the second minimum: the lowest candidate distinct from the first
-    far = (np.abs(np.remainder(th - th[:, :1] + np.pi, 2 * np.pi) - np.pi) > 1e-4) & np.isfinite(f)
+    dth = th - th[:, :1]
+    far = (np.abs(dth - (2 * np.pi) * np.rint(dth * (0.5 / np.pi))) > 1e-4) & np.isfinite(f)
     j2 = np.argmax(far, axis=1)
     rows = np.arange(K)
     valid = np.stack([np.isfinite(f[:, 0]), far[rows, j2]], axis=1)
