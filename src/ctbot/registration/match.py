@@ -892,14 +892,18 @@ def _stage(design, xy, sig, sig_gate, spot_idx, rod_idx, tol_verify, gate_sigma,
     # other rods must land near some spot; the full assignment only for the survivors
     seeds = rod_idx[src]  # (H, s)
     ns = seeds.shape[1]
+    seed_in = np.take_along_axis(inside, seeds, axis=1).all(axis=1)
+    if not seed_in.any():
+        return
+    first = np.flatnonzero(seed_in)  # the rest only for these (same order)
+    slice_T_fid, pxy, inside, src, seeds = slice_T_fid[first], pxy[first], inside[first], src[first], seeds[first]
     rows = np.arange(len(slice_T_fid))[:, None]
-    seed_in = inside[rows, seeds].all(axis=1)
     others = np.ones((len(slice_T_fid), m), bool)
     others[rows, seeds] = False
     dx = pxy[:, :, None, 0] - xy[None, None, :, 0]
     dy = pxy[:, :, None, 1] - xy[None, None, :, 1]
     near = (dx * dx + dy * dy <= tol_verify[None, None, :] ** 2).any(axis=2) & inside & others
-    pre = seed_in & (ns + near.sum(axis=1) >= max(ns, k - 1))
+    pre = ns + near.sum(axis=1) >= max(ns, k - 1)
     if not np.any(pre):
         return
     sel = np.flatnonzero(pre)
