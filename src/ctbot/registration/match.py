@@ -74,6 +74,7 @@ from __future__ import annotations
 
 import itertools
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -170,6 +171,8 @@ class _FastDesign:
         self.family_normal = family_normal(self.directions)
         self.heights = None if self.family_normal is None else self.starts @ self.family_normal
         self.family_frame = None if self.family_normal is None else normal_frame(self.family_normal)
+        P = np.vstack([self.starts, self.ends])
+        self.end_points_h = np.column_stack([P, np.ones(len(P))]).T  # (4, 2M), for _pose_distance_mm
 
     def solve_batch(self, xy, rod_idx):
         """Pose hypotheses for spot tuples xy (K, 4, 2) on rods rod_idx (K, 4):
@@ -460,16 +463,22 @@ def _layer_consistent(design, quad, t, xy, s_spot):
     """
     if design.family_normal is None or len(t) == 0:
         return t
-    h = design.heights[list(quad)]  # (4,)
-    x, y = xy[t, 0], xy[t, 1]  # (T, 4) each
+    h0, h1, h2, h3 = design.heights[list(quad)]
+    x, y = xy[:, 0], xy[:, 1]
+    x0, y0 = x[t[:, 0]], y[t[:, 0]]
+    dx1, dy1 = x[t[:, 1]] - x0, y[t[:, 1]] - y0
+    dx2, dy2 = x[t[:, 2]] - x0, y[t[:, 2]] - y0
+    dx3, dy3 = x[t[:, 3]] - x0, y[t[:, 3]] - y0
     # the residual lies along w, the null vector of [x y 1]ᵀ: w_i = (-1)^i det(rows j != i),
-    # i.e. ± twice the signed area of the triangle of the other three spots
-    w = np.empty_like(x)
-    for i, (j, k, l) in enumerate(((1, 2, 3), (0, 2, 3), (0, 1, 3), (0, 1, 2))):
-        area = (x[:, k] - x[:, j]) * (y[:, l] - y[:, j]) - (x[:, l] - x[:, j]) * (y[:, k] - y[:, j])
-        w[:, i] = area if i % 2 == 0 else -area
-    res = np.abs(w @ h) / np.maximum(np.linalg.norm(w, axis=1), 1e-300)
-    tol = 4.0 * np.sqrt(2.0 * np.sum(s_spot[t] ** 2, axis=1))
+    # i.e. ± twice the signed area of the triangle of the other three spots (w sums to 0)
+    w1 = -(dx2 * dy3 - dx3 * dy2)
+    w2 = dx1 * dy3 - dx3 * dy1
+    w3 = -(dx1 * dy2 - dx2 * dy1)
+    w0 = -(w1 + w2 + w3)
+    res = np.abs(w0 * h0 + w1 * h1 + w2 * h2 + w3 * h3) / np.maximum(
+        np.sqrt(w0 * w0 + w1 * w1 + w2 * w2 + w3 * w3), 1e-300)
+    s2 = s_spot * s_spot
+    tol = 4.0 * np.sqrt(2.0 * (s2[t[:, 0]] + s2[t[:, 1]] + s2[t[:, 2]] + s2[t[:, 3]]))
     return t[res <= tol]
 
 
@@ -485,25 +494,31 @@ def _extension_count(comp, quad, t, m):
     compatible spot, but no compatible pair): 18 % of the hypotheses in the clutter
     benchmark, with the same results.
     """
-    others = [r for r in range(m) if r not in quad]
-    cand = {}
-    for r in others:  # (T, n) each
-        c = comp[quad[0], r][t[:, 0]]
-        for j in range(1, len(quad)):
-            c = c & comp[quad[j], r][t[:, j]]
-        cand[r] = c
-    has = {r: cand[r].any(axis=1) for r in others}
-    ext = sum((has[r].astype(int) for r in others), np.zeros(len(t), int))
-    if len(others) < 2 or not np.any(ext >= 2):
+    others = np.array([r for r in range(m) if r not in quad], int)
+    R = len(others)
+    if R == 0:
+        return np.zeros(len(t), int)
+    cand = comp[quad[0], others][:, t[:, 0]]  # (R, T, n): spots compatible with all the seed spots
+    for j in range(1, len(quad)):
+        cand = cand & comp[quad[j], others][:, t[:, j]]
+    has = cand.any(axis=2)  # (R, T)
+    ext = has.sum(axis=0)
+    if R < 2 or not np.any(ext >= 2):
         return ext
-    degree = {r: np.zeros(len(t), int) for r in others}
-    for x, r1 in enumerate(others):
-        f1 = cand[r1].astype(np.float32)
-        for r2 in others[x + 1:]:
-            linked = ((f1 @ comp[r1, r2].astype(np.float32)) * cand[r2]).any(axis=1)  # a compatible pair exists
-            degree[r1] += linked
-            degree[r2] += linked
-    clique = 1 + np.max(np.stack([np.where(has[r], degree[r], -1) for r in others]), axis=0)
+    # rods r1 != r2 are linked when some candidate of r1 and some of r2 are compatible: for
+    # each r1, one product against all the other rods at once
+    n = comp.shape[-1]
+    Cf = cand.astype(np.float32)  # (R, T, n)
+    CfT = np.ascontiguousarray(Cf.transpose(1, 0, 2))  # (T, R, n)
+    degree = np.zeros((R, len(t)), int)
+    for x in range(R - 1):
+        r1 = others[x]
+        rest = others[x + 1:]
+        Co = comp[r1, rest].astype(np.float32).transpose(1, 0, 2).reshape(n, -1)  # (n, R' n)
+        linked = ((Cf[x] @ Co).reshape(len(t), len(rest), n) * CfT[:, x + 1:]).any(axis=2)  # (T, R')
+        degree[x] += linked.sum(axis=1)
+        degree[x + 1:] += linked.T
+    clique = 1 + np.max(np.where(has, degree, -1), axis=0)
     return np.minimum(ext, np.maximum(clique, 0))
 
 
@@ -631,19 +646,26 @@ def _other_optima(design, xy, sig, hyps_in) -> list:
         return []
     from ctbot.registration.nwire import solve_nwire
 
-    R = np.array([h.rods for h in hyps_in])
-    Sp = np.array([h.spots for h in hyps_in])
+    # one labelling may come with several of its optima: its starts are computed and refined
+    # once, and a start within _SAME_BASIN_MM of any optimum already known for it is skipped
+    groups: dict = {}
+    for h in hyps_in:
+        groups.setdefault(tuple(h.assign.tolist()), []).append(h)
+    firsts = [g[0] for g in groups.values()]
+    R = np.array([h.rods for h in firsts])
+    Sp = np.array([h.spots for h in firsts])
     T, ok = solve_planar_batch(xy[Sp], design.starts[R], design.directions[R], design.family_frame)
-    per = len(T) // len(hyps_in)
+    per = len(T) // len(firsts)
     out = []
-    for k, hyp in enumerate(hyps_in):
+    for k, known in enumerate(groups.values()):
+        hyp = known[0]
         rods, spots = hyp.rods, hyp.spots
         starts = [F for F, g in zip(T[k * per:(k + 1) * per], ok[k * per:(k + 1) * per]) if g]
         try:  # the N-wire ratio method's pose, a start from a different method
             starts.append(solve_nwire(design.design, xy, hyp.assign))
         except (DegenerateError, InputError):
             pass
-        mine, tried = [], [hyp.slice_T_fid]
+        mine, tried = [], [h.slice_T_fid for h in known]
         for F in starts:
             S0 = invert(F)
             if any(_pose_distance_mm(design, S0, x) < _SAME_BASIN_MM for x in tried):
@@ -655,7 +677,7 @@ def _other_optima(design, xy, sig, hyps_in) -> list:
                 continue
             if not ref.extents_ok:
                 continue
-            if all(_pose_distance_mm(design, ref.slice_T_fid, x.slice_T_fid) >= 1.0 for x in [hyp] + mine):
+            if all(_pose_distance_mm(design, ref.slice_T_fid, x.slice_T_fid) >= 1.0 for x in known + mine):
                 mine.append(Hypothesis(hyp.assign.copy(), ref))
         out += mine
     return out
@@ -693,9 +715,12 @@ def _regate(design, xy, sig_gate, ref, gate_sigma, margin):
 
 def _pose_distance_mm(design, T1, T2) -> float:
     """Largest displacement of a rod end point between two poses slice_T_fid, mm."""
-    P = np.vstack([design.starts, design.ends])
-    P = np.column_stack([P, np.ones(len(P))])
-    return float(np.max(np.linalg.norm((T1 @ P.T - T2 @ P.T)[:3], axis=0)))
+    P = getattr(design, "end_points_h", None)
+    if P is None:
+        P = np.vstack([design.starts, design.ends])
+        P = np.column_stack([P, np.ones(len(P))]).T
+    D = (np.asarray(T1)[:3] - np.asarray(T2)[:3]) @ P
+    return math.sqrt(float(np.max(np.einsum("ij,ij->j", D, D))))
 
 
 def match_spots(
@@ -788,6 +813,26 @@ def match_spots(
     hyps: dict[tuple, list[Hypothesis]] = {}  # assignment -> its distinct refined poses
     done: dict = {}  # rod 4-set -> smallest extension level already enumerated
     k_best = 0
+    # A rod 4-set of the cover for k + 1 is in the cover for k too: its spot tuples (and their
+    # extension bounds) are enumerated once per search, not once per stage. The tuple budget
+    # is checked as _quads_for checks it, against what is left at each use.
+    enumerated: dict = {}  # rod 4-set -> [raw tuple count, layer-consistent tuples, extension bound or None]
+
+    def tuples_of(q):
+        left = max_tuples - out.n_tuples
+        hit = enumerated.get(q)
+        if hit is None:
+            raw = _quads_for(comp, q, left)
+            hit = enumerated[q] = [len(raw), _layer_consistent(design, q, raw, xy, s_spot), None]
+        elif hit[0] > left:
+            raise _Budget()
+        return hit
+
+    def extension_of(q):
+        hit = enumerated[q]
+        if hit[2] is None:
+            hit[2] = _extension_count(comp, q, hit[1], m)
+        return hit[2]
     try:
         for k in range(min(m, n), min_rods - 1, -1):  # no assignment explains more rods than there are spots
             out.stages.append(k)
@@ -800,7 +845,7 @@ def match_spots(
                 cands = [q for _, q in tab.quads[: (8 if n > 12 else 1)]]
                 for q in cands:
                     try:
-                        tup[q] = _layer_consistent(design, q, _quads_for(comp, q, max_tuples - out.n_tuples), xy, s_spot)
+                        tup[q] = tuples_of(q)[1]
                     except _Budget:
                         continue
                 if not tup:
@@ -811,10 +856,9 @@ def match_spots(
                 hi = done.get(q, np.inf)
                 if hi <= lo:
                     continue
-                t = tup[q] if q in tup else _layer_consistent(design, q, _quads_for(comp, q, max_tuples - out.n_tuples),
-                                                              xy, s_spot)
+                t = tup[q] if q in tup else tuples_of(q)[1]
                 if len(t) > _EXT_MIN_TUPLES:  # (few tuples: cheaper to solve them than to bound them)
-                    ext = _extension_count(comp, q, t, m)
+                    ext = extension_of(q)
                     t = t[(ext >= lo) & (ext < hi)]
                 done[q] = lo
                 if out.n_tuples + len(t) > max_tuples:
@@ -882,14 +926,18 @@ def _stage(design, xy, sig, sig_gate, spot_idx, rod_idx, tol_verify, gate_sigma,
     # other rods must land near some spot; the full assignment only for the survivors
     seeds = rod_idx[src]  # (H, s)
     ns = seeds.shape[1]
+    seed_in = np.take_along_axis(inside, seeds, axis=1).all(axis=1)
+    if not seed_in.any():
+        return
+    first = np.flatnonzero(seed_in)  # the rest only for these (same order)
+    slice_T_fid, pxy, inside, src, seeds = slice_T_fid[first], pxy[first], inside[first], src[first], seeds[first]
     rows = np.arange(len(slice_T_fid))[:, None]
-    seed_in = inside[rows, seeds].all(axis=1)
     others = np.ones((len(slice_T_fid), m), bool)
     others[rows, seeds] = False
     dx = pxy[:, :, None, 0] - xy[None, None, :, 0]
     dy = pxy[:, :, None, 1] - xy[None, None, :, 1]
     near = (dx * dx + dy * dy <= tol_verify[None, None, :] ** 2).any(axis=2) & inside & others
-    pre = seed_in & (ns + near.sum(axis=1) >= max(ns, k - 1))
+    pre = ns + near.sum(axis=1) >= max(ns, k - 1)
     if not np.any(pre):
         return
     sel = np.flatnonzero(pre)
