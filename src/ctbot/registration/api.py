@@ -48,7 +48,7 @@ from ctbot.fiducial.design import Design, load_design
 from ctbot.schemas import SpotsFile, parse
 from ctbot.transforms import invert, read_json
 from ctbot.registration.match import match_spots
-from ctbot.registration.refine import adjoint, point_covariance, predict_spots, predicted_tre
+from ctbot.registration.refine import adjoint, point_covariance, predict_spots
 from ctbot.registration.nwire import cross_check, n_patterns
 from ctbot.stats import radial_quantiles
 from ctbot.registration.result import AMBIGUOUS, FAILED, OK, QualityGate, RegistrationResult
