@@ -73,6 +73,8 @@ PSF0_MM = 0.4  # starting blur (Gaussian sigma, mm): fitted per window
 PSF_MAX_MM = 1.0  # the widest blur fitted (Gaussian sigma, mm)
 PSF_MIN_PX = 0.2  # the fitted blur is kept above this (px): the pixel's own integration is modelled apart
 CLIP_SIGMA, CLIP_FRAC = 4.0, 0.10  # the detector's clip level (DetectionParams): t = max(4 noise, 0.1 peak)
+SUPPORT = 0.01  # a rod's footprint reaches where its template exceeds this share of its peak
+MERGED = 0.25  # two footprints whose parts above this share of their peaks overlap: merged spots
 STEP_TOL_PX = 0.005  # the model's centres converged (the centre given is the centroid after removal)
 PSF_PROBES = 3  # spots the image's blur is fitted on
 _FREE = object()  # psf_mm sentinel: the blur fitted in each window (the probe pass)
@@ -412,9 +414,10 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
         zu = z[use]
         wts = np.ones(zu.size)
         amp = np.full(len(idx), max(float(z.max() - np.median(z)), 1.0))
-        full = [np.ones((hh, ww)), yy, xx]  # the background: a plane, ...
-        if len(idx) == 1:  # ... curved (bone edges) where no other rod shares the window: a quadratic
-            full += [yy * yy, yy * xx, xx * xx]  # surface would trade with a neighbour's footprint
+        # the background: a plane (a quadratic surface was tried for curved bone edges: over a
+        # window this small it trades with the spot's own footprint, and its removal then
+        # moved good centres by up to 0.9 px)
+        full = [np.ones((hh, ww)), yy, xx]
         if nuisance is not None:
             for extra in nuisance(k, r0c, c0c, hh, ww):
                 e = np.asarray(extra, float)
@@ -501,13 +504,15 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
         resid = (zu - J @ coef)
         noise = 1.4826 * float(np.median(np.abs(resid - np.median(resid))))
         t = max(CLIP_SIGMA * noise, CLIP_FRAC * float(spot.max()))
-        w = np.clip(spot - t, 0.0, None)
+        # over this rod's own footprint only (symmetric about its centre, so no bias):
+        # what is left of a neighbour's, or of a blob, beyond it does not count
+        w = np.clip(spot - t, 0.0, None) * (F[0] > SUPPORT * F[0].max())
         tot = float(w.sum())
         if tot <= 0:
             continue
         rr, cc = np.mgrid[r0c:r1c, c0c:c1c]
         centre = np.array([(w * rr).sum() / tot, (w * cc).sum() / tot])
-        if len(idx) > 1 and (F[1:].max(axis=0) > 0.02 * F[0].max())[F[0] > 0.02 * F[0].max()].any():
+        if len(idx) > 1 and (F[1:].max(axis=0) > MERGED * F[1:].max())[F[0] > MERGED * F[0].max()].any():
             # another rod's footprint overlaps this one's (merged spots): no centroid can
             # separate them (and where they clip at the ceiling nothing can be subtracted);
             # the footprint model's centre splits them
