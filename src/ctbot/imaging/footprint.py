@@ -65,19 +65,21 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from ctbot.imaging.detect import DetectionParams
+
 __all__ = ["FootprintFit", "fit_footprints", "render_footprint", "footprint_extent_mm"]
 
 CEILING = 3071.0  # a 12-bit scanner's highest stored value: pixels at it are censored
 OUTSIDE_FOV = -1500.0  # below any tissue or air: outside the reconstruction circle (padding)
-PSF0_MM = 0.4  # starting blur (Gaussian sigma, mm): fitted per window
+PSF0_MM = 0.4  # starting blur (Gaussian sigma, mm) of the probe pass, which fits the image's
 PSF_MAX_MM = 1.0  # the widest blur fitted (Gaussian sigma, mm)
 PSF_MIN_PX = 0.2  # the fitted blur is kept above this (px): the pixel's own integration is modelled apart
-CLIP_SIGMA, CLIP_FRAC = 4.0, 0.10  # the detector's clip level (DetectionParams): t = max(4 noise, 0.1 peak)
 SUPPORT = 0.01  # a rod's footprint reaches where its template exceeds this share of its peak
 MERGED = 0.25  # two footprints whose parts above this share of their peaks overlap: merged spots
 STEP_TOL_PX = 0.005  # the model's centres converged (the centre given is the centroid after removal)
 PSF_PROBES = 3  # spots the image's blur is fitted on
 _FREE = object()  # psf_mm sentinel: the blur fitted in each window (the probe pass)
+_CLIP = DetectionParams()  # the detector's clip level: t = max(k noise, f peak)
 HUBER_K = 2.0  # robust weights: residuals beyond K robust sigmas are down-weighted
 
 
@@ -503,7 +505,7 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
         spot = z - bg
         resid = (zu - J @ coef)
         noise = 1.4826 * float(np.median(np.abs(resid - np.median(resid))))
-        t = max(CLIP_SIGMA * noise, CLIP_FRAC * float(spot.max()))
+        t = max(_CLIP.clip_sigma * noise, _CLIP.clip_frac * float(spot.max()))  # the detector's clip level
         # over this rod's own footprint only (symmetric about its centre, so no bias):
         # what is left of a neighbour's, or of a blob, beyond it does not count
         w = np.clip(spot - t, 0.0, None) * (F[0] > SUPPORT * F[0].max())
