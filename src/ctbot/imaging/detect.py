@@ -109,6 +109,12 @@ class DetectionParams:
         diameter in pixels plus one (a bloomed spot's measured width hides undersampling).
         Measured: a 1 mm rod at 0.8 mm pixels is centroided to 0.03-0.05 px on the fast
         simulator and 0.03-0.11 px on the physics chain, against 0.012 px at 0.5 mm.
+    large_spot_floor_px : float
+        Extra floor per pixel of a spot's width beyond 3 px (the width taken as for
+        ``undersampled_floor_px``). Measured on the Z-frame's 6 mm rods (8-13 px wide): their
+        centroids are 0.07-0.13 px RMS from the truth on the fast simulator and 0.25-0.4 px
+        on the physics chain, while the background windows give them 0.01-0.02 px; rods of
+        1-2 mm (at most 3 px) are unaffected. CT in HU only.
 
     Examples
     --------
@@ -135,6 +141,7 @@ class DetectionParams:
     margin_px: int = 2
     sigma_floor_px: float = 0.01
     undersampled_floor_px: float = 0.06
+    large_spot_floor_px: float = 0.01
     max_split_spots: int = 3
     rod_contrast_hu: float = 8000.0
     fiducial_tilt_deg: float = 20.0
@@ -954,7 +961,11 @@ def detect_spots(
     d_px = (float(np.min(design.diameters)) if design is not None else 1.0) / max(sp)
     width_px = np.minimum(gc.width_mm / max(sp), d_px + 1.0)
     undersampled = np.clip((2.5 - width_px) / 1.25, 0.0, 1.0) * params.undersampled_floor_px
-    sigma = np.sqrt(sigma**2 + params.sigma_floor_px**2 + undersampled**2)
+    # large spots (thick rods, MR-style frames in CT): their centroid averages whatever is
+    # asymmetric under them (streak bands between metal, a face) over many pixels, which the
+    # background windows around them do not show (measured on CT; MR has its own rescale)
+    large = np.clip(width_px - 3.0, 0.0, None) * (params.large_spot_floor_px if slc.is_hu else 0.0)
+    sigma = np.sqrt(sigma**2 + params.sigma_floor_px**2 + undersampled**2 + large**2)
     srt = np.lexsort((rc[:, 1], rc[:, 0]))
     return Spots(
         rc[srt], sigma[srt], gc.n[srt].astype(int), gc.peak[srt], gc.length_mm[srt], gc.width_mm[srt], thr,

@@ -359,8 +359,10 @@ def register_spots(
     # One bad spot (merged with a blob, on a streak) must not inflate every other spot's
     # noise: the data-driven rescale is only for a misfit the robust step cannot explain.
     def explained(h):
-        hr = robust(h, 1.0)[0]
-        return hr.n_rods >= need and not misfit(hr)
+        # by one spot: two or more spots off in one slice say the noise model is (a merged
+        # spot and a streak are rare together; centroids all biased by the same artefact are not)
+        hr, out = robust(h, 1.0)
+        return hr.n_rods >= need and not misfit(hr) and len(out) <= 1
 
     if b is not None and misfit(b) and not explained(b):
         scale = float(min(np.sqrt(b.chi2 / b.refinement.dof), NOISE_RESCALE_MAX))
@@ -409,13 +411,24 @@ def register_spots(
     # a spot the other rods disagree with (merged with a blob or another rod, biased by a
     # streak) is left out and the pose refitted from the rest
     hyp, dropped = robust(best, scale)
-    rivals = [h for h in outcome.hypotheses[1:]
-              if h.n_rods == best.n_rods and h.chi2 <= best.chi2 + ambiguity_delta_chi2
-              and h.refinement.rms_mm <= gate.max_rms_mm]
-    if rivals and dropped:  # judged again as the winner was: each without its inconsistent spots
-        rivals = [r for r in (robust(h, scale)[0] for h in rivals)
-                  if r.n_rods >= hyp.n_rods and r.chi2 <= hyp.chi2 + ambiguity_delta_chi2
-                  and r.refinement.rms_mm <= gate.max_rms_mm]
+    if not dropped:
+        rivals = [h for h in outcome.hypotheses[1:]
+                  if h.n_rods == best.n_rods and h.chi2 <= best.chi2 + ambiguity_delta_chi2
+                  and h.refinement.rms_mm <= gate.max_rms_mm]
+    else:
+        # the winner lost spots: every interpretation that explains as many rods as it now
+        # does is a rival, judged as it was (each without its own inconsistent spots). A
+        # wrong reading with one more rod and a bad spot must not beat, unchallenged, right
+        # ones that fit the rest (the Z-frame's twin, 113 mm off, won so)
+        rivals = []
+        for h in outcome.hypotheses[1:]:
+            if h.n_rods < hyp.n_rods:
+                continue
+            r = robust(h, scale)[0] if h.n_rods > hyp.n_rods else h
+            if (r.n_rods >= hyp.n_rods and r.chi2 <= hyp.chi2 + ambiguity_delta_chi2
+                    and r.refinement.rms_mm <= gate.max_rms_mm
+                    and _pose_apart_mm(design, r.refinement.slice_T_fid, hyp.refinement.slice_T_fid) > 1.0):
+                rivals.append(r)
     if rivals:
         res.status = AMBIGUOUS
         res.candidates = [P @ h.slice_T_fid for h in [best] + rivals]
@@ -460,6 +473,12 @@ def register_spots(
     if res.status != OK:
         res.patient_T_fid = None
     return finish(res)
+
+
+def _pose_apart_mm(design: Design, A, B) -> float:
+    """The largest distance between the design's rod end points placed by poses A and B."""
+    pts = np.vstack([design.starts, design.ends])
+    return float(np.max(np.linalg.norm((pts @ A[:3, :3].T + A[:3, 3]) - (pts @ B[:3, :3].T + B[:3, 3]), axis=1)))
 
 
 def _cross_check_nwire(design: Design, res: RegistrationResult, hyp, xy) -> None:
