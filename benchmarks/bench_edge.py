@@ -20,6 +20,11 @@ Baseline in the same run: the C-STORE round trip alone (request sent → respons
 the slice durably stored), so the share of the registration and of the push is visible.
 
     .venv/bin/python benchmarks/bench_edge.py [--paced 60] [--burst 300] [--pace-ms 250]
+        [--baseline REV] [--repeat N]
+
+``--baseline REV`` runs a server from another git revision too (its ``src/`` on the
+server's PYTHONPATH), alternating with this checkout's, ``--repeat`` times each: both
+measured in the same run, on the same slices, by the same sender and client.
 """
 
 from __future__ import annotations
@@ -45,6 +50,15 @@ def _series(out: Path, n: int, seed: int, size: int):
     vol = simulate_series(sc["design"], sc["patient_T_fid"], n_slices=n, spacing_mm=0.05, seed=seed,
                           shape=(size, size), pixel_spacing=(0.5, 0.5), patient_T_slice=sc["patient_T_slice"])
     return write_series(vol, out, sidecar=False)
+
+
+def _cached(out: Path, n: int, seed: int, size: int):
+    done = out / "complete"
+    if done.exists():
+        return sorted(out.glob("*.dcm"))
+    paths = _series(out, n, seed, size)
+    done.write_text("")
+    return paths
 
 
 class _Listener(threading.Thread):
@@ -116,42 +130,107 @@ def _q(a, q):
     return float(np.percentile(a, q)) * 1e3 if len(a) else float("nan")
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--paced", type=int, default=60, help="slices sent one every --pace-ms")
-    ap.add_argument("--burst", type=int, default=300, help="slices sent back to back")
-    ap.add_argument("--pace-ms", type=float, default=250.0)
-    ap.add_argument("--size", type=int, default=512, help="slice size, px")
-    a = ap.parse_args(argv)
+def _code(rev: str | None, tmp: Path) -> str | None:
+    """The ``src`` of git revision ``rev`` extracted under ``tmp`` (a PYTHONPATH for the server), or None."""
+    if rev is None:
+        return None
+    import io
+    import subprocess
+    import tarfile
+
+    repo = Path(__file__).resolve().parents[1]
+    tar = subprocess.run(["git", "-C", str(repo), "archive", rev, "src"], check=True, capture_output=True).stdout
+    out = tmp / f"rev-{rev}"
+    with tarfile.open(fileobj=io.BytesIO(tar)) as t:
+        t.extractall(out, filter="data")
+    return str(out / "src")
+
+
+def _serve_and_send(tmp: Path, name: str, code: str | None, series, pace_ms: float) -> list:
+    """One ``ctbot serve`` (from ``code``, a PYTHONPATH, or this checkout) fed the series in turn."""
+    import os
+
     from ctbot.cli.demo import start_servers
 
-    tmp = Path(tempfile.mkdtemp(prefix="ctbot-edge-"))
-    print(f"rendering {a.paced} + {a.burst} slices of {a.size}^2 ...", file=sys.stderr, flush=True)
-    paced = _series(tmp / "paced", a.paced, 1, a.size) if a.paced else []
-    burst = _series(tmp / "burst", a.burst, 2, a.size) if a.burst else []
-    sim, srv, info = start_servers(tmp / "store", port=0)
+    old = os.environ.get("PYTHONPATH")
+    if code is not None:
+        os.environ["PYTHONPATH"] = code  # ahead of the editable install: the server runs that revision
+    try:
+        sim, srv, info = start_servers(tmp / f"store-{name}-{time.monotonic_ns()}", port=0)
+    finally:
+        if code is not None:
+            if old is None:
+                del os.environ["PYTHONPATH"]
+            else:
+                os.environ["PYTHONPATH"] = old
     rows = []
     try:
         listener = _Listener(info["web"].replace("http://", "ws://") + "/ws", info["token"])
         listener.start()
         assert listener.ready.wait(30), "the WebSocket was not authenticated"
         time.sleep(3.0)  # a scanner sends long after the server started: its warm-up is done
-        for name, paths, pace in (("paced", paced, a.pace_ms / 1e3), ("burst", burst, 0.0)):
+        for mode, paths, pace in series:
             if not paths:
                 continue
             lat, rtt, lost, span = _run(info, paths, pace, listener)
-            rows.append((name, len(paths), lat, rtt, lost, span))
+            rows.append((name, mode, len(paths), lat, rtt, lost, span))
         listener.stop = True
     finally:
         srv.stop()
         sim.stop()
-    print(f"\n| mode | slices | C-STORE round trip p50 / p99, ms (baseline: stored, not yet registered) | "
+    return rows
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--paced", type=int, default=60, help="slices sent one every --pace-ms")
+    ap.add_argument("--burst", type=int, default=300, help="slices sent back to back")
+    ap.add_argument("--pace-ms", type=float, default=250.0)
+    ap.add_argument("--size", type=int, default=512, help="slice size, px")
+    ap.add_argument("--baseline", metavar="REV", default=None,
+                    help="also run a server from git revision REV (its src/, by PYTHONPATH), alternating with "
+                         "this checkout's: the same slices, sender and client")
+    ap.add_argument("--repeat", type=int, default=1, help="runs of each server (fresh server and store each)")
+    ap.add_argument("--slices", type=Path, default=None, metavar="DIR",
+                    help="keep the rendered slices in DIR and reuse them on the next run (same counts and size)")
+    a = ap.parse_args(argv)
+
+    tmp = Path(tempfile.mkdtemp(prefix="ctbot-edge-"))
+    codes = [("this checkout", None)]
+    if a.baseline:
+        codes.insert(0, (a.baseline, _code(a.baseline, tmp)))
+    print(f"rendering {a.paced} + {a.burst} slices of {a.size}^2 ...", file=sys.stderr, flush=True)
+    where = a.slices if a.slices is not None else tmp
+    paced = _cached(where / f"paced-{a.paced}-{a.size}", a.paced, 1, a.size) if a.paced else []
+    burst = _cached(where / f"burst-{a.burst}-{a.size}", a.burst, 2, a.size) if a.burst else []
+    series = (("paced", paced, a.pace_ms / 1e3), ("burst", burst, 0.0))
+    rows = []
+    for k in range(a.repeat):
+        for name, code in codes:
+            print(f"run {k + 1}/{a.repeat}: {name}", file=sys.stderr, flush=True)
+            rows += _serve_and_send(tmp, name, code, series, a.pace_ms)
+    print(f"\n| server | mode | slices | C-STORE round trip p50 / p99, ms (baseline: stored, not yet registered) | "
           f"C-STORE → pose on the WebSocket p50 / p99, ms | first slice (a new case), ms | missing | "
           f"stored + registered, slices/s |")
-    print("|---|---|---|---|---|---|---|")
-    for name, n, lat, rtt, lost, span in rows:
-        print(f"| {name} | {n} | {_q(rtt, 50):.1f} / {_q(rtt, 99):.1f} | **{_q(lat, 50):.1f} / {_q(lat, 99):.1f}** | "
-              f"{lat[0] * 1e3:.0f} | {lost} | {n / span:.1f} ({span:.2f} s) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for name, mode, n, lat, rtt, lost, span in rows:
+        print(f"| {name} | {mode} | {n} | {_q(rtt, 50):.1f} / {_q(rtt, 99):.1f} | **{_q(lat, 50):.1f} / "
+              f"{_q(lat, 99):.1f}** | {lat[0] * 1e3:.0f} | {lost} | {n / span:.1f} ({span:.2f} s) |")
+    if a.repeat > 1 or a.baseline:
+        print("\nbest of the runs (burst: the shortest series time; paced: the run with the lowest p99):")
+        best = {}
+        for r in rows:
+            key = (r[0], r[1])
+            score = r[6] if r[1] == "burst" else _q(r[3], 99)
+            if key not in best or score < best[key][0]:
+                best[key] = (score, r)
+        for (name, mode), (_, r) in best.items():
+            print(f"  {name:>14} {mode}: {r[6]:.2f} s for {r[2]} slices ({r[2] / r[6]:.1f} slices/s), "
+                  f"C-STORE round trip p50 {_q(r[4], 50):.1f} ms, C-STORE → pose p50 / p99 "
+                  f"{_q(r[3], 50):.1f} / {_q(r[3], 99):.1f} ms")
+        if a.baseline and (a.baseline, "burst") in best and ("this checkout", "burst") in best:
+            print(f"  burst series time, {a.baseline} / this checkout: "
+                  f"{best[(a.baseline, 'burst')][0] / best[('this checkout', 'burst')][0]:.2f}x")
     return 0
 
 
