@@ -59,6 +59,13 @@ TRANSFER_SYNTAXES = [
     "1.2.840.10008.1.2.5",  # RLE Lossless
 ]
 
+#: The largest P-DATA PDU this SCP accepts (its Maximum Length, PS3.8 D.1), which is what a peer
+#: cuts its data sets into. pynetdicom's default, 16 382 bytes, cuts a 512² CT slice (525 kB)
+#: into 33 PDUs, each decoded by the association's Python thread: that was half the cost of a
+#: C-STORE (benchmarks/bench_edge.py). 1 MiB holds a slice in one PDU and bounds what one
+#: PDU may make the SCP hold in memory. Peers cap it by their own maximum send size.
+MAX_PDU_BYTES = 1 << 20
+
 _AE_OK = set(" !\"#$%&'()*+,-./0123456789:;<=>?@ABCDEFGHIJKLMNOPQRSTUVWXYZ[]^_`abcdefghijklmnopqrstuvwxyz{|}~")
 
 
@@ -114,6 +121,7 @@ class StorageSCP:
         ae.require_calling_aet = allowed
         ae.require_called_aet = True
         ae.maximum_associations = int(max_associations)
+        ae.maximum_pdu_size = MAX_PDU_BYTES
         ae.network_timeout = 60
         ae.acse_timeout = 30
         ae.dimse_timeout = 60
