@@ -139,3 +139,54 @@ def test_orphan_temporaries_are_removed_at_start(tmp_path):
     s.close()
     CaseStore(tmp_path / "st").close()
     assert not orphan.exists()
+
+
+def test_a_file_without_an_index_row_is_not_stored_and_the_next_copy_replaces_it(store):
+    # a crash after the rename, before the commit, leaves the name (maybe with part of the bytes)
+    case = store.create_case()
+    left = store.root / "cases" / case["id"] / "1.2.3.4.dcm"
+    left.write_bytes(_bytes(9)[:150])
+    assert store.instance("1.2.3.4", missing_ok=True) is None and store.unregistered() == []
+    inst, new = store.put_instance(case["id"], _bytes(1), sop_uid="1.2.3.4", sop_class_uid=CT)
+    assert new and store.instance_path("1.2.3.4").read_bytes() == _bytes(1)
+    import hashlib
+    assert inst["sha256"] == hashlib.sha256(_bytes(1)).hexdigest()
+
+
+def test_the_index_row_is_committed_only_after_the_file_and_its_directory_are_flushed(store, monkeypatch):
+    import os
+
+    import ctbot.workflow.store as store_mod
+
+    case = store.create_case()
+    cdir = store.root / "cases" / case["id"]
+    final = cdir / "1.2.3.4.dcm"
+    seen = []
+
+    def visible() -> bool:  # what a crash now would leave: the committed rows, read by another connection
+        db = sqlite3.connect(store.db_path)
+        try:
+            return db.execute("SELECT COUNT(*) FROM instances WHERE sop_uid='1.2.3.4'").fetchone()[0] > 0
+        finally:
+            db.close()
+
+    real_fsync, real_dir = os.fsync, store_mod.fsync_dir
+
+    def fsync(fd):
+        if os.readlink(f"/proc/self/fd/{fd}") == str(final):
+            assert final.read_bytes() == _bytes(1)  # in place and complete before it is flushed
+            real_fsync(fd)
+            seen.append(("file", visible()))
+        else:
+            real_fsync(fd)
+
+    def fsync_dir(path):
+        real_dir(path)
+        if path == cdir:
+            seen.append(("dir", visible()))
+
+    monkeypatch.setattr(store_mod.os, "fsync", fsync)
+    monkeypatch.setattr(store_mod, "fsync_dir", fsync_dir)
+    store.put_instance(case["id"], _bytes(1), sop_uid="1.2.3.4", sop_class_uid=CT)
+    assert sorted(seen) == [("dir", False), ("file", False)]  # both flushed, neither after the row
+    assert visible()

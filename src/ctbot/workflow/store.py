@@ -7,13 +7,15 @@ Layout under the store root::
 
 Durability contract (what "acknowledged" means):
 
-- :meth:`CaseStore.put_instance` writes the file to a temporary name, ``fsync`` s it,
-  renames it into place, ``fsync`` s the directory, then commits the index row and the
-  ``image_received`` audit event in one SQLite transaction. SQLite runs in WAL mode
+- :meth:`CaseStore.put_instance` writes the file to a temporary name, renames it into
+  place, ``fsync`` s the file and the directory (at the same time: two flushes of the disk
+  cost one), then commits the index row and the ``image_received`` audit event in one SQLite
+  transaction. SQLite runs in WAL mode
   with ``synchronous=FULL``: a commit is on disk when it returns. Only after that does
-  the DICOM SCP answer *Success*. A crash at any point before leaves either nothing or
-  an orphan temporary file (removed at the next start), never an acknowledged slice
-  that is missing.
+  the DICOM SCP answer *Success*. A crash at any point before leaves either nothing, an
+  orphan temporary file (removed at the next start) or a file without an index row (not
+  stored: nothing reads it, and the scanner's next copy of the unacknowledged slice replaces
+  it), never an acknowledged slice that is missing.
 - The audit log (table ``events``) is append-only: SQLite triggers abort any
   ``UPDATE`` or ``DELETE``; each row carries the SHA-256 of the previous row's hash and
   its own content, so an edit made behind the store's back is found by
@@ -48,6 +50,7 @@ import secrets
 import sqlite3
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
@@ -210,6 +213,7 @@ class CaseStore:
         (self.root / "cases").mkdir(exist_ok=True)
         self.db_path = self.root / "ctbot.sqlite3"
         self._lock = threading.RLock()
+        self._fsync_pool: ThreadPoolExecutor | None = None
         self._db = sqlite3.connect(self.db_path, check_same_thread=False, isolation_level=None, timeout=30.0)
         self._db.row_factory = sqlite3.Row
         mode = self._db.execute("PRAGMA journal_mode=WAL").fetchone()[0]
@@ -230,6 +234,16 @@ class CaseStore:
     def close(self) -> None:
         with self._lock:
             self._db.close()
+            pool, self._fsync_pool = self._fsync_pool, None
+        if pool is not None:
+            pool.shutdown(wait=True)
+
+    def _dir_syncer(self) -> ThreadPoolExecutor:
+        """The thread that fsyncs a case directory while the caller fsyncs the file written in it."""
+        with self._lock:
+            if self._fsync_pool is None:
+                self._fsync_pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="store-fsync")
+            return self._fsync_pool
 
     def __enter__(self) -> "CaseStore":
         return self
@@ -413,11 +427,19 @@ class CaseStore:
             while view:
                 n = os.write(fd, view)
                 view = view[n:]
-            os.fsync(fd)
+            # renamed before it is durable, then the file and its directory are flushed at the
+            # same time (each fsync waits for a flush of the disk: one after the other they cost
+            # two). Until both return the name may point to an incomplete file after a power
+            # loss, but no index row does: a file without a row is not stored, and the next
+            # copy of that instance replaces it.
+            os.replace(tmp, final)
+            dir_synced = self._dir_syncer().submit(fsync_dir, cdir)
+            try:
+                os.fsync(fd)
+            finally:
+                dir_synced.result()
         finally:
             os.close(fd)
-        os.replace(tmp, final)
-        fsync_dir(cdir)
         rel = final.relative_to(self.root).as_posix()
         now = time.time()
         try:
