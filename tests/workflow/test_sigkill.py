@@ -34,6 +34,22 @@ def _start(store):
     raise RuntimeError("serve did not start")
 
 
+def _children(pid: int) -> list[int]:
+    out = []
+    for task in os.listdir(f"/proc/{pid}/task"):
+        with open(f"/proc/{pid}/task/{task}/children") as f:
+            out += [int(c) for c in f.read().split()]
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"  # a zombie has exited
+    except FileNotFoundError:
+        return False
+
+
 def _get(base, path):
     req = urllib.request.Request(base + path, headers={"Authorization": f"Bearer {TOKEN}"})
     with urllib.request.urlopen(req, timeout=10) as r:
@@ -99,6 +115,8 @@ def test_sigkill_mid_series_loses_nothing_acknowledged(tmp_path):
                 acked.append(str(ds.SOPInstanceUID))
             if k == 59:
                 events_before = db.execute("SELECT seq, hash FROM events ORDER BY seq").fetchall()
+                children = _children(proc.pid)
+                assert children, "the registration runs in a child process of ctbot serve"
                 proc.send_signal(signal.SIGKILL)
                 proc.wait(10)
             if not assoc.is_established:
@@ -106,6 +124,7 @@ def test_sigkill_mid_series_loses_nothing_acknowledged(tmp_path):
         db.close()
         assert proc.returncode == -signal.SIGKILL
         assert 60 <= len(acked) - len(first) <= 61
+        _wait(lambda: not any(_alive(c) for c in children), timeout=20)  # the registration process went too
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -123,6 +142,16 @@ def test_sigkill_mid_series_loses_nothing_acknowledged(tmp_path):
         after = dict(db.execute("SELECT seq, hash FROM events").fetchall())
         db.close()
         assert all(after.get(seq) == h for seq, h in events_before)  # every logged event, unchanged
+        # every indexed instance's file is there, complete: the bytes hash to what the row says
+        import hashlib
+
+        db = sqlite3.connect(store / "ctbot.sqlite3")
+        rows = db.execute("SELECT path, sha256, size FROM instances").fetchall()
+        db.close()
+        assert len(rows) == len(stored)
+        for path, sha, size in rows:
+            data = (store / path).read_bytes()
+            assert (len(data), hashlib.sha256(data).hexdigest()) == (size, sha), path
         ex = _get(base, f"/api/cases/{cid}/export")
         assert ex["audit_chain"]["ok"]
         kinds = [e["kind"] for e in _get(base, f"/api/cases/{cid}/events")]

@@ -142,6 +142,7 @@ def run(args: argparse.Namespace) -> int:
         stack = NavigationStack.open(args.store, design, geometry=geometry, robot_connect=robot_connect,
                                      scp=dict(ae_title=args.ae_title, allowed_calling_aets=allowed, host=args.host,
                                               port=args.dicom_port, ssl_context=dicom_tls),
+                                     registration_process=True,
                                      **({} if args.series_quiet_s is None else {"series_quiet_s": args.series_quiet_s}))
     except OSError as e:  # the DICOM port is taken (another ctbot serve, a PACS) or not ours to bind
         print(f"ctbot serve: error: cannot listen for DICOM on {args.host}:{args.dicom_port}: "

@@ -48,7 +48,7 @@ from ctbot.transforms import as_rigid
 from ctbot.workflow.machine import TransitionError, Workflow, retry_on_conflict
 from ctbot.workflow.store import ConflictError, check_uid
 
-__all__ = ["Intake", "registration_summary", "REG_PHASES", "CONTROL_PHASES", "JOINT_QUIET_S"]
+__all__ = ["Intake", "registration_summary", "REG_PHASES", "CONTROL_PHASES", "JOINT_QUIET_S", "warm_up"]
 
 log = logging.getLogger(__name__)
 
@@ -102,6 +102,39 @@ def series_order(path) -> str | None:
     return f"{when:<21}|{-1 if number is None else number:010d}"
 
 
+def warm_up(design) -> None:
+    """Pay the registration path's one-time costs (imports, the design's match tables, the
+    DICOM and detection code): the first slice of a case took about 1 s more than the others
+    when they were paid with it (benchmarks/bench_edge.py). Never raises.
+
+    Parameters
+    ----------
+    design : Design or FiducialSet
+        The fiducial the slices will be registered on.
+
+    Examples
+    --------
+    >>> from ctbot.fiducial import builtin_design
+    >>> warm_up(builtin_design())     # a second registration's imports and tables are ready
+    """
+    try:
+        import numpy as np
+
+        import ctbot.imaging.detect  # noqa: F401
+        import ctbot.imaging.dicom  # noqa: F401  (pydicom and its pixel decoders)
+        from ctbot.fiducial.fiducial_set import as_fiducial_set
+        from ctbot.registration.api import register_spots
+        from ctbot.registration.refine import predict_spots
+
+        for d in as_fiducial_set(design).designs:
+            S = np.eye(4)
+            S[:3, 3] = -(d.centre())  # the block's centre at the slice origin: every rod cut
+            xy, _, inside = predict_spots(d, S)
+            register_spots(xy[inside][:, ::-1] + 100.0, (1.0, 1.0), d, sigma_px=0.05)
+    except Exception:  # noqa: BLE001 - a warm-up that fails costs time later, nothing else
+        log.debug("registration warm-up failed", exc_info=True)
+
+
 def _better(new: dict, old: dict | None) -> bool:
     """Whether registration ``new`` should replace the case's current ``old`` one."""
     if old is None:
@@ -139,16 +172,25 @@ class Intake:
     on_pose_change : callable(case_id, reason)
         Called after a change that voids the operator's confirmations (a new registration,
         a registration alert).
+    register_series : callable(paths, design) -> dict, optional
+        The joint registration of a complete series; None: none.
+    series_quiet_s : float, optional
+        A series is complete when no slice of it came for this long (default
+        :data:`JOINT_QUIET_S`).
+    warm_up : callable(), optional
+        Run by the worker before its first slice instead of :func:`warm_up` (the
+        registration process's warm-up, when ``register`` runs in one).
     """
 
     def __init__(self, store, design, *, register: Callable, measure: Callable, emit: Callable,
                  on_pose_change: Callable[[str, str], None], register_series: Callable | None = None,
-                 series_quiet_s: float | None = None):
+                 series_quiet_s: float | None = None, warm_up: Callable[[], None] | None = None):
         self.store = store
         self.workflow = Workflow(store)
         self.design = design
         self._register = register
         self._register_series = register_series
+        self._warm_up_fn = warm_up
         self._quiet_s = series_quiet_s  # None: JOINT_QUIET_S, read when a slice is processed
         self._joint_due: dict[tuple[str, str], float] = {}  # (case, series) -> when the series counts as complete
         self._joint_lock = threading.Lock()
@@ -297,26 +339,13 @@ class Intake:
             self._queue.put(("joint", *key))  # counted in _pending since scheduling
 
     def _warm_up(self) -> None:
-        """Pay the registration path's one-time costs (imports, the design's match tables, the
-        DICOM and detection code) before the first slice comes, not with it: the first slice
-        of a case took about 1 s more than the others (benchmarks/bench_edge.py)."""
+        """Pay the registration path's one-time costs before the first slice comes, not with it
+        (:func:`warm_up`, or the ``warm_up`` given: the registration process's)."""
+        if self._warm_up_fn is not None:
+            self._warm_up_fn()
+            return
         t0 = time.perf_counter()
-        try:
-            import numpy as np
-
-            import ctbot.imaging.detect  # noqa: F401
-            import ctbot.imaging.dicom  # noqa: F401  (pydicom and its pixel decoders)
-            from ctbot.fiducial.fiducial_set import as_fiducial_set
-            from ctbot.registration.api import register_spots
-            from ctbot.registration.refine import predict_spots
-
-            for d in as_fiducial_set(self.design).designs:
-                S = np.eye(4)
-                S[:3, 3] = -(d.centre())  # the block's centre at the slice origin: every rod cut
-                xy, _, inside = predict_spots(d, S)
-                register_spots(xy[inside][:, ::-1] + 100.0, (1.0, 1.0), d, sigma_px=0.05)
-        except Exception:  # noqa: BLE001 - a warm-up that fails costs time later, nothing else
-            log.debug("registration warm-up failed", exc_info=True)
+        warm_up(self.design)
         log.info("registration path warmed up in %.0f ms", (time.perf_counter() - t0) * 1e3)
 
     def _work(self) -> None:

@@ -127,12 +127,17 @@ class Navigator:
         :func:`ctbot.workflow.control_scan.measure_control`).
     robot_backoff_s : (first, max)
         Reconnection delays of the robot link.
+    registration_process : bool
+        Run the default registration (one slice, and a series jointly) in a child process
+        (:class:`~ctbot.workflow.registrar.RegistrationProcess`), started by :meth:`start`,
+        so that it does not hold up the DICOM SCP's threads; ``ctbot serve`` does. Ignored
+        with a custom ``register``. Default False: in the worker thread.
     """
 
     def __init__(self, store: CaseStore, design, *, geometry=None, robot_connect: Callable | None = None,
                  register: Callable | None = None, measure_control: Callable | None = None,
                  register_series: Callable | None = None, series_quiet_s: float | None = None,
-                 robot_backoff_s: tuple[float, float] = (0.25, 5.0)):
+                 robot_backoff_s: tuple[float, float] = (0.25, 5.0), registration_process: bool = False):
         from ctbot.robot import builtin_geometry
 
         from ctbot.fiducial.fiducial_set import FiducialSet
@@ -147,12 +152,24 @@ class Navigator:
         self.geometry = builtin_geometry() if geometry is None else geometry
         self._listeners: list[Callable[[dict], None]] = []
         self._llock = threading.Lock()
-        self.intake = Intake(store, self.fiducial, register=register or self._default_register,
-                             measure=measure_control or self._default_measure, emit=self._emit,
-                             on_pose_change=self.invalidate,
-                             register_series=register_series if register_series is not None
-                             else (self._default_register_series if register is None else None),
-                             series_quiet_s=series_quiet_s)
+        default_series = register_series is None and register is None
+        self.registrar = None
+        reg, reg_series, warm = register or self._default_register, register_series, None
+        if default_series:
+            reg_series = self._default_register_series
+        if registration_process and register is None:
+            from ctbot.workflow.intake import warm_up
+            from ctbot.workflow.registrar import RegistrationProcess
+
+            self.registrar = RegistrationProcess(self.fiducial, register=Navigator._default_register,
+                                                 register_series=Navigator._default_register_series,
+                                                 warm_up=warm_up)
+            reg, warm = self.registrar.register, self.registrar.wait_warm
+            if default_series:
+                reg_series = self.registrar.register_series
+        self.intake = Intake(store, self.fiducial, register=reg, measure=measure_control or self._default_measure,
+                             emit=self._emit, on_pose_change=self.invalidate, register_series=reg_series,
+                             series_quiet_s=series_quiet_s, warm_up=warm)
         self.robot = (RobotLink(robot_connect, self._on_robot_event, on_connected=self._on_robot_connected,
                                 backoff_s=robot_backoff_s) if robot_connect else None)
         self._lock = threading.RLock()  # epochs, latch, move
@@ -181,6 +198,8 @@ class Navigator:
                                                            "why": "the move's outcome is unknown; the robot is not "
                                                                   "moved again. Cancel to re-plan, or stop."},
                                         "navigator")
+        if self.registrar is not None:
+            self.registrar.start()
         self.intake.start()
         if self.robot is not None:
             self.robot.start()
@@ -188,6 +207,8 @@ class Navigator:
 
     def close(self) -> None:
         self.intake.close()
+        if self.registrar is not None:
+            self.registrar.close()
         if self.robot is not None:
             self.robot.close()
 

@@ -1,0 +1,171 @@
+"""The registration worker's computation in a child process, beside the DICOM SCP's threads.
+
+The server is one Python process: the SCP's association threads (pynetdicom's PDU decoding,
+the durable store) and the registration worker share one interpreter lock. During a burst
+(a series pushed from the console) each C-STORE and each registration waited for the other:
+300 slices took 7-10 s where receiving alone and registering alone take about 2 s each
+(benchmarks/bench_edge.py). :class:`RegistrationProcess` runs the computation — a stored
+file in, result dicts out — in one child process, so that it uses the other core; the
+worker thread still decides what a result means for the case and stores it, in the order
+the slices came.
+
+The child is started with ``spawn`` (the server has threads: a forked copy of them is
+unsafe), warmed up on the design once, and ignores SIGINT (a Ctrl-C in the terminal is the
+parent's to handle). If it dies, the registration falls back to the worker thread (logged),
+so a slice is never left without a result. It holds no state that matters: killing the
+server with SIGKILL loses nothing (the child sees that its parent is gone and exits), and
+the slices without a result are registered again at the next start.
+
+Examples
+--------
+>>> from ctbot.fiducial import builtin_design
+>>> proc = RegistrationProcess(builtin_design(), register=lambda path, design: [{"path": path}])
+>>> proc.in_process                      # not started: calls run in the caller's thread
+True
+>>> proc.register("a.dcm", proc.design)
+[{'path': 'a.dcm'}]
+>>> proc.close()
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import logging
+import multiprocessing
+import threading
+import time
+from typing import Callable
+
+__all__ = ["RegistrationProcess"]
+
+log = logging.getLogger(__name__)
+
+_DESIGN = None  # in the child: the design it was started with
+
+
+def _child_init(design) -> None:
+    import os
+    import signal
+
+    global _DESIGN
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group: the parent decides
+    _DESIGN = design
+    parent = os.getppid()
+
+    def orphaned() -> None:  # the parent killed (SIGKILL): its pipe stays open in this child, so watch it
+        while os.getppid() == parent:
+            time.sleep(0.25)
+        os._exit(0)
+
+    threading.Thread(target=orphaned, name="parent-watch", daemon=True).start()
+
+
+def _child_call(fn: Callable, arg):
+    return fn(arg, _DESIGN)
+
+
+def _child_warm_up(fn: Callable) -> float:
+    t0 = time.perf_counter()
+    fn(_DESIGN)
+    return (time.perf_counter() - t0) * 1e3
+
+
+class RegistrationProcess:
+    """Run ``register(path, design)`` (and ``register_series(paths, design)``) in one child process.
+
+    Parameters
+    ----------
+    design : Design or FiducialSet
+        The design the child is started with; it is pickled once. A call with another
+        design runs in the caller's thread.
+    register : callable(path, design) -> list[dict]
+        Picklable (a module-level function or a class's static method).
+    register_series : callable(paths, design) -> dict, optional
+        Picklable, likewise.
+    warm_up : callable(design), optional
+        Run once in the child when it starts (imports, the design's match tables).
+
+    Until :meth:`start`, and after the child died, every call runs in the caller's thread.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from ctbot.fiducial import builtin_design
+    >>> from ctbot.workflow.navigator import Navigator
+    >>> proc = RegistrationProcess(builtin_design(), register=Navigator._default_register).start()
+    >>> proc.in_process
+    False
+    >>> proc.register(tempfile.mktemp(suffix=".dcm"), proc.design)   # the error comes back from the child
+    Traceback (most recent call last):
+    ...
+    ctbot.errors.DicomError: ...
+    >>> proc.close()
+    """
+
+    def __init__(self, design, *, register: Callable, register_series: Callable | None = None,
+                 warm_up: Callable | None = None):
+        self.design = design
+        self._register = register
+        self._register_series = register_series
+        self._warm_up = warm_up
+        self._pool: concurrent.futures.ProcessPoolExecutor | None = None
+        self._warm: concurrent.futures.Future | None = None
+        self._lock = threading.Lock()
+
+    @property
+    def in_process(self) -> bool:
+        """Whether calls run in the caller's thread (not started, closed, or the child died)."""
+        return self._pool is None
+
+    def start(self) -> "RegistrationProcess":
+        """Start the child and its warm-up (returns at once; the first call waits for both)."""
+        with self._lock:
+            if self._pool is None:
+                self._pool = concurrent.futures.ProcessPoolExecutor(
+                    max_workers=1, mp_context=multiprocessing.get_context("spawn"), initializer=_child_init,
+                    initargs=(self.design,))
+                if self._warm_up is not None:
+                    self._warm = self._pool.submit(_child_warm_up, self._warm_up)
+        return self
+
+    def wait_warm(self) -> None:
+        """Wait for the child's warm-up (logged); nothing if there is none or it failed."""
+        fut = self._warm
+        if fut is None:
+            return
+        try:
+            log.info("registration process warmed up in %.0f ms", fut.result())
+        except Exception:  # noqa: BLE001 - a warm-up that fails costs time later, nothing else
+            log.debug("registration warm-up failed in the child", exc_info=True)
+
+    def _run(self, fn: Callable, arg, design):
+        pool = self._pool
+        if pool is None or design is not self.design:
+            return fn(arg, design)
+        try:
+            return pool.submit(_child_call, fn, arg).result()
+        except (concurrent.futures.process.BrokenProcessPool, RuntimeError) as e:
+            # the child died (killed, out of memory) or the pool is shut down: register here
+            log.error("the registration process is gone (%s): registering in the server's thread from now on", e)
+            with self._lock:
+                if self._pool is pool:
+                    self._pool = None
+            pool.shutdown(wait=False, cancel_futures=True)
+            return fn(arg, design)
+
+    def register(self, path, design) -> list[dict]:
+        """``register(path, design)`` in the child (``path`` sent as a str)."""
+        return self._run(self._register, str(path), design)
+
+    def register_series(self, paths, design) -> dict:
+        """``register_series(paths, design)`` in the child."""
+        if self._register_series is None:
+            raise RuntimeError("no register_series was given")
+        return self._run(self._register_series, [str(p) for p in paths], design)
+
+    def close(self) -> None:
+        """Stop the child (a call under way finishes first). Idempotent."""
+        with self._lock:
+            pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
