@@ -18,6 +18,8 @@ start).
 
 Baseline in the same run: the C-STORE round trip alone (request sent → response received,
 the slice durably stored), so the share of the registration and of the push is visible.
+The server's CPU time (``ctbot serve`` and its registration process, from /proc) per slice
+is printed too: on a machine shared with other work it varies less than the times do.
 
     .venv/bin/python benchmarks/bench_edge.py [--paced 60] [--burst 300] [--pace-ms 250]
         [--baseline REV] [--repeat N]
@@ -84,6 +86,8 @@ class _Listener(threading.Thread):
                     msg = json.loads(await asyncio.wait_for(ws.recv(), timeout=0.5))
                 except asyncio.TimeoutError:
                     continue
+                except websockets.ConnectionClosed:  # the server stopped
+                    return
                 if msg.get("type") == "hello":
                     self.ready.set()
                 elif msg.get("type") == "registration" and msg.get("sop_instance_uid") and not msg.get("joint"):
@@ -107,7 +111,8 @@ def _send(paths, host: str, port: int, pace_s: float):
             t0 = time.perf_counter()
             st = assoc.send_c_store(ds)
             rtt.append(time.perf_counter() - t0)
-            assert st and int(st.Status) == 0, st
+            if not st or int(st.Status) != 0:
+                raise RuntimeError(f"C-STORE of {ds.SOPInstanceUID} not acknowledged: {st}")
             sent[str(ds.SOPInstanceUID)] = t0
             if pace_s:
                 time.sleep(max(0.0, pace_s - (time.perf_counter() - t0)))
@@ -124,6 +129,28 @@ def _run(info, paths, pace_s: float, listener: _Listener, timeout_s: float = 300
     lat = np.array([listener.seen[u] - t for u, t in sent.items() if u in listener.seen])  # in sending order
     done = max(listener.seen[u] for u in sent if u in listener.seen)
     return lat, rtt, len(sent) - len(lat), done - t_start
+
+
+def _cpu_s(pid: int) -> float:
+    """CPU time (user + system) of a process and of its children still running, s (Linux /proc)."""
+    import os
+
+    def one(p: int) -> float:
+        try:
+            with open(f"/proc/{p}/stat") as f:
+                v = f.read().rsplit(")", 1)[1].split()
+            return (int(v[11]) + int(v[12])) / os.sysconf("SC_CLK_TCK")
+        except (FileNotFoundError, ProcessLookupError):
+            return 0.0
+
+    kids = []
+    try:
+        for task in os.listdir(f"/proc/{pid}/task"):
+            with open(f"/proc/{pid}/task/{task}/children") as f:
+                kids += [int(c) for c in f.read().split()]
+    except FileNotFoundError:
+        pass
+    return one(pid) + sum(one(k) for k in kids)
 
 
 def _q(a, q):
@@ -172,8 +199,9 @@ def _serve_and_send(tmp: Path, name: str, code: str | None, series, pace_ms: flo
         for mode, paths, pace in series:
             if not paths:
                 continue
+            c0 = _cpu_s(srv.pid)
             lat, rtt, lost, span = _run(info, paths, pace, listener)
-            rows.append((name, mode, len(paths), lat, rtt, lost, span))
+            rows.append((name, mode, len(paths), lat, rtt, lost, span, _cpu_s(srv.pid) - c0))
         listener.stop = True
     finally:
         srv.stop()
@@ -211,11 +239,12 @@ def main(argv=None) -> int:
             rows += _serve_and_send(tmp, name, code, series, a.pace_ms)
     print(f"\n| server | mode | slices | C-STORE round trip p50 / p99, ms (baseline: stored, not yet registered) | "
           f"C-STORE → pose on the WebSocket p50 / p99, ms | first slice (a new case), ms | missing | "
-          f"stored + registered, slices/s |")
-    print("|---|---|---|---|---|---|---|---|")
-    for name, mode, n, lat, rtt, lost, span in rows:
+          f"stored + registered, slices/s | server CPU, ms/slice |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name, mode, n, lat, rtt, lost, span, cpu in rows:
         print(f"| {name} | {mode} | {n} | {_q(rtt, 50):.1f} / {_q(rtt, 99):.1f} | **{_q(lat, 50):.1f} / "
-              f"{_q(lat, 99):.1f}** | {lat[0] * 1e3:.0f} | {lost} | {n / span:.1f} ({span:.2f} s) |")
+              f"{_q(lat, 99):.1f}** | {lat[0] * 1e3:.0f} | {lost} | {n / span:.1f} ({span:.2f} s) | "
+              f"{cpu / n * 1e3:.1f} |")
     if a.repeat > 1 or a.baseline:
         print("\nbest of the runs (burst: the shortest series time; paced: the run with the lowest p99):")
         best = {}
@@ -227,7 +256,7 @@ def main(argv=None) -> int:
         for (name, mode), (_, r) in best.items():
             print(f"  {name:>14} {mode}: {r[6]:.2f} s for {r[2]} slices ({r[2] / r[6]:.1f} slices/s), "
                   f"C-STORE round trip p50 {_q(r[4], 50):.1f} ms, C-STORE → pose p50 / p99 "
-                  f"{_q(r[3], 50):.1f} / {_q(r[3], 99):.1f} ms")
+                  f"{_q(r[3], 50):.1f} / {_q(r[3], 99):.1f} ms, server CPU {r[7] / r[2] * 1e3:.1f} ms/slice")
         if a.baseline and (a.baseline, "burst") in best and ("this checkout", "burst") in best:
             print(f"  burst series time, {a.baseline} / this checkout: "
                   f"{best[(a.baseline, 'burst')][0] / best[('this checkout', 'burst')][0]:.2f}x")

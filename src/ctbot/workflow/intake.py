@@ -135,6 +135,9 @@ def warm_up(design) -> None:
         log.debug("registration warm-up failed", exc_info=True)
 
 
+_series_order = series_order  # Intake's default (its parameter of that name hides the function)
+
+
 def _better(new: dict, old: dict | None) -> bool:
     """Whether registration ``new`` should replace the case's current ``old`` one."""
     if old is None:
@@ -180,17 +183,22 @@ class Intake:
     warm_up : callable(), optional
         Run by the worker before its first slice instead of :func:`warm_up` (the
         registration process's warm-up, when ``register`` runs in one).
+    series_order : callable(path) -> str or None, optional
+        When a slice's series was acquired (default :func:`series_order`; the registration
+        process reads it with the registration).
     """
 
     def __init__(self, store, design, *, register: Callable, measure: Callable, emit: Callable,
                  on_pose_change: Callable[[str, str], None], register_series: Callable | None = None,
-                 series_quiet_s: float | None = None, warm_up: Callable[[], None] | None = None):
+                 series_quiet_s: float | None = None, warm_up: Callable[[], None] | None = None,
+                 series_order: Callable | None = None):
         self.store = store
         self.workflow = Workflow(store)
         self.design = design
         self._register = register
         self._register_series = register_series
         self._warm_up_fn = warm_up
+        self._series_order = series_order or _series_order
         self._quiet_s = series_quiet_s  # None: JOINT_QUIET_S, read when a slice is processed
         self._joint_due: dict[tuple[str, str], float] = {}  # (case, series) -> when the series counts as complete
         self._joint_lock = threading.Lock()
@@ -379,11 +387,11 @@ class Intake:
         if inst["role"] == "control":
             self._process_control(inst, path)
             return
-        order = series_order(path)
         try:
             frames = self._register(path, self.design)
         except CtbotError as e:
             frames = [{"status": "failed", "reason": _without_path(str(e), path, sop_uid)}]
+        order = self._series_order(path)
         for fr in frames:
             if fr.get("reason"):
                 fr["reason"] = _without_path(fr["reason"], path, sop_uid)

@@ -10,8 +10,10 @@ worker thread still decides what a result means for the case and stores it, in t
 the slices came.
 
 The child is started with ``spawn`` (the server has threads: a forked copy of them is
-unsafe), warmed up on the design once, and ignores SIGINT (a Ctrl-C in the terminal is the
-parent's to handle). If it dies, the registration falls back to the worker thread (logged),
+unsafe; as with any spawned child, the program's main module is imported again in it, so it
+must keep its work under ``if __name__ == "__main__"``, as ``python -m ctbot`` does), warmed
+up on the design once, and ignores SIGINT (a Ctrl-C in the terminal is the
+parent's to handle). If it cannot start or dies, the registration falls back to the worker thread (logged),
 so a slice is never left without a result. It holds no state that matters: killing the
 server with SIGKILL loses nothing (the child sees that its parent is gone and exits), and
 the slices without a result are registered again at the next start.
@@ -34,7 +36,7 @@ import logging
 import multiprocessing
 import threading
 import time
-from typing import Callable
+from typing import Any, Callable
 
 __all__ = ["RegistrationProcess"]
 
@@ -64,6 +66,10 @@ def _child_call(fn: Callable, arg):
     return fn(arg, _DESIGN)
 
 
+def _child_call_and_read(fn: Callable, arg, read: Callable):
+    return fn(arg, _DESIGN), read(arg)
+
+
 def _child_warm_up(fn: Callable) -> float:
     t0 = time.perf_counter()
     fn(_DESIGN)
@@ -84,6 +90,9 @@ class RegistrationProcess:
         Picklable, likewise.
     warm_up : callable(design), optional
         Run once in the child when it starts (imports, the design's match tables).
+    read : callable(path), optional
+        Something else read from each registered file, in the child with the registration
+        (picklable result); :meth:`read` returns it to the caller afterwards.
 
     Until :meth:`start`, and after the child died, every call runs in the caller's thread.
 
@@ -103,8 +112,10 @@ class RegistrationProcess:
     """
 
     def __init__(self, design, *, register: Callable, register_series: Callable | None = None,
-                 warm_up: Callable | None = None):
+                 warm_up: Callable | None = None, read: Callable | None = None):
         self.design = design
+        self._read = read
+        self._reads: dict[str, Any] = {}  # path -> what `read` returned with its registration
         self._register = register
         self._register_series = register_series
         self._warm_up = warm_up
@@ -135,8 +146,20 @@ class RegistrationProcess:
             return
         try:
             log.info("registration process warmed up in %.0f ms", fut.result())
+        except concurrent.futures.process.BrokenProcessPool as e:  # the child could not start
+            self._gone(self._pool, e)
+            if self._warm_up is not None:
+                self._warm_up(self.design)
         except Exception:  # noqa: BLE001 - a warm-up that fails costs time later, nothing else
             log.debug("registration warm-up failed in the child", exc_info=True)
+
+    def _gone(self, pool, why) -> None:
+        log.error("the registration process is gone (%s): registering in the server's thread from now on", why)
+        with self._lock:
+            if self._pool is pool:
+                self._pool = None
+        if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)
 
     def _run(self, fn: Callable, arg, design):
         pool = self._pool
@@ -146,16 +169,34 @@ class RegistrationProcess:
             return pool.submit(_child_call, fn, arg).result()
         except (concurrent.futures.process.BrokenProcessPool, RuntimeError) as e:
             # the child died (killed, out of memory) or the pool is shut down: register here
-            log.error("the registration process is gone (%s): registering in the server's thread from now on", e)
-            with self._lock:
-                if self._pool is pool:
-                    self._pool = None
-            pool.shutdown(wait=False, cancel_futures=True)
+            self._gone(pool, e)
             return fn(arg, design)
 
     def register(self, path, design) -> list[dict]:
-        """``register(path, design)`` in the child (``path`` sent as a str)."""
-        return self._run(self._register, str(path), design)
+        """``register(path, design)`` in the child (``path`` sent as a str); ``read(path)`` too,
+        if given (see :meth:`read`)."""
+        path = str(path)
+        pool = self._pool
+        if self._read is None or pool is None or design is not self.design:
+            return self._run(self._register, path, design)
+        try:
+            frames, value = pool.submit(_child_call_and_read, self._register, path, self._read).result()
+        except (concurrent.futures.process.BrokenProcessPool, RuntimeError) as e:
+            self._gone(pool, e)
+            return self._register(path, design)
+        with self._lock:
+            if len(self._reads) > 64:  # read() not called for some: do not keep them forever
+                self._reads.clear()
+            self._reads[path] = value
+        return frames
+
+    def read(self, path):
+        """What ``read(path)`` returned in the child with the registration of ``path`` (once);
+        computed here if the registration did not run in the child."""
+        with self._lock:
+            if str(path) in self._reads:
+                return self._reads.pop(str(path))
+        return self._read(path)
 
     def register_series(self, paths, design) -> dict:
         """``register_series(paths, design)`` in the child."""
