@@ -186,12 +186,15 @@ class Intake:
     series_order : callable(path) -> str or None, optional
         When a slice's series was acquired (default :func:`series_order`; the registration
         process reads it with the registration).
+    prefetch : callable(path), optional
+        Called with the stored file of each new registration slice as it is queued (the
+        registration process starts on it while the worker is busy with the ones before).
     """
 
     def __init__(self, store, design, *, register: Callable, measure: Callable, emit: Callable,
                  on_pose_change: Callable[[str, str], None], register_series: Callable | None = None,
                  series_quiet_s: float | None = None, warm_up: Callable[[], None] | None = None,
-                 series_order: Callable | None = None):
+                 series_order: Callable | None = None, prefetch: Callable | None = None):
         self.store = store
         self.workflow = Workflow(store)
         self.design = design
@@ -199,6 +202,7 @@ class Intake:
         self._register_series = register_series
         self._warm_up_fn = warm_up
         self._series_order = series_order or _series_order
+        self._prefetch = prefetch
         self._quiet_s = series_quiet_s  # None: JOINT_QUIET_S, read when a slice is processed
         self._joint_due: dict[tuple[str, str], float] = {}  # (case, series) -> when the series counts as complete
         self._joint_lock = threading.Lock()
@@ -300,6 +304,11 @@ class Intake:
                 except (TransitionError, ConflictError) as e:  # another image began it meanwhile
                     log.debug("begin_scan not applied: %s", e)
             self._enqueue(inst["sop_uid"])
+            if self._prefetch is not None and role == "registration":
+                try:
+                    self._prefetch((self.store.root / inst["path"]).resolve())  # as instance_path() gives it
+                except Exception:  # noqa: BLE001 - an optimisation: the worker registers it anyway
+                    log.debug("prefetch of %s failed", inst["sop_uid"], exc_info=True)
             self._emit("image", case_id=inst["case_id"], sop_instance_uid=inst["sop_uid"], role=role,
                        seq=inst["seq"], series_instance_uid=series_uid)
         return inst

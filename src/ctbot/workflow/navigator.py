@@ -154,7 +154,7 @@ class Navigator:
         self._llock = threading.Lock()
         default_series = register_series is None and register is None
         self.registrar = None
-        reg, reg_series, warm, order = register or self._default_register, register_series, None, None
+        reg, reg_series, warm, order, ahead = register or self._default_register, register_series, None, None, None
         if default_series:
             reg_series = self._default_register_series
         if registration_process and register is None:
@@ -165,11 +165,12 @@ class Navigator:
                                                  register_series=Navigator._default_register_series,
                                                  warm_up=warm_up, read=series_order)
             reg, warm, order = self.registrar.register, self.registrar.wait_warm, self.registrar.read
+            ahead = self.registrar.prefetch
             if default_series:
                 reg_series = self.registrar.register_series
         self.intake = Intake(store, self.fiducial, register=reg, measure=measure_control or self._default_measure,
                              emit=self._emit, on_pose_change=self.invalidate, register_series=reg_series,
-                             series_quiet_s=series_quiet_s, warm_up=warm, series_order=order)
+                             series_quiet_s=series_quiet_s, warm_up=warm, series_order=order, prefetch=ahead)
         self.robot = (RobotLink(robot_connect, self._on_robot_event, on_connected=self._on_robot_connected,
                                 backoff_s=robot_backoff_s) if robot_connect else None)
         self._lock = threading.RLock()  # epochs, latch, move

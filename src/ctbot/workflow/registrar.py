@@ -70,6 +70,13 @@ def _child_call_and_read(fn: Callable, arg, read: Callable):
     return fn(arg, _DESIGN), read(arg)
 
 
+def _nothing(path) -> None:
+    return None
+
+
+_MAX_AHEAD = 1024  # prefetched registrations kept for the worker at most
+
+
 def _child_warm_up(fn: Callable) -> float:
     t0 = time.perf_counter()
     fn(_DESIGN)
@@ -116,6 +123,7 @@ class RegistrationProcess:
         self.design = design
         self._read = read
         self._reads: dict[str, Any] = {}  # path -> what `read` returned with its registration
+        self._ahead: dict[str, concurrent.futures.Future] = {}  # path -> its registration, started early
         self._register = register
         self._register_series = register_series
         self._warm_up = warm_up
@@ -172,22 +180,44 @@ class RegistrationProcess:
             self._gone(pool, e)
             return fn(arg, design)
 
-    def register(self, path, design) -> list[dict]:
-        """``register(path, design)`` in the child (``path`` sent as a str); ``read(path)`` too,
-        if given (see :meth:`read`)."""
+    def prefetch(self, path) -> None:
+        """Start registering ``path`` in the child now (a slice just stored, queued for the
+        worker): the child works on it while the worker stores the results before it, and
+        :meth:`register` of ``path`` then only waits for what is left. Nothing if not started."""
         path = str(path)
         pool = self._pool
-        if self._read is None or pool is None or design is not self.design:
-            return self._run(self._register, path, design)
+        if pool is None:
+            return
         try:
-            frames, value = pool.submit(_child_call_and_read, self._register, path, self._read).result()
+            fut = pool.submit(_child_call_and_read, self._register, path, self._read or _nothing)
+        except RuntimeError:  # broken or shut down: register() will say so and fall back
+            return
+        with self._lock:
+            while len(self._ahead) >= _MAX_AHEAD:  # never asked for (the slice became a control): forget
+                self._ahead.pop(next(iter(self._ahead)))
+            self._ahead[path] = fut
+
+    def register(self, path, design) -> list[dict]:
+        """``register(path, design)`` in the child (``path`` sent as a str); ``read(path)`` too,
+        if given (see :meth:`read`). A prefetched ``path`` waits for that computation."""
+        path = str(path)
+        pool = self._pool
+        if pool is None or design is not self.design:
+            return self._register(path, design)
+        with self._lock:
+            fut = self._ahead.pop(path, None)
+        try:
+            if fut is None:
+                fut = pool.submit(_child_call_and_read, self._register, path, self._read or _nothing)
+            frames, value = fut.result()
         except (concurrent.futures.process.BrokenProcessPool, RuntimeError) as e:
             self._gone(pool, e)
             return self._register(path, design)
-        with self._lock:
-            if len(self._reads) > 64:  # read() not called for some: do not keep them forever
-                self._reads.clear()
-            self._reads[path] = value
+        if self._read is not None:
+            with self._lock:
+                if len(self._reads) > _MAX_AHEAD:  # read() not called for some: do not keep them forever
+                    self._reads.clear()
+                self._reads[path] = value
         return frames
 
     def read(self, path):
@@ -205,8 +235,9 @@ class RegistrationProcess:
         return self._run(self._register_series, [str(p) for p in paths], design)
 
     def close(self) -> None:
-        """Stop the child (a call under way finishes first). Idempotent."""
+        """Stop the child (a call under way finishes first, prefetched ones are dropped). Idempotent."""
         with self._lock:
             pool, self._pool = self._pool, None
+            self._ahead.clear()
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)
