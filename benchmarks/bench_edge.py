@@ -22,11 +22,13 @@ The server's CPU time (``ctbot serve`` and its registration process, from /proc)
 is printed too: on a machine shared with other work it varies less than the times do.
 
     .venv/bin/python benchmarks/bench_edge.py [--paced 60] [--burst 300] [--pace-ms 250]
-        [--baseline REV] [--repeat N]
+        [--baseline REV] [--repeat N] [--storescu] [--slices DIR]
 
 ``--baseline REV`` runs a server from another git revision too (its ``src/`` on the
 server's PYTHONPATH), alternating with this checkout's, ``--repeat`` times each: both
 measured in the same run, on the same slices, by the same sender and client.
+``--storescu`` sends the burst from dcmtk's ``storescu`` too (a scanner whose own sending
+costs little CPU; the series' time only), to a fresh server.
 """
 
 from __future__ import annotations
@@ -121,8 +123,27 @@ def _send(paths, host: str, port: int, pace_s: float):
     return sent, np.array(rtt), t_start
 
 
+def _send_storescu(paths, host: str, port: int):
+    """The series from dcmtk's ``storescu`` on one association (a scanner that is not Python):
+    no per-slice times, every slice counted from the start."""
+    import subprocess
+
+    from pydicom import dcmread
+
+    uids = [str(dcmread(p, stop_before_pixels=True).SOPInstanceUID) for p in paths]
+    t_start = time.perf_counter()
+    r = subprocess.run(["storescu", "-aet", "SCANNER", "-aec", "CTBOT", host, str(port), *map(str, paths)],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        raise RuntimeError(f"storescu failed ({r.returncode}): {r.stderr[-500:]}")
+    return {u: t_start for u in uids}, np.array([]), t_start
+
+
 def _run(info, paths, pace_s: float, listener: _Listener, timeout_s: float = 300.0):
-    sent, rtt, t_start = _send(paths, info["dicom_host"], info["dicom_port"], pace_s)
+    if pace_s is None:
+        sent, rtt, t_start = _send_storescu(paths, info["dicom_host"], info["dicom_port"])
+    else:
+        sent, rtt, t_start = _send(paths, info["dicom_host"], info["dicom_port"], pace_s)
     end = time.perf_counter() + timeout_s
     while time.perf_counter() < end and not all(u in listener.seen for u in sent):
         time.sleep(0.05)
@@ -219,6 +240,9 @@ def main(argv=None) -> int:
                     help="also run a server from git revision REV (its src/, by PYTHONPATH), alternating with "
                          "this checkout's: the same slices, sender and client")
     ap.add_argument("--repeat", type=int, default=1, help="runs of each server (fresh server and store each)")
+    ap.add_argument("--storescu", action="store_true",
+                    help="also send the burst from dcmtk's storescu, to a server of its own (the series' time "
+                         "only: storescu gives no per-slice times)")
     ap.add_argument("--slices", type=Path, default=None, metavar="DIR",
                     help="keep the rendered slices in DIR and reuse them on the next run (same counts and size)")
     a = ap.parse_args(argv)
@@ -237,11 +261,16 @@ def main(argv=None) -> int:
         for name, code in codes:
             print(f"run {k + 1}/{a.repeat}: {name}", file=sys.stderr, flush=True)
             rows += _serve_and_send(tmp, name, code, series, a.pace_ms)
+            if a.storescu and burst:
+                rows += _serve_and_send(tmp, name, code, (("burst (storescu)", burst, None),), a.pace_ms)
     print(f"\n| server | mode | slices | C-STORE round trip p50 / p99, ms (baseline: stored, not yet registered) | "
           f"C-STORE → pose on the WebSocket p50 / p99, ms | first slice (a new case), ms | missing | "
           f"stored + registered, slices/s | server CPU, ms/slice |")
     print("|---|---|---|---|---|---|---|---|---|")
     for name, mode, n, lat, rtt, lost, span, cpu in rows:
+        if not len(rtt):  # storescu: no per-slice times
+            print(f"| {name} | {mode} | {n} | – | – | – | {lost} | {n / span:.1f} ({span:.2f} s) | {cpu / n * 1e3:.1f} |")
+            continue
         print(f"| {name} | {mode} | {n} | {_q(rtt, 50):.1f} / {_q(rtt, 99):.1f} | **{_q(lat, 50):.1f} / "
               f"{_q(lat, 99):.1f}** | {lat[0] * 1e3:.0f} | {lost} | {n / span:.1f} ({span:.2f} s) | "
               f"{cpu / n * 1e3:.1f} |")
@@ -250,16 +279,21 @@ def main(argv=None) -> int:
         best = {}
         for r in rows:
             key = (r[0], r[1])
-            score = r[6] if r[1] == "burst" else _q(r[3], 99)
+            score = r[6] if r[1].startswith("burst") else _q(r[3], 99)
             if key not in best or score < best[key][0]:
                 best[key] = (score, r)
         for (name, mode), (_, r) in best.items():
+            if not len(r[4]):
+                print(f"  {name:>14} {mode}: {r[6]:.2f} s for {r[2]} slices ({r[2] / r[6]:.1f} slices/s), "
+                      f"server CPU {r[7] / r[2] * 1e3:.1f} ms/slice")
+                continue
             print(f"  {name:>14} {mode}: {r[6]:.2f} s for {r[2]} slices ({r[2] / r[6]:.1f} slices/s), "
                   f"C-STORE round trip p50 {_q(r[4], 50):.1f} ms, C-STORE → pose p50 / p99 "
                   f"{_q(r[3], 50):.1f} / {_q(r[3], 99):.1f} ms, server CPU {r[7] / r[2] * 1e3:.1f} ms/slice")
-        if a.baseline and (a.baseline, "burst") in best and ("this checkout", "burst") in best:
-            print(f"  burst series time, {a.baseline} / this checkout: "
-                  f"{best[(a.baseline, 'burst')][0] / best[('this checkout', 'burst')][0]:.2f}x")
+        for mode in ("burst", "burst (storescu)"):
+            if a.baseline and (a.baseline, mode) in best and ("this checkout", mode) in best:
+                print(f"  {mode} series time, {a.baseline} / this checkout: "
+                      f"{best[(a.baseline, mode)][0] / best[('this checkout', mode)][0]:.2f}x")
     return 0
 
 

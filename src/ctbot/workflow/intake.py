@@ -357,13 +357,15 @@ class Intake:
 
     def _warm_up(self) -> None:
         """Pay the registration path's one-time costs before the first slice comes, not with it
-        (:func:`warm_up`, or the ``warm_up`` given: the registration process's)."""
-        if self._warm_up_fn is not None:
-            self._warm_up_fn()
-            return
+        (:func:`warm_up`); then wait for the ``warm_up`` given (the registration process's).
+        This process is warmed up even then: planning and the error bounds shown with a plan
+        use the same code (cold, the first plan took a second, and a joint registration
+        computed meanwhile replaced the registration it was being made on)."""
         t0 = time.perf_counter()
         warm_up(self.design)
         log.info("registration path warmed up in %.0f ms", (time.perf_counter() - t0) * 1e3)
+        if self._warm_up_fn is not None:
+            self._warm_up_fn()
 
     def _work(self) -> None:
         self._warm_up()
