@@ -49,7 +49,9 @@ def test_a_navigator_with_the_registration_process_registers_a_series(tmp_path, 
     store = CaseStore(tmp_path / "st")
     nav = Navigator(store, sc["design"], registration_process=True, series_quiet_s=0.2).start()
     try:
-        assert nav.registrar is not None and not nav.registrar.in_process
+        assert nav.registrar is not None
+        nav.registrar.wait_warm()  # until then the worker thread registers (tested below)
+        assert not nav.registrar.in_process
         for p in files:
             wf.receive(nav, p)
         assert nav.wait_idle(60)
@@ -63,3 +65,25 @@ def test_a_navigator_with_the_registration_process_registers_a_series(tmp_path, 
         nav.close()
         store.close()
     assert nav.registrar.in_process  # closed: the child is gone
+
+
+def test_until_the_child_is_warm_slices_are_registered_in_the_thread(tmp_path, wf):
+    sc, files = wf.series(tmp_path, 3, n=1)
+    slow = RegistrationProcess(sc["design"], register=Navigator._default_register, warm_up=_slow_warm_up).start()
+    try:
+        assert slow.in_process  # warming up
+        slow.prefetch(files[0])  # not started ahead: the worker will not wait behind the warm-up
+        assert slow._ahead == {}
+        t = __import__("time").perf_counter()
+        assert slow.register(files[0], sc["design"])[0]["status"] == "ok"
+        assert __import__("time").perf_counter() - t < 2.0  # did not wait for the 3 s warm-up
+        slow.wait_warm()
+        assert not slow.in_process
+    finally:
+        slow.close()
+
+
+def _slow_warm_up(design):
+    import time
+
+    time.sleep(3.0)

@@ -164,7 +164,7 @@ class Navigator:
             self.registrar = RegistrationProcess(self.fiducial, register=Navigator._default_register,
                                                  register_series=Navigator._default_register_series,
                                                  warm_up=warm_up, read=series_order)
-            reg, warm, order = self.registrar.register, self.registrar.wait_warm, self.registrar.read
+            reg, order = self.registrar.register, self.registrar.read  # in this thread until the child is warm
             ahead = self.registrar.prefetch
             if default_series:
                 reg_series = self.registrar.register_series

@@ -12,7 +12,8 @@ the slices came.
 The child is started with ``spawn`` (the server has threads: a forked copy of them is
 unsafe; as with any spawned child, the program's main module is imported again in it, so it
 must keep its work under ``if __name__ == "__main__"``, as ``python -m ctbot`` does), warmed
-up on the design once, and ignores SIGINT (a Ctrl-C in the terminal is the
+up on the design once (until then, about 1.5 s after the start, slices are registered in the
+worker thread, itself warmed up: a slice does not wait for the child), and ignores SIGINT (a Ctrl-C in the terminal is the
 parent's to handle). If it cannot start or dies, the registration falls back to the worker thread (logged),
 so a slice is never left without a result. It holds no state that matters: killing the
 server with SIGKILL loses nothing (the child sees that its parent is gone and exits), and
@@ -70,6 +71,15 @@ def _child_call_and_read(fn: Callable, arg, read: Callable):
     return fn(arg, _DESIGN), read(arg)
 
 
+def _log_warm(fut: concurrent.futures.Future) -> None:
+    if fut.cancelled():
+        return
+    if fut.exception() is None:
+        log.info("registration process warmed up in %.0f ms", fut.result())
+    else:
+        log.warning("the registration process did not warm up: %s", fut.exception())
+
+
 def _nothing(path) -> None:
     return None
 
@@ -101,7 +111,8 @@ class RegistrationProcess:
         Something else read from each registered file, in the child with the registration
         (picklable result); :meth:`read` returns it to the caller afterwards.
 
-    Until :meth:`start`, and after the child died, every call runs in the caller's thread.
+    Until :meth:`start` and the child's warm-up are done, and after the child died, every call
+    runs in the caller's thread.
 
     Examples
     --------
@@ -109,6 +120,7 @@ class RegistrationProcess:
     >>> from ctbot.fiducial import builtin_design
     >>> from ctbot.workflow.navigator import Navigator
     >>> proc = RegistrationProcess(builtin_design(), register=Navigator._default_register).start()
+    >>> proc.wait_warm()
     >>> proc.in_process
     False
     >>> proc.register(tempfile.mktemp(suffix=".dcm"), proc.design)   # the error comes back from the child
@@ -133,11 +145,13 @@ class RegistrationProcess:
 
     @property
     def in_process(self) -> bool:
-        """Whether calls run in the caller's thread (not started, closed, or the child died)."""
-        return self._pool is None
+        """Whether calls run in the caller's thread (not started or not warm yet, closed, or the
+        child died)."""
+        return self._ready() is None
 
     def start(self) -> "RegistrationProcess":
-        """Start the child and its warm-up (returns at once; the first call waits for both)."""
+        """Start the child and its warm-up (returns at once; calls run in the caller's thread
+        until the child is warm)."""
         with self._lock:
             if self._pool is None:
                 self._pool = concurrent.futures.ProcessPoolExecutor(
@@ -145,6 +159,7 @@ class RegistrationProcess:
                     initargs=(self.design,))
                 if self._warm_up is not None:
                     self._warm = self._pool.submit(_child_warm_up, self._warm_up)
+                    self._warm.add_done_callback(_log_warm)
         return self
 
     def wait_warm(self) -> None:
@@ -153,7 +168,7 @@ class RegistrationProcess:
         if fut is None:
             return
         try:
-            log.info("registration process warmed up in %.0f ms", fut.result())
+            fut.result()
         except concurrent.futures.process.BrokenProcessPool as e:  # the child could not start
             self._gone(self._pool, e)
             if self._warm_up is not None:
@@ -169,8 +184,23 @@ class RegistrationProcess:
         if pool is not None:
             pool.shutdown(wait=False, cancel_futures=True)
 
+    def _ready(self):
+        """The pool, once the child is warm (None before, and after it died): until then a call
+        runs in the caller's thread, warm since the server started, instead of waiting."""
+        pool, warm = self._pool, self._warm
+        if pool is None or warm is None:
+            return pool
+        if not warm.done():
+            return None
+        if warm.exception() is not None:
+            if isinstance(warm.exception(), concurrent.futures.process.BrokenProcessPool):
+                self._gone(pool, warm.exception())
+                return None
+            self._warm = None  # the warm-up itself failed (logged by wait_warm); the child works
+        return pool
+
     def _run(self, fn: Callable, arg, design):
-        pool = self._pool
+        pool = self._ready()
         if pool is None or design is not self.design:
             return fn(arg, design)
         try:
@@ -185,7 +215,7 @@ class RegistrationProcess:
         worker): the child works on it while the worker stores the results before it, and
         :meth:`register` of ``path`` then only waits for what is left. Nothing if not started."""
         path = str(path)
-        pool = self._pool
+        pool = self._ready()
         if pool is None:
             return
         try:
@@ -201,11 +231,11 @@ class RegistrationProcess:
         """``register(path, design)`` in the child (``path`` sent as a str); ``read(path)`` too,
         if given (see :meth:`read`). A prefetched ``path`` waits for that computation."""
         path = str(path)
-        pool = self._pool
-        if pool is None or design is not self.design:
-            return self._register(path, design)
         with self._lock:
             fut = self._ahead.pop(path, None)
+        pool = self._pool if fut is not None else self._ready()
+        if pool is None or design is not self.design:
+            return self._register(path, design)
         try:
             if fut is None:
                 fut = pool.submit(_child_call_and_read, self._register, path, self._read or _nothing)
