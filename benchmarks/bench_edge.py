@@ -7,8 +7,8 @@ fiducial in every slice); for each slice the time is taken just before its C-STO
 request is sent and again when the server's ``registration`` event for that SOP Instance
 reaches the client — what a radiologist waits for.
 
-The server is started 3 s before the first slice (its registration worker warms up at
-start). 
+The server is started at least 3 s before the first slice, and until it is idle (its
+registration worker and process warm up at start). 
 
 - **paced**: one slice every ``--pace-ms`` (a scanner reconstructing as it goes): the
   pipeline's own latency;
@@ -174,6 +174,19 @@ def _cpu_s(pid: int) -> float:
     return one(pid) + sum(one(k) for k in kids)
 
 
+def _wait_quiet(pid: int, timeout_s: float = 30.0) -> None:
+    """Until the server (and its registration process) uses < 10 % of a core over 0.5 s: warmed
+    up, however long that took on a busy machine."""
+    end = time.monotonic() + timeout_s
+    last = _cpu_s(pid)
+    while time.monotonic() < end:
+        time.sleep(0.5)
+        now = _cpu_s(pid)
+        if now - last < 0.05:
+            return
+        last = now
+
+
 def _q(a, q):
     return float(np.percentile(a, q)) * 1e3 if len(a) else float("nan")
 
@@ -217,6 +230,7 @@ def _serve_and_send(tmp: Path, name: str, code: str | None, series, pace_ms: flo
         listener.start()
         assert listener.ready.wait(30), "the WebSocket was not authenticated"
         time.sleep(3.0)  # a scanner sends long after the server started: its warm-up is done
+        _wait_quiet(srv.pid)
         for mode, paths, pace in series:
             if not paths:
                 continue

@@ -66,33 +66,6 @@ TRANSFER_SYNTAXES = [
 #: PDU may make the SCP hold in memory. Peers cap it by their own maximum send size.
 MAX_PDU_BYTES = 1 << 20
 
-#: What one ``recv`` may read of a PDU. pynetdicom reads a PDU 4096 bytes at a time: 128 calls
-#: for a 512² slice, each releasing and re-taking the interpreter lock, which the registration
-#: worker and the web server's threads hold meanwhile (benchmarks/bench_edge.py).
-RECV_CHUNK_BYTES = 256 * 1024
-
-
-def _recv(self, nr_bytes: int) -> bytearray:
-    """``pynetdicom.transport.AssociationSocket.recv`` in chunks of :data:`RECV_CHUNK_BYTES`:
-    the same contract (``nr_bytes`` read, or what came before the peer closed; socket errors
-    raised), never more memory than what the peer actually sent plus one chunk."""
-    sock = self.socket
-    out = bytearray()
-    while len(out) < nr_bytes:
-        chunk = sock.recv(min(nr_bytes - len(out), RECV_CHUNK_BYTES))
-        if not chunk:  # the peer closed: what was read so far (pynetdicom checks the length)
-            return out
-        out += chunk
-    return out
-
-
-def _install_recv() -> None:
-    from pynetdicom import transport
-
-    if transport.AssociationSocket.recv is not _recv:
-        transport.AssociationSocket.recv = _recv
-
-
 _AE_OK = set(" !\"#$%&'()*+,-./0123456789:;<=>?@ABCDEFGHIJKLMNOPQRSTUVWXYZ[]^_`abcdefghijklmnopqrstuvwxyz{|}~")
 
 
@@ -134,7 +107,6 @@ class StorageSCP:
                  max_associations: int = 8, ssl_context=None):
         from pynetdicom import AE
 
-        _install_recv()
         self._receive = receive
         self.ae_title = _check_ae(ae_title, "`ae_title`")
         allowed = [_check_ae(a, "a calling AE title") for a in allowed_calling_aets]
