@@ -59,11 +59,12 @@ TRANSFER_SYNTAXES = [
     "1.2.840.10008.1.2.5",  # RLE Lossless
 ]
 
-#: The largest P-DATA PDU this SCP accepts (its Maximum Length, PS3.8 D.1), which is what a peer
-#: cuts its data sets into. pynetdicom's default, 16 382 bytes, cuts a 512² CT slice (525 kB)
-#: into 33 PDUs, each decoded by the association's Python thread: that was half the cost of a
-#: C-STORE (benchmarks/bench_edge.py). 1 MiB holds a slice in one PDU and bounds what one
-#: PDU may make the SCP hold in memory. Peers cap it by their own maximum send size.
+#: The Maximum Length this SCP offers for P-DATA PDUs (PS3.8 D.1): what a peer cuts its data
+#: sets into (capped by its own maximum send size). pynetdicom's default, 16 382 bytes, cuts a
+#: 512² CT slice (525 kB) into 33 PDUs, each read in its own turn of pynetdicom's reactor (a
+#: 1 ms sleep included): 300 slices into a bare pynetdicom SCP took 3.3-3.6 s, 2.2-2.7 s at
+#: 1 MiB, which holds a slice in one PDU. (pynetdicom does not refuse a longer PDU from a peer;
+#: this is what is offered, not a limit enforced on receipt.)
 MAX_PDU_BYTES = 1 << 20
 
 _AE_OK = set(" !\"#$%&'()*+,-./0123456789:;<=>?@ABCDEFGHIJKLMNOPQRSTUVWXYZ[]^_`abcdefghijklmnopqrstuvwxyz{|}~")
