@@ -303,12 +303,13 @@ class Intake:
                     self.workflow.apply(case["id"], "begin_scan", {"reason": "first image received"}, actor="scp")
                 except (TransitionError, ConflictError) as e:  # another image began it meanwhile
                     log.debug("begin_scan not applied: %s", e)
-            self._enqueue(inst["sop_uid"])
             if self._prefetch is not None and role == "registration":
+                # before it is queued: a worker that takes it at once finds it started, not started twice
                 try:
                     self._prefetch((self.store.root / inst["path"]).resolve())  # as instance_path() gives it
                 except Exception:  # noqa: BLE001 - an optimisation: the worker registers it anyway
                     log.debug("prefetch of %s failed", inst["sop_uid"], exc_info=True)
+            self._enqueue(inst["sop_uid"])
             self._emit("image", case_id=inst["case_id"], sop_instance_uid=inst["sop_uid"], role=role,
                        seq=inst["seq"], series_instance_uid=series_uid)
         return inst
