@@ -48,7 +48,7 @@ from ctbot.transforms import as_rigid
 from ctbot.workflow.machine import TransitionError, Workflow, retry_on_conflict
 from ctbot.workflow.store import ConflictError, check_uid
 
-__all__ = ["Intake", "registration_summary", "REG_PHASES", "CONTROL_PHASES", "JOINT_QUIET_S"]
+__all__ = ["Intake", "registration_summary", "REG_PHASES", "CONTROL_PHASES", "JOINT_QUIET_S", "warm_up"]
 
 log = logging.getLogger(__name__)
 
@@ -102,6 +102,42 @@ def series_order(path) -> str | None:
     return f"{when:<21}|{-1 if number is None else number:010d}"
 
 
+def warm_up(design) -> None:
+    """Pay the registration path's one-time costs (imports, the design's match tables, the
+    DICOM and detection code): the first slice of a case took about 1 s more than the others
+    when they were paid with it (benchmarks/bench_edge.py). Never raises.
+
+    Parameters
+    ----------
+    design : Design or FiducialSet
+        The fiducial the slices will be registered on.
+
+    Examples
+    --------
+    >>> from ctbot.fiducial import builtin_design
+    >>> warm_up(builtin_design())     # a second registration's imports and tables are ready
+    """
+    try:
+        import numpy as np
+
+        import ctbot.imaging.detect  # noqa: F401
+        import ctbot.imaging.dicom  # noqa: F401  (pydicom and its pixel decoders)
+        from ctbot.fiducial.fiducial_set import as_fiducial_set
+        from ctbot.registration.api import register_spots
+        from ctbot.registration.refine import predict_spots
+
+        for d in as_fiducial_set(design).designs:
+            S = np.eye(4)
+            S[:3, 3] = -(d.centre())  # the block's centre at the slice origin: every rod cut
+            xy, _, inside = predict_spots(d, S)
+            register_spots(xy[inside][:, ::-1] + 100.0, (1.0, 1.0), d, sigma_px=0.05)
+    except Exception:  # noqa: BLE001 - a warm-up that fails costs time later, nothing else
+        log.debug("registration warm-up failed", exc_info=True)
+
+
+_series_order = series_order  # Intake's default (its parameter of that name hides the function)
+
+
 def _better(new: dict, old: dict | None) -> bool:
     """Whether registration ``new`` should replace the case's current ``old`` one."""
     if old is None:
@@ -139,16 +175,34 @@ class Intake:
     on_pose_change : callable(case_id, reason)
         Called after a change that voids the operator's confirmations (a new registration,
         a registration alert).
+    register_series : callable(paths, design) -> dict, optional
+        The joint registration of a complete series; None: none.
+    series_quiet_s : float, optional
+        A series is complete when no slice of it came for this long (default
+        :data:`JOINT_QUIET_S`).
+    warm_up : callable(), optional
+        Run by the worker before its first slice instead of :func:`warm_up` (the
+        registration process's warm-up, when ``register`` runs in one).
+    series_order : callable(path) -> str or None, optional
+        When a slice's series was acquired (default :func:`series_order`; the registration
+        process reads it with the registration).
+    prefetch : callable(path), optional
+        Called with the stored file of each new registration slice as it is queued (the
+        registration process starts on it while the worker is busy with the ones before).
     """
 
     def __init__(self, store, design, *, register: Callable, measure: Callable, emit: Callable,
                  on_pose_change: Callable[[str, str], None], register_series: Callable | None = None,
-                 series_quiet_s: float | None = None):
+                 series_quiet_s: float | None = None, warm_up: Callable[[], None] | None = None,
+                 series_order: Callable | None = None, prefetch: Callable | None = None):
         self.store = store
         self.workflow = Workflow(store)
         self.design = design
         self._register = register
         self._register_series = register_series
+        self._warm_up_fn = warm_up
+        self._series_order = series_order or _series_order
+        self._prefetch = prefetch
         self._quiet_s = series_quiet_s  # None: JOINT_QUIET_S, read when a slice is processed
         self._joint_due: dict[tuple[str, str], float] = {}  # (case, series) -> when the series counts as complete
         self._joint_lock = threading.Lock()
@@ -249,6 +303,12 @@ class Intake:
                     self.workflow.apply(case["id"], "begin_scan", {"reason": "first image received"}, actor="scp")
                 except (TransitionError, ConflictError) as e:  # another image began it meanwhile
                     log.debug("begin_scan not applied: %s", e)
+            if self._prefetch is not None and role == "registration":
+                # before it is queued: a worker that takes it at once finds it started, not started twice
+                try:
+                    self._prefetch((self.store.root / inst["path"]).resolve())  # as instance_path() gives it
+                except Exception:  # noqa: BLE001 - an optimisation: the worker registers it anyway
+                    log.debug("prefetch of %s failed", inst["sop_uid"], exc_info=True)
             self._enqueue(inst["sop_uid"])
             self._emit("image", case_id=inst["case_id"], sop_instance_uid=inst["sop_uid"], role=role,
                        seq=inst["seq"], series_instance_uid=series_uid)
@@ -297,27 +357,16 @@ class Intake:
             self._queue.put(("joint", *key))  # counted in _pending since scheduling
 
     def _warm_up(self) -> None:
-        """Pay the registration path's one-time costs (imports, the design's match tables, the
-        DICOM and detection code) before the first slice comes, not with it: the first slice
-        of a case took about 1 s more than the others (benchmarks/bench_edge.py)."""
+        """Pay the registration path's one-time costs before the first slice comes, not with it
+        (:func:`warm_up`); then wait for the ``warm_up`` given (the registration process's).
+        This process is warmed up even then: planning and the error bounds shown with a plan
+        use the same code (cold, the first plan took a second, and a joint registration
+        computed meanwhile replaced the registration it was being made on)."""
         t0 = time.perf_counter()
-        try:
-            import numpy as np
-
-            import ctbot.imaging.detect  # noqa: F401
-            import ctbot.imaging.dicom  # noqa: F401  (pydicom and its pixel decoders)
-            from ctbot.fiducial.fiducial_set import as_fiducial_set
-            from ctbot.registration.api import register_spots
-            from ctbot.registration.refine import predict_spots
-
-            for d in as_fiducial_set(self.design).designs:
-                S = np.eye(4)
-                S[:3, 3] = -(d.centre())  # the block's centre at the slice origin: every rod cut
-                xy, _, inside = predict_spots(d, S)
-                register_spots(xy[inside][:, ::-1] + 100.0, (1.0, 1.0), d, sigma_px=0.05)
-        except Exception:  # noqa: BLE001 - a warm-up that fails costs time later, nothing else
-            log.debug("registration warm-up failed", exc_info=True)
+        warm_up(self.design)
         log.info("registration path warmed up in %.0f ms", (time.perf_counter() - t0) * 1e3)
+        if self._warm_up_fn is not None:
+            self._warm_up_fn()
 
     def _work(self) -> None:
         self._warm_up()
@@ -350,11 +399,11 @@ class Intake:
         if inst["role"] == "control":
             self._process_control(inst, path)
             return
-        order = series_order(path)
         try:
             frames = self._register(path, self.design)
         except CtbotError as e:
             frames = [{"status": "failed", "reason": _without_path(str(e), path, sop_uid)}]
+        order = self._series_order(path)
         for fr in frames:
             if fr.get("reason"):
                 fr["reason"] = _without_path(fr["reason"], path, sop_uid)
