@@ -152,3 +152,46 @@ def test_the_server_registers_a_fiducial_set_as_patient_T_base(tmp_path, wf):
     finally:
         nav.close()
         store.close()
+
+
+def test_a_better_slice_of_the_series_planned_on_is_offered_not_imposed(tmp_path, wf, monkeypatch):
+    """Issue 14 item 6: a registration the operator is planning on is never silently replaced;
+    a later slice of the same series that registers better is offered, like the joint one."""
+    import time
+
+    from ctbot.registration import register
+    from ctbot.workflow import intake
+
+    monkeypatch.setattr(intake, "JOINT_QUIET_S", 60.0)  # the joint registration stays out of the way
+    store = CaseStore(tmp_path / "st")
+    sc, files = wf.series(tmp_path, 3, n=4)
+    pred = [register(str(f), sc["design"]).predicted_tre_mm for f in files]
+    order = np.argsort(pred)[::-1]  # the least precise slice first: the planned-on one
+    nav = Navigator(store, sc["design"]).start()
+    try:
+        first = wf.receive(nav, files[order[0]])
+        cid = first["case_id"]
+        end = time.monotonic() + 60
+        while store.case(cid)["data"].get("registration") is None and time.monotonic() < end:
+            time.sleep(0.05)
+        single = store.case(cid)["data"]["registration"]
+        e, t, _ = wf.plan_points(sc)
+        plan = nav.plan(cid, e, t)
+        assert plan["status"] == "ok"
+        for k in order[1:]:
+            wf.receive(nav, files[k])
+        while any(not i.get("reg_status") for i in store.instances(cid)) and time.monotonic() < end:
+            time.sleep(0.05)
+        case = store.case(cid)
+        assert case["data"]["registration"] == single  # kept
+        assert case["data"]["plan"]["digest"] == plan["digest"]  # and the plan too
+        offer = case["data"]["registration_offer"]
+        assert offer is not None and "joint" not in offer
+        assert offer["predicted_tre_mm"] < single["predicted_tre_mm"] or offer["n_rods"] > single["n_rods"]
+        assert any(ev["kind"] == "registration_offered" for ev in store.events(cid))
+        nav.accept_registration_offer(cid)
+        case = store.case(cid)
+        assert case["data"]["registration"] == offer and case["data"]["plan"] is None
+    finally:
+        nav.close()
+        store.close()

@@ -438,8 +438,11 @@ def register_spots(
         res.patient_T_fid = None
         return finish(res)
     if respot is not None and hyp.n_rods >= need:
-        hyp, rc, xy, sig_xy, more, res.sigma_px = _respot(design, hyp, respot, rc, cand, xy, sig_xy, sp,
-                                                         slice_thickness, need, res.sigma_px)
+        # the slice's noise scale stays as the search decided it: the spots are measured
+        # again, the evidence that their sigma is optimistic is not undone by it
+        hyp, rc, xy, sig_scaled, more, res.sigma_px = _respot(design, hyp, respot, rc, cand, xy, sig_xy * scale, sp,
+                                                             slice_thickness, need, res.sigma_px)
+        sig_xy = sig_scaled / scale
         res.stats["respot"] = True
         dropped = dropped + more
         if not more:

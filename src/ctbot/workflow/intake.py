@@ -26,7 +26,9 @@ their back: it is offered (``registration_offer``; accepting it,
 
 Registration consequences, in ``setup`` / ``registration_scan`` / ``planning``:
 
-- an ``ok`` slice that is better than the case's registration (another series: the
+- an ``ok`` slice of the series the operator has planned on, better than the plan's
+  registration, is offered (``registration_offer``), not imposed;
+- otherwise an ``ok`` slice that is better than the case's registration (another series: the
   newer scan wins; the same series: more rods, then a smaller predicted error) becomes the
   case's registration; a plan made on the old one is void;
 - a failed slice of a *newer series* than the registration the operator is planning on
@@ -431,7 +433,15 @@ class Intake:
                 if best_i is not None:
                     cand = registration_summary(sop_uid, inst["series_uid"], best_i, frames[best_i])
                     cand["series_order"] = order
-                    if _better(cand, cur):
+                    same_series = cur is not None and inst["series_uid"] == cur.get("series_instance_uid")
+                    if (_better(cand, cur) and case["data"].get("plan") and same_series
+                            and _better(cand, case["data"].get("registration_offer"))):
+                        # a better slice of the series the operator is planning on: offered, not
+                        # imposed (accepting it voids the plan), as a joint registration is
+                        update = {"expected_version": case["version"], "data": {"registration_offer": cand},
+                                  "event": ("registration_offered", {"sop_instance_uid": sop_uid, "frame": best_i},
+                                            "registration")}
+                    elif _better(cand, cur) and not (case["data"].get("plan") and same_series):
                         data = {"registration": cand, "registration_alert": None, "registration_offer": None}
                         note = {}
                         if case["data"].get("plan"):

@@ -462,7 +462,8 @@ class Navigator:
 
     def accept_registration_offer(self, case_id: str, *, actor: str = "operator") -> dict:
         """Use the registration offered while the operator was planning (the joint registration
-        of the series): it becomes the case's registration and the plan made on the old one is void."""
+        of the series, or a better slice of it): it becomes the case's registration and the plan
+        made on the old one is void."""
         case = self.store.case(check_case_id(case_id))
         offer = case["data"].get("registration_offer")
         if not offer:
@@ -476,7 +477,8 @@ class Navigator:
                                       actor=actor, data={"registration": offer, "registration_offer": None,
                                                          "plan": None, "registration_alert": None},
                                       expected_version=case["version"])
-        self.invalidate(case_id, "the operator chose the joint registration of the series: plan again", actor)
+        which = "the joint registration of the series" if offer.get("joint") else "a better slice's registration"
+        self.invalidate(case_id, f"the operator chose {which}: plan again", actor)
         self._emit("phase", case_id=case_id, phase=case["phase"])
         return case
 

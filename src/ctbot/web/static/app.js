@@ -589,14 +589,19 @@ function renderCase() {
       "Motion is blocked. The plan still uses the current registration above: keep it if neither the robot nor the " +
       "patient has moved, or send a new registration scan instead.";
   }
-  // a joint registration of the series offered while the operator plans on the current one
+  // a better registration of the series (its joint one, or a better slice) offered while the
+  // operator plans on the current one
   const offer = data.registration_offer;
   $("reg-offer").hidden = !offer;
   if (offer) {
-    $("reg-offer-text").textContent = `The whole series is now registered jointly (${offer.joint.n_slices} slices, ` +
-      `predicted error 80 mm from the fiducial ${offer.predicted_tre_mm?.toFixed(2)} mm instead of ` +
-      `${reg && reg.predicted_tre_mm != null ? reg.predicted_tre_mm.toFixed(2) : "?"} mm). Your plan uses the current ` +
-      "registration and stays valid; using the joint one voids it.";
+    const was = `${reg && reg.predicted_tre_mm != null ? reg.predicted_tre_mm.toFixed(2) : "?"} mm`;
+    const err = `predicted error 80 mm from the fiducial ${offer.predicted_tre_mm?.toFixed(2)} mm instead of ${was}`;
+    $("reg-offer-text").textContent = (offer.joint
+      ? `The whole series is now registered jointly (${offer.joint.n_slices} slices, ${err}). `
+      : `A later slice of the series registers better (${offer.n_rods} rods, ${err}). `) +
+      "Your plan uses the current registration and stays valid; using the new one voids it.";
+    $("use-offer-btn").textContent = offer.joint ? "Use the joint registration (plan again)"
+      : "Use the better slice's registration (plan again)";
   }
   // the picks and the plan
   const un = unplanned();
