@@ -125,9 +125,10 @@ WORST_REAL = [(320037, "ct-128-0.66mm", 5.0), (320005, "ct-128-0.66mm", 3.0), (3
 
 
 def test_rods_in_real_ct_slices_come_out_nearer_their_true_crossings():
-    # real anatomy and the small field of view's edge under the spots: every matched centre
-    # against the truth, before (the detector's) and after (the re-estimate, truncated spots
-    # left out)
+    # real anatomy and the small field of view's edge under the spots: each detected spot of a
+    # true crossing measured again at the true pose (the re-measurement itself, whatever the
+    # gate later says), against the truth; truncated spots are left out, as the registration does
+    from ctbot.registration.api import footprint_respot
     from ctbot.study.cases import Setting, available_backgrounds, render
 
     if not {bg for _, bg, _ in WORST_REAL} <= set(available_backgrounds()):
@@ -137,16 +138,25 @@ def test_rods_in_real_ct_slices_come_out_nearer_their_true_crossings():
     n_new = 0
     for seed, bg, slab in WORST_REAL:
         ct, truth = render(Setting("real", "ctbot-facecube", 0.0, slab, 0.0, seed, background=bg))
-        tr = {t["rod"]: (t["row"], t["col"]) for t in truth.spots if not t.get("partial")}
-        new = register(ct, d)
-        if not new.ok:  # refused: its centres are not used
-            continue
-        old = register(ct, d, respot=None)
-        for name, r in (("old", old), ("new", new)):
-            e = [np.hypot(m["row"] - tr[m["rod"]][0], m["col"] - tr[m["rod"]][1]) for m in r.matches if m["rod"] in tr]
-            worst[name] = max([worst[name]] + e)
-            n_new += len(e) if name == "new" else 0
-    assert n_new >= 18
+        sp = detect_spots(ct, d)
+        S = np.linalg.inv(truth.patient_T_slice) @ truth.patient_T_fid
+        ids = [r.id for r in d.rods]
+        rods, spots, true_rc = [], [], []
+        for t, trc in zip(truth.spots, truth.spots_rc):
+            dist = np.linalg.norm(sp.rc_img - trc, axis=1) if len(sp) else np.array([np.inf])
+            if t.get("partial") or dist.min() > 1.5:
+                continue
+            rods.append(ids.index(t["rod"]))
+            spots.append(int(np.argmin(dist)))
+            true_rc.append(trc)
+        fit = footprint_respot(ct, d, sp.rc_img, sp.threshold)(S, np.array(rods), np.array(spots))
+        true_rc = np.array(true_rc)
+        used = fit.ok & ~fit.truncated
+        n_new += int(used.sum())
+        worst["old"] = max(worst["old"], float(np.max(np.linalg.norm(sp.rc_img[spots] - true_rc, axis=1))))
+        if used.any():
+            worst["new"] = max(worst["new"], float(np.max(np.linalg.norm(fit.rc[used] - true_rc[used], axis=1))))
+    assert n_new >= 30
     assert worst["old"] > 1.0  # the cases are hard for the detector ...
     assert worst["new"] < 0.4 * worst["old"], worst  # ... and much less so once the surround is known
 

@@ -23,6 +23,9 @@ def case(servers):
     api = Api(servers["web"], servers["token"])
     cid = api.wait(lambda: api("GET", "/api/status")["active_case"], "case")
     api.wait(lambda: api("GET", f"/api/cases/{cid}")["case"]["phase"] == "planning", "registration")
+    # and the series' joint registration, decided (applied or not): the registration is settled
+    api.wait(lambda: any(e["kind"] == "joint_registration" or (e.get("payload") or {}).get("joint")
+                         for e in api("GET", f"/api/cases/{cid}/events")), "the series' joint registration")
     return cid
 
 
