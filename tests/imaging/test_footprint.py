@@ -171,3 +171,15 @@ def test_extent_matches_the_rendered_footprint(deg):
     # u tilts along x (columns): the long extent is along the columns
     assert abs((cols.max() - cols.min()) * 0.25 / 2 - hl) < 0.3
     assert abs((rows.max() - rows.min()) * 0.25 / 2 - hw) < 0.3
+
+
+def test_slices_whose_windows_made_the_fit_singular_register_without_an_exception():
+    # found by the coverage benchmark: the Cholesky of a normal matrix with NaNs did not raise,
+    # the solve after it did (LinAlgError out of register())
+    from ctbot.study.cases import Setting, render
+
+    for s in (Setting("fast", "ctbot-cube", 0.8, 1.0, 24.0, 401259),
+              Setting("fast", "zframe", 0.8, 5.0, 22.5, 110593)):
+        ct, _ = render(s)
+        r = register(ct, load_design(s.design), **({"prior_z": [0.0, 0.0, 1.0]} if s.design == "zframe" else {}))
+        assert r.status in ("ok", "failed", "ambiguous")

@@ -260,14 +260,16 @@ def _solve(J: np.ndarray, z: np.ndarray, wts: np.ndarray):
     Js = J / scale
     Jw = Js * wts[:, None]
     N = Js.T @ Jw
+    if not np.all(np.isfinite(N)):
+        return None, None
     try:
         L = np.linalg.cholesky(N)
+        d = np.diag(L)
+        if not d.min() >= 1e-7 * d.max():  # nearly singular: two shapes alike
+            return None, None
+        return np.linalg.solve(N, Jw.T @ z) / scale, None
     except np.linalg.LinAlgError:
         return None, None
-    d = np.diag(L)
-    if d.min() < 1e-7 * d.max():  # nearly singular: two shapes alike
-        return None, None
-    return np.linalg.solve(N, Jw.T @ z) / scale, None
 
 
 def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float, *,
