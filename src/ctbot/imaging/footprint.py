@@ -10,20 +10,23 @@ reconstruction circle cutting it.
 
 Once a pose is fitted, most of that is predictable. Each rod's footprint is known up to
 its position (the cylinder of diameter *d* along the rod's direction **u**, averaged over
-the slab's thickness *T*, integrated over each pixel, blurred by a Gaussian PSF whose
-width is fitted), and so are the block's cut and where every other rod is. This module
-fits, over a window holding the spot,
+the slab's thickness *T*, integrated over each pixel, blurred by a Gaussian PSF), and so
+are the block's cut and where every other rod is. This module fits, over a window holding
+the spot,
 
     I(p) = b0 + bx·x + by·y + a_B·B(p) + Σ_j A_j · F_j(p − c_j; σ)
 
 (B the block's cut at the pose, F_j the footprints of this rod and of any other reaching
-the window; censoring the pixels at the 12-bit ceiling; Huber-reweighted; Gauss–Newton on
-the centres and σ, the rest linear) — and then takes **the detector's clip-level centroid of
-the window with the fitted surround removed** (everything but this rod's own footprint).
+the window, σ = 0.4 mm; censoring the pixels at the 12-bit ceiling; Huber-reweighted; linear
+in everything with this rod's footprint at its current centre) — and then takes **the
+detector's clip-level centroid of the window with the fitted surround removed**
+(everything but this rod's own footprint), moving the footprint there and repeating at most
+twice.
 The footprint model only has to be right where it is subtracted; the centre itself keeps
 the detector's robustness to the rod's own appearance. Where another rod's footprint
-overlaps this one's (merged spots), no centroid can separate them, and the model's own
-centre is taken: the footprints split them. (Taking the model's own centre
+overlaps this one's (merged spots), no centroid can separate them: there Gauss–Newton fits
+the centres and σ of the model, and the model's own centre is taken (the footprints split
+them). (Taking the model's own centre
 instead was tried: better on ctbot's renderer, 1.4× worse on the independent physics
 chain, whose blooming and streaks no uniform-cylinder footprint reproduces. So was a
 one-sided dark band towards each other rod, the beam-hardening band: it mended the
@@ -306,9 +309,8 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
         spot k's window of rows r0..r0+h-1, cols c0..c0+w-1, each fitted with its own amplitude
         (the registration gives the plastic block's cut at the pose: its face's step).
     psf_mm : float, optional
-        The scanner's blur (Gaussian sigma, mm). By default it is the image's: fitted in each
-        window, then every window refitted with the median of those (one blur for one
-        reconstruction; a blur free per window absorbs whatever else is off in it).
+        The scanner's blur (Gaussian sigma, mm) held in the windows of spots that are not
+        merged (default ``PSF0_MM``); merged spots' windows fit their own.
     max_iter : int
 
     Returns
