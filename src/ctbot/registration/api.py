@@ -47,7 +47,7 @@ from ctbot.errors import InputError
 from ctbot.fiducial.design import Design, load_design
 from ctbot.schemas import SpotsFile, parse
 from ctbot.transforms import invert, read_json
-from ctbot.registration.match import match_spots
+from ctbot.registration.match import _pose_distance_mm, match_spots
 from ctbot.registration.refine import adjoint, point_covariance, predict_spots
 from ctbot.registration.nwire import cross_check, n_patterns
 from ctbot.stats import radial_quantiles
@@ -427,7 +427,7 @@ def register_spots(
             r = robust(h, scale)[0] if h.n_rods > hyp.n_rods else h
             if (r.n_rods >= hyp.n_rods and r.chi2 <= hyp.chi2 + ambiguity_delta_chi2
                     and r.refinement.rms_mm <= gate.max_rms_mm
-                    and _pose_apart_mm(design, r.refinement.slice_T_fid, hyp.refinement.slice_T_fid) > 1.0):
+                    and _pose_distance_mm(design, r.refinement.slice_T_fid, hyp.refinement.slice_T_fid) > 1.0):
                 rivals.append(r)
     if rivals:
         res.status = AMBIGUOUS
@@ -445,7 +445,7 @@ def register_spots(
         sig_xy = sig_scaled / scale
         res.stats["respot"] = True
         dropped = dropped + more
-        if not more:
+        if not dropped:  # (with spots left out, described below)
             _describe(res, design, hyp, rc, cand, sp, P, gate)
     if dropped:
         res.stats["dropped_spots"] = dropped
@@ -476,12 +476,6 @@ def register_spots(
     if res.status != OK:
         res.patient_T_fid = None
     return finish(res)
-
-
-def _pose_apart_mm(design: Design, A, B) -> float:
-    """The largest distance between the design's rod end points placed by poses A and B."""
-    pts = np.vstack([design.starts, design.ends])
-    return float(np.max(np.linalg.norm((pts @ A[:3, :3].T + A[:3, 3]) - (pts @ B[:3, :3].T + B[:3, 3]), axis=1)))
 
 
 def _cross_check_nwire(design: Design, res: RegistrationResult, hyp, xy) -> None:
@@ -567,6 +561,12 @@ def _drop_misshapen(design, hyp, ext, xy, sig_xy, slice_thickness, sp, need: int
     return Hypothesis(assign, ref), dropped
 
 
+def _slab_mm(slice_thickness) -> float:
+    """The slab, mm: the slice thickness, or 1 mm when it is unknown or not positive."""
+    t = slice_thickness
+    return float(t) if t is not None and np.isfinite(t) and t > 0 else 1.0
+
+
 def cut_ends(design, S, rods, slice_thickness) -> np.ndarray:
     """Mask of ``rods`` whose cylinder the slab does not cross whole at pose ``S`` (the
     slab holds a rod's end: its spot is a partial, biased footprint).
@@ -596,10 +596,47 @@ def cut_ends(design, S, rods, slice_thickness) -> np.ndarray:
     _, lam, _ = predict_spots(design, S)
     d_s = design.directions[rods] @ S[:3, :3].T
     cz = np.clip(np.abs(d_s[:, 2]), 1e-6, 1.0)
-    T = slice_thickness if slice_thickness is not None and np.isfinite(slice_thickness) and slice_thickness > 0 else 1.0
-    reach = T / 2 / cz + design.diameters[rods] / 2 * np.sqrt(1 - cz**2) / cz
+    reach = _slab_mm(slice_thickness) / 2 / cz + design.diameters[rods] / 2 * np.sqrt(1 - cz**2) / cz
     length = np.array([design.rods[i].length for i in rods])
     return ~((lam[rods] - reach >= 0) & (lam[rods] + reach <= length))
+
+
+def respot_outcome(design, S, rods, fit, slice_thickness):
+    """What a re-measurement of the spots of ``rods`` (a FootprintFit, at pose ``S``) gives the
+    fit: ``(ok, bad, whys)`` — the spots with a new centre, those to leave out (cut by the
+    image's edge, or holding their rod's end inside the slab: :func:`cut_ends`), and why
+    each of those is left out. The single-slice and the joint registration use it.
+
+    Parameters
+    ----------
+    design : Design
+    S : (4, 4) slice_T_fid
+    rods : (K,) rod indices
+    fit : FootprintFit of the K spots
+    slice_thickness : float or None
+
+    Returns
+    -------
+    ok, bad : ndarray of bool (K,)
+    whys : list of str, one per ``bad`` spot
+
+    Examples
+    --------
+    >>> from ctbot.fiducial import builtin_design
+    >>> from ctbot.imaging.footprint import FootprintFit
+    >>> d = builtin_design()
+    >>> S = np.eye(4); S[:3, 3] = [-15.0, -15.0, -20.0]
+    >>> fit = FootprintFit(np.zeros((2, 2)), np.zeros((2, 2)), np.array([True, True]), np.array([False, True]),
+    ...                    np.zeros(2))
+    >>> ok, bad, whys = respot_outcome(d, S, np.array([0, 1]), fit, 1.0)
+    >>> ok.tolist(), bad.tolist(), whys
+    ([True, False], [False, True], ["its spot is cut by the image's edge"])
+    """
+    ok = fit.ok & ~fit.truncated
+    bad = fit.truncated | cut_ends(design, S, rods, slice_thickness)
+    whys = ["its spot is cut by the image's edge" if fit.truncated[i] else
+            "the slab holds the rod's end: its spot is partial" for i in np.flatnonzero(bad)]
+    return ok, bad, whys
 
 
 def _respot(design, hyp, respot, rc, cand, xy, sig_xy, sp, slice_thickness, need, sigma_px):
@@ -615,14 +652,10 @@ def _respot(design, hyp, respot, rc, cand, xy, sig_xy, sp, slice_thickness, need
     fit = respot(S, rods, cand[spots])
     rc, xy, sig_xy = rc.copy(), xy.copy(), sig_xy.copy()
     spacing_xy = np.array([sp[1], sp[0]])
-    ok = fit.ok & ~fit.truncated
+    ok, bad, whys = respot_outcome(design, S, rods, fit, slice_thickness)
     rc[cand[spots[ok]]] = fit.rc[ok]
     xy[spots[ok]] = fit.rc[ok][:, ::-1] * spacing_xy
-    ends = cut_ends(design, S, rods, slice_thickness)
-    bad = fit.truncated | ends
-    dropped = [{"rod": design.rods[rods[i]].id,
-                "why": "its spot is cut by the image's edge" if fit.truncated[i] else
-                       "the slab holds the rod's end: its spot is partial"} for i in np.flatnonzero(bad)]
+    dropped = [{"rod": design.rods[rods[i]].id, "why": w} for i, w in zip(np.flatnonzero(bad), whys)]
     assign = hyp.assign.copy()
     assign[rods[bad]] = -1
     keep = ~bad
@@ -884,8 +917,7 @@ def footprint_respot(slc, design: Design, rc_img, threshold: float):
                               ceiling=HU_CEILING if slc.is_hu else np.inf,
                               outside=OUTSIDE_FOV if slc.is_hu else -np.inf, nuisance=None if design.body_size is None else lambda k, *w: [_block_cut(S, *w)])
 
-    t = slc.slice_thickness
-    slab = float(t) if t is not None and np.isfinite(t) and t > 0 else 1.0
+    slab = _slab_mm(slc.slice_thickness)
     lo, size = design.body_box()
     sub = np.array([-0.25, 0.25])
     depth = (np.arange(5) + 0.5) / 5 - 0.5
@@ -907,14 +939,9 @@ def _expected_unmatched(design: Design, slice_T_fid, matched, slice_thickness):
     """(rod index, slice xy mm) of every rod not in ``matched`` (ids) that the pose puts
     wholly across the slab (its whole cylinder, not only its axis, away from the rod's ends)."""
     S = np.asarray(slice_T_fid, float)
-    xy, lam, _ = predict_spots(design, S)
-    d_s = design.directions @ S[:3, :3].T
-    cz = np.clip(np.abs(d_s[:, 2]), 1e-6, 1.0)
-    T = slice_thickness if slice_thickness is not None and np.isfinite(slice_thickness) and slice_thickness > 0 else 1.0
-    reach = T / 2 / cz + design.diameters / 2 * np.sqrt(1 - cz**2) / cz
-    return [(i, xy[i]) for i, rod in enumerate(design.rods)
-            if rod.id not in matched and np.isfinite(lam[i]) and lam[i] - reach[i] >= 0
-            and lam[i] + reach[i] <= rod.length]
+    xy, _, _ = predict_spots(design, S)
+    whole = ~cut_ends(design, S, np.arange(len(design.rods)), slice_thickness)  # NaN crossings: cut
+    return [(i, xy[i]) for i, rod in enumerate(design.rods) if rod.id not in matched and whole[i]]
 
 
 def _refuse_unseen(res: RegistrationResult, unseen: list[str], where: str) -> None:

@@ -404,7 +404,7 @@ def _respot(U, pvs, fit, need: int, rejected: dict, dropped: list):
     pose (as a single slice's are, :func:`ctbot.registration.api.footprint_respot`); spots
     cut by the image's edge or holding a rod's end left out; refitted and tested again.
     The views' ``xy``/``sig`` are updated in place (``pvs`` is this registration's own)."""
-    from ctbot.registration.api import cut_ends, footprint_respot
+    from ctbot.registration.api import footprint_respot, respot_outcome
 
     pairs, changed = [], False
     for pv, (r, s) in zip(pvs, fit.pairs):
@@ -414,14 +414,10 @@ def _respot(U, pvs, fit, need: int, rejected: dict, dropped: list):
             continue
         S = pv.Pinv @ fit.B
         f = footprint_respot(img, U, pv.rc, pv.view.threshold)(S, r, pv.cand[s])
-        spacing_xy = np.array([pv.sp[1], pv.sp[0]])
-        ok = f.ok & ~f.truncated
-        pv.xy[s[ok]] = f.rc[ok][:, ::-1] * spacing_xy
-        bad = f.truncated | cut_ends(U, S, r, pv.view.slice_thickness)
-        for i in np.flatnonzero(bad):
-            dropped.append({"input": pv.view.name, "rod": U.rods[int(r[i])].id,
-                            "why": "its spot is cut by the image's edge" if f.truncated[i] else
-                                   "the slab holds the rod's end: its spot is partial"})
+        ok, bad, whys = respot_outcome(U, S, r, f, pv.view.slice_thickness)
+        pv.xy[s[ok]] = f.rc[ok][:, ::-1] * np.array([pv.sp[1], pv.sp[0]])
+        dropped += [{"input": pv.view.name, "rod": U.rods[int(r[i])].id, "why": w}
+                    for i, w in zip(np.flatnonzero(bad), whys)]
         pairs.append((r[~bad], s[~bad]))
         changed = changed or bool(ok.any() or bad.any())
     if not changed:
