@@ -253,24 +253,24 @@ def _huber(r: np.ndarray) -> np.ndarray:
 
 
 def _solve(J: np.ndarray, z: np.ndarray, wts: np.ndarray):
-    """Weighted least squares on the column-scaled normal equations: (coefficients, None),
-    or (None, None) if they are singular or nearly so."""
+    """Weighted least squares on the column-scaled normal equations: the coefficients, or
+    None if they are singular or nearly so."""
     scale = np.sqrt(np.einsum("ij,ij->j", J, J))
     if not np.all(scale > 0):
-        return None, None
+        return None
     Js = J / scale
     Jw = Js * wts[:, None]
     N = Js.T @ Jw
     if not np.all(np.isfinite(N)):
-        return None, None
+        return None
     try:
         L = np.linalg.cholesky(N)
         d = np.diag(L)
         if not d.min() >= 1e-7 * d.max():  # nearly singular: two shapes alike
-            return None, None
-        return np.linalg.solve(N, Jw.T @ z) / scale, None
+            return None
+        return np.linalg.solve(N, Jw.T @ z) / scale
     except np.linalg.LinAlgError:
-        return None, None
+        return None
 
 
 def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float, *,
@@ -447,7 +447,7 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
             step, dps = np.zeros_like(cen_), 0.0
             for it in range(max_iter):
                 A0 = np.column_stack(list(base_) + [f[use] for f in render(cen_, psf_)])
-                co0, _ = _solve(A0, zu, wts_)
+                co0 = _solve(A0, zu, wts_)
                 cost = np.inf if co0 is None else float((wts_ * (zu - A0 @ co0) ** 2).sum())
                 if cost > prev_cost * (1 + 1e-9) and prev is not None:  # the step overshot: halve it
                     step, dps = 0.5 * step, 0.5 * dps
@@ -455,12 +455,12 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
                     if np.abs(step).max() < STEP_TOL_PX / 2:
                         cen_, psf_ = prev
                         J_ = jacobian(base_, cen_, psf_, amp_, False)
-                        coef_, _ = _solve(J_, zu, wts_)
+                        coef_ = _solve(J_, zu, wts_)
                         return coef_ is not None, cen_, psf_, amp_, wts_, J_, coef_
                     continue
                 prev_cost, prev = cost, (cen_.copy(), psf_)
                 J_ = jacobian(base_, cen_, psf_, amp_, psf_mm is None)
-                coef_, _ = _solve(J_, zu, wts_)
+                coef_ = _solve(J_, zu, wts_)
                 if coef_ is None:
                     break
                 a = coef_[nb_:nb_ + 3 * len(idx):3]
@@ -491,12 +491,12 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
             centre = None
             for _ in range(3):
                 A = np.column_stack(base + [f[use] for f in F])
-                coef, _ = _solve(A, zu, wts)
+                coef = _solve(A, zu, wts)
                 if coef is None or coef[nb] <= 0:
                     centre = None
                     break
                 wts = _huber(zu - A @ coef)
-                coef, _ = _solve(A, zu, wts)
+                coef = _solve(A, zu, wts)
                 if coef is None:
                     centre = None
                     break
