@@ -169,13 +169,21 @@ def failure_table(res: list[dict]) -> None:
 
 def centroid_table(res: list[dict]) -> None:
     print("\n### Centroid error against the true crossing (matched spots of accepted or rejected fits)\n")
-    print("| chain | design | pixel | slab | spots | bias row / col (px) | RMS (px) | p95 (px) | median sigma_px given | RMS / sigma_px |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("The detector's centres (every spot within 1.5 px of a true crossing, with the detector's sigma), and "
+          "the centres the registration used (its matched spots, re-measured once the pose is known; their sigma "
+          "is the result's median `sigma_px`). RMS per axis.\n")
+    print("| chain | design | pixel | slab | spots | bias row / col (px) | RMS (px) | p95 (px) | median sigma_px given "
+          "| RMS / sigma_px | registration's centres: spots | RMS (px) | RMS / sigma_px |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     groups = defaultdict(list)
+    final = defaultdict(list)
     for r in res:
         s = r["setting"]
         px = s["pixel_mm"] if s["chain"] != "real" else "real"
-        groups[(s["chain"], s["design"], px, s["slab_mm"])] += r.get("spots", [])
+        key = (s["chain"], s["design"], px, s["slab_mm"])
+        groups[key] += r.get("spots", [])
+        if r.get("sigma_px") is not None and math.isfinite(r["sigma_px"]):
+            final[key] += [(q["d_row"], q["d_col"], r["sigma_px"]) for q in r.get("final_spots", [])]
     for key in sorted(groups, key=str):
         sp = [q for q in groups[key] if q["sigma_px"] is not None]
         if not sp:
@@ -185,8 +193,11 @@ def centroid_table(res: list[dict]) -> None:
         rms = math.sqrt(np.mean(d**2))
         sig = np.array([q["sigma_px"] for q in sp])
         z = math.sqrt(np.mean((d / sig[:, None]) ** 2))
+        f = np.array(final[key]).reshape(-1, 3)
+        fcol = (f"{len(f)} | {math.sqrt(np.mean(f[:, :2] ** 2)):.3f} | "
+                f"{math.sqrt(np.mean((f[:, :2] / f[:, 2:]) ** 2)):.2f}") if len(f) else "0 | - | -"
         print(f"| {key[0]} | {key[1]} | {key[2]} | {key[3]:g} | {len(sp)} | {d[:, 0].mean():+.3f} / {d[:, 1].mean():+.3f} | "
-              f"{rms:.3f} | {np.percentile(rad, 95):.3f} | {np.median(sig):.3f} | {z:.2f} |")
+              f"{rms:.3f} | {np.percentile(rad, 95):.3f} | {np.median(sig):.3f} | {z:.2f} | {fcol} |")
 
 
 def plot(res: list[dict], path: Path) -> None:

@@ -183,3 +183,25 @@ def test_slices_whose_windows_made_the_fit_singular_register_without_an_exceptio
         ct, _ = render(s)
         r = register(ct, load_design(s.design), **({"prior_z": [0.0, 0.0, 1.0]} if s.design == "zframe" else {}))
         assert r.status in ("ok", "failed", "ambiguous")
+
+
+def test_a_spot_on_an_edge_the_fit_cannot_model_says_so_in_its_sigma():
+    # a vertical 1 mm rod on a skin edge (a 1000 HU step through the spot, which a plane
+    # cannot fit) and the same rod on flat noise: the misfit sigma tells them apart
+    shape = (80, 80)
+    true = np.array([[40.3, 39.8]])
+    rod = 4000.0 * render_footprint(shape, SP, true, UP, np.array([1.0]), 1.0, 0.4)
+    rng = np.random.default_rng(3)
+    noise = rng.normal(0.0, 15.0, shape)
+    cols = np.arange(shape[1])[None, :]
+    edge = np.where(cols + 0.4 * np.arange(shape[0])[:, None] < 59.0, 0.0, -1000.0)  # 3 px beside the spot
+    out = {}
+    for name, bg in (("flat", np.zeros(shape)), ("edge", edge)):
+        img = bg + rod + noise
+        det = detect_spots(CTSlice(img.astype(np.float32), pixel_spacing=SP, slice_thickness=1.0), threshold=1000.0)
+        assert len(det) == 1
+        fit = fit_footprints(img, SP, det.rc_img, UP, np.array([1.0]), 1.0, threshold=1000.0)
+        assert fit.ok[0]
+        out[name] = (float(np.max(fit.misfit_sigma_px[0])), float(np.linalg.norm(fit.rc[0] - true[0])))
+    assert out["flat"][0] < 0.02, out
+    assert out["edge"][0] > 5 * out["flat"][0] and out["edge"][0] > 0.05, out

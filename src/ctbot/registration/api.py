@@ -347,11 +347,17 @@ def register_spots(
             hr, dropped = h, []
             if ext is not None:
                 hr, dropped = _drop_misshapen(design, hr, ext, xy, sig_xy * s, slice_thickness, sp, need)
+            alts = []
             if hr.n_rods >= need:
-                hr, more = _drop_inconsistent(design, hr, xy, sig_xy * s, need)
+                hr, more, alts = _drop_inconsistent(design, hr, xy, sig_xy * s, need)
                 dropped = dropped + more
-            robust_done[key] = (h, hr, dropped)  # h kept alive so its id is not reused
-        return robust_done[key][1:]
+            robust_done[key] = (h, hr, dropped, alts)  # h kept alive so its id is not reused
+        return robust_done[key][1:3]
+
+    def drop_rivals(h, s):
+        """Refits of ``robust(h, s)`` that left out another spot and fit as well."""
+        robust(h, s)
+        return robust_done[(id(h), s)][3]
 
     def misfit(h):
         return h.refinement.dof >= 4 and h.chi2 / h.refinement.dof > NOISE_RESCALE_CHI2
@@ -429,6 +435,10 @@ def register_spots(
                     and r.refinement.rms_mm <= gate.max_rms_mm
                     and _pose_distance_mm(design, r.refinement.slice_T_fid, hyp.refinement.slice_T_fid) > 1.0):
                 rivals.append(r)
+    if not rivals and dropped:
+        alts = drop_rivals(best, scale)
+        if alts:
+            return finish(_which_spot(res, design, hyp, alts, P))
     if rivals:
         res.status = AMBIGUOUS
         res.candidates = [P @ h.slice_T_fid for h in [best] + rivals]
@@ -440,11 +450,15 @@ def register_spots(
     if respot is not None and hyp.n_rods >= need:
         # the slice's noise scale stays as the search decided it: the spots are measured
         # again, the evidence that their sigma is optimistic is not undone by it
-        hyp, rc, xy, sig_scaled, more, res.sigma_px = _respot(design, hyp, respot, rc, cand, xy, sig_xy * scale, sp,
-                                                             slice_thickness, need, res.sigma_px)
+        hyp, rc, xy, sig_scaled, more, res.sigma_px, alts = _respot(design, hyp, respot, rc, cand, xy,
+                                                                    sig_xy * scale, sp, slice_thickness, need,
+                                                                    res.sigma_px)
         sig_xy = sig_scaled / scale
         res.stats["respot"] = True
         dropped = dropped + more
+        if alts:
+            _describe(res, design, hyp, rc, cand, sp, P, gate)
+            return finish(_which_spot(res, design, hyp, alts, P))
         if not dropped:  # (with spots left out, described below)
             _describe(res, design, hyp, rc, cand, sp, P, gate)
     if dropped:
@@ -495,35 +509,59 @@ def _cross_check_nwire(design: Design, res: RegistrationResult, hyp, xy) -> None
 DROP_ALPHA = 1e-3  # false-alarm rate per slice of the leave-one-out test
 
 
-def _drop_inconsistent(design, hyp, xy, sig_xy, need: int):
+def _drop_inconsistent(design, hyp, xy, sig_xy, need: int, delta_chi2: float = AMBIGUITY_DELTA_CHI2):
     """Leave out, one at a time, matched spots whose deleted residual fails a χ²₂ test at
     ``DROP_ALPHA`` (Bonferroni over the spots), refitting after each; stops below
-    ``need`` rods. Returns (hypothesis, [{"rod", "sigmas"}...])."""
+    ``need`` rods. Returns (hypothesis, [{"rod", "why"}...], rivals).
+
+    Of the spots that fail the test, the one whose leaving out fits the rest best goes. A
+    biased spot the pose rests on pulls the fit towards itself, and then good spots fail
+    the test too: when leaving out another one instead fits as well (its refit passes the
+    test, χ² within ``delta_chi2`` of the chosen) and puts the fiducial more than 1 mm
+    elsewhere, which spot is wrong cannot be told. Those refits are the ``rivals`` (the
+    caller says ``ambiguous``); a 5-rod fit on a bone fragment next to a rod's spot, 2.8 mm
+    off 80 mm away, came out ``ok`` before.
+    """
     from ctbot.registration.match import Hypothesis
     from ctbot.registration.refine import deleted_residuals, refine_pose
 
-    dropped = []
+    dropped, rivals = [], []
     while hyp.n_rods > 4 and hyp.refinement.dof > 2:
         rods, spots = hyp.rods, hyp.spots
-        t = deleted_residuals(design, hyp.refinement.slice_T_fid, rods, xy[spots], sig_xy[spots])
+        S = hyp.refinement.slice_T_fid
+        t = deleted_residuals(design, S, rods, xy[spots], sig_xy[spots])
         limit = 2.0 * math.log(len(rods) / DROP_ALPHA)  # χ²₂ quantile at 1 - alpha/K
-        i = int(np.argmax(np.where(np.isfinite(t), t, -1.0)))
-        if not np.isfinite(t[i]) or t[i] <= limit:
+        fail = np.flatnonzero(np.isfinite(t) & (t > limit))
+        if not len(fail):
             break
-        keep = np.delete(np.arange(len(rods)), i)
+        refits = {}
+        for i in fail:
+            keep = np.delete(np.arange(len(rods)), i)
+            try:
+                refits[i] = refine_pose(design, xy[spots[keep]], sig_xy[spots[keep]], rods[keep], S)
+            except Exception:  # noqa: BLE001 - a refit that cannot be done is no way out
+                pass
+        if not refits:
+            break
+        i = min(refits, key=lambda j: refits[j].chi2)
+        ref = refits[i]
         dropped.append({"rod": design.rods[rods[i]].id, "why": f"{math.sqrt(t[i]):.0f} sigma from where the other rods put it"})
+        for j, rj in refits.items():
+            if j == i or rj.chi2 > ref.chi2 + delta_chi2:
+                continue
+            kj = np.delete(np.arange(len(rods)), j)
+            tj = deleted_residuals(design, rj.slice_T_fid, rods[kj], xy[spots[kj]], sig_xy[spots[kj]])
+            if (np.all(~np.isfinite(tj) | (tj <= 2.0 * math.log(len(kj) / DROP_ALPHA)))
+                    and _pose_distance_mm(design, rj.slice_T_fid, ref.slice_T_fid) > 1.0):
+                a = hyp.assign.copy()
+                a[rods[j]] = -1
+                rivals.append((design.rods[rods[j]].id, design.rods[rods[i]].id, Hypothesis(a, rj)))
         assign = hyp.assign.copy()
         assign[rods[i]] = -1
-        try:
-            ref = refine_pose(design, xy[spots[keep]], sig_xy[spots[keep]], rods[keep], hyp.refinement.slice_T_fid)
-        except Exception:  # noqa: BLE001 - a refit that cannot be done leaves the spot out, no pose
-            ref = None
-        if ref is None:
-            break
         hyp = Hypothesis(assign, ref)
         if hyp.n_rods < need:
             break
-    return hyp, dropped
+    return hyp, dropped, rivals
 
 
 FOOTPRINT_SLACK_MM = 1.5  # blur and threshold allowance on each of a spot's two extents
@@ -641,9 +679,11 @@ def respot_outcome(design, S, rods, fit, slice_thickness):
 
 def _respot(design, hyp, respot, rc, cand, xy, sig_xy, sp, slice_thickness, need, sigma_px):
     """Re-estimate the matched spots with their surround modelled (``respot``; the same
-    estimator as the detector's, so their sigma stays), leave out the truncated ones and
+    estimator as the detector's; their sigma :func:`~ctbot.imaging.footprint.centre_sigma`), leave out the truncated ones and
     those holding a rod's end, refit, and run the leave-one-out test on the new centres.
-    Returns (hypothesis, rc, xy, sig_xy, dropped, median sigma px)."""
+    Returns (hypothesis, rc, xy, sig_xy, dropped, median sigma px, rivals of the
+    leave-one-out test: :func:`_drop_inconsistent`)."""
+    from ctbot.imaging.footprint import centre_sigma
     from ctbot.registration.match import Hypothesis
     from ctbot.registration.refine import refine_pose
 
@@ -655,17 +695,33 @@ def _respot(design, hyp, respot, rc, cand, xy, sig_xy, sp, slice_thickness, need
     ok, bad, whys = respot_outcome(design, S, rods, fit, slice_thickness)
     rc[cand[spots[ok]]] = fit.rc[ok]
     xy[spots[ok]] = fit.rc[ok][:, ::-1] * spacing_xy
+    sig_xy[spots[ok]] = centre_sigma(sig_xy[spots[ok]], fit.misfit_sigma_px[ok][:, ::-1] * spacing_xy)
     dropped = [{"rod": design.rods[rods[i]].id, "why": w} for i, w in zip(np.flatnonzero(bad), whys)]
     assign = hyp.assign.copy()
     assign[rods[bad]] = -1
     keep = ~bad
     sig_med = float(np.median(np.max(sig_xy[spots[keep]] / spacing_xy, axis=1))) if keep.any() else sigma_px
     if keep.sum() < max(need, 4):
-        return Hypothesis(assign, hyp.refinement), rc, xy, sig_xy, dropped, sig_med
+        return Hypothesis(assign, hyp.refinement), rc, xy, sig_xy, dropped, sig_med, []
     ref = refine_pose(design, xy[spots[keep]], sig_xy[spots[keep]], rods[keep], S)
     hyp = Hypothesis(assign, ref)
-    hyp, more = _drop_inconsistent(design, hyp, xy, sig_xy, need)
-    return hyp, rc, xy, sig_xy, dropped + more, sig_med
+    hyp, more, alts = _drop_inconsistent(design, hyp, xy, sig_xy, need)
+    return hyp, rc, xy, sig_xy, dropped + more, sig_med, alts
+
+
+def _which_spot(res, design, hyp, alts, P):
+    """``res`` made ``ambiguous``: leaving out one spot or another (``alts`` of
+    :func:`_drop_inconsistent`) fits the rest as well, at poses more than 1 mm apart."""
+    res.status = AMBIGUOUS
+    res.candidates = [P @ hyp.refinement.slice_T_fid] + [P @ h.refinement.slice_T_fid for _, _, h in alts]
+    ids = list(dict.fromkeys([c for _, c, _ in alts] + [a for a, _, _ in alts]))
+    far = max(_pose_distance_mm(design, h.refinement.slice_T_fid, hyp.refinement.slice_T_fid) for _, _, h in alts)
+    res.reason = (f"One rod's spot disagrees with the others, but which cannot be told: leaving out the spot of rod "
+                  f"{', '.join(ids[:-1])} or {ids[-1]} fits the other rods equally well, with the fiducial up to "
+                  f"{far:.1f} mm apart. A spot on bone or merged with another bright object is the usual cause. "
+                  f"Rescan with a thinner slab, through the middle of the block, away from bone and other metal.")
+    res.patient_T_fid = None
+    return res
 
 
 def _uncertainty_advice(res, m_rods: int, sp, slice_thickness) -> str:
@@ -707,6 +763,7 @@ def _describe(res, design, hyp, rc, cand, sp, P, gate) -> None:
     Ad = adjoint(P)
     res.pose_cov_patient = Ad @ ref.cov @ Ad.T
     res.predicted_tre_mm, res.predicted_tre99_mm = error_bounds(ref.cov, S, design, gate.tre_distance_mm)
+    res.stats.update(chi2=ref.chi2, dof=ref.dof)
 
 
 def error_bounds(cov, x_T_fid, design: Design, distance_mm: float) -> tuple[float, float]:

@@ -404,6 +404,7 @@ def _respot(U, pvs, fit, need: int, rejected: dict, dropped: list):
     pose (as a single slice's are, :func:`ctbot.registration.api.footprint_respot`); spots
     cut by the image's edge or holding a rod's end left out; refitted and tested again.
     The views' ``xy``/``sig`` are updated in place (``pvs`` is this registration's own)."""
+    from ctbot.imaging.footprint import centre_sigma
     from ctbot.registration.api import footprint_respot, respot_outcome
 
     pairs, changed = [], False
@@ -416,6 +417,7 @@ def _respot(U, pvs, fit, need: int, rejected: dict, dropped: list):
         f = footprint_respot(img, U, pv.rc, pv.view.threshold)(S, r, pv.cand[s])
         ok, bad, whys = respot_outcome(U, S, r, f, pv.view.slice_thickness)
         pv.xy[s[ok]] = f.rc[ok][:, ::-1] * np.array([pv.sp[1], pv.sp[0]])
+        pv.sig[s[ok]] = centre_sigma(pv.sig[s[ok]], f.misfit_sigma_px[ok][:, ::-1] * np.array([pv.sp[1], pv.sp[0]]))
         dropped += [{"input": pv.view.name, "rod": U.rods[int(r[i])].id, "why": w}
                     for i, w in zip(np.flatnonzero(bad), whys)]
         pairs.append((r[~bad], s[~bad]))

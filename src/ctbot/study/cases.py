@@ -307,6 +307,11 @@ def score(s: Setting, cache: Path | None = None, design=None) -> dict:
                             width_mm=float(spots.width_mm[i]), length_mm=float(spots.length_mm[i]),
                             peak=float(spots.peak[i]), neighbour_mm=near))
     out["spots"] = sp_list
+    # the centres the registration used (re-measured once the pose was known), same truth
+    by_rod = {t["rod"]: trc[k] for k, t in enumerate(truth.spots) if not t.get("partial")}
+    out["final_spots"] = [dict(rod=m["rod"], d_row=float(m["row"] - by_rod[m["rod"]][0]),
+                               d_col=float(m["col"] - by_rod[m["rod"]][1]))
+                          for m in r.matches if m["rod"] in by_rod]
     # the pose against the truth
     if r.patient_T_fid is not None:
         rng = np.random.default_rng(s.seed + 7919)
