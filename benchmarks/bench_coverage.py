@@ -93,10 +93,21 @@ def touching_table(res: list[dict]) -> None:
               + (f"{np.median(e):.2f} / {max(e):.2f}" if e else "-") + f" | {left} |")
 
 
+_SIGMA_SCALE = None  # --centre-sigma-scale: the calibration re-run with another factor
+
+
+def _set_scale(scale) -> None:
+    if scale is not None:
+        import ctbot.imaging.footprint as fp
+
+        fp.CENTRE_SIGMA_SCALE = float(scale)
+
+
 def run(cases: list[Setting], workers: int, fn=_run) -> list[dict]:
+    _set_scale(_SIGMA_SCALE)
     if workers <= 1:
         return [fn(s) for s in cases]
-    with ProcessPoolExecutor(max_workers=workers) as ex:
+    with ProcessPoolExecutor(max_workers=workers, initializer=_set_scale, initargs=(_SIGMA_SCALE,)) as ex:
         return list(ex.map(fn, cases, chunksize=4))
 
 
@@ -170,8 +181,8 @@ def failure_table(res: list[dict]) -> None:
 def centroid_table(res: list[dict]) -> None:
     print("\n### Centroid error against the true crossing (matched spots of accepted or rejected fits)\n")
     print("The detector's centres (every spot within 1.5 px of a true crossing, with the detector's sigma), and "
-          "the centres the registration used (its matched spots, re-measured once the pose is known; their sigma "
-          "is the result's median `sigma_px`). RMS per axis.\n")
+          "the centres the registration used (the matched spots of `ok` results, re-measured once the pose is "
+          "known; their sigma is the result's median `sigma_px`). RMS per axis.\n")
     print("| chain | design | pixel | slab | spots | bias row / col (px) | RMS (px) | p95 (px) | median sigma_px given "
           "| RMS / sigma_px | registration's centres: spots | RMS (px) | RMS / sigma_px |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
@@ -182,7 +193,7 @@ def centroid_table(res: list[dict]) -> None:
         px = s["pixel_mm"] if s["chain"] != "real" else "real"
         key = (s["chain"], s["design"], px, s["slab_mm"])
         groups[key] += r.get("spots", [])
-        if r.get("sigma_px") is not None and math.isfinite(r["sigma_px"]):
+        if r["status"] == "ok" and r.get("sigma_px") is not None and math.isfinite(r["sigma_px"]):
             final[key] += [(q["d_row"], q["d_col"], r["sigma_px"]) for q in r.get("final_spots", [])]
     for key in sorted(groups, key=str):
         sp = [q for q in groups[key] if q["sigma_px"] is not None]
@@ -231,7 +242,7 @@ def plot(res: list[dict], path: Path) -> None:
 
 
 def main(argv=None) -> int:
-    global _CACHE
+    global _CACHE, _SIGMA_SCALE
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--fast", type=int, default=2000)
     ap.add_argument("--physics", type=int, default=500)
@@ -244,12 +255,19 @@ def main(argv=None) -> int:
     ap.add_argument("--cache", type=Path, default=Path.home() / ".cache" / "ctbot" / "coverage")
     ap.add_argument("--plot", type=Path)
     ap.add_argument("--save", type=Path, help="write every case's score as JSON Lines")
+    ap.add_argument("--centre-sigma-scale", type=float,
+                    help="a re-measured centre's sigma as this times the detector's (default: "
+                         "ctbot.imaging.footprint.CENTRE_SIGMA_SCALE): to re-check the calibration")
     a = ap.parse_args(argv)
+    _SIGMA_SCALE = a.centre_sigma_scale
     if a.quick:
         a.fast, a.physics, a.real = 200, 32, 80
     _CACHE = a.cache
     bgs = available_backgrounds()
-    print(f"# Coverage of the error bound (issue 11)\n\nreal backgrounds: {', '.join(bgs) or 'none (install pydicom-data)'}")
+    import ctbot.imaging.footprint as fp
+
+    print(f"# Coverage of the error bound (issue 11)\n\nreal backgrounds: {', '.join(bgs) or 'none (install pydicom-data)'}; "
+          f"a re-measured centre's sigma: {_SIGMA_SCALE or fp.CENTRE_SIGMA_SCALE} x the detector's (+) its misfit")
     cases = settings("fast", a.fast, 100_000) + settings("physics", a.physics, 200_000)
     if bgs:
         cases += settings("real", a.real, 300_000, backgrounds=bgs)
