@@ -792,6 +792,41 @@ def _gauss_fit(pix, rc0, half, clip_value):
     return out, sig
 
 
+def large_spot_floor_px(width_mm, design, pixel_spacing, params: DetectionParams | None = None) -> np.ndarray:
+    """The floor :func:`detect_spots` adds (in quadrature) to a large spot's sigma on CT, px.
+
+    Large spots (thick rods, MR-style frames in CT) average whatever is asymmetric under
+    them (streak bands between metal, a face) over many pixels, which the background
+    windows around them do not show: ``large_spot_floor_px`` per pixel of width beyond 3 px,
+    the width capped at the design's thinnest rod + 1 px.
+
+    Parameters
+    ----------
+    width_mm : array_like
+        The spots' measured widths, mm.
+    design : Design or None (1 mm rods)
+    pixel_spacing : (row mm, col mm)
+    params : DetectionParams, optional
+
+    Returns
+    -------
+    ndarray, px
+
+    Examples
+    --------
+    >>> large_spot_floor_px([1.0, 6.0], None, (0.5, 0.5)).round(3).tolist()   # 1 mm rods: width capped at 3 px
+    [0.0, 0.0]
+    >>> from ctbot.fiducial import load_design
+    >>> large_spot_floor_px([6.0], load_design("zframe"), (0.5, 0.5)).round(3).tolist()
+    [0.09]
+    """
+    params = params or DetectionParams()
+    sp = max(pixel_spacing)
+    d_px = (float(np.min(design.diameters)) if design is not None else 1.0) / sp
+    width_px = np.minimum(np.asarray(width_mm, float) / sp, d_px + 1.0)
+    return np.clip(width_px - 3.0, 0.0, None) * params.large_spot_floor_px
+
+
 def size_edge(half: int) -> int:
     return 2 * half + 1
 
@@ -961,10 +996,7 @@ def detect_spots(
     d_px = (float(np.min(design.diameters)) if design is not None else 1.0) / max(sp)
     width_px = np.minimum(gc.width_mm / max(sp), d_px + 1.0)
     undersampled = np.clip((2.5 - width_px) / 1.25, 0.0, 1.0) * params.undersampled_floor_px
-    # large spots (thick rods, MR-style frames in CT): their centroid averages whatever is
-    # asymmetric under them (streak bands between metal, a face) over many pixels, which the
-    # background windows around them do not show (measured on CT; MR has its own rescale)
-    large = np.clip(width_px - 3.0, 0.0, None) * (params.large_spot_floor_px if slc.is_hu else 0.0)
+    large = large_spot_floor_px(gc.width_mm, design, sp, params) if slc.is_hu else 0.0
     sigma = np.sqrt(sigma**2 + params.sigma_floor_px**2 + undersampled**2 + large**2)
     srt = np.lexsort((rc[:, 1], rc[:, 0]))
     return Spots(

@@ -34,14 +34,18 @@ Z-frame on ctbot's renderer, whose bands are drawn that way, and hurt on the phy
 chain; it is not modelled.)
 
 The re-estimated centre uses the same estimator as the detector's, on a window whose
-modelled surround (plane, block face, other rods) is gone; its sigma is the detector's
-(measured on the image's background, floors included) times ``CENTRE_SIGMA_SCALE`` (0.7),
-a calibration: on the three image chains of ``benchmarks/bench_coverage.py`` (ctbot's fast
-renderer, the physics chain, rods in real CT slices) the detector's sigma left the 95 %
-bound of the error 80 mm away holding in 99.8 / 99.2 / 98.0 % of the accepted slices and
-the fits' reduced chi² at a median of 0.1-0.6; at 0.7 the bound holds in 97.4 / 96.2 /
-95.5 % (each built-in design 94-98 %), the issue's 93-98 %. A smaller factor loses the real
-slices first (0.6: 92.5 %): their errors have heavier tails than any Gaussian.
+modelled surround (plane, block face, other rods) is gone. Its sigma (:func:`centre_sigma`)
+is the detector's (measured on the image's background, floors included) times ``CENTRE_SIGMA_SCALE`` (0.6), with the
+fit's *misfit* in quadrature: what the fit leaves around the spot that is not
+point-symmetric about it (an edge the plane cannot follow), which a centroid cannot ignore
+(:attr:`FootprintFit.misfit_sigma_px`). Both are calibrations on the three image chains of
+``benchmarks/bench_coverage.py`` (ctbot's fast renderer, the physics chain, rods in real CT
+slices; ``--centre-sigma-scale`` re-runs it with another factor). With the detector's sigma
+as it was, the 95 % bound of the error 80 mm away held in 99.8 / 99.2 / 98.0 % of the
+accepted slices, the fits' reduced chi² at a median of 0.1-0.6 (too conservative), while the
+real slices' worst cases were centroids 1-3 px off on a skin or bone edge that their sigma
+put at 0.1 px. At 0.7 without the misfit: 97.4 / 96.2 / 95.5 %, those cases still ``ok`` and
+wrong. At 0.6 with it: the figures in the README, the cases refused.
 
 A spot whose footprint leaves the image or the reconstructed field is *truncated*: its
 centre is not measurable and :func:`fit_footprints` says so (the registration leaves it
@@ -88,7 +92,7 @@ SUPPORT = 0.01  # a rod's footprint reaches where its template exceeds this shar
 MERGED = 0.25  # two footprints whose parts above this share of their peaks overlap: merged spots
 STEP_TOL_PX = 0.005  # the model's centres converged (the centre given is the centroid after removal)
 _CLIP = DetectionParams()  # the detector's clip level: t = max(k noise, f peak)
-CENTRE_SIGMA_SCALE = 0.6  # a re-estimated centre's sigma: this times the detector's (calibrated, see above)
+CENTRE_SIGMA_SCALE = 0.6  # a re-estimated centre's sigma: this times the detector's, + misfit (calibrated, see above)
 HUBER_K = 2.0  # robust weights: residuals beyond K robust sigmas are down-weighted
 
 
