@@ -792,13 +792,20 @@ def _gauss_fit(pix, rc0, half, clip_value):
     return out, sig
 
 
-def large_spot_floor_px(width_mm, design, pixel_spacing, params: DetectionParams | None = None) -> np.ndarray:
-    """The floor :func:`detect_spots` adds (in quadrature) to a large spot's sigma on CT, px.
+def sigma_floor_px(width_mm, design, pixel_spacing, is_hu: bool = True,
+                   params: DetectionParams | None = None) -> np.ndarray:
+    """The floor :func:`detect_spots` adds in quadrature to each spot's measured sigma, px:
+    errors no background shows.
 
-    Large spots (thick rods, MR-style frames in CT) average whatever is asymmetric under
-    them (streak bands between metal, a face) over many pixels, which the background
-    windows around them do not show: ``large_spot_floor_px`` per pixel of width beyond 3 px,
-    the width capped at the design's thinnest rod + 1 px.
+    - ``sigma_floor_px`` for every spot;
+    - pixel sampling and 12-bit clipping (``undersampled_floor_px``): it ramps from 0 for
+      spots 2.5 px wide to its full value at 1.25 px, the width taken from the rod's own
+      diameter in pixels + 1 at most (a bloomed spot's measured width hides that 1 mm at
+      0.8 mm pixels is undersampled: physics chain, 0.03-0.11 px there);
+    - large spots on CT (thick rods, MR-style frames in CT; ``large_spot_floor_px`` per pixel
+      of width beyond 3 px): their centroid averages whatever is asymmetric under them
+      (streak bands between metal, a face) over many pixels, which the background windows
+      around them do not show.
 
     Parameters
     ----------
@@ -806,6 +813,8 @@ def large_spot_floor_px(width_mm, design, pixel_spacing, params: DetectionParams
         The spots' measured widths, mm.
     design : Design or None (1 mm rods)
     pixel_spacing : (row mm, col mm)
+    is_hu : bool
+        CT in HU (the large-spot part applies).
     params : DetectionParams, optional
 
     Returns
@@ -814,17 +823,19 @@ def large_spot_floor_px(width_mm, design, pixel_spacing, params: DetectionParams
 
     Examples
     --------
-    >>> large_spot_floor_px([1.0, 6.0], None, (0.5, 0.5)).round(3).tolist()   # 1 mm rods: width capped at 3 px
-    [0.0, 0.0]
+    >>> sigma_floor_px([1.0, 0.5], None, (0.5, 0.5)).round(3).tolist()   # 2 and 1 px: undersampled
+    [0.026, 0.061]
     >>> from ctbot.fiducial import load_design
-    >>> large_spot_floor_px([6.0], load_design("zframe"), (0.5, 0.5)).round(3).tolist()
-    [0.09]
+    >>> sigma_floor_px([6.0], load_design("zframe"), (0.5, 0.5)).round(3).tolist()
+    [0.091]
     """
     params = params or DetectionParams()
     sp = max(pixel_spacing)
     d_px = (float(np.min(design.diameters)) if design is not None else 1.0) / sp
     width_px = np.minimum(np.asarray(width_mm, float) / sp, d_px + 1.0)
-    return np.clip(width_px - 3.0, 0.0, None) * params.large_spot_floor_px
+    undersampled = np.clip((2.5 - width_px) / 1.25, 0.0, 1.0) * params.undersampled_floor_px
+    large = np.clip(width_px - 3.0, 0.0, None) * (params.large_spot_floor_px if is_hu else 0.0)
+    return np.sqrt(params.sigma_floor_px**2 + undersampled**2 + large**2)
 
 
 def size_edge(half: int) -> int:
@@ -991,13 +1002,7 @@ def detect_spots(
             sigma = np.where(np.isfinite(tex), np.maximum(sigma, tex), np.maximum(sigma, UNMEASURED_SIGMA_PX))
         if method == "weighted" and k > 1:
             _refine_crowded(pix, rc, sigma, half, params)
-    # sampling floor: from the rod's own diameter in pixels (a bloomed spot's measured width
-    # hides that 1 mm at 0.8 mm pixels is undersampled: physics chain, 0.03-0.11 px there)
-    d_px = (float(np.min(design.diameters)) if design is not None else 1.0) / max(sp)
-    width_px = np.minimum(gc.width_mm / max(sp), d_px + 1.0)
-    undersampled = np.clip((2.5 - width_px) / 1.25, 0.0, 1.0) * params.undersampled_floor_px
-    large = large_spot_floor_px(gc.width_mm, design, sp, params) if slc.is_hu else 0.0
-    sigma = np.sqrt(sigma**2 + params.sigma_floor_px**2 + undersampled**2 + large**2)
+    sigma = np.sqrt(sigma**2 + sigma_floor_px(gc.width_mm, design, sp, slc.is_hu, params) ** 2)
     srt = np.lexsort((rc[:, 1], rc[:, 0]))
     return Spots(
         rc[srt], sigma[srt], gc.n[srt].astype(int), gc.peak[srt], gc.length_mm[srt], gc.width_mm[srt], thr,

@@ -35,9 +35,9 @@ chain; it is not modelled.)
 
 The re-estimated centre uses the same estimator as the detector's, on a window whose
 modelled surround (plane, block face, other rods) is gone. Its sigma (:func:`centre_sigma`)
-is the detector's (measured on the image's background, floors included) times ``CENTRE_SIGMA_SCALE`` (0.6), with the
-fit's *misfit* in quadrature: what the fit leaves around the spot that is not
-point-symmetric about it (an edge the plane cannot follow), which a centroid cannot ignore
+is the detector's measured part (the image's background) times ``CENTRE_SIGMA_SCALE`` (0.6),
+its floors (sampling, clipping) whole, and the fit's *misfit*, in quadrature: what the fit
+leaves around the spot that is not point-symmetric about it (an edge the plane cannot follow), which a centroid cannot ignore
 (:attr:`FootprintFit.misfit_sigma_px`). Both are calibrations on the three image chains of
 ``benchmarks/bench_coverage.py`` (ctbot's fast renderer, the physics chain, rods in real CT
 slices; ``--centre-sigma-scale`` re-runs it with another factor). With the detector's sigma
@@ -142,15 +142,18 @@ class FootprintFit:
     misfit_sigma_px: np.ndarray | None = None
 
 
-def centre_sigma(detector_sigma, misfit_sigma):
-    """The standard deviation of a re-estimated centre (any unit, per axis): the
-    detector's, times ``CENTRE_SIGMA_SCALE``, and the fit's misfit
-    (:attr:`FootprintFit.misfit_sigma_px`, in the same unit), in quadrature; NaN misfits
-    count as 0.
+def centre_sigma(detector_sigma, misfit_sigma, floor=None):
+    """The standard deviation of a re-estimated centre (any unit, per axis): the detector's
+    measured part times ``CENTRE_SIGMA_SCALE``, its floor (sampling, clipping: no
+    re-measurement changes those; :func:`ctbot.imaging.detect.sigma_floor_px`) whole, and
+    the fit's misfit (:attr:`FootprintFit.misfit_sigma_px`), in quadrature. Without
+    ``floor`` the whole of the detector's sigma is scaled. NaN misfits count as 0.
 
     Parameters
     ----------
     detector_sigma, misfit_sigma : array_like, broadcastable
+    floor : array_like, optional
+        The part of ``detector_sigma`` that is its floor, same unit.
 
     Returns
     -------
@@ -161,9 +164,17 @@ def centre_sigma(detector_sigma, misfit_sigma):
     >>> s = centre_sigma([0.1, 0.1], [0.0, 0.2])
     >>> bool(np.isclose(s[0], CENTRE_SIGMA_SCALE * 0.1)), bool(np.isclose(s[1], np.hypot(CENTRE_SIGMA_SCALE * 0.1, 0.2)))
     (True, True)
+    >>> f = centre_sigma([0.05], [0.0], floor=[0.05])    # all of it the floor: kept whole
+    >>> bool(np.isclose(f[0], 0.05))
+    True
     """
+    d = np.asarray(detector_sigma, float)
     m = np.nan_to_num(np.asarray(misfit_sigma, float), nan=0.0)
-    return np.hypot(CENTRE_SIGMA_SCALE * np.asarray(detector_sigma, float), m)
+    if floor is None:
+        return np.hypot(CENTRE_SIGMA_SCALE * d, m)
+    f = np.asarray(floor, float)
+    measured = np.sqrt(np.maximum(d * d - f * f, 0.0))
+    return np.sqrt((CENTRE_SIGMA_SCALE * measured) ** 2 + f * f + m * m)
 
 
 def footprint_extent_mm(direction, diameter_mm: float, slab_mm: float) -> tuple[float, float]:

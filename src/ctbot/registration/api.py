@@ -452,7 +452,7 @@ def register_spots(
         # again, the evidence that their sigma is optimistic is not undone by it
         hyp, rc, xy, sig_scaled, more, res.sigma_px, alts = _respot(design, hyp, respot, rc, cand, xy,
                                                                     sig_xy * scale, sp, slice_thickness, need,
-                                                                    res.sigma_px)
+                                                                    res.sigma_px, ext)
         sig_xy = sig_scaled / scale
         res.stats["respot"] = True
         dropped = dropped + more
@@ -677,12 +677,13 @@ def respot_outcome(design, S, rods, fit, slice_thickness):
     return ok, bad, whys
 
 
-def _respot(design, hyp, respot, rc, cand, xy, sig_xy, sp, slice_thickness, need, sigma_px):
+def _respot(design, hyp, respot, rc, cand, xy, sig_xy, sp, slice_thickness, need, sigma_px, ext=None):
     """Re-estimate the matched spots with their surround modelled (``respot``; the same
     estimator as the detector's; their sigma :func:`~ctbot.imaging.footprint.centre_sigma`), leave out the truncated ones and
     those holding a rod's end, refit, and run the leave-one-out test on the new centres.
     Returns (hypothesis, rc, xy, sig_xy, dropped, median sigma px, rivals of the
     leave-one-out test: :func:`_drop_inconsistent`)."""
+    from ctbot.imaging.detect import sigma_floor_px
     from ctbot.imaging.footprint import centre_sigma
     from ctbot.registration.match import Hypothesis
     from ctbot.registration.refine import refine_pose
@@ -695,7 +696,10 @@ def _respot(design, hyp, respot, rc, cand, xy, sig_xy, sp, slice_thickness, need
     ok, bad, whys = respot_outcome(design, S, rods, fit, slice_thickness)
     rc[cand[spots[ok]]] = fit.rc[ok]
     xy[spots[ok]] = fit.rc[ok][:, ::-1] * spacing_xy
-    sig_xy[spots[ok]] = centre_sigma(sig_xy[spots[ok]], fit.misfit_sigma_px[ok][:, ::-1] * spacing_xy)
+    floor = None
+    if ext is not None:  # the detector's floors (sampling, clipping), which no re-measurement changes
+        floor = sigma_floor_px(ext[spots[ok], 1], design, sp, True)[:, None] * spacing_xy
+    sig_xy[spots[ok]] = centre_sigma(sig_xy[spots[ok]], fit.misfit_sigma_px[ok][:, ::-1] * spacing_xy, floor)
     dropped = [{"rod": design.rods[rods[i]].id, "why": w} for i, w in zip(np.flatnonzero(bad), whys)]
     assign = hyp.assign.copy()
     assign[rods[bad]] = -1
