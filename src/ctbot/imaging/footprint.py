@@ -184,27 +184,39 @@ class _Template:
         ry = ((np.arange(-inner[0], inner[0] + 1)[:, None] + sub) * g[0]).reshape(-1)
         cx = ((np.arange(-inner[1], inner[1] + 1)[:, None] + sub) * g[1]).reshape(-1)
         f = _fraction(cx[None, :], ry[:, None], u, 0.5 * diameter, slab)
-        f = f.reshape(2 * inner[0] + 1, 2, 2 * inner[1] + 1, 2).mean(axis=(1, 3))
-        f = np.pad(f, [(self.n[0] - inner[0],) * 2, (self.n[1] - inner[1],) * 2])
+        # the mean of each cell's 2 x 2 points, summed in the order numpy's mean over (1, 3) does
+        f = ((f[0::2, 0::2] + f[0::2, 1::2]) + (f[1::2, 0::2] + f[1::2, 1::2])) / 4
+        # The grid is n cells either side of the crossing (room for the widest blur), but the
+        # footprint is zero beyond `inner` and the pixel's box spreads it by FINE / 2 cells: it
+        # is convolved, and later blurred, on the part that can be non-zero only (the values
+        # there are the same, the rest is zeros). `m` cells either side: an exact 0 border.
+        self.m = np.minimum(inner + FINE, self.n)
+        f = np.pad(f, [(self.m[0] - inner[0],) * 2, (self.m[1] - inner[1],) * 2])
         box = np.r_[0.5, np.ones(FINE - 1), 0.5] / FINE  # the pixel's own area: a centred 1-px box
         self.raw = ndimage.convolve1d(ndimage.convolve1d(f, box, axis=0, mode="constant"), box, axis=1,
                                       mode="constant")
         self._psf = None
 
     def _blurred(self, psf_mm: float):
+        """The footprint blurred by the PSF on the part of the grid it reaches (truncated at
+        3.5 sigma, as gaussian_filter does), and that part's offset in the grid's index."""
         if self._psf != psf_mm:
             sig = psf_mm / (self.sp / FINE)
-            self._b = ndimage.gaussian_filter(self.raw, sig, mode="constant", truncate=3.5)
+            reach = np.minimum(self.m + (3.5 * sig + 0.5).astype(int) + FINE, self.n)
+            b = np.pad(self.raw, [(reach[0] - self.m[0],) * 2, (reach[1] - self.m[1],) * 2])
+            self._b = ndimage.gaussian_filter(b, sig, mode="constant", truncate=3.5)
+            self._off = (self.n - reach).astype(float)
             self._psf = psf_mm
-        return self._b
+        return self._b, self._off
 
     def sample(self, rr, cc, centre_rc, psf_mm: float) -> np.ndarray:
         """Values at pixel centres (rr, cc) (arrays, px) of the footprint crossing at centre_rc
         (bilinear on the fine grid, a quarter pixel: the blurred footprint is smooth at that
         scale, and the steps' finite differences stay exact within a cell)."""
+        b, off = self._blurred(psf_mm)
         q = np.stack([(rr - centre_rc[0]) * FINE + self.n[0], (cc - centre_rc[1]) * FINE + self.n[1]])
-        return ndimage.map_coordinates(self._blurred(psf_mm), q.reshape(2, -1), order=1, mode="constant",
-                                       prefilter=False).reshape(np.shape(rr))
+        q = q.reshape(2, -1) - off[:, None]  # grid index to the blurred part's: exact (integers)
+        return ndimage.map_coordinates(b, q, order=1, mode="constant", prefilter=False).reshape(np.shape(rr))
 
 
 def render_footprint(shape, pixel_spacing, rc, directions, diameters, slab_mm: float, psf_mm: float = PSF0_MM):
@@ -245,8 +257,22 @@ def render_footprint(shape, pixel_spacing, rc, directions, diameters, slab_mm: f
     return out
 
 
+def _median(a) -> float:
+    """``np.median(a)`` (the same value, NaN included) without its general machinery, which
+    cost more than the partition itself on a window's few hundred pixels."""
+    a = np.ravel(a)
+    n = a.size
+    if n == 0:
+        return np.median(a)
+    h = n // 2
+    part = np.partition(a, sorted({h - 1, h, n - 1}) if n % 2 == 0 else sorted({h, n - 1}))
+    if np.isnan(part[-1]):
+        return np.median(a)
+    return part[h] if n % 2 else (part[h - 1] + part[h]) / 2.0
+
+
 def _huber(r: np.ndarray) -> np.ndarray:
-    s = 1.4826 * np.median(np.abs(r - np.median(r)))
+    s = 1.4826 * _median(np.abs(r - _median(r)))
     s = max(s, 1e-6)
     a = np.abs(r) / (HUBER_K * s)
     return np.where(a <= 1, 1.0, 1.0 / np.maximum(a, 1e-12))
@@ -407,7 +433,7 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
         xx = (xx - ww / 2) / max(ww, 1)
         zu = z[use]
         wts = np.ones(zu.size)
-        amp = np.full(len(idx), max(float(z.max() - np.median(z)), 1.0))
+        amp = np.full(len(idx), max(float(z.max() - _median(z)), 1.0))
         # the background: a plane (a quadratic surface was tried for curved bone edges: over a
         # window this small it trades with the spot's own footprint, and its removal then
         # moved good centres by up to 0.9 px)
@@ -544,7 +570,7 @@ def _clip_centroid(spot: np.ndarray, resid: np.ndarray, own: np.ndarray, rr, cc)
     """The detector's clip-level centroid of ``spot`` (the window with the fitted surround
     removed), over the rod's own footprint ``own`` only (symmetric about its centre, so no
     bias; what is left of a neighbour's or of a blob beyond it does not count); None if empty."""
-    noise = 1.4826 * float(np.median(np.abs(resid - np.median(resid))))
+    noise = 1.4826 * float(_median(np.abs(resid - _median(resid))))
     t = max(_CLIP.clip_sigma * noise, _CLIP.clip_frac * float(spot.max()))
     w = np.clip(spot - t, 0.0, None) * (own > SUPPORT * own.max())
     tot = float(w.sum())

@@ -927,10 +927,13 @@ def footprint_respot(slc, design: Design, rc_img, threshold: float):
         sr, sc = slc.pixel_spacing
         rr = (np.arange(r0, r0 + h)[:, None] + sub[None, :]).reshape(-1) * sr
         cc = (np.arange(c0, c0 + w)[:, None] + sub[None, :]).reshape(-1) * sc
-        Y, X, Z = np.meshgrid(rr, cc, depth * slab, indexing="ij")
         fid_T_slice = invert(S)
-        p = np.stack([X, Y, Z], axis=-1) @ fid_T_slice[:3, :3].T + fid_T_slice[:3, 3]
-        inside = np.all((p >= lo) & (p <= lo + size), axis=-1)
+        R, t = fid_T_slice[:3, :3], fid_T_slice[:3, 3]
+        X, Y, Z = cc[None, :, None], rr[:, None, None], (depth * slab)[None, None, :]
+        inside = np.ones((len(rr), len(cc), len(depth)), bool)
+        for a in range(3):  # the sample points (rows x cols x depths) in the fiducial frame, axis by axis
+            p = X * R[a, 0] + Y * R[a, 1] + Z * R[a, 2] + t[a]
+            inside &= (p >= lo[a]) & (p <= lo[a] + size[a])
         return inside.reshape(h, 2, w, 2, len(depth)).mean(axis=(1, 3, 4))
     return respot
 
