@@ -168,6 +168,13 @@ def _fraction(x, y, u, radius: float, slab: float) -> np.ndarray:
 FINE = 4  # template cells per pixel and axis
 
 
+def _zero_pad(a: np.ndarray, by) -> np.ndarray:
+    """``np.pad(a, [(by[0],) * 2, (by[1],) * 2])`` (zeros), without np.pad's overhead."""
+    out = np.zeros((a.shape[0] + 2 * by[0], a.shape[1] + 2 * by[1]), a.dtype)
+    out[by[0]:by[0] + a.shape[0], by[1]:by[1] + a.shape[1]] = a
+    return out
+
+
 class _Template:
     """One rod's footprint on a fine grid anchored at its crossing (so its shape does not
     depend on where the crossing falls between pixels), blurred by the pixel's box and the
@@ -191,7 +198,7 @@ class _Template:
         # is convolved, and later blurred, on the part that can be non-zero only (the values
         # there are the same, the rest is zeros). `m` cells either side: an exact 0 border.
         self.m = np.minimum(inner + FINE, self.n)
-        f = np.pad(f, [(self.m[0] - inner[0],) * 2, (self.m[1] - inner[1],) * 2])
+        f = _zero_pad(f, self.m - inner)
         box = np.r_[0.5, np.ones(FINE - 1), 0.5] / FINE  # the pixel's own area: a centred 1-px box
         self.raw = ndimage.convolve1d(ndimage.convolve1d(f, box, axis=0, mode="constant"), box, axis=1,
                                       mode="constant")
@@ -203,7 +210,7 @@ class _Template:
         if self._psf != psf_mm:
             sig = psf_mm / (self.sp / FINE)
             reach = np.minimum(self.m + (3.5 * sig + 0.5).astype(int) + FINE, self.n)
-            b = np.pad(self.raw, [(reach[0] - self.m[0],) * 2, (reach[1] - self.m[1],) * 2])
+            b = _zero_pad(self.raw, reach - self.m)
             self._b = ndimage.gaussian_filter(b, sig, mode="constant", truncate=3.5)
             self._off = (self.n - reach).astype(float)
             self._psf = psf_mm
@@ -428,9 +435,9 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
         idx = np.concatenate([[k], np.flatnonzero(near & (np.arange(len(all_rc)) != k))])
         cen = all_rc[idx].copy()
         use = (z < ceiling - 0.5) & (z > outside)
-        yy, xx = np.mgrid[0:hh, 0:ww]
-        yy = (yy - hh / 2) / max(hh, 1)
-        xx = (xx - ww / 2) / max(ww, 1)
+        iy, ix = np.indices((hh, ww))  # (np.mgrid's values, without its overhead)
+        yy = (iy - hh / 2) / max(hh, 1)
+        xx = (ix - ww / 2) / max(ww, 1)
         zu = z[use]
         wts = np.ones(zu.size)
         amp = np.full(len(idx), max(float(z.max() - _median(z)), 1.0))
@@ -447,7 +454,8 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
             if i not in cache:
                 cache[i] = _Template(all_dir[i], all_diam[i], slab_mm, sp, (half_y[i] / sp[0] + 2, half_x[i] / sp[1] + 2))
         tpl = [cache[i] for i in idx]
-        pr, pc = np.mgrid[r0c:r1c, c0c:c1c].astype(float)
+        rr, cc = iy + r0c, ix + c0c  # the window's pixel indices
+        pr, pc = rr.astype(float), cc.astype(float)
 
         def render(c, s_):
             return np.stack([t.sample(pr, pc, cj, s_) for t, cj in zip(tpl, c)])
@@ -508,7 +516,6 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
         h = 0.05  # px: finite-difference step of the centres
         base = [f[use] for f in full]
         nb = len(base)
-        rr, cc = np.mgrid[r0c:r1c, c0c:c1c]
         F = render(cen, fixed_psf)
         if not _merged(F):
             # the surround (plane, block, other rods at the pose's places) fitted linearly with
