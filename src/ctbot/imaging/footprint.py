@@ -168,6 +168,24 @@ def _fraction(x, y, u, radius: float, slab: float) -> np.ndarray:
 FINE = 4  # template cells per pixel and axis
 
 
+try:
+    from scipy.ndimage._filters import _gaussian_kernel1d  # the weights gaussian_filter uses
+except ImportError:  # another SciPy: gaussian_filter itself (the same values, a little slower)
+    _gaussian_kernel1d = None
+_WEIGHTS: dict = {}
+
+
+def _gauss_weights(sigma: float, radius: int) -> np.ndarray:
+    """The weights ``gaussian_filter1d(..., sigma, truncate=3.5)`` correlates with (cached)."""
+    key = (float(sigma), int(radius))
+    w = _WEIGHTS.get(key)
+    if w is None:
+        if len(_WEIGHTS) > 256:
+            _WEIGHTS.clear()
+        w = _WEIGHTS[key] = np.ascontiguousarray(_gaussian_kernel1d(float(sigma), 0, int(radius))[::-1])
+    return w
+
+
 def _zero_pad(a: np.ndarray, by) -> np.ndarray:
     """``np.pad(a, [(by[0],) * 2, (by[1],) * 2])`` (zeros), without np.pad's overhead."""
     out = np.zeros((a.shape[0] + 2 * by[0], a.shape[1] + 2 * by[1]), a.dtype)
@@ -209,9 +227,16 @@ class _Template:
         3.5 sigma, as gaussian_filter does), and that part's offset in the grid's index."""
         if self._psf != psf_mm:
             sig = psf_mm / (self.sp / FINE)
-            reach = np.minimum(self.m + (3.5 * sig + 0.5).astype(int) + FINE, self.n)
-            b = _zero_pad(self.raw, reach - self.m)
-            self._b = ndimage.gaussian_filter(b, sig, mode="constant", truncate=3.5)
+            lw = (3.5 * sig + 0.5).astype(int)  # gaussian_filter's radius at truncate=3.5
+            reach = np.minimum(self.m + lw + FINE, self.n)
+            pad = reach - self.m
+            if _gaussian_kernel1d is None:
+                self._b = ndimage.gaussian_filter(_zero_pad(self.raw, pad), sig, mode="constant", truncate=3.5)
+            else:  # gaussian_filter's two passes, the first on the columns the footprint fills only
+                a = ndimage.correlate1d(_zero_pad(self.raw, (pad[0], 0)), _gauss_weights(sig[0], lw[0]), axis=0,
+                                        mode="constant")
+                self._b = ndimage.correlate1d(_zero_pad(a, (0, pad[1])), _gauss_weights(sig[1], lw[1]), axis=1,
+                                              mode="constant")
             self._off = (self.n - reach).astype(float)
             self._psf = psf_mm
         return self._b, self._off
