@@ -77,14 +77,17 @@ def registration_summary(sop_uid: str, series_uid: str | None, frame: int, resul
     return out
 
 
+_ORDER_TAGS = ["SeriesDate", "SeriesTime", "AcquisitionDateTime", "AcquisitionDate", "AcquisitionTime", "SeriesNumber"]
+
+
 def series_order(path) -> str | None:
     """When a slice's series was acquired, as a sortable key, from its header: Series Date and
     Time (else Acquisition Date Time, else Acquisition Date and Time), then Series Number.
     None when the header says nothing (the arrival order decides then)."""
     import pydicom
 
-    try:
-        ds = pydicom.dcmread(str(path), stop_before_pixels=True, force=True)
+    try:  # those elements only (the whole header took as long as a tenth of the registration)
+        ds = pydicom.dcmread(str(path), stop_before_pixels=True, force=True, specific_tags=_ORDER_TAGS)
     except Exception:  # noqa: BLE001 - unreadable here: the registration says why
         return None
     when = ""
