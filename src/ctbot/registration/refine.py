@@ -50,7 +50,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg.lapack import dposv as _dposv
+from scipy.linalg.lapack import dposv as _dposv, dpotrf as _dpotrf
 
 from ctbot.errors import InputError, RegistrationError
 from ctbot.transforms import invert, skew
@@ -374,6 +374,72 @@ def whitened_terms(r, J, lam, Jlam, inv_sig, lo, hi, sig_lam):
     return cost, H, g, w, Jw, r, lam
 
 
+_NEWTON_NEAR = 1.0  # cost units (chi²): Newton's Hessian once Gauss-Newton predicts less than this decrease
+
+
+def _curvature_map() -> np.ndarray:
+    """The (36, 18) linear map from the sums ``X`` of :func:`_newton_hessian` to the
+    residual-curvature term of the Hessian (row-major 6 × 6)."""
+    L = np.zeros((36, 18))
+    for k in range(18):
+        X = np.zeros(18)
+        X[k] = 1.0
+        X = X.reshape(6, 3)  # rows u_x, u_y, b_z, α_x, α_y, sa; columns against q_x, q_y, 1
+        b = np.array([X[1], -X[0], X[2]])  # (3, 3): Σ b_i (q_x, q_y, 1)
+        S = np.zeros((6, 6))
+        S[:3, 0] = b[:, 1]  # b jᵀ, j = (q_y, -q_x, 0, 0, 0, 1)
+        S[:3, 1] = -b[:, 0]
+        S[:3, 5] = b[:, 2]
+        S += S.T
+        P = np.zeros((3, 3))  # Σ β qᵀ, β = (α_x, α_y, -sa), q = (q_x, q_y, 0)
+        P[:, :2] = np.array([X[3, :2], X[4, :2], -X[5, :2]])
+        S[:3, :3] += 0.5 * (P + P.T) - (P[0, 0] + P[1, 1]) * np.eye(3)
+        L[:, k] = S.ravel()
+    return L
+
+
+_CURVATURE = _curvature_map()
+
+
+def _newton_hessian(H, g, q, ab, alpha, W):
+    """Newton's Hessian of half the cost, ``H + Σ wᵢ ∇²wᵢ``, near the optimum; else ``H``.
+
+    Gauss-Newton (``H = JᵀJ``, whitened) drops the residuals' curvature. An N-wire pose
+    has one nearly flat direction (rotation about the wires traded against translation
+    along them) in which that term is not small next to ``H``: Gauss-Newton then converges
+    only linearly (about half the error per iteration, ~8 iterations, and it may stop on
+    the flat valley's floor short of the optimum). Newton's step converges quadratically.
+    It is taken once Gauss-Newton predicts a decrease below ``_NEWTON_NEAR`` (further
+    away the full Hessian is a worse model) and only where ``H + S`` is positive
+    definite (else ``H``, as before).
+
+    For the crossing ``q = P + λ D`` of the rod ``P + s D`` (slice frame, ``q_z = 0``)
+    under ``x -> Exp(ω) x + v`` and the weights ``α = r / σ²`` (per axis), with
+    ``e = (D_x, D_y, D_z) / D_z`` (``ab`` its first two) and ``β = (α_x, α_y, -α·ab)``,
+    one rod's term is
+
+        (b jᵀ + j bᵀ)  +  [[½ (β qᵀ + q βᵀ) - (β·q) I, 0], [0, 0]],
+
+    ``b = (β × e, 0)``, ``j = ∂q_z/∂ξ = (q_y, -q_x, 0, 0, 0, 1)``: every sum it needs is one
+    product of the rods' (K, 6) rows with ``W = (q_x, q_y, 1)`` (K, 3), mapped by
+    ``_CURVATURE``. ``H`` (6, 6), ``g`` (6,), ``q``, ``ab``, ``alpha`` (K, 2), ``W`` (K, 3).
+    """
+    c_, x_, info = _dposv(H, g, lower=1, overwrite_a=0, overwrite_b=0)
+    if info != 0 or float(g @ x_) > _NEWTON_NEAR:
+        return H
+    M = np.empty((len(q), 6))
+    sa = np.einsum("ij,ij->i", alpha, ab)
+    M[:, 3:5] = alpha
+    M[:, 5] = sa
+    M[:, :2] = alpha + ab * sa[:, None]  # β × e = (u_y, -u_x, ab_y α_x - ab_x α_y)
+    M[:, 2] = ab[:, 1] * alpha[:, 0] - ab[:, 0] * alpha[:, 1]
+    W[:, :2] = q
+    Hn = H + (_CURVATURE @ (M.T @ W).ravel()).reshape(6, 6)
+    if _dpotrf(Hn, lower=1, clean=0, overwrite_a=0)[1] != 0:
+        return H
+    return Hn
+
+
 def _damped_step(H, DH, mu, g):
     """``-(H + mu DH)⁻¹ g``, or None when that matrix is singular.
 
@@ -609,10 +675,12 @@ def refine_pose(
 
     S, Y = design.starts[rods], design.directions[rods]
     inv_sig = 1.0 / sig
+    inv_sig2 = inv_sig * inv_sig
     lo, hi = -margin, L + margin
     isx, isy = inv_sig[:, 0], inv_sig[:, 1]
     Jw = np.zeros((K, 2, 6))  # the whitened Jacobian, filled in place at every evaluation
     Jw[:, 0, 3], Jw[:, 1, 4] = isx, isy
+    Wq = np.ones((K, 3))  # (q_x, q_y, 1) for _newton_hessian
 
     def cost_terms(T):
         # _crossings_and_jacobian and whitened_terms fused (the same numbers), writing the
@@ -639,7 +707,9 @@ def refine_pose(
         r = q - xy
         w = (r * inv_sig).reshape(-1)
         J2 = Jw.reshape(-1, 6).copy()
-        return float(w @ w), J2.T @ J2, J2.T @ w, w, J2, r, lam
+        H = J2.T @ J2
+        g = J2.T @ w
+        return float(w @ w), _newton_hessian(H, g, q, ab, r * inv_sig2, Wq), g, w, J2, r, lam
 
     terms = cost_terms(T)
     if terms is None:
