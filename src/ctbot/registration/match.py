@@ -153,6 +153,44 @@ def segment_distance_bounds(a0, a1, b0, b1) -> tuple[float, float]:
     return min(cands), dmax
 
 
+def _mirror_axis(dirs, starts, ends):
+    """The direction ``u`` most rods of a planar family run along (at least three parallel
+    rods), and the mean of those rods' midpoints along it: ``(u, u0)``, or None.
+
+    Reflecting a pose across a plane perpendicular to ``u`` (and turning the slice over)
+    leaves every crossing of those rods where it was, so one labelling of an N-wire slice
+    can have a second optimum near that mirror image of the first (the other rods, the
+    diagonals, decide between them, sometimes barely): :func:`_other_optima` starts there.
+    """
+    best, count = None, 0
+    for d in dirs:
+        c = int(np.sum(np.abs(dirs @ d) > 1 - 1e-9))
+        if c > count:
+            best, count = d, c
+    if count < 3:
+        return None
+    par = np.abs(dirs @ best) > 1 - 1e-9
+    return best, float(np.mean((starts[par] + ends[par]) @ best) / 2)
+
+
+def _mirror_starts(design, slice_T_fid, xy_spots) -> list:
+    """``fid_T_slice`` starts at the mirror images of a pose (:func:`_mirror_axis`): across
+    the plane perpendicular to ``u`` through the matched crossings' mean along ``u``, and
+    through the parallel rods' middle."""
+    u, u0 = design.mirror
+    F = invert(slice_T_fid)
+    crossings = xy_spots @ F[:3, :2].T + F[:3, 3]  # (K, 3) fid
+    out = []
+    for c in (float(np.mean(crossings @ u)), u0):
+        Mc = np.eye(4)
+        Mc[:3, :3] -= 2 * np.outer(u, u)
+        Mc[:3, 3] = 2 * c * u
+        F2 = Mc @ F
+        F2[:3, 2] *= -1  # the slice turned over: a proper rotation again, the same in-plane points
+        out.append(F2)
+    return out
+
+
 class _FastDesign:
     """The arrays of a Design computed once (Design recomputes them on every access)."""
 
@@ -173,6 +211,7 @@ class _FastDesign:
         self.family_frame = None if self.family_normal is None else normal_frame(self.family_normal)
         P = np.vstack([self.starts, self.ends])
         self.end_points_h = np.column_stack([P, np.ones(len(P))]).T  # (4, 2M), for _pose_distance_mm
+        self.mirror = None if self.family_normal is None else _mirror_axis(self.directions, self.starts, self.ends)
 
     def solve_batch(self, xy, rod_idx):
         """Pose hypotheses for spot tuples xy (K, 4, 2) on rods rod_idx (K, 4):
@@ -482,7 +521,51 @@ def _layer_consistent(design, quad, t, xy, s_spot):
     return t[res <= tol]
 
 
-def _extension_count(comp, quad, t, m):
+def _layer_candidates(design, quad, t, xy, s_spot, others):
+    """(R, T, n) bool: spot s can be the cut of rod ``others[r]`` together with the seed
+    tuple ``t`` of the rods ``quad``, by the layer test of :func:`_layer_consistent` on
+    the five spots (planar-family designs).
+
+    The heights ``h = a x + b y + c`` of the four seed spots are fitted by least squares
+    (residual sum of squares ``RSS₄``); adding a fifth spot at height ``h_j`` raises it
+    to ``RSS₅ = RSS₄ + e² / (1 + ℓ)``, with ``e`` the fit's misprediction there and ``ℓ``
+    the spot's leverage (the recursive least-squares identity). A spot's position noise
+    moves its height by at most its size (|(a, b)| <= 1), so the five spots of the truth
+    have ``RSS₅`` of order σ²; the test is ``RSS₅ <= (4 sqrt(2 Σσ²))²`` over the five, the
+    four-spot test's tolerance. Seeds that barely span a plane (their spread under 10 σ
+    in some direction: the fit, and its first-order noise model, not to be trusted) pass
+    every spot.
+    """
+    h = design.heights
+    x, y = xy[:, 0], xy[:, 1]
+    X, Y = x[t], y[t]  # (T, 4)
+    cx, cy = X.mean(axis=1), Y.mean(axis=1)
+    u, v = X - cx[:, None], Y - cy[:, None]
+    hq = h[list(quad)]
+    suu, suv, svv = (u * u).sum(1), (u * v).sum(1), (v * v).sum(1)
+    s2 = s_spot * s_spot
+    seed_s2 = s2[t].sum(axis=1)  # (T,)
+    # the centred scatter's smaller eigenvalue against the seeds' noise (4 spots: 100 σ² each)
+    lmin = 0.5 * (suu + svv) - np.sqrt(0.25 * (suu - svv) ** 2 + suv * suv)
+    spans = lmin > 100.0 * seed_s2
+    det = np.where(spans, suu * svv - suv * suv, 1.0)
+    i11, i12, i22 = svv / det, -suv / det, suu / det
+    suh, svh = u @ hq, v @ hq
+    a = i11 * suh + i12 * svh
+    b = i12 * suh + i22 * svh
+    c = hq.mean()
+    e4 = hq[None, :] - (a[:, None] * u + b[:, None] * v + c)
+    rss4 = (e4 * e4).sum(axis=1)  # (T,)
+    du = x[None, :] - cx[:, None]  # (T, n)
+    dv = y[None, :] - cy[:, None]
+    pred = a[:, None] * du + b[:, None] * dv + c
+    lev1 = 1.25 + i11[:, None] * du * du + 2 * i12[:, None] * du * dv + i22[:, None] * dv * dv  # 1 + ℓ
+    tol2 = 32.0 * (seed_s2[:, None] + s2[None, :]) - rss4[:, None]  # (T, n)
+    e = h[others][:, None, None] - pred[None]  # (R, T, n)
+    return (e * e <= tol2[None] * lev1[None]) | ~spans[None, :, None]
+
+
+def _extension_count(comp, quad, t, m, layer=None):
     """For each spot tuple of a seed set, an upper bound on how many other rods it can explain.
 
     A hypothesis that explains rods ``quad`` + E puts, on each rod of E, a spot compatible
@@ -492,7 +575,10 @@ def _extension_count(comp, quad, t, m):
     when some of their candidates are compatible: bounded here by 1 + its largest degree.
     In clutter the second bound prunes chance tuples (two rods each with "some"
     compatible spot, but no compatible pair): 18 % of the hypotheses in the clutter
-    benchmark, with the same results.
+    benchmark, with the same results. ``layer = (design, xy, s_spot)`` for planar-family
+    designs: a candidate must also pass the layer test with the four seed spots
+    (:func:`_layer_candidates`), a far stronger bound there (the pairwise distance bounds
+    of long parallel wires are loose).
     """
     others = np.array([r for r in range(m) if r not in quad], int)
     R = len(others)
@@ -501,6 +587,8 @@ def _extension_count(comp, quad, t, m):
     cand = comp[quad[0], others][:, t[:, 0]]  # (R, T, n): spots compatible with all the seed spots
     for j in range(1, len(quad)):
         cand = cand & comp[quad[j], others][:, t[:, j]]
+    if layer is not None and layer[0].family_normal is not None:
+        cand &= _layer_candidates(layer[0], quad, t, layer[1], layer[2], others)
     has = cand.any(axis=2)  # (R, T)
     ext = has.sum(axis=0)
     if R < 2 or not np.any(ext >= 2):
@@ -665,6 +753,9 @@ def _other_optima(design, xy, sig, hyps_in) -> list:
             starts.append(solve_nwire(design.design, xy, hyp.assign))
         except (DegenerateError, InputError):
             pass
+        if getattr(design, "mirror", None) is not None:  # each optimum's mirror images
+            for h in known:
+                starts += _mirror_starts(design, h.slice_T_fid, xy[spots])
         mine, tried = [], [h.slice_T_fid for h in known]
         for F in starts:
             S0 = invert(F)
@@ -828,10 +919,14 @@ def match_spots(
             raise _Budget()
         return hit
 
+    layer = (design, xy, s_spot) if design.family_normal is not None else None
+    # planar families: the layer test makes the bound worth computing for every rod 4-set
+    ext_min = 0 if layer is not None else _EXT_MIN_TUPLES
+
     def extension_of(q):
         hit = enumerated[q]
         if hit[2] is None:
-            hit[2] = _extension_count(comp, q, hit[1], m)
+            hit[2] = _extension_count(comp, q, hit[1], m, layer)
         return hit[2]
     try:
         for k in range(min(m, n), min_rods - 1, -1):  # no assignment explains more rods than there are spots
@@ -857,7 +952,7 @@ def match_spots(
                 if hi <= lo:
                     continue
                 t = tup[q] if q in tup else tuples_of(q)[1]
-                if len(t) > _EXT_MIN_TUPLES:  # (few tuples: cheaper to solve them than to bound them)
+                if len(t) > ext_min:  # (few tuples: cheaper to solve them than to bound them)
                     ext = extension_of(q)
                     t = t[(ext >= lo) & (ext < hi)]
                 done[q] = lo
