@@ -270,3 +270,50 @@ def test_matching_the_fcal_frame_is_fast_enough_to_be_per_frame(frames):
     for f in frames[:30]:
         m = match_spots(FCAL, f["rc"][:, ::-1] * sp, f["sigma_px"] * sp)
         assert m.best is not None and m.n_hypotheses < 20_000 and not m.incomplete
+
+
+def _search_inputs(f):
+    """The matcher's inputs for a benchmark frame: spots (mm), per-spot tolerances, pair tables."""
+    sp = np.array([bench_nwire.SPACING[1], bench_nwire.SPACING[0]])
+    xy, sig = f["rc"][:, ::-1] * sp, f["sigma_px"] * sp
+    tab = match_mod.design_tables(FCAL)
+    s_spot = np.sqrt(sig**2 + 0.03**2).max(axis=1)
+    D = np.linalg.norm(xy[:, None] - xy[None], axis=2)
+    np.fill_diagonal(D, np.nan)
+    tau = 4 * np.sqrt(s_spot[:, None] ** 2 + s_spot[None, :] ** 2)
+    with np.errstate(invalid="ignore"):
+        comp = (D >= tab.dmin[:, :, None, None] - tau) & (D <= tab.dmax[:, :, None, None] + tau)
+    return xy, s_spot, tab, comp
+
+
+def test_the_layer_test_keeps_every_true_wire_and_the_batched_enumeration_is_the_same(frames):
+    """The extension bound's five-spot layer test is a necessary condition: for every 4-subset
+    of a frame's true wires, every other visible wire keeps its own spot as a candidate. And
+    the rod 4-sets enumerated together give the tuples, in the same order, and the bounds that
+    one 4-set at a time gives."""
+    fd = match_mod.design_tables(FCAL).fast
+    pruned = 0
+    for f in frames[:60]:
+        xy, s_spot, tab, comp = _search_inputs(f)
+        lab = f["labels"]
+        spot_of = {int(r): k for k, r in enumerate(lab) if r >= 0}
+        for q in itertools.combinations(sorted(spot_of), 4):
+            t = np.array([[spot_of[r] for r in q]])
+            others = [r for r in range(9) if r not in q]
+            ok = match_mod._layer_candidates(fd.heights[list(q)][None], fd.heights[others][None], t, xy,
+                                             s_spot)[0]
+            for i, r in enumerate(others):
+                if r in spot_of:
+                    assert ok[i, spot_of[r]], (q, r)
+        quads = match_mod._cover(tab, 9, 7)
+        together = match_mod._enumerate_planar(fd, comp, quads, xy, s_spot, 9)
+        for q in quads:
+            raw = match_mod._quads_for(comp, q)
+            t = match_mod._layer_consistent(fd, q, raw, xy, s_spot)
+            ext_alone = match_mod._extension_count(comp, q, t, 9, (fd, xy, s_spot))
+            ext_pairwise = match_mod._extension_count(comp, q, t, 9)
+            assert together[q][0] == len(raw)
+            assert np.array_equal(together[q][1], t) and np.array_equal(together[q][2], ext_alone)
+            assert (ext_alone <= ext_pairwise).all()
+            pruned += int((ext_alone < ext_pairwise).sum())
+    assert pruned > 0  # and it is stronger than the pairwise distance bounds

@@ -502,7 +502,13 @@ def _layer_consistent(design, quad, t, xy, s_spot):
     """
     if design.family_normal is None or len(t) == 0:
         return t
-    h0, h1, h2, h3 = design.heights[list(quad)]
+    return t[_layer_ok(design.heights[list(quad)], t, xy, s_spot)]
+
+
+def _layer_ok(hq, t, xy, s_spot):
+    """:func:`_layer_consistent`'s test of the tuples ``t`` (T, 4) with rod heights ``hq``
+    ((4,) or per tuple (T, 4)): a bool per tuple."""
+    h0, h1, h2, h3 = (hq[..., j] for j in range(4))
     x, y = xy[:, 0], xy[:, 1]
     x0, y0 = x[t[:, 0]], y[t[:, 0]]
     dx1, dy1 = x[t[:, 1]] - x0, y[t[:, 1]] - y0
@@ -518,13 +524,13 @@ def _layer_consistent(design, quad, t, xy, s_spot):
         np.sqrt(w0 * w0 + w1 * w1 + w2 * w2 + w3 * w3), 1e-300)
     s2 = s_spot * s_spot
     tol = 4.0 * np.sqrt(2.0 * (s2[t[:, 0]] + s2[t[:, 1]] + s2[t[:, 2]] + s2[t[:, 3]]))
-    return t[res <= tol]
+    return res <= tol
 
 
-def _layer_candidates(design, quad, t, xy, s_spot, others):
-    """(R, T, n) bool: spot s can be the cut of rod ``others[r]`` together with the seed
-    tuple ``t`` of the rods ``quad``, by the layer test of :func:`_layer_consistent` on
-    the five spots (planar-family designs).
+def _layer_candidates(hq, ho, t, xy, s_spot):
+    """(T, R, n) bool: spot s can be the cut of the R other rods (heights ``ho``, (T, R))
+    together with the seed tuple ``t`` (T, 4; seed rods' heights ``hq``, (T, 4)), by the
+    layer test of :func:`_layer_consistent` on the five spots (planar-family designs).
 
     The heights ``h = a x + b y + c`` of the four seed spots are fitted by least squares
     (residual sum of squares ``RSS₄``); adding a fifth spot at height ``h_j`` raises it
@@ -536,12 +542,10 @@ def _layer_candidates(design, quad, t, xy, s_spot, others):
     in some direction: the fit, and its first-order noise model, not to be trusted) pass
     every spot.
     """
-    h = design.heights
     x, y = xy[:, 0], xy[:, 1]
     X, Y = x[t], y[t]  # (T, 4)
     cx, cy = X.mean(axis=1), Y.mean(axis=1)
     u, v = X - cx[:, None], Y - cy[:, None]
-    hq = h[list(quad)]
     suu, suv, svv = (u * u).sum(1), (u * v).sum(1), (v * v).sum(1)
     s2 = s_spot * s_spot
     seed_s2 = s2[t].sum(axis=1)  # (T,)
@@ -550,19 +554,19 @@ def _layer_candidates(design, quad, t, xy, s_spot, others):
     spans = lmin > 100.0 * seed_s2
     det = np.where(spans, suu * svv - suv * suv, 1.0)
     i11, i12, i22 = svv / det, -suv / det, suu / det
-    suh, svh = u @ hq, v @ hq
+    suh, svh = (u * hq).sum(1), (v * hq).sum(1)
     a = i11 * suh + i12 * svh
     b = i12 * suh + i22 * svh
-    c = hq.mean()
-    e4 = hq[None, :] - (a[:, None] * u + b[:, None] * v + c)
+    c = hq.mean(axis=1)
+    e4 = hq - (a[:, None] * u + b[:, None] * v + c[:, None])
     rss4 = (e4 * e4).sum(axis=1)  # (T,)
     du = x[None, :] - cx[:, None]  # (T, n)
     dv = y[None, :] - cy[:, None]
-    pred = a[:, None] * du + b[:, None] * dv + c
+    pred = a[:, None] * du + b[:, None] * dv + c[:, None]
     lev1 = 1.25 + i11[:, None] * du * du + 2 * i12[:, None] * du * dv + i22[:, None] * dv * dv  # 1 + ℓ
     tol2 = 32.0 * (seed_s2[:, None] + s2[None, :]) - rss4[:, None]  # (T, n)
-    e = h[others][:, None, None] - pred[None]  # (R, T, n)
-    return (e * e <= tol2[None] * lev1[None]) | ~spans[None, :, None]
+    e = ho[:, :, None] - pred[:, None, :]  # (T, R, n)
+    return (e * e <= (tol2 * lev1)[:, None, :]) | ~spans[:, None, None]
 
 
 def _extension_count(comp, quad, t, m, layer=None):
@@ -588,7 +592,9 @@ def _extension_count(comp, quad, t, m, layer=None):
     for j in range(1, len(quad)):
         cand = cand & comp[quad[j], others][:, t[:, j]]
     if layer is not None and layer[0].family_normal is not None:
-        cand &= _layer_candidates(layer[0], quad, t, layer[1], layer[2], others)
+        h = layer[0].heights
+        cand &= _layer_candidates(np.broadcast_to(h[list(quad)], (len(t), len(quad))),
+                                  np.broadcast_to(h[others], (len(t), R)), t, layer[1], layer[2]).transpose(1, 0, 2)
     has = cand.any(axis=2)  # (R, T)
     ext = has.sum(axis=0)
     if R < 2 or not np.any(ext >= 2):
@@ -608,6 +614,67 @@ def _extension_count(comp, quad, t, m, layer=None):
         degree[x + 1:] += linked.T
     clique = 1 + np.max(np.where(has, degree, -1), axis=0)
     return np.minimum(ext, np.maximum(clique, 0))
+
+
+_BATCH_MAX_SPOTS = 14  # planar families with at most this many spots: rod 4-sets enumerated together
+
+
+def _enumerate_planar(design, comp, quads, xy, s_spot, m) -> dict:
+    """:func:`_quads_for`, :func:`_layer_consistent` and :func:`_extension_count` (with the
+    layer test) for several rod 4-sets of a planar-family design at once: ``{quad: [raw tuple
+    count, layer-consistent tuples, extension bound]}``, the same tuples in the same order and
+    the same bounds as one 4-set at a time, in a few calls instead of four per 4-set (each
+    costs a fixed ~0.1 ms of numpy calls; a 7-wire frame has eleven 4-sets). For few spots
+    only (``_BATCH_MAX_SPOTS``: at most n⁴ tuples per 4-set are joined at once, so the
+    budget is checked afterwards, as :func:`match_spots` checks a cached count)."""
+    Q = np.array(quads, int)  # (G, 4)
+    g, a, b = np.nonzero(comp[Q[:, 0], Q[:, 1]])  # row-major: 4-set, then its first two spots
+    cols = [a, b]
+    for depth in (2, 3):
+        M = comp[Q[g, 0], Q[g, depth], cols[0]]
+        for j in range(1, depth):
+            M = M & comp[Q[g, j], Q[g, depth], cols[j]]
+        row, new = np.nonzero(M)
+        g = g[row]
+        cols = [c[row] for c in cols] + [new]
+    t = np.stack(cols, axis=1) if len(g) else np.zeros((0, 4), int)
+    raw = np.bincount(g, minlength=len(Q))
+    h = design.heights
+    keep = _layer_ok(h[Q[g]], t, xy, s_spot)
+    t, g = t[keep], g[keep]
+    others = np.array([[r for r in range(m) if r not in q] for q in quads], int)  # (G, R)
+    R = others.shape[1]
+    ext = np.zeros(len(t), int)
+    if R and len(t):
+        O = others[g]  # (T, R)
+        cand = comp[Q[g, 0][:, None], O, t[:, 0][:, None]]  # (T, R, n)
+        for j in range(1, 4):
+            cand = cand & comp[Q[g, j][:, None], O, t[:, j][:, None]]
+        cand &= _layer_candidates(h[Q[g]], h[O], t, xy, s_spot)
+        has = cand.any(axis=2)  # (T, R)
+        ext = has.sum(axis=1)
+        big = np.flatnonzero(ext >= 2)  # the clique bound cannot lower an extension of 0 or 1
+        if R >= 2 and len(big):
+            # the clique bound of _extension_count: rods r1 != r2 linked when some candidate of
+            # r1 and some of r2 are compatible (counts of 0/1 products: exact in float32)
+            Cb, Ob, hb = cand[big].astype(np.float32), O[big], has[big]
+            degree = np.zeros((len(big), R), int)
+            for x in range(R - 1):
+                for y in range(x + 1, R):
+                    both = np.flatnonzero(hb[:, x] & hb[:, y])
+                    if not len(both):
+                        continue
+                    G = comp[Ob[both, x][:, None], Ob[both, y][:, None], np.arange(comp.shape[-1])[None, :]]  # (B, n, n)
+                    linked = np.einsum("ts,tsu,tu->t", Cb[both, x], G.astype(np.float32), Cb[both, y]) > 0
+                    degree[both, x] += linked
+                    degree[both, y] += linked
+            clique = 1 + np.max(np.where(hb, degree, -1), axis=1)
+            ext[big] = np.minimum(ext[big], np.maximum(clique, 0))
+    out = {}
+    for i, q in enumerate(quads):
+        sel = g == i
+        out[q] = [int(raw[i]), t[sel], ext[sel]]
+    return out
 
 
 def _assign_nearest(pred_xy, pred_ok, xy, tol):
@@ -768,6 +835,7 @@ def _other_optima(design, xy, sig, hyps_in) -> list:
                 continue
             if not ref.extents_ok:
                 continue
+            tried.append(ref.slice_T_fid)  # its basin is known now: a later start within it is skipped
             if all(_pose_distance_mm(design, ref.slice_T_fid, x.slice_T_fid) >= 1.0 for x in known + mine):
                 mine.append(Hypothesis(hyp.assign.copy(), ref))
         out += mine
@@ -928,6 +996,12 @@ def match_spots(
         if hit[2] is None:
             hit[2] = _extension_count(comp, q, hit[1], m, layer)
         return hit[2]
+    batched = layer is not None and n <= _BATCH_MAX_SPOTS and ns == 4
+
+    def prefetch(qs):  # the stage's new rod 4-sets enumerated together (planar families, few spots)
+        new = [q for q in dict.fromkeys(qs) if q not in enumerated]
+        if batched and len(new) > 1:
+            enumerated.update(_enumerate_planar(design, comp, new, xy, s_spot, m))
     try:
         for k in range(min(m, n), min_rods - 1, -1):  # no assignment explains more rods than there are spots
             out.stages.append(k)
@@ -938,6 +1012,7 @@ def match_spots(
                 # any one good 4-set will do when all rods must be explained: with many spots, the
                 # one with the fewest tuples
                 cands = [q for _, q in tab.quads[: (8 if n > 12 else 1)]]
+                prefetch(cands)
                 for q in cands:
                     try:
                         tup[q] = tuples_of(q)[1]
@@ -946,6 +1021,8 @@ def match_spots(
                 if not tup:
                     raise _Budget()
                 quads = [min(tup, key=lambda q: len(tup[q]))]
+            else:
+                prefetch([q for q in quads if done.get(q, np.inf) > lo])
             batch, rods_of, group = [], [], []  # the stage's tuples, solved together (one call per chunk)
             for q in quads:
                 hi = done.get(q, np.inf)
