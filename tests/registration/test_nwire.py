@@ -317,3 +317,61 @@ def test_the_layer_test_keeps_every_true_wire_and_the_batched_enumeration_is_the
             assert (ext_alone <= ext_pairwise).all()
             pruned += int((ext_alone < ext_pairwise).sum())
     assert pruned > 0  # and it is stronger than the pairwise distance bounds
+
+
+def test_the_refinement_reaches_the_optimum_along_the_flat_direction(frames):
+    """An N-wire pose has one nearly flat direction (rotation about the wires against translation
+    along them). Gauss-Newton crawls along it (linearly) and its convergence test can stop it
+    millimetres short, which made one optimum look like two. With Newton's Hessian near the
+    optimum, starts 3 sigma out along that direction, either side, end at the same pose."""
+    from ctbot.registration.refine import refine_pose, se3_exp_update
+
+    fd = match_mod.design_tables(FCAL).fast
+    sp = np.array([bench_nwire.SPACING[1], bench_nwire.SPACING[0]])
+    worst, n = 0.0, 0
+    for f in frames[:40]:
+        lab = f["labels"]
+        keep = lab >= 0
+        xy, sig = (f["rc"][:, ::-1] * sp)[keep], (f["sigma_px"] * sp)[keep]
+        rods = lab[keep]
+        opt = refine_pose(fd, xy, sig, rods, invert(f["fid_T_slice"]))
+        w, V = np.linalg.eigh(opt.cov)
+        for sign in (1.0, -1.0):
+            start = se3_exp_update(opt.slice_T_fid, sign * 3 * np.sqrt(w[-1]) * V[:, -1])
+            r = refine_pose(fd, xy, sig, rods, start)
+            assert r.converged
+            worst = max(worst, match_mod._pose_distance_mm(fd, r.slice_T_fid, opt.slice_T_fid))
+            n += 1
+    assert worst < 0.05, worst
+
+
+def test_the_mirror_tie_is_searched_for_not_left_to_chance(frames, monkeypatch):
+    """Reflecting a pose across a plane perpendicular to the parallel wires (the slice turned
+    over) leaves their six crossings where they were; only the three diagonals tell the two
+    apart, sometimes within the ambiguity margin. _other_optima starts from each optimum's
+    mirror image, so that tie is found whether or not a chance spot tuple happened to start
+    there. Without those starts a frame of this set comes out ``ok`` on the wrong one of the
+    two poses: off by more than its own 99 % bound."""
+    def run(idx):
+        return {i: register_spots(frames[i]["rc"], bench_nwire.SPACING, FCAL, sigma_px=frames[i]["sigma_px"],
+                                  gate=bench_nwire.US_GATE, check_unseen=False) for i in idx}
+
+    fd = match_mod.design_tables(FCAL).fast
+    T = invert(frames[0]["fid_T_slice"])
+    xy = match_mod.predict_spots(fd, T)[0]
+    for F in match_mod._mirror_starts(fd, T, xy):
+        moved = np.abs(match_mod.predict_spots(fd, invert(F))[0] - xy).max(axis=1)
+        par = np.abs(fd.directions[:, 1]) == 1.0
+        assert moved[par].max() < 1e-9 and moved[~par].min() > 0.01  # the parallel wires' crossings stay
+    with_mirror = run(range(len(frames)))
+    monkeypatch.setattr(match_mod, "_mirror_starts", lambda *a, **k: [])
+    without = run(range(len(frames)))
+    changed = [i for i in with_mirror if with_mirror[i].status != without[i].status]
+    assert changed
+    pts = bench_nwire._targets(FCAL)
+    ph = np.column_stack([pts, np.ones(len(pts))])
+    for i in changed:
+        assert with_mirror[i].status == "ambiguous" and without[i].status == "ok"
+        err = np.linalg.norm((invert(without[i].fid_T_slice) @ ph.T - invert(frames[i]["fid_T_slice"]) @ ph.T)[:3],
+                             axis=0).max()
+        assert err > without[i].predicted_tre99_mm  # the guess was the wrong pose
