@@ -31,7 +31,8 @@ Computer*, 1990, cut at depth 4 and finished by prediction):
    crossing lies on the rod; repeat until the assignment is stable.
 5. **Which rod 4-sets.** Any assignment with ``k`` rods explained contains a
    4-subset of its rods, and for the tuple of that subset each of its other ``k − 4``
-   rods has a spot compatible (pairwise bounds) with all four: tuples that cannot
+   rods has a spot compatible (pairwise bounds) with all four — and, for planar families,
+   consistent with their layer plane (:func:`_layer_candidates`) — : tuples that cannot
    extend to ``k`` rods are skipped at level ``k`` (and tried at lower levels). If the best refined hypothesis explains ``k_best`` rods, a
    rival explaining ``≥ k_best`` must contain one of a *covering family* of 4-sets
    for ``k_best``-subsets of the rods. The search starts with the cover for
@@ -39,8 +40,9 @@ Computer*, 1990, cut at depth 4 and finished by prediction):
    cover for ``k = m−1, m−2, …`` only while ``k_best < k``. One labelling may have
    several optima (N-wire slices near symmetric heights): starts more than 3 mm apart
    are refined separately, and for planar families the labellings that could win or tie
-   are also refined from their all-spot linear solution and the N-wire ratio method's
-   pose (:func:`_other_optima`), so a tie is seen. At the end every
+   are also refined from their all-spot linear solution, the N-wire ratio method's
+   pose and each optimum's mirror image across the plane perpendicular to the parallel
+   wires (:func:`_other_optima`, :func:`_mirror_axis`), so a tie is seen. At the end every
    assignment that could beat or tie the winner has been hypothesised: the answer is
    the best over all of them, which is the guarantee RANSAC does not give. Rod
    4-sets that are degenerate by design (three coplanar rods, parallel pairs in
@@ -794,7 +796,10 @@ def _other_optima(design, xy, sig, hyps_in) -> list:
     starts each; each is refined with the labelling fixed — and so is the pose of the
     N-wire ratio method (:func:`~ctbot.registration.nwire.solve_nwire`) where the design
     has N patterns — and every optimum distinct from its hypothesis (over 1 mm apart) is
-    returned, so that the caller ranks them and reports a tie as ambiguous. Other
+    returned, so that the caller ranks them and reports a tie as ambiguous. Where three or
+    more wires are parallel, each known optimum's mirror images (:func:`_mirror_starts`) are
+    starts too: the N-wire tie lies there (in 2000 benchmark frames, 35 ties that no chance
+    spot tuple had started in, 8 of them ``ok`` outside their 99 % bound before). Other
     designs: none.
     """
     if design.family_normal is None or not hyps_in:

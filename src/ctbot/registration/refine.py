@@ -1,4 +1,4 @@
-"""The statistically best pose: Gauss-Newton/LM over SE(3), covariance, TRE, CRB.
+"""The statistically best pose: Gauss-Newton/LM over SE(3) (Newton near the optimum), covariance, TRE, CRB.
 
 Model. The pose is ``slice_T_fid = (R, t)``. Rod *i* (start ``s_i``, unit
 direction ``y_i``, length ``L_i``; ``fid`` frame) maps to the slice frame as
@@ -593,6 +593,10 @@ def refine_pose(
     scale_cov_by_residual: bool = True,
 ) -> Refinement:
     """Levenberg-Marquardt refinement of ``slice_T_fid`` on matched spots.
+
+    Near the optimum the model Hessian is Newton's (:func:`_newton_hessian`: Gauss-Newton
+    alone converges only linearly along an N-wire pose's flat direction); the covariance is
+    always the Gauss-Newton ``(JᵀJ)⁻¹`` at the optimum.
 
     Parameters
     ----------
