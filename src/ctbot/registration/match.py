@@ -798,9 +798,9 @@ def _other_optima(design, xy, sig, hyps_in) -> list:
     has N patterns — and every optimum distinct from its hypothesis (over 1 mm apart) is
     returned, so that the caller ranks them and reports a tie as ambiguous. Where three or
     more wires are parallel, each known optimum's mirror images (:func:`_mirror_starts`) are
-    starts too: the N-wire tie lies there (in 2000 benchmark frames, 35 ties that no chance
-    spot tuple had started in, 8 of them ``ok`` outside their 99 % bound before). Other
-    designs: none.
+    starts too: the N-wire tie lies there (``benchmarks/bench_nwire.py``, 2000 frames: 35 ties
+    that no chance spot tuple had started in; 22 of those frames came out ``ok`` before, 7
+    of them outside their own 99 % bound). Other designs: none.
     """
     if design.family_normal is None or not hyps_in:
         return []
