@@ -659,7 +659,11 @@ def refine_pose(
         raise InputError("`rods` must be distinct: one spot per rod")
     if rods.min() < 0 or rods.max() >= len(design.rods):
         raise InputError(f"`rods` must index the design's {len(design.rods)} rods, got {rods.tolist()}")
-    sig = np.broadcast_to(np.asarray(sigma_xy, float).reshape(-1, 1) if np.ndim(sigma_xy) == 1 else np.asarray(sigma_xy, float), (K, 2)).astype(float)
+    if isinstance(sigma_xy, np.ndarray) and sigma_xy.shape == (K, 2) and sigma_xy.dtype == np.float64:
+        sig = sigma_xy  # (the matcher's case: read only here, no copy needed)
+    else:
+        sig = np.broadcast_to(np.asarray(sigma_xy, float).reshape(-1, 1) if np.ndim(sigma_xy) == 1
+                              else np.asarray(sigma_xy, float), (K, 2)).astype(float)
     if not np.isfinite(xy).all() or not np.isfinite(sig).all() or (sig <= 0).any():
         raise InputError("`xy_obs` must be finite and `sigma_xy` finite and positive")
     T = np.asarray(slice_T_fid0, float).copy()
@@ -668,14 +672,14 @@ def refine_pose(
     # Work in the slice frame shifted to the spots' centroid (still z = 0): rotations then
     # turn about the fiducial, not about pixel (0, 0) 100-200 mm away, which decouples
     # rotation from translation (a well-conditioned problem and a meaningful damping).
-    c2 = xy.mean(axis=0)
+    c2 = xy.sum(axis=0) / K  # (np.mean's own arithmetic)
     shift = np.eye(4)
     shift[:2, 3] = c2
     xy = xy - c2
     T[:2, 3] -= c2
     L = design.lengths[rods]
     margin = design.diameters[rods] / 2 if extent_margin_mm is None else np.full(K, float(extent_margin_mm))
-    sig_lam = float(np.min(sig)) / 100  # stiffness of the extent penalty (hinge, 100x the spot weight)
+    sig_lam = float(sig.min()) / 100  # stiffness of the extent penalty (hinge, 100x the spot weight)
 
     S, Y = design.starts[rods], design.directions[rods]
     inv_sig = 1.0 / sig
