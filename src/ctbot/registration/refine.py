@@ -54,6 +54,7 @@ from scipy.linalg.lapack import dposv as _dposv, dpotrf as _dpotrf
 
 from ctbot.errors import InputError, RegistrationError
 from ctbot.transforms import invert, skew
+from ctbot.registration.linear import family_normal
 
 __all__ = [
     "predict_spots",
@@ -594,9 +595,10 @@ def refine_pose(
 ) -> Refinement:
     """Levenberg-Marquardt refinement of ``slice_T_fid`` on matched spots.
 
-    Near the optimum the model Hessian is Newton's (:func:`_newton_hessian`: Gauss-Newton
-    alone converges only linearly along an N-wire pose's flat direction); the covariance is
-    always the Gauss-Newton ``(JᵀJ)⁻¹`` at the optimum.
+    For designs whose rods are all perpendicular to one direction (N-wire layers) the model
+    Hessian near the optimum is Newton's (:func:`_newton_hessian`: Gauss-Newton alone
+    converges only linearly along such a pose's flat direction); the covariance is always
+    the Gauss-Newton ``(JᵀJ)⁻¹`` at the optimum.
 
     Parameters
     ----------
@@ -689,6 +691,11 @@ def refine_pose(
     Jw = np.zeros((K, 2, 6))  # the whitened Jacobian, filled in place at every evaluation
     Jw[:, 0, 3], Jw[:, 1, 4] = isx, isy
     Wq = np.ones((K, 3))  # (q_x, q_y, 1) for _newton_hessian
+    # Newton's step only where Gauss-Newton needs it: rods all perpendicular to one direction
+    # (N-wire layers) leave a pose one nearly flat direction; elsewhere (the CT cubes, the
+    # Z-frame) Gauss-Newton converges in ~4 iterations and the extra terms would only cost
+    fam = getattr(design, "family_normal", False)
+    newton = (fam is not None) if fam is not False else family_normal(design.directions) is not None
 
     def cost_terms(T):
         # _crossings_and_jacobian and whitened_terms fused (the same numbers), writing the
@@ -717,7 +724,9 @@ def refine_pose(
         J2 = Jw.reshape(-1, 6).copy()
         H = J2.T @ J2
         g = J2.T @ w
-        return float(w @ w), _newton_hessian(H, g, q, ab, r * inv_sig2, Wq), g, w, J2, r, lam
+        if newton:
+            H = _newton_hessian(H, g, q, ab, r * inv_sig2, Wq)
+        return float(w @ w), H, g, w, J2, r, lam
 
     terms = cost_terms(T)
     if terms is None:
