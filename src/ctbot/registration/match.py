@@ -31,7 +31,8 @@ Computer*, 1990, cut at depth 4 and finished by prediction):
    crossing lies on the rod; repeat until the assignment is stable.
 5. **Which rod 4-sets.** Any assignment with ``k`` rods explained contains a
    4-subset of its rods, and for the tuple of that subset each of its other ``k − 4``
-   rods has a spot compatible (pairwise bounds) with all four: tuples that cannot
+   rods has a spot compatible (pairwise bounds) with all four — and, for planar families,
+   consistent with their layer plane (:func:`_layer_candidates`) — : tuples that cannot
    extend to ``k`` rods are skipped at level ``k`` (and tried at lower levels). If the best refined hypothesis explains ``k_best`` rods, a
    rival explaining ``≥ k_best`` must contain one of a *covering family* of 4-sets
    for ``k_best``-subsets of the rods. The search starts with the cover for
@@ -39,8 +40,9 @@ Computer*, 1990, cut at depth 4 and finished by prediction):
    cover for ``k = m−1, m−2, …`` only while ``k_best < k``. One labelling may have
    several optima (N-wire slices near symmetric heights): starts more than 3 mm apart
    are refined separately, and for planar families the labellings that could win or tie
-   are also refined from their all-spot linear solution and the N-wire ratio method's
-   pose (:func:`_other_optima`), so a tie is seen. At the end every
+   are also refined from their all-spot linear solution, the N-wire ratio method's
+   pose and each optimum's mirror image across the plane perpendicular to the parallel
+   wires (:func:`_other_optima`, :func:`_mirror_axis`), so a tie is seen. At the end every
    assignment that could beat or tie the winner has been hypothesised: the answer is
    the best over all of them, which is the guarantee RANSAC does not give. Rod
    4-sets that are degenerate by design (three coplanar rods, parallel pairs in
@@ -153,6 +155,44 @@ def segment_distance_bounds(a0, a1, b0, b1) -> tuple[float, float]:
     return min(cands), dmax
 
 
+def _mirror_axis(dirs, starts, ends):
+    """The direction ``u`` most rods of a planar family run along (at least three parallel
+    rods), and the mean of those rods' midpoints along it: ``(u, u0)``, or None.
+
+    Reflecting a pose across a plane perpendicular to ``u`` (and turning the slice over)
+    leaves every crossing of those rods where it was, so one labelling of an N-wire slice
+    can have a second optimum near that mirror image of the first (the other rods, the
+    diagonals, decide between them, sometimes barely): :func:`_other_optima` starts there.
+    """
+    best, count = None, 0
+    for d in dirs:
+        c = int(np.sum(np.abs(dirs @ d) > 1 - 1e-9))
+        if c > count:
+            best, count = d, c
+    if count < 3:
+        return None
+    par = np.abs(dirs @ best) > 1 - 1e-9
+    return best, float(np.mean((starts[par] + ends[par]) @ best) / 2)
+
+
+def _mirror_starts(design, slice_T_fid, xy_spots) -> list:
+    """``fid_T_slice`` starts at the mirror images of a pose (:func:`_mirror_axis`): across
+    the plane perpendicular to ``u`` through the matched crossings' mean along ``u``, and
+    through the parallel rods' middle."""
+    u, u0 = design.mirror
+    F = invert(slice_T_fid)
+    crossings = xy_spots @ F[:3, :2].T + F[:3, 3]  # (K, 3) fid
+    out = []
+    for c in (float(np.mean(crossings @ u)), u0):
+        Mc = np.eye(4)
+        Mc[:3, :3] -= 2 * np.outer(u, u)
+        Mc[:3, 3] = 2 * c * u
+        F2 = Mc @ F
+        F2[:3, 2] *= -1  # the slice turned over: a proper rotation again, the same in-plane points
+        out.append(F2)
+    return out
+
+
 class _FastDesign:
     """The arrays of a Design computed once (Design recomputes them on every access)."""
 
@@ -173,6 +213,7 @@ class _FastDesign:
         self.family_frame = None if self.family_normal is None else normal_frame(self.family_normal)
         P = np.vstack([self.starts, self.ends])
         self.end_points_h = np.column_stack([P, np.ones(len(P))]).T  # (4, 2M), for _pose_distance_mm
+        self.mirror = None if self.family_normal is None else _mirror_axis(self.directions, self.starts, self.ends)
 
     def solve_batch(self, xy, rod_idx):
         """Pose hypotheses for spot tuples xy (K, 4, 2) on rods rod_idx (K, 4):
@@ -463,7 +504,13 @@ def _layer_consistent(design, quad, t, xy, s_spot):
     """
     if design.family_normal is None or len(t) == 0:
         return t
-    h0, h1, h2, h3 = design.heights[list(quad)]
+    return t[_layer_ok(design.heights[list(quad)], t, xy, s_spot)]
+
+
+def _layer_ok(hq, t, xy, s_spot):
+    """:func:`_layer_consistent`'s test of the tuples ``t`` (T, 4) with rod heights ``hq``
+    ((4,) or per tuple (T, 4)): a bool per tuple."""
+    h0, h1, h2, h3 = (hq[..., j] for j in range(4))
     x, y = xy[:, 0], xy[:, 1]
     x0, y0 = x[t[:, 0]], y[t[:, 0]]
     dx1, dy1 = x[t[:, 1]] - x0, y[t[:, 1]] - y0
@@ -479,10 +526,52 @@ def _layer_consistent(design, quad, t, xy, s_spot):
         np.sqrt(w0 * w0 + w1 * w1 + w2 * w2 + w3 * w3), 1e-300)
     s2 = s_spot * s_spot
     tol = 4.0 * np.sqrt(2.0 * (s2[t[:, 0]] + s2[t[:, 1]] + s2[t[:, 2]] + s2[t[:, 3]]))
-    return t[res <= tol]
+    return res <= tol
 
 
-def _extension_count(comp, quad, t, m):
+def _layer_candidates(hq, ho, t, xy, s_spot):
+    """(T, R, n) bool: spot s can be the cut of the R other rods (heights ``ho``, (T, R))
+    together with the seed tuple ``t`` (T, 4; seed rods' heights ``hq``, (T, 4)), by the
+    layer test of :func:`_layer_consistent` on the five spots (planar-family designs).
+
+    The heights ``h = a x + b y + c`` of the four seed spots are fitted by least squares
+    (residual sum of squares ``RSS₄``); adding a fifth spot at height ``h_j`` raises it
+    to ``RSS₅ = RSS₄ + e² / (1 + ℓ)``, with ``e`` the fit's misprediction there and ``ℓ``
+    the spot's leverage (the recursive least-squares identity). A spot's position noise
+    moves its height by at most its size (|(a, b)| <= 1), so the five spots of the truth
+    have ``RSS₅`` of order σ²; the test is ``RSS₅ <= (4 sqrt(2 Σσ²))²`` over the five, the
+    four-spot test's tolerance. Seeds that barely span a plane (their spread under 10 σ
+    in some direction: the fit, and its first-order noise model, not to be trusted) pass
+    every spot.
+    """
+    x, y = xy[:, 0], xy[:, 1]
+    X, Y = x[t], y[t]  # (T, 4)
+    cx, cy = X.mean(axis=1), Y.mean(axis=1)
+    u, v = X - cx[:, None], Y - cy[:, None]
+    suu, suv, svv = (u * u).sum(1), (u * v).sum(1), (v * v).sum(1)
+    s2 = s_spot * s_spot
+    seed_s2 = s2[t].sum(axis=1)  # (T,)
+    # the centred scatter's smaller eigenvalue against the seeds' noise (4 spots: 100 σ² each)
+    lmin = 0.5 * (suu + svv) - np.sqrt(0.25 * (suu - svv) ** 2 + suv * suv)
+    spans = lmin > 100.0 * seed_s2
+    det = np.where(spans, suu * svv - suv * suv, 1.0)
+    i11, i12, i22 = svv / det, -suv / det, suu / det
+    suh, svh = (u * hq).sum(1), (v * hq).sum(1)
+    a = i11 * suh + i12 * svh
+    b = i12 * suh + i22 * svh
+    c = hq.mean(axis=1)
+    e4 = hq - (a[:, None] * u + b[:, None] * v + c[:, None])
+    rss4 = (e4 * e4).sum(axis=1)  # (T,)
+    du = x[None, :] - cx[:, None]  # (T, n)
+    dv = y[None, :] - cy[:, None]
+    pred = a[:, None] * du + b[:, None] * dv + c[:, None]
+    lev1 = 1.25 + i11[:, None] * du * du + 2 * i12[:, None] * du * dv + i22[:, None] * dv * dv  # 1 + ℓ
+    tol2 = 32.0 * (seed_s2[:, None] + s2[None, :]) - rss4[:, None]  # (T, n)
+    e = ho[:, :, None] - pred[:, None, :]  # (T, R, n)
+    return (e * e <= (tol2 * lev1)[:, None, :]) | ~spans[:, None, None]
+
+
+def _extension_count(comp, quad, t, m, layer=None):
     """For each spot tuple of a seed set, an upper bound on how many other rods it can explain.
 
     A hypothesis that explains rods ``quad`` + E puts, on each rod of E, a spot compatible
@@ -492,7 +581,10 @@ def _extension_count(comp, quad, t, m):
     when some of their candidates are compatible: bounded here by 1 + its largest degree.
     In clutter the second bound prunes chance tuples (two rods each with "some"
     compatible spot, but no compatible pair): 18 % of the hypotheses in the clutter
-    benchmark, with the same results.
+    benchmark, with the same results. ``layer = (design, xy, s_spot)`` for planar-family
+    designs: a candidate must also pass the layer test with the four seed spots
+    (:func:`_layer_candidates`), a far stronger bound there (the pairwise distance bounds
+    of long parallel wires are loose).
     """
     others = np.array([r for r in range(m) if r not in quad], int)
     R = len(others)
@@ -501,6 +593,10 @@ def _extension_count(comp, quad, t, m):
     cand = comp[quad[0], others][:, t[:, 0]]  # (R, T, n): spots compatible with all the seed spots
     for j in range(1, len(quad)):
         cand = cand & comp[quad[j], others][:, t[:, j]]
+    if layer is not None and layer[0].family_normal is not None:
+        h = layer[0].heights
+        cand &= _layer_candidates(np.broadcast_to(h[list(quad)], (len(t), len(quad))),
+                                  np.broadcast_to(h[others], (len(t), R)), t, layer[1], layer[2]).transpose(1, 0, 2)
     has = cand.any(axis=2)  # (R, T)
     ext = has.sum(axis=0)
     if R < 2 or not np.any(ext >= 2):
@@ -520,6 +616,67 @@ def _extension_count(comp, quad, t, m):
         degree[x + 1:] += linked.T
     clique = 1 + np.max(np.where(has, degree, -1), axis=0)
     return np.minimum(ext, np.maximum(clique, 0))
+
+
+_BATCH_MAX_SPOTS = 14  # planar families with at most this many spots: rod 4-sets enumerated together
+
+
+def _enumerate_planar(design, comp, quads, xy, s_spot, m) -> dict:
+    """:func:`_quads_for`, :func:`_layer_consistent` and :func:`_extension_count` (with the
+    layer test) for several rod 4-sets of a planar-family design at once: ``{quad: [raw tuple
+    count, layer-consistent tuples, extension bound]}``, the same tuples in the same order and
+    the same bounds as one 4-set at a time, in a few calls instead of four per 4-set (each
+    costs a fixed ~0.1 ms of numpy calls; a 7-wire frame has eleven 4-sets). For few spots
+    only (``_BATCH_MAX_SPOTS``: at most n⁴ tuples per 4-set are joined at once, so the
+    budget is checked afterwards, as :func:`match_spots` checks a cached count)."""
+    Q = np.array(quads, int)  # (G, 4)
+    g, a, b = np.nonzero(comp[Q[:, 0], Q[:, 1]])  # row-major: 4-set, then its first two spots
+    cols = [a, b]
+    for depth in (2, 3):
+        M = comp[Q[g, 0], Q[g, depth], cols[0]]
+        for j in range(1, depth):
+            M = M & comp[Q[g, j], Q[g, depth], cols[j]]
+        row, new = np.nonzero(M)
+        g = g[row]
+        cols = [c[row] for c in cols] + [new]
+    t = np.stack(cols, axis=1) if len(g) else np.zeros((0, 4), int)
+    raw = np.bincount(g, minlength=len(Q))
+    h = design.heights
+    keep = _layer_ok(h[Q[g]], t, xy, s_spot)
+    t, g = t[keep], g[keep]
+    others = np.array([[r for r in range(m) if r not in q] for q in quads], int)  # (G, R)
+    R = others.shape[1]
+    ext = np.zeros(len(t), int)
+    if R and len(t):
+        O = others[g]  # (T, R)
+        cand = comp[Q[g, 0][:, None], O, t[:, 0][:, None]]  # (T, R, n)
+        for j in range(1, 4):
+            cand = cand & comp[Q[g, j][:, None], O, t[:, j][:, None]]
+        cand &= _layer_candidates(h[Q[g]], h[O], t, xy, s_spot)
+        has = cand.any(axis=2)  # (T, R)
+        ext = has.sum(axis=1)
+        big = np.flatnonzero(ext >= 2)  # the clique bound cannot lower an extension of 0 or 1
+        if R >= 2 and len(big):
+            # the clique bound of _extension_count: rods r1 != r2 linked when some candidate of
+            # r1 and some of r2 are compatible (counts of 0/1 products: exact in float32)
+            Cb, Ob, hb = cand[big].astype(np.float32), O[big], has[big]
+            degree = np.zeros((len(big), R), int)
+            for x in range(R - 1):
+                for y in range(x + 1, R):
+                    both = np.flatnonzero(hb[:, x] & hb[:, y])
+                    if not len(both):
+                        continue
+                    G = comp[Ob[both, x][:, None], Ob[both, y][:, None], np.arange(comp.shape[-1])[None, :]]  # (B, n, n)
+                    linked = np.einsum("ts,tsu,tu->t", Cb[both, x], G.astype(np.float32), Cb[both, y]) > 0
+                    degree[both, x] += linked
+                    degree[both, y] += linked
+            clique = 1 + np.max(np.where(hb, degree, -1), axis=1)
+            ext[big] = np.minimum(ext[big], np.maximum(clique, 0))
+    out = {}
+    for i, q in enumerate(quads):
+        sel = g == i
+        out[q] = [int(raw[i]), t[sel], ext[sel]]
+    return out
 
 
 def _assign_nearest(pred_xy, pred_ok, xy, tol):
@@ -639,8 +796,11 @@ def _other_optima(design, xy, sig, hyps_in) -> list:
     starts each; each is refined with the labelling fixed — and so is the pose of the
     N-wire ratio method (:func:`~ctbot.registration.nwire.solve_nwire`) where the design
     has N patterns — and every optimum distinct from its hypothesis (over 1 mm apart) is
-    returned, so that the caller ranks them and reports a tie as ambiguous. Other
-    designs: none.
+    returned, so that the caller ranks them and reports a tie as ambiguous. Where three or
+    more wires are parallel, each known optimum's mirror images (:func:`_mirror_starts`) are
+    starts too: the N-wire tie lies there (``benchmarks/bench_nwire.py``, 2000 frames: 35 ties
+    that no chance spot tuple had started in; 22 of those frames came out ``ok`` before, 7
+    of them outside their own 99 % bound). Other designs: none.
     """
     if design.family_normal is None or not hyps_in:
         return []
@@ -665,6 +825,9 @@ def _other_optima(design, xy, sig, hyps_in) -> list:
             starts.append(solve_nwire(design.design, xy, hyp.assign))
         except (DegenerateError, InputError):
             pass
+        if getattr(design, "mirror", None) is not None:  # each optimum's mirror images
+            for h in known:
+                starts += _mirror_starts(design, h.slice_T_fid, xy[spots])
         mine, tried = [], [h.slice_T_fid for h in known]
         for F in starts:
             S0 = invert(F)
@@ -677,6 +840,7 @@ def _other_optima(design, xy, sig, hyps_in) -> list:
                 continue
             if not ref.extents_ok:
                 continue
+            tried.append(ref.slice_T_fid)  # its basin is known now: a later start within it is skipped
             if all(_pose_distance_mm(design, ref.slice_T_fid, x.slice_T_fid) >= 1.0 for x in known + mine):
                 mine.append(Hypothesis(hyp.assign.copy(), ref))
         out += mine
@@ -828,11 +992,21 @@ def match_spots(
             raise _Budget()
         return hit
 
+    layer = (design, xy, s_spot) if design.family_normal is not None else None
+    # planar families: the layer test makes the bound worth computing for every rod 4-set
+    ext_min = 0 if layer is not None else _EXT_MIN_TUPLES
+
     def extension_of(q):
         hit = enumerated[q]
         if hit[2] is None:
-            hit[2] = _extension_count(comp, q, hit[1], m)
+            hit[2] = _extension_count(comp, q, hit[1], m, layer)
         return hit[2]
+    batched = layer is not None and n <= _BATCH_MAX_SPOTS and ns == 4
+
+    def prefetch(qs):  # the stage's new rod 4-sets enumerated together (planar families, few spots)
+        new = [q for q in dict.fromkeys(qs) if q not in enumerated]
+        if batched and len(new) > 1:
+            enumerated.update(_enumerate_planar(design, comp, new, xy, s_spot, m))
     try:
         for k in range(min(m, n), min_rods - 1, -1):  # no assignment explains more rods than there are spots
             out.stages.append(k)
@@ -843,6 +1017,7 @@ def match_spots(
                 # any one good 4-set will do when all rods must be explained: with many spots, the
                 # one with the fewest tuples
                 cands = [q for _, q in tab.quads[: (8 if n > 12 else 1)]]
+                prefetch(cands)
                 for q in cands:
                     try:
                         tup[q] = tuples_of(q)[1]
@@ -851,13 +1026,15 @@ def match_spots(
                 if not tup:
                     raise _Budget()
                 quads = [min(tup, key=lambda q: len(tup[q]))]
+            else:
+                prefetch([q for q in quads if done.get(q, np.inf) > lo])
             batch, rods_of, group = [], [], []  # the stage's tuples, solved together (one call per chunk)
             for q in quads:
                 hi = done.get(q, np.inf)
                 if hi <= lo:
                     continue
                 t = tup[q] if q in tup else tuples_of(q)[1]
-                if len(t) > _EXT_MIN_TUPLES:  # (few tuples: cheaper to solve them than to bound them)
+                if len(t) > ext_min:  # (few tuples: cheaper to solve them than to bound them)
                     ext = extension_of(q)
                     t = t[(ext >= lo) & (ext < hi)]
                 done[q] = lo

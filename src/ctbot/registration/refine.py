@@ -1,4 +1,4 @@
-"""The statistically best pose: Gauss-Newton/LM over SE(3), covariance, TRE, CRB.
+"""The statistically best pose: Gauss-Newton/LM over SE(3) (Newton near the optimum), covariance, TRE, CRB.
 
 Model. The pose is ``slice_T_fid = (R, t)``. Rod *i* (start ``s_i``, unit
 direction ``y_i``, length ``L_i``; ``fid`` frame) maps to the slice frame as
@@ -50,10 +50,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg.lapack import dposv as _dposv
+from scipy.linalg.lapack import dposv as _dposv, dpotrf as _dpotrf
 
 from ctbot.errors import InputError, RegistrationError
 from ctbot.transforms import invert, skew
+from ctbot.registration.linear import family_normal
 
 __all__ = [
     "predict_spots",
@@ -374,6 +375,72 @@ def whitened_terms(r, J, lam, Jlam, inv_sig, lo, hi, sig_lam):
     return cost, H, g, w, Jw, r, lam
 
 
+_NEWTON_NEAR = 1.0  # cost units (chi²): Newton's Hessian once Gauss-Newton predicts less than this decrease
+
+
+def _curvature_map() -> np.ndarray:
+    """The (36, 18) linear map from the sums ``X`` of :func:`_newton_hessian` to the
+    residual-curvature term of the Hessian (row-major 6 × 6)."""
+    L = np.zeros((36, 18))
+    for k in range(18):
+        X = np.zeros(18)
+        X[k] = 1.0
+        X = X.reshape(6, 3)  # rows u_x, u_y, b_z, α_x, α_y, sa; columns against q_x, q_y, 1
+        b = np.array([X[1], -X[0], X[2]])  # (3, 3): Σ b_i (q_x, q_y, 1)
+        S = np.zeros((6, 6))
+        S[:3, 0] = b[:, 1]  # b jᵀ, j = (q_y, -q_x, 0, 0, 0, 1)
+        S[:3, 1] = -b[:, 0]
+        S[:3, 5] = b[:, 2]
+        S += S.T
+        P = np.zeros((3, 3))  # Σ β qᵀ, β = (α_x, α_y, -sa), q = (q_x, q_y, 0)
+        P[:, :2] = np.array([X[3, :2], X[4, :2], -X[5, :2]])
+        S[:3, :3] += 0.5 * (P + P.T) - (P[0, 0] + P[1, 1]) * np.eye(3)
+        L[:, k] = S.ravel()
+    return L
+
+
+_CURVATURE = _curvature_map()
+
+
+def _newton_hessian(H, g, q, ab, alpha, W):
+    """Newton's Hessian of half the cost, ``H + Σ wᵢ ∇²wᵢ``, near the optimum; else ``H``.
+
+    Gauss-Newton (``H = JᵀJ``, whitened) drops the residuals' curvature. An N-wire pose
+    has one nearly flat direction (rotation about the wires traded against translation
+    along them) in which that term is not small next to ``H``: Gauss-Newton then converges
+    only linearly (about half the error per iteration, ~8 iterations, and it may stop on
+    the flat valley's floor short of the optimum). Newton's step converges quadratically.
+    It is taken once Gauss-Newton predicts a decrease below ``_NEWTON_NEAR`` (further
+    away the full Hessian is a worse model) and only where ``H + S`` is positive
+    definite (else ``H``, as before).
+
+    For the crossing ``q = P + λ D`` of the rod ``P + s D`` (slice frame, ``q_z = 0``)
+    under ``x -> Exp(ω) x + v`` and the weights ``α = r / σ²`` (per axis), with
+    ``e = (D_x, D_y, D_z) / D_z`` (``ab`` its first two) and ``β = (α_x, α_y, -α·ab)``,
+    one rod's term is
+
+        (b jᵀ + j bᵀ)  +  [[½ (β qᵀ + q βᵀ) - (β·q) I, 0], [0, 0]],
+
+    ``b = (β × e, 0)``, ``j = ∂q_z/∂ξ = (q_y, -q_x, 0, 0, 0, 1)``: every sum it needs is one
+    product of the rods' (K, 6) rows with ``W = (q_x, q_y, 1)`` (K, 3), mapped by
+    ``_CURVATURE``. ``H`` (6, 6), ``g`` (6,), ``q``, ``ab``, ``alpha`` (K, 2), ``W`` (K, 3).
+    """
+    c_, x_, info = _dposv(H, g, lower=1, overwrite_a=0, overwrite_b=0)
+    if info != 0 or float(g @ x_) > _NEWTON_NEAR:
+        return H
+    M = np.empty((len(q), 6))
+    sa = np.einsum("ij,ij->i", alpha, ab)
+    M[:, 3:5] = alpha
+    M[:, 5] = sa
+    M[:, :2] = alpha + ab * sa[:, None]  # β × e = (u_y, -u_x, ab_y α_x - ab_x α_y)
+    M[:, 2] = ab[:, 1] * alpha[:, 0] - ab[:, 0] * alpha[:, 1]
+    W[:, :2] = q
+    Hn = H + (_CURVATURE @ (M.T @ W).ravel()).reshape(6, 6)
+    if _dpotrf(Hn, lower=1, clean=0, overwrite_a=0)[1] != 0:
+        return H
+    return Hn
+
+
 def _damped_step(H, DH, mu, g):
     """``-(H + mu DH)⁻¹ g``, or None when that matrix is singular.
 
@@ -528,6 +595,11 @@ def refine_pose(
 ) -> Refinement:
     """Levenberg-Marquardt refinement of ``slice_T_fid`` on matched spots.
 
+    For designs whose rods are all perpendicular to one direction (N-wire layers) the model
+    Hessian near the optimum is Newton's (:func:`_newton_hessian`: Gauss-Newton alone
+    converges only linearly along such a pose's flat direction); the covariance is always
+    the Gauss-Newton ``(JᵀJ)⁻¹`` at the optimum.
+
     Parameters
     ----------
     design : Design
@@ -589,7 +661,11 @@ def refine_pose(
         raise InputError("`rods` must be distinct: one spot per rod")
     if rods.min() < 0 or rods.max() >= len(design.rods):
         raise InputError(f"`rods` must index the design's {len(design.rods)} rods, got {rods.tolist()}")
-    sig = np.broadcast_to(np.asarray(sigma_xy, float).reshape(-1, 1) if np.ndim(sigma_xy) == 1 else np.asarray(sigma_xy, float), (K, 2)).astype(float)
+    if isinstance(sigma_xy, np.ndarray) and sigma_xy.shape == (K, 2) and sigma_xy.dtype == np.float64:
+        sig = sigma_xy  # (the matcher's case: read only here, no copy needed)
+    else:
+        sig = np.broadcast_to(np.asarray(sigma_xy, float).reshape(-1, 1) if np.ndim(sigma_xy) == 1
+                              else np.asarray(sigma_xy, float), (K, 2)).astype(float)
     if not np.isfinite(xy).all() or not np.isfinite(sig).all() or (sig <= 0).any():
         raise InputError("`xy_obs` must be finite and `sigma_xy` finite and positive")
     T = np.asarray(slice_T_fid0, float).copy()
@@ -598,21 +674,28 @@ def refine_pose(
     # Work in the slice frame shifted to the spots' centroid (still z = 0): rotations then
     # turn about the fiducial, not about pixel (0, 0) 100-200 mm away, which decouples
     # rotation from translation (a well-conditioned problem and a meaningful damping).
-    c2 = xy.mean(axis=0)
+    c2 = xy.sum(axis=0) / K  # (np.mean's own arithmetic)
     shift = np.eye(4)
     shift[:2, 3] = c2
     xy = xy - c2
     T[:2, 3] -= c2
     L = design.lengths[rods]
     margin = design.diameters[rods] / 2 if extent_margin_mm is None else np.full(K, float(extent_margin_mm))
-    sig_lam = float(np.min(sig)) / 100  # stiffness of the extent penalty (hinge, 100x the spot weight)
+    sig_lam = float(sig.min()) / 100  # stiffness of the extent penalty (hinge, 100x the spot weight)
 
     S, Y = design.starts[rods], design.directions[rods]
     inv_sig = 1.0 / sig
+    inv_sig2 = inv_sig * inv_sig
     lo, hi = -margin, L + margin
     isx, isy = inv_sig[:, 0], inv_sig[:, 1]
     Jw = np.zeros((K, 2, 6))  # the whitened Jacobian, filled in place at every evaluation
     Jw[:, 0, 3], Jw[:, 1, 4] = isx, isy
+    Wq = np.ones((K, 3))  # (q_x, q_y, 1) for _newton_hessian
+    # Newton's step only where Gauss-Newton needs it: rods all perpendicular to one direction
+    # (N-wire layers) leave a pose one nearly flat direction; elsewhere (the CT cubes, the
+    # Z-frame) Gauss-Newton converges in ~4 iterations and the extra terms would only cost
+    fam = getattr(design, "family_normal", False)
+    newton = (fam is not None) if fam is not False else family_normal(design.directions) is not None
 
     def cost_terms(T):
         # _crossings_and_jacobian and whitened_terms fused (the same numbers), writing the
@@ -639,7 +722,11 @@ def refine_pose(
         r = q - xy
         w = (r * inv_sig).reshape(-1)
         J2 = Jw.reshape(-1, 6).copy()
-        return float(w @ w), J2.T @ J2, J2.T @ w, w, J2, r, lam
+        H = J2.T @ J2
+        g = J2.T @ w
+        if newton:
+            H = _newton_hessian(H, g, q, ab, r * inv_sig2, Wq)
+        return float(w @ w), H, g, w, J2, r, lam
 
     terms = cost_terms(T)
     if terms is None:
