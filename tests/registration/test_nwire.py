@@ -270,3 +270,108 @@ def test_matching_the_fcal_frame_is_fast_enough_to_be_per_frame(frames):
     for f in frames[:30]:
         m = match_spots(FCAL, f["rc"][:, ::-1] * sp, f["sigma_px"] * sp)
         assert m.best is not None and m.n_hypotheses < 20_000 and not m.incomplete
+
+
+def _search_inputs(f):
+    """The matcher's inputs for a benchmark frame: spots (mm), per-spot tolerances, pair tables."""
+    sp = np.array([bench_nwire.SPACING[1], bench_nwire.SPACING[0]])
+    xy, sig = f["rc"][:, ::-1] * sp, f["sigma_px"] * sp
+    tab = match_mod.design_tables(FCAL)
+    s_spot = np.sqrt(sig**2 + 0.03**2).max(axis=1)
+    D = np.linalg.norm(xy[:, None] - xy[None], axis=2)
+    np.fill_diagonal(D, np.nan)
+    tau = 4 * np.sqrt(s_spot[:, None] ** 2 + s_spot[None, :] ** 2)
+    with np.errstate(invalid="ignore"):
+        comp = (D >= tab.dmin[:, :, None, None] - tau) & (D <= tab.dmax[:, :, None, None] + tau)
+    return xy, s_spot, tab, comp
+
+
+def test_the_layer_test_keeps_every_true_wire_and_the_batched_enumeration_is_the_same(frames):
+    """The extension bound's five-spot layer test is a necessary condition: for every 4-subset
+    of a frame's true wires, every other visible wire keeps its own spot as a candidate. And
+    the rod 4-sets enumerated together give the tuples, in the same order, and the bounds that
+    one 4-set at a time gives."""
+    fd = match_mod.design_tables(FCAL).fast
+    pruned = 0
+    for f in frames[:60]:
+        xy, s_spot, tab, comp = _search_inputs(f)
+        lab = f["labels"]
+        spot_of = {int(r): k for k, r in enumerate(lab) if r >= 0}
+        for q in itertools.combinations(sorted(spot_of), 4):
+            t = np.array([[spot_of[r] for r in q]])
+            others = [r for r in range(9) if r not in q]
+            ok = match_mod._layer_candidates(fd.heights[list(q)][None], fd.heights[others][None], t, xy,
+                                             s_spot)[0]
+            for i, r in enumerate(others):
+                if r in spot_of:
+                    assert ok[i, spot_of[r]], (q, r)
+        quads = match_mod._cover(tab, 9, 7)
+        together = match_mod._enumerate_planar(fd, comp, quads, xy, s_spot, 9)
+        for q in quads:
+            raw = match_mod._quads_for(comp, q)
+            t = match_mod._layer_consistent(fd, q, raw, xy, s_spot)
+            ext_alone = match_mod._extension_count(comp, q, t, 9, (fd, xy, s_spot))
+            ext_pairwise = match_mod._extension_count(comp, q, t, 9)
+            assert together[q][0] == len(raw)
+            assert np.array_equal(together[q][1], t) and np.array_equal(together[q][2], ext_alone)
+            assert (ext_alone <= ext_pairwise).all()
+            pruned += int((ext_alone < ext_pairwise).sum())
+    assert pruned > 0  # and it is stronger than the pairwise distance bounds
+
+
+def test_the_refinement_reaches_the_optimum_along_the_flat_direction(frames):
+    """An N-wire pose has one nearly flat direction (rotation about the wires against translation
+    along them). Gauss-Newton crawls along it (linearly) and its convergence test can stop it
+    millimetres short, which made one optimum look like two. With Newton's Hessian near the
+    optimum, starts 3 sigma out along that direction, either side, end at the same pose."""
+    from ctbot.registration.refine import refine_pose, se3_exp_update
+
+    fd = match_mod.design_tables(FCAL).fast
+    sp = np.array([bench_nwire.SPACING[1], bench_nwire.SPACING[0]])
+    worst, n = 0.0, 0
+    for f in frames[:40]:
+        lab = f["labels"]
+        keep = lab >= 0
+        xy, sig = (f["rc"][:, ::-1] * sp)[keep], (f["sigma_px"] * sp)[keep]
+        rods = lab[keep]
+        opt = refine_pose(fd, xy, sig, rods, invert(f["fid_T_slice"]))
+        w, V = np.linalg.eigh(opt.cov)
+        for sign in (1.0, -1.0):
+            start = se3_exp_update(opt.slice_T_fid, sign * 3 * np.sqrt(w[-1]) * V[:, -1])
+            r = refine_pose(fd, xy, sig, rods, start)
+            assert r.converged
+            worst = max(worst, match_mod._pose_distance_mm(fd, r.slice_T_fid, opt.slice_T_fid))
+            n += 1
+    assert worst < 0.05, worst
+
+
+def test_the_mirror_tie_is_searched_for_not_left_to_chance(frames, monkeypatch):
+    """Reflecting a pose across a plane perpendicular to the parallel wires (the slice turned
+    over) leaves their six crossings where they were; only the three diagonals tell the two
+    apart, sometimes within the ambiguity margin. _other_optima starts from each optimum's
+    mirror image, so that tie is found whether or not a chance spot tuple happened to start
+    there. Without those starts a frame of this set comes out ``ok`` on the wrong one of the
+    two poses: off by more than its own 99 % bound."""
+    def run(idx):
+        return {i: register_spots(frames[i]["rc"], bench_nwire.SPACING, FCAL, sigma_px=frames[i]["sigma_px"],
+                                  gate=bench_nwire.US_GATE, check_unseen=False) for i in idx}
+
+    fd = match_mod.design_tables(FCAL).fast
+    T = invert(frames[0]["fid_T_slice"])
+    xy = match_mod.predict_spots(fd, T)[0]
+    for F in match_mod._mirror_starts(fd, T, xy):
+        moved = np.abs(match_mod.predict_spots(fd, invert(F))[0] - xy).max(axis=1)
+        par = np.abs(fd.directions[:, 1]) == 1.0
+        assert moved[par].max() < 1e-9 and moved[~par].min() > 0.01  # the parallel wires' crossings stay
+    with_mirror = run(range(len(frames)))
+    monkeypatch.setattr(match_mod, "_mirror_starts", lambda *a, **k: [])
+    without = run(range(len(frames)))
+    changed = [i for i in with_mirror if with_mirror[i].status != without[i].status]
+    assert changed
+    pts = bench_nwire._targets(FCAL)
+    ph = np.column_stack([pts, np.ones(len(pts))])
+    for i in changed:
+        assert with_mirror[i].status == "ambiguous" and without[i].status == "ok"
+        err = np.linalg.norm((invert(without[i].fid_T_slice) @ ph.T - invert(frames[i]["fid_T_slice"]) @ ph.T)[:3],
+                             axis=0).max()
+        assert err > without[i].predicted_tre99_mm  # the guess was the wrong pose

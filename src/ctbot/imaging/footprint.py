@@ -226,6 +226,31 @@ def _fraction(x, y, u, radius: float, slab: float) -> np.ndarray:
 FINE = 4  # template cells per pixel and axis
 
 
+try:
+    from scipy.ndimage._filters import _gaussian_kernel1d  # the weights gaussian_filter uses
+except ImportError:  # another SciPy: gaussian_filter itself (the same values, a little slower)
+    _gaussian_kernel1d = None
+_WEIGHTS: dict = {}
+
+
+def _gauss_weights(sigma: float, radius: int) -> np.ndarray:
+    """The weights ``gaussian_filter1d(..., sigma, truncate=3.5)`` correlates with (cached)."""
+    key = (float(sigma), int(radius))
+    w = _WEIGHTS.get(key)
+    if w is None:
+        if len(_WEIGHTS) > 256:
+            _WEIGHTS.clear()
+        w = _WEIGHTS[key] = np.ascontiguousarray(_gaussian_kernel1d(float(sigma), 0, int(radius))[::-1])
+    return w
+
+
+def _zero_pad(a: np.ndarray, by) -> np.ndarray:
+    """``np.pad(a, [(by[0],) * 2, (by[1],) * 2])`` (zeros), without np.pad's overhead."""
+    out = np.zeros((a.shape[0] + 2 * by[0], a.shape[1] + 2 * by[1]), a.dtype)
+    out[by[0]:by[0] + a.shape[0], by[1]:by[1] + a.shape[1]] = a
+    return out
+
+
 class _Template:
     """One rod's footprint on a fine grid anchored at its crossing (so its shape does not
     depend on where the crossing falls between pixels), blurred by the pixel's box and the
@@ -242,27 +267,46 @@ class _Template:
         ry = ((np.arange(-inner[0], inner[0] + 1)[:, None] + sub) * g[0]).reshape(-1)
         cx = ((np.arange(-inner[1], inner[1] + 1)[:, None] + sub) * g[1]).reshape(-1)
         f = _fraction(cx[None, :], ry[:, None], u, 0.5 * diameter, slab)
-        f = f.reshape(2 * inner[0] + 1, 2, 2 * inner[1] + 1, 2).mean(axis=(1, 3))
-        f = np.pad(f, [(self.n[0] - inner[0],) * 2, (self.n[1] - inner[1],) * 2])
+        # the mean of each cell's 2 x 2 points, summed in the order numpy's mean over (1, 3) does
+        f = ((f[0::2, 0::2] + f[0::2, 1::2]) + (f[1::2, 0::2] + f[1::2, 1::2])) / 4
+        # The grid is n cells either side of the crossing (room for the widest blur), but the
+        # footprint is zero beyond `inner` and the pixel's box spreads it by FINE / 2 cells: it
+        # is convolved, and later blurred, on the part that can be non-zero only (the values
+        # there are the same, the rest is zeros). `m` cells either side: an exact 0 border.
+        self.m = np.minimum(inner + FINE, self.n)
+        f = _zero_pad(f, self.m - inner)
         box = np.r_[0.5, np.ones(FINE - 1), 0.5] / FINE  # the pixel's own area: a centred 1-px box
         self.raw = ndimage.convolve1d(ndimage.convolve1d(f, box, axis=0, mode="constant"), box, axis=1,
                                       mode="constant")
         self._psf = None
 
     def _blurred(self, psf_mm: float):
+        """The footprint blurred by the PSF on the part of the grid it reaches (truncated at
+        3.5 sigma, as gaussian_filter does), and that part's offset in the grid's index."""
         if self._psf != psf_mm:
             sig = psf_mm / (self.sp / FINE)
-            self._b = ndimage.gaussian_filter(self.raw, sig, mode="constant", truncate=3.5)
+            lw = (3.5 * sig + 0.5).astype(int)  # gaussian_filter's radius at truncate=3.5
+            reach = np.minimum(self.m + lw + FINE, self.n)
+            pad = reach - self.m
+            if _gaussian_kernel1d is None:
+                self._b = ndimage.gaussian_filter(_zero_pad(self.raw, pad), sig, mode="constant", truncate=3.5)
+            else:  # gaussian_filter's two passes, the first on the columns the footprint fills only
+                a = ndimage.correlate1d(_zero_pad(self.raw, (pad[0], 0)), _gauss_weights(sig[0], lw[0]), axis=0,
+                                        mode="constant")
+                self._b = ndimage.correlate1d(_zero_pad(a, (0, pad[1])), _gauss_weights(sig[1], lw[1]), axis=1,
+                                              mode="constant")
+            self._off = (self.n - reach).astype(float)
             self._psf = psf_mm
-        return self._b
+        return self._b, self._off
 
     def sample(self, rr, cc, centre_rc, psf_mm: float) -> np.ndarray:
         """Values at pixel centres (rr, cc) (arrays, px) of the footprint crossing at centre_rc
         (bilinear on the fine grid, a quarter pixel: the blurred footprint is smooth at that
         scale, and the steps' finite differences stay exact within a cell)."""
+        b, off = self._blurred(psf_mm)
         q = np.stack([(rr - centre_rc[0]) * FINE + self.n[0], (cc - centre_rc[1]) * FINE + self.n[1]])
-        return ndimage.map_coordinates(self._blurred(psf_mm), q.reshape(2, -1), order=1, mode="constant",
-                                       prefilter=False).reshape(np.shape(rr))
+        q = q.reshape(2, -1) - off[:, None]  # grid index to the blurred part's: exact (integers)
+        return ndimage.map_coordinates(b, q, order=1, mode="constant", prefilter=False).reshape(np.shape(rr))
 
 
 def render_footprint(shape, pixel_spacing, rc, directions, diameters, slab_mm: float, psf_mm: float = PSF0_MM):
@@ -303,8 +347,22 @@ def render_footprint(shape, pixel_spacing, rc, directions, diameters, slab_mm: f
     return out
 
 
+def _median(a) -> float:
+    """``np.median(a)`` (the same value, NaN included) without its general machinery, which
+    cost more than the partition itself on a window's few hundred pixels."""
+    a = np.ravel(a)
+    n = a.size
+    if n == 0:
+        return np.median(a)
+    h = n // 2
+    part = np.partition(a, sorted({h - 1, h, n - 1}) if n % 2 == 0 else sorted({h, n - 1}))
+    if np.isnan(part[-1]):
+        return np.median(a)
+    return part[h] if n % 2 else (part[h - 1] + part[h]) / 2.0
+
+
 def _huber(r: np.ndarray) -> np.ndarray:
-    s = 1.4826 * np.median(np.abs(r - np.median(r)))
+    s = 1.4826 * _median(np.abs(r - _median(r)))
     s = max(s, 1e-6)
     a = np.abs(r) / (HUBER_K * s)
     return np.where(a <= 1, 1.0, 1.0 / np.maximum(a, 1e-12))
@@ -460,12 +518,12 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
         idx = np.concatenate([[k], np.flatnonzero(near & (np.arange(len(all_rc)) != k))])
         cen = all_rc[idx].copy()
         use = (z < ceiling - 0.5) & (z > outside)
-        yy, xx = np.mgrid[0:hh, 0:ww]
-        yy = (yy - hh / 2) / max(hh, 1)
-        xx = (xx - ww / 2) / max(ww, 1)
+        iy, ix = np.indices((hh, ww))  # (np.mgrid's values, without its overhead)
+        yy = (iy - hh / 2) / max(hh, 1)
+        xx = (ix - ww / 2) / max(ww, 1)
         zu = z[use]
         wts = np.ones(zu.size)
-        amp = np.full(len(idx), max(float(z.max() - np.median(z)), 1.0))
+        amp = np.full(len(idx), max(float(z.max() - _median(z)), 1.0))
         # the background: a plane (a quadratic surface was tried for curved bone edges: over a
         # window this small it trades with the spot's own footprint, and its removal then
         # moved good centres by up to 0.9 px)
@@ -479,7 +537,8 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
             if i not in cache:
                 cache[i] = _Template(all_dir[i], all_diam[i], slab_mm, sp, (half_y[i] / sp[0] + 2, half_x[i] / sp[1] + 2))
         tpl = [cache[i] for i in idx]
-        pr, pc = np.mgrid[r0c:r1c, c0c:c1c].astype(float)
+        rr, cc = iy + r0c, ix + c0c  # the window's pixel indices
+        pr, pc = rr.astype(float), cc.astype(float)
 
         def render(c, s_):
             return np.stack([t.sample(pr, pc, cj, s_) for t, cj in zip(tpl, c)])
@@ -540,7 +599,6 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
         h = 0.05  # px: finite-difference step of the centres
         base = [f[use] for f in full]
         nb = len(base)
-        rr, cc = np.mgrid[r0c:r1c, c0c:c1c]
         F = render(cen, fixed_psf)
         if not _merged(F):
             # the surround (plane, block, other rods at the pose's places) fitted linearly with
@@ -607,7 +665,7 @@ def _clip_centroid(spot: np.ndarray, resid: np.ndarray, own: np.ndarray, rr, cc,
     bias; what is left of a neighbour's or of a blob beyond it does not count), and the
     misfit sigma (row, col; px) of :class:`FootprintFit`; None if empty. ``resid``: the
     fit's residuals at the ``use`` pixels."""
-    noise = 1.4826 * float(np.median(np.abs(resid - np.median(resid))))
+    noise = 1.4826 * float(_median(np.abs(resid - _median(resid))))
     t = max(_CLIP.clip_sigma * noise, _CLIP.clip_frac * float(spot.max()))
     support = own > SUPPORT * own.max()
     w = np.clip(spot - t, 0.0, None) * support
@@ -624,7 +682,7 @@ def _clip_centroid(spot: np.ndarray, resid: np.ndarray, own: np.ndarray, rr, cc,
     # neighbouring pixels' differences), taken as extending under the spot (an edge through
     # it: the centroid moves by the first moment whole)
     pair = ring[:, 1:] & ring[:, :-1]
-    white = (1.4826 * float(np.median(np.abs(np.diff(r2, axis=1)[pair]))) / math.sqrt(2.0)) if pair.sum() >= 8 else noise
+    white = (1.4826 * float(_median(np.abs(np.diff(r2, axis=1)[pair]))) / math.sqrt(2.0)) if pair.sum() >= 8 else noise
     i0, j0 = rr[0, 0], cc[0, 0]
     qi = np.rint(2 * c[0] - rr).astype(int) - i0
     qj = np.rint(2 * c[1] - cc).astype(int) - j0
