@@ -793,11 +793,11 @@ def _gauss_fit(pix, rc0, half, clip_value):
 
 
 def sigma_floor_px(width_mm, design, pixel_spacing, is_hu: bool = True,
-                   params: DetectionParams | None = None) -> np.ndarray:
+                   params: DetectionParams | None = None, base: bool = True) -> np.ndarray:
     """The floor :func:`detect_spots` adds in quadrature to each spot's measured sigma, px:
     errors no background shows.
 
-    - ``sigma_floor_px`` for every spot;
+    - ``sigma_floor_px`` for every spot (left out with ``base=False``);
     - pixel sampling and 12-bit clipping (``undersampled_floor_px``): it ramps from 0 for
       spots 2.5 px wide to its full value at 1.25 px, the width taken from the rod's own
       diameter in pixels + 1 at most (a bloomed spot's measured width hides that 1 mm at
@@ -816,6 +816,9 @@ def sigma_floor_px(width_mm, design, pixel_spacing, is_hu: bool = True,
     is_hu : bool
         CT in HU (the large-spot part applies).
     params : DetectionParams, optional
+    base : bool
+        Include the floor every spot gets (``sigma_floor_px``); without it, what pixel
+        sampling, clipping and large spots add.
 
     Returns
     -------
@@ -825,6 +828,8 @@ def sigma_floor_px(width_mm, design, pixel_spacing, is_hu: bool = True,
     --------
     >>> sigma_floor_px([1.0, 0.5], None, (0.5, 0.5)).round(3).tolist()   # 2 and 1 px: undersampled
     [0.026, 0.061]
+    >>> sigma_floor_px([1.0, 1.5], None, (0.5, 0.5), base=False).round(3).tolist()
+    [0.024, 0.0]
     >>> from ctbot.fiducial import load_design
     >>> sigma_floor_px([6.0], load_design("zframe"), (0.5, 0.5)).round(3).tolist()
     [0.091]
@@ -835,7 +840,7 @@ def sigma_floor_px(width_mm, design, pixel_spacing, is_hu: bool = True,
     width_px = np.minimum(np.asarray(width_mm, float) / sp, d_px + 1.0)
     undersampled = np.clip((2.5 - width_px) / 1.25, 0.0, 1.0) * params.undersampled_floor_px
     large = np.clip(width_px - 3.0, 0.0, None) * (params.large_spot_floor_px if is_hu else 0.0)
-    return np.sqrt(params.sigma_floor_px**2 + undersampled**2 + large**2)
+    return np.sqrt((params.sigma_floor_px**2 if base else 0.0) + undersampled**2 + large**2)
 
 
 def size_edge(half: int) -> int:

@@ -35,8 +35,8 @@ chain; it is not modelled.)
 
 The re-estimated centre uses the same estimator as the detector's, on a window whose
 modelled surround (plane, block face, other rods) is gone. Its sigma (:func:`centre_sigma`)
-is the detector's measured part (the image's background) times ``CENTRE_SIGMA_SCALE`` (0.6),
-its floors (sampling, clipping) whole, and the fit's *misfit*, in quadrature: what the fit
+is the detector's measured part (the image's background, and its base floor) times
+``CENTRE_SIGMA_SCALE`` (0.6), its sampling and clipping floors whole, and the fit's *misfit*, in quadrature: what the fit
 leaves around the spot that is not point-symmetric about it (an edge the plane cannot follow), which a centroid cannot ignore
 (:attr:`FootprintFit.misfit_sigma_px`). Both are calibrations on the three image chains of
 ``benchmarks/bench_coverage.py`` (ctbot's fast renderer, the physics chain, rods in real CT
@@ -144,8 +144,9 @@ class FootprintFit:
 
 def centre_sigma(detector_sigma, misfit_sigma, floor=None):
     """The standard deviation of a re-estimated centre (any unit, per axis): the detector's
-    measured part times ``CENTRE_SIGMA_SCALE``, its floor (sampling, clipping: no
-    re-measurement changes those; :func:`ctbot.imaging.detect.sigma_floor_px`) whole, and
+    measured part times ``CENTRE_SIGMA_SCALE``, its sampling and clipping floor (no
+    re-measurement changes those; :func:`ctbot.imaging.detect.sigma_floor_px` with
+    ``base=False``) whole, and
     the fit's misfit (:attr:`FootprintFit.misfit_sigma_px`), in quadrature. Without
     ``floor`` the whole of the detector's sigma is scaled. NaN misfits count as 0.
 

@@ -697,8 +697,8 @@ def _respot(design, hyp, respot, rc, cand, xy, sig_xy, sp, slice_thickness, need
     rc[cand[spots[ok]]] = fit.rc[ok]
     xy[spots[ok]] = fit.rc[ok][:, ::-1] * spacing_xy
     floor = None
-    if ext is not None:  # the detector's floors (sampling, clipping), which no re-measurement changes
-        floor = sigma_floor_px(ext[spots[ok], 1], design, sp, True)[:, None] * spacing_xy
+    if ext is not None:  # the detector's sampling and clipping floors, which no re-measurement changes
+        floor = sigma_floor_px(ext[spots[ok], 1], design, sp, True, base=False)[:, None] * spacing_xy
     sig_xy[spots[ok]] = centre_sigma(sig_xy[spots[ok]], fit.misfit_sigma_px[ok][:, ::-1] * spacing_xy, floor)
     dropped = [{"rod": design.rods[rods[i]].id, "why": w} for i, w in zip(np.flatnonzero(bad), whys)]
     assign = hyp.assign.copy()
