@@ -36,8 +36,9 @@ chain; it is not modelled.)
 The re-estimated centre uses the same estimator as the detector's, on a window whose
 modelled surround (plane, block face, other rods) is gone. Its sigma (:func:`centre_sigma`)
 is the detector's measured part (the image's background, and its base floor) times
-``CENTRE_SIGMA_SCALE`` (0.6), its sampling and clipping floors whole, and the fit's *misfit*, in quadrature: what the fit
-leaves around the spot that is not point-symmetric about it (an edge the plane cannot follow), which a centroid cannot ignore
+``CENTRE_SIGMA_SCALE`` (0.6), its sampling and clipping floors whole, and the fit's
+*misfit*, in quadrature: what the fit leaves around the spot that is not point-symmetric
+about it (an edge the plane cannot follow), which a centroid cannot ignore
 (:attr:`FootprintFit.misfit_sigma_px`). Both are calibrations on the three image chains of
 ``benchmarks/bench_coverage.py`` (ctbot's fast renderer, the physics chain, rods in real CT
 slices; ``--centre-sigma-scale`` re-runs it with another factor). With the detector's sigma
@@ -45,7 +46,7 @@ as it was, the 95 % bound of the error 80 mm away held in 99.8 / 99.2 / 98.0 % o
 accepted slices, the fits' reduced chi² at a median of 0.1-0.6 (too conservative), while the
 real slices' worst cases were centroids 1-3 px off on a skin or bone edge that their sigma
 put at 0.1 px. At 0.7 without the misfit: 97.4 / 96.2 / 95.5 %, those cases still ``ok`` and
-wrong. At 0.6 with it: the figures in the README, the cases refused.
+wrong. At 0.6 with it and the floors whole: the figures in the README, the cases refused.
 
 A spot whose footprint leaves the image or the reconstructed field is *truncated*: its
 centre is not measurable and :func:`fit_footprints` says so (the registration leaves it

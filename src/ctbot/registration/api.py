@@ -518,9 +518,10 @@ def _drop_inconsistent(design, hyp, xy, sig_xy, need: int, delta_chi2: float = A
     biased spot the pose rests on pulls the fit towards itself, and then good spots fail
     the test too: when leaving out another one instead fits as well (its refit passes the
     test, χ² within ``delta_chi2`` of the chosen) and puts the fiducial more than 1 mm
-    elsewhere, which spot is wrong cannot be told. Those refits are the ``rivals`` (the
-    caller says ``ambiguous``); a 5-rod fit on a bone fragment next to a rod's spot, 2.8 mm
-    off 80 mm away, came out ``ok`` before.
+    elsewhere, which spot is wrong cannot be told. Those refits are the ``rivals``, each
+    ``(rod left out instead, rod left out, hypothesis)`` (the caller says ``ambiguous``).
+    Before, the best-fitting removal was taken: in a real CT slice a rod's spot merged with
+    bone stayed, a good one went, and the result was ``ok`` 2.8 mm off 80 mm away.
     """
     from ctbot.registration.match import Hypothesis
     from ctbot.registration.refine import deleted_residuals, refine_pose
@@ -679,8 +680,9 @@ def respot_outcome(design, S, rods, fit, slice_thickness):
 
 def _respot(design, hyp, respot, rc, cand, xy, sig_xy, sp, slice_thickness, need, sigma_px, ext=None):
     """Re-estimate the matched spots with their surround modelled (``respot``; the same
-    estimator as the detector's; their sigma :func:`~ctbot.imaging.footprint.centre_sigma`), leave out the truncated ones and
-    those holding a rod's end, refit, and run the leave-one-out test on the new centres.
+    estimator as the detector's; their sigma :func:`~ctbot.imaging.footprint.centre_sigma`),
+    leave out the truncated ones and those holding a rod's end, refit, and run the
+    leave-one-out test on the new centres.
     Returns (hypothesis, rc, xy, sig_xy, dropped, median sigma px, rivals of the
     leave-one-out test: :func:`_drop_inconsistent`)."""
     from ctbot.imaging.detect import sigma_floor_px
