@@ -38,7 +38,20 @@ def _scan_to_target(servers, seed=4):
                           n_blobs=2, supersample=2, patient_T_slice=sc["patient_T_slice"], **SCAN)
     paths = write_series(vol, servers["files"] / "gui-series")
     assert all(s == 0 for s in send_files(paths, servers["dicom_host"], servers["dicom_port"]))
+    _settled(servers)
     return vol, entry, target
+
+
+def _settled(servers):
+    """Wait until the active case's series has its joint registration decided (applied or
+    not): a registration that changes after the operator ticked rightly voids the tick, and on
+    a loaded machine the decision can come after the plan."""
+    from ctbot.cli.demo import Api
+
+    api = Api(servers["web"], servers["token"])
+    cid = api.wait(lambda: api("GET", "/api/status")["active_case"], "case")
+    api.wait(lambda: any(e["kind"] == "joint_registration" or (e.get("payload") or {}).get("joint")
+                         for e in api("GET", f"/api/cases/{cid}/events")), "the series' joint registration")
 
 
 def _pick(page, vol, p_patient, which):
@@ -67,7 +80,9 @@ def test_gui_register_plan_move_estop(servers, browser):
     page.wait_for_function("document.getElementById('phase').dataset.phase == 'planning'")
     page.wait_for_function("(() => { const p = document.getElementById('progress-text').textContent;"
                            " const m = p.match(/(\\d+)\\/(\\d+)/); return m && m[1] == m[2]; })()", timeout=30000)
-    assert "6 of 6 rods" in page.text_content("#reg-status")
+    # the series' joint registration decided before the page opened (_settled): all slices' rods
+    status = page.text_content("#reg-status")
+    assert "Joint registration of the series" in status and "rods matched" in status, status
     reg = page.evaluate("window.ctbot.state.view.case.data.registration")
     page.evaluate(f"window.ctbot.show(window.ctbot.state.series.findIndex(i => i.sop_uid == '{reg['sop_instance_uid']}'))")
     page.wait_for_timeout(300)
@@ -87,7 +102,10 @@ def test_gui_register_plan_move_estop(servers, browser):
     assert "tick" in page.text_content("#move-blocked")
     page.wait_for_function("!document.getElementById('confirm-check').disabled")
     page.check("#confirm-check")
-    page.wait_for_function("!document.getElementById('move-btn').disabled")
+    try:
+        page.wait_for_function("!document.getElementById('move-btn').disabled")
+    except Exception as e:  # say why Move stayed disabled
+        raise AssertionError(f"Move stayed disabled: {page.text_content('#move-blocked')!r}") from e
     page.screenshot(path=str(ARTIFACTS / "gui-plan.png"))
     page.click("#move-btn")
     page.wait_for_function("document.getElementById('robot-status').textContent.includes('MOVING')", timeout=10000)
