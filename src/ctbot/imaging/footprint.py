@@ -86,7 +86,7 @@ __all__ = ["FootprintFit", "fit_footprints", "render_footprint", "footprint_exte
 
 CEILING = 3071.0  # a 12-bit scanner's highest stored value: pixels at it are censored
 OUTSIDE_FOV = -1500.0  # below any tissue or air: outside the reconstruction circle (padding)
-PSF0_MM = 0.4  # starting blur (Gaussian sigma, mm) of the probe pass, which fits the image's
+PSF0_MM = 0.4  # the blur (Gaussian sigma, mm) held in a window, and merged spots' start
 PSF_MAX_MM = 1.0  # the widest blur fitted (Gaussian sigma, mm)
 PSF_MIN_PX = 0.2  # the fitted blur is kept above this (px): the pixel's own integration is modelled apart
 SUPPORT = 0.01  # a rod's footprint reaches where its template exceeds this share of its peak
@@ -147,9 +147,9 @@ def centre_sigma(detector_sigma, misfit_sigma, floor=None):
     """The standard deviation of a re-estimated centre (any unit, per axis): the detector's
     measured part times ``CENTRE_SIGMA_SCALE``, its sampling and clipping floor (no
     re-measurement changes those; :func:`ctbot.imaging.detect.sigma_floor_px` with
-    ``base=False``) whole, and
-    the fit's misfit (:attr:`FootprintFit.misfit_sigma_px`), in quadrature. Without
-    ``floor`` the whole of the detector's sigma is scaled. NaN misfits count as 0.
+    ``base=False``) whole, and the fit's misfit (:attr:`FootprintFit.misfit_sigma_px`), in
+    quadrature. Without ``floor`` the whole of the detector's sigma is scaled. NaN misfits
+    count as 0.
 
     Parameters
     ----------
@@ -619,11 +619,10 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
                     centre = None
                     break
                 bg = sum(c * f for c, f in zip(coef[:nb], full)) + sum(coef[nb + j] * F[j] for j in range(1, len(idx)))
-                got = _clip_centroid(z - bg, zu - A @ coef, F[0], rr, cc, use)
-                if got is None:
-                    centre = None
+                last = (z - bg, zu - A @ coef, F[0])
+                centre = _clip_centroid(*last, rr, cc)
+                if centre is None:
                     break
-                centre, misfit = got
                 moved = float(np.abs(centre - cen[0]).max())
                 cen[0] = centre
                 if moved < STEP_TOL_PX:
@@ -632,7 +631,7 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
             if centre is None or np.linalg.norm(centre - rc[k]) > max(2.0, ext[k, 1] / sp.min() + 1.0):
                 continue  # no fit, or wandered off: not this spot
             out.rc[k] = centre
-            out.misfit_sigma_px[k] = misfit
+            out.misfit_sigma_px[k] = _misfit_sigma(*last, rr, cc, use, centre)  # of the pass that gave it
             out.ok[k] = True
             out.psf_mm[k] = fixed_psf
             continue
@@ -661,20 +660,32 @@ def _merged(F: np.ndarray) -> bool:
     return bool((F[1:].max(axis=0) > MERGED * F[1:].max())[F[0] > MERGED * F[0].max()].any())
 
 
-def _clip_centroid(spot: np.ndarray, resid: np.ndarray, own: np.ndarray, rr, cc, use: np.ndarray):
-    """The detector's clip-level centroid of ``spot`` (the window with the fitted surround
-    removed), over the rod's own footprint ``own`` only (symmetric about its centre, so no
-    bias; what is left of a neighbour's or of a blob beyond it does not count), and the
-    misfit sigma (row, col; px) of :class:`FootprintFit`; None if empty. ``resid``: the
-    fit's residuals at the ``use`` pixels."""
+def _clip_weights(spot: np.ndarray, resid: np.ndarray, own: np.ndarray):
+    """The detector's clip-level weights max(spot - t, 0) of ``spot`` (the window with the
+    fitted surround removed), over the rod's own footprint ``own`` only (symmetric about its
+    centre, so no bias; what is left of a neighbour's or of a blob beyond it does not
+    count); t from the fit's residuals ``resid``. Returns (weights, support, noise)."""
     noise = 1.4826 * float(_median(np.abs(resid - _median(resid))))
     t = max(_CLIP.clip_sigma * noise, _CLIP.clip_frac * float(spot.max()))
     support = own > SUPPORT * own.max()
-    w = np.clip(spot - t, 0.0, None) * support
+    return np.clip(spot - t, 0.0, None) * support, support, noise
+
+
+def _clip_centroid(spot: np.ndarray, resid: np.ndarray, own: np.ndarray, rr, cc):
+    """The detector's centroid of ``spot`` with :func:`_clip_weights` (row, col px), None if empty."""
+    w, _, _ = _clip_weights(spot, resid, own)
     tot = float(w.sum())
     if tot <= 0:
         return None
-    c = np.array([(w * rr).sum() / tot, (w * cc).sum() / tot])
+    return np.array([(w * rr).sum() / tot, (w * cc).sum() / tot])
+
+
+def _misfit_sigma(spot: np.ndarray, resid: np.ndarray, own: np.ndarray, rr, cc, use: np.ndarray, c) -> np.ndarray:
+    """:attr:`FootprintFit.misfit_sigma_px` (row, col px) of the centroid ``c`` that
+    :func:`_clip_centroid` gave for these arguments; ``resid``: the fit's residuals at the
+    ``use`` pixels."""
+    w, support, noise = _clip_weights(spot, resid, own)
+    tot = float(w.sum())
     r2 = np.zeros(spot.shape)
     r2[use] = resid
     ring = use & ~support
@@ -697,5 +708,4 @@ def _clip_centroid(spot: np.ndarray, resid: np.ndarray, own: np.ndarray, rr, cc,
     else:
         structure = 0.0
     on = w > 0
-    sig = structure * np.array([np.abs(rr[on] - c[0]).sum(), np.abs(cc[on] - c[1]).sum()]) / tot
-    return c, sig
+    return structure * np.array([np.abs(rr[on] - c[0]).sum(), np.abs(cc[on] - c[1]).sum()]) / tot
