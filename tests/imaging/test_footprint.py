@@ -205,3 +205,19 @@ def test_a_spot_on_an_edge_the_fit_cannot_model_says_so_in_its_sigma():
         out[name] = (float(np.max(fit.misfit_sigma_px[0])), float(np.linalg.norm(fit.rc[0] - true[0])))
     assert out["flat"][0] < 0.02, out
     assert out["edge"][0] > 5 * out["flat"][0] and out["edge"][0] > 0.05, out
+
+
+@pytest.mark.parametrize("slope_hu_per_mm", [20.0, 40.0, 80.0])
+def test_a_saturated_spot_on_a_sloped_background_is_not_pulled_down_the_slope(slope_hu_per_mm):
+    """A 6 mm rod whose core is clipped at the 12-bit ceiling, on a background ramp (a bone or
+    skin edge's gradient): the plateau is flat in the image whatever the background under it,
+    so the fitted plane's slope must not be taken off it (that made the centroid run down the
+    slope: 0.07 px at 40 HU/mm, 0.21 px at 80 HU/mm before)."""
+    true = np.array([[32.3, 31.6]])
+    xx = np.mgrid[0:64, 0:64][1].astype(float)
+    rod = render_footprint((64, 64), SP, true, UP, np.array([6.0]), 1.0, psf_mm=0.4)
+    img = np.minimum(40.0 + slope_hu_per_mm * SP[1] * xx + 4000.0 * rod, 3071.0)
+    assert (img >= 3071.0).sum() > 50  # a plateau at the ceiling
+    fit = fit_footprints(img, SP, true + 0.3, UP, np.array([6.0]), 1.0)
+    assert fit.ok[0]
+    assert np.abs(fit.rc[0] - true[0]).max() < 0.02

@@ -793,7 +793,7 @@ def _gauss_fit(pix, rc0, half, clip_value):
 
 
 def sigma_floor_px(width_mm, design, pixel_spacing, is_hu: bool = True,
-                   params: DetectionParams | None = None, base: bool = True) -> np.ndarray:
+                   params: DetectionParams | None = None, base: bool = True, large: bool = True) -> np.ndarray:
     """The floor :func:`detect_spots` adds in quadrature to each spot's measured sigma, px:
     errors no background shows.
 
@@ -819,6 +819,9 @@ def sigma_floor_px(width_mm, design, pixel_spacing, is_hu: bool = True,
     base : bool
         Include the floor every spot gets (``sigma_floor_px``); without it, what pixel
         sampling, clipping and large spots add.
+    large : bool
+        Include the large-spot part (a re-measured centre leaves it out: the footprint fit's
+        misfit measures what is asymmetric under the spot instead).
 
     Returns
     -------
@@ -833,13 +836,15 @@ def sigma_floor_px(width_mm, design, pixel_spacing, is_hu: bool = True,
     >>> from ctbot.fiducial import load_design
     >>> sigma_floor_px([6.0], load_design("zframe"), (0.5, 0.5)).round(3).tolist()
     [0.091]
+    >>> sigma_floor_px([6.0], load_design("zframe"), (0.5, 0.5), base=False, large=False).round(3).tolist()
+    [0.0]
     """
     params = params or DetectionParams()
     sp = max(pixel_spacing)
     d_px = (float(np.min(design.diameters)) if design is not None else 1.0) / sp
     width_px = np.minimum(np.asarray(width_mm, float) / sp, d_px + 1.0)
     undersampled = np.clip((2.5 - width_px) / 1.25, 0.0, 1.0) * params.undersampled_floor_px
-    large = np.clip(width_px - 3.0, 0.0, None) * (params.large_spot_floor_px if is_hu else 0.0)
+    large = np.clip(width_px - 3.0, 0.0, None) * (params.large_spot_floor_px if is_hu and large else 0.0)
     return np.sqrt((params.sigma_floor_px**2 if base else 0.0) + undersampled**2 + large**2)
 
 

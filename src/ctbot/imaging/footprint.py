@@ -34,12 +34,21 @@ Z-frame on ctbot's renderer, whose bands are drawn that way, and hurt on the phy
 chain; it is not modelled.)
 
 The re-estimated centre uses the same estimator as the detector's, on a window whose
-modelled surround (plane, block face, other rods) is gone. Its sigma (:func:`centre_sigma`)
+modelled surround (plane, block face, other rods) is gone. Pixels at the scanner's ceiling
+(a thick rod's clipped core) keep their flat plateau: the fitted plane's slope is not taken
+off them, since what lies under a clipped pixel does not show in it (taking it off pulled a
+6 mm rod's centroid down a bone edge's gradient, 0.2 px at 80 HU/mm; rods in real CT slices,
+Z-frame: the re-measured centres' RMS error went 0.063 -> 0.037 px, the cubes' unchanged).
+Its sigma (:func:`centre_sigma`)
 is the detector's measured part (the image's background, and its base floor) times
 ``CENTRE_SIGMA_SCALE`` (0.6), its sampling and clipping floors whole, and the fit's
 *misfit*, in quadrature: what the fit leaves around the spot that is not point-symmetric
 about it (an edge the plane cannot follow), which a centroid cannot ignore
-(:attr:`FootprintFit.misfit_sigma_px`). Both are calibrations on the three image chains of
+(:attr:`FootprintFit.misfit_sigma_px`); for a large spot the larger of the misfit and the
+detector's large-spot floor (both stand for what is asymmetric under it; with the floor
+added in quadrature as well the Z-frame's bound was 2-7x its error on ctbot's renderer,
+without the floor it was too small on a smooth real background at 0.86 mm pixels: 62 % in
+the 95 % bound). Both are calibrations on the three image chains of
 ``benchmarks/bench_coverage.py`` (ctbot's fast renderer, the physics chain, rods in real CT
 slices; ``--centre-sigma-scale`` re-runs it with another factor). With the detector's sigma
 as it was, the 95 % bound of the error 80 mm away held in 99.8 / 99.2 / 98.0 % of the
@@ -121,7 +130,8 @@ class FootprintFit:
         point-symmetric about the centre (each pixel against its reflection), beyond what
         white noise gives (the sigma of neighbouring pixels' differences), taken as
         extending under the spot the way an edge through it does (the centroid then moves
-        by the first moment of the spot whole). Near 0 where the surround is modelled, and
+        by the first moment of the spot's pixels below the ceiling: a clipped pixel does not
+        change with what lies under it). Near 0 where the surround is modelled, and
         for what is symmetric about the rod (its blooming, streaks radiating from it); large
         on a skin or bone edge the plane cannot follow. NaN where not measured (merged
         spots, no fit).
@@ -143,7 +153,7 @@ class FootprintFit:
     misfit_sigma_px: np.ndarray | None = None
 
 
-def centre_sigma(detector_sigma, misfit_sigma, floor=None):
+def centre_sigma(detector_sigma, misfit_sigma, floor=None, large=None):
     """The standard deviation of a re-estimated centre (any unit, per axis): the detector's
     measured part times ``CENTRE_SIGMA_SCALE``, its sampling and clipping floor (no
     re-measurement changes those; :func:`ctbot.imaging.detect.sigma_floor_px` with
@@ -156,6 +166,10 @@ def centre_sigma(detector_sigma, misfit_sigma, floor=None):
     detector_sigma, misfit_sigma : array_like, broadcastable
     floor : array_like, optional
         The part of ``detector_sigma`` that is its floor, same unit.
+    large : array_like, optional
+        The part of ``detector_sigma`` that is its large-spot floor (whatever is asymmetric
+        under a large spot, :func:`ctbot.imaging.detect.sigma_floor_px`): the misfit measures
+        the same thing, so the larger of the two counts.
 
     Returns
     -------
@@ -169,14 +183,18 @@ def centre_sigma(detector_sigma, misfit_sigma, floor=None):
     >>> f = centre_sigma([0.05], [0.0], floor=[0.05])    # all of it the floor: kept whole
     >>> bool(np.isclose(f[0], 0.05))
     True
+    >>> g = centre_sigma([0.05, 0.05], [0.02, 0.08], floor=[0.0, 0.0], large=[0.05, 0.05])   # a large spot's floor
+    >>> g.round(3).tolist()                                       # under its misfit: the larger counts
+    [0.05, 0.08]
     """
     d = np.asarray(detector_sigma, float)
     m = np.nan_to_num(np.asarray(misfit_sigma, float), nan=0.0)
     if floor is None:
         return np.hypot(CENTRE_SIGMA_SCALE * d, m)
     f = np.asarray(floor, float)
-    measured = np.sqrt(np.maximum(d * d - f * f, 0.0))
-    return np.sqrt((CENTRE_SIGMA_SCALE * measured) ** 2 + f * f + m * m)
+    g = np.zeros_like(f) if large is None else np.asarray(large, float)
+    measured = np.sqrt(np.maximum(d * d - f * f - g * g, 0.0))
+    return np.sqrt((CENTRE_SIGMA_SCALE * measured) ** 2 + f * f + np.maximum(m, g) ** 2)
 
 
 def footprint_extent_mm(direction, diameter_mm: float, slab_mm: float) -> tuple[float, float]:
@@ -519,7 +537,8 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
         near[k] = True
         idx = np.concatenate([[k], np.flatnonzero(near & (np.arange(len(all_rc)) != k))])
         cen = all_rc[idx].copy()
-        use = (z < ceiling - 0.5) & (z > outside)
+        cens = z >= ceiling - 0.5
+        use = ~cens & (z > outside)
         iy, ix = np.indices((hh, ww))  # (np.mgrid's values, without its overhead)
         yy = (iy - hh / 2) / max(hh, 1)
         xx = (ix - ww / 2) / max(ww, 1)
@@ -619,7 +638,11 @@ def fit_footprints(pix, pixel_spacing, rc, directions, diameters, slab_mm: float
                     centre = None
                     break
                 bg = sum(c * f for c, f in zip(coef[:nb], full)) + sum(coef[nb + j] * F[j] for j in range(1, len(idx)))
-                last = (z - bg, zu - A @ coef, F[0])
+                spot = z - bg
+                if cens.any():  # a plateau at the ceiling: the plane's slope is not taken off it
+                    tilt = coef[1] * yy + coef[2] * xx
+                    spot[cens] += tilt[cens] - float(tilt[cens].mean())
+                last = (spot, zu - A @ coef, F[0])
                 centre = _clip_centroid(*last, rr, cc)
                 if centre is None:
                     break
@@ -693,7 +716,9 @@ def _misfit_sigma(spot: np.ndarray, resid: np.ndarray, own: np.ndarray, rr, cc, 
     # edge, a gradient's step): the residual's antisymmetric part, pixel against its
     # reflection through the centre, beyond what white noise gives it (its sigma from
     # neighbouring pixels' differences), taken as extending under the spot (an edge through
-    # it: the centroid moves by the first moment whole)
+    # it: the centroid moves by the first moment of its pixels below the ceiling, which are
+    # the only ones an edge under the spot changes; counting the clipped core too made a
+    # Z-frame's 6 mm rods' misfit 3x their error on ctbot's renderer)
     pair = ring[:, 1:] & ring[:, :-1]
     white = (1.4826 * float(_median(np.abs(np.diff(r2, axis=1)[pair]))) / math.sqrt(2.0)) if pair.sum() >= 8 else noise
     i0, j0 = rr[0, 0], cc[0, 0]
@@ -707,5 +732,5 @@ def _misfit_sigma(spot: np.ndarray, resid: np.ndarray, own: np.ndarray, rr, cc, 
         structure = math.sqrt(max(float(np.mean(a * a)) - 0.5 * white * white, 0.0))
     else:
         structure = 0.0
-    on = w > 0
+    on = (w > 0) & use
     return structure * np.array([np.abs(rr[on] - c[0]).sum(), np.abs(cc[on] - c[1]).sum()]) / tot

@@ -698,10 +698,13 @@ def _respot(design, hyp, respot, rc, cand, xy, sig_xy, sp, slice_thickness, need
     ok, bad, whys = respot_outcome(design, S, rods, fit, slice_thickness)
     rc[cand[spots[ok]]] = fit.rc[ok]
     xy[spots[ok]] = fit.rc[ok][:, ::-1] * spacing_xy
-    floor = None
+    floor = large = None
     if ext is not None:  # the detector's sampling and clipping floors, which no re-measurement changes
-        floor = sigma_floor_px(ext[spots[ok], 1], design, sp, True, base=False)[:, None] * spacing_xy
-    sig_xy[spots[ok]] = centre_sigma(sig_xy[spots[ok]], fit.misfit_sigma_px[ok][:, ::-1] * spacing_xy, floor)
+        floor = sigma_floor_px(ext[spots[ok], 1], design, sp, True, base=False, large=False)[:, None] * spacing_xy
+        # and its large-spot floor (what is asymmetric under a large spot), which the misfit measures
+        whole = sigma_floor_px(ext[spots[ok], 1], design, sp, True, base=False)[:, None] * spacing_xy
+        large = np.sqrt(np.maximum(whole**2 - floor**2, 0.0))
+    sig_xy[spots[ok]] = centre_sigma(sig_xy[spots[ok]], fit.misfit_sigma_px[ok][:, ::-1] * spacing_xy, floor, large)
     dropped = [{"rod": design.rods[rods[i]].id, "why": w} for i, w in zip(np.flatnonzero(bad), whys)]
     assign = hyp.assign.copy()
     assign[rods[bad]] = -1
