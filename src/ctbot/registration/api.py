@@ -461,6 +461,8 @@ def register_spots(
             return finish(_which_spot(res, design, hyp, alts, P))
         if not dropped:  # (with spots left out, described below)
             _describe(res, design, hyp, rc, cand, sp, P, gate)
+    elif hyp.n_rods >= need:
+        res.stats["respot"] = False  # the re-measurement would run here: none was given
     if dropped:
         res.stats["dropped_spots"] = dropped
         _describe(res, design, hyp, rc, cand, sp, P, gate)
@@ -913,6 +915,9 @@ def register_slice(slc, design: Design | str | None = None, *, threshold: float 
     kwargs.setdefault("input_name", slc.source)
     kwargs.setdefault("slice_thickness", slc.slice_thickness)
     sigma = kwargs.pop("sigma_px", None)  # an explicit value overrides the detector's estimate
+    # ``respot=None`` given: the re-measurement deferred (the server's provisional result, see
+    # ``stats["respot_deferred"]`` below); the result is then the detector's alone
+    deferring = "respot" in kwargs and kwargs["respot"] is None and sigma is None and slc.is_hu
     kwargs.setdefault("spot_extent_mm", np.column_stack([spots.length_mm, spots.width_mm]))
     kwargs.setdefault("check_unseen", False)  # checked on the image below
     kwargs.setdefault("max_sigma_px", MAX_SIGMA_PX)  # the CT detector's own sigma: fragments are imprecise
@@ -926,6 +931,9 @@ def register_slice(slc, design: Design | str | None = None, *, threshold: float 
     res = register_spots(spots.rc_img, slc.pixel_spacing, design, patient_T_slice=slc.patient_T_slice,
                          sigma_px=spots.sigma_px if sigma is None else sigma, timing_ms=timing, **kwargs)
     res.detection = {"threshold_hu": round(float(spots.threshold), 1), "note": spots.note}
+    # whether the result would differ with the re-measurement (it reached the step that was left
+    # out); False: it is exactly what the full registration gives
+    res.stats["respot_deferred"] = bool(deferring and res.stats.get("respot") is False)
     if res.ok:
         _check_unseen_rods(slc, design, res, float(spots.threshold))
     if not res.ok and spots.note and res.n_rods < len(design.rods):

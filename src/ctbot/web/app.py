@@ -372,10 +372,14 @@ def create_app(nav, *, token: str, allowed_hosts=("127.0.0.1", "localhost"), scp
                # the instance's processing outcome, with its reason when it has no per-frame result (internal error)
                "processing": {"status": reg.get("status"), "reason": reg.get("reason")} if reg else None}
         frames = reg.get("frames") or []
+        if reg.get("provisional"):  # opened by the operator: re-measured now, its final result follows
+            out["processing"]["provisional"] = True
+            out["processing"]["remeasure"] = nav.remeasure(uid)
         if frame < len(frames):
             fr = frames[frame]
             ov = {k: fr.get(k) for k in ("status", "reason", "n_rods", "rods_expected", "rms_residual_mm",
                                          "rms_residual_px", "predicted_tre_mm", "matches", "unmatched_spots")}
+            ov["provisional"] = bool(fr.get("provisional"))
             ov["predicted"] = []
             if fr.get("fid_T_slice") is not None:
                 xy, inside, _ = nav.design.intersect_plane(np.asarray(fr["fid_T_slice"], float))

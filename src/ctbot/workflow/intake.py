@@ -35,6 +35,25 @@ Registration consequences, in ``setup`` / ``registration_scan`` / ``planning``:
   raises a **registration alert** (its reason): motion is blocked until the operator has
   seen it and chosen (keep the current registration, or rescan). Failed slices of the
   registration's own series are normal (slices that miss the fiducial) and change nothing.
+
+**Lazy re-measurement** (``register_final`` given; ``ctbot serve``): ``register`` gives each
+slice at once its detector-only result, without the spot re-measurement; a frame whose
+result the re-measurement would change says ``"provisional": true``. Such a slice is stored
+and pushed as **provisional** (``"provisional": true`` in its stored result, its
+``registration`` event and the instance API) and has no consequence: the rules above only
+ever see final results, so a provisional one can never become the case's registration, an
+offer or an alert. It is re-measured (``register_final``, the full registration) when it
+could have one (:func:`may_become`, conservative: another series, no registration yet,
+more rods, or as many rods and a predicted error less than ``TRE_MARGIN`` times the
+registration's — the re-measurement never adds a rod, and it moved the predicted error by
+0.63-1.02x on the edge benchmark's 360 slices); the final result then replaces the
+provisional one and the rules above decide with it. Of those, the slice whose provisional
+result is the best seen so far in its case (by the same rules) is re-measured at once;
+the others, and every provisional slice found at a restart, when no slice has arrived for
+``BACKGROUND_IDLE_S`` and nothing is queued, most promising first, each tested again
+against the registration of that moment (a joint registration, with more rods than one
+slice has, ends the search). A slice the operator opens is re-measured at once
+(:meth:`Intake.remeasure`).
 """
 
 from __future__ import annotations
@@ -50,7 +69,8 @@ from ctbot.transforms import as_rigid
 from ctbot.workflow.machine import TransitionError, Workflow, retry_on_conflict
 from ctbot.workflow.store import ConflictError, check_uid
 
-__all__ = ["Intake", "registration_summary", "REG_PHASES", "CONTROL_PHASES", "JOINT_QUIET_S", "warm_up"]
+__all__ = ["Intake", "registration_summary", "REG_PHASES", "CONTROL_PHASES", "JOINT_QUIET_S", "warm_up",
+           "may_become", "TRE_MARGIN", "BACKGROUND_IDLE_S"]
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +78,10 @@ REG_PHASES = ("setup", "registration_scan", "planning")
 CONTROL_PHASES = ("insertion", "control_scan")
 JOINT_QUIET_S = 1.0  # a series is complete when no slice of it came for this long and none is queued
 JOINT_MAX_SLICES = 24  # slices of one series registered jointly at most (those that matched the most rods)
+#: a provisional result with as many rods as the registration is re-measured if its predicted
+#: error is below this times the registration's (the re-measurement moved it 0.63-1.02x, see may_become)
+TRE_MARGIN = 2.0
+BACKGROUND_IDLE_S = 0.5  # provisional slices left are re-measured once no slice came for this long
 
 
 def _without_path(reason: str, path, sop_uid: str) -> str:
@@ -70,6 +94,8 @@ def registration_summary(sop_uid: str, series_uid: str | None, frame: int, resul
     keys = ("status", "reason", "patient_T_fid", "pose_covariance", "rms_residual_mm", "rms_residual_px",
             "n_rods", "rods_expected", "predicted_tre_mm", "pose_frame")
     out = {k: result.get(k) for k in keys}
+    if result.get("provisional"):  # kept visible: nothing downstream may take it for a final result
+        out["provisional"] = True
     if out.get("patient_T_fid") is not None:
         # the registration's JSON keeps full precision: a pose that is not rigid is an error, not rounding
         out["patient_T_fid"] = as_rigid(out["patient_T_fid"], "patient_T_fid").tolist()
@@ -143,8 +169,61 @@ def warm_up(design) -> None:
 _series_order = series_order  # Intake's default (its parameter of that name hides the function)
 
 
+def may_become(provisional: dict, current: dict | None) -> bool:
+    """Whether the re-measured result of a slice could replace the case's registration
+    ``current``, judged from its provisional (detector-only) summary: conservative.
+
+    The re-measurement only ever leaves spots out (never adds a rod) but may move the
+    predicted error either way (0.63-1.02x on the edge benchmark's 360 slices): a slice of
+    another series, or with more rods, may; one with fewer rods cannot; one with as many
+    rods may if its predicted error is below ``TRE_MARGIN`` times the registration's (or
+    either is unknown).
+
+    Parameters
+    ----------
+    provisional : dict
+        :func:`registration_summary` of the provisional frame (any status).
+    current : dict or None
+        The case's registration (final), or None.
+
+    Returns
+    -------
+    bool
+
+    Examples
+    --------
+    >>> cur = {"series_instance_uid": "1.2", "n_rods": 6, "predicted_tre_mm": 0.12}
+    >>> may_become({"series_instance_uid": "1.2", "n_rods": 6, "predicted_tre_mm": 0.2}, cur)
+    True
+    >>> may_become({"series_instance_uid": "1.2", "n_rods": 6, "predicted_tre_mm": 0.3}, cur)
+    False
+    >>> may_become({"series_instance_uid": "1.2", "n_rods": 5, "predicted_tre_mm": 0.01}, cur)
+    False
+    >>> may_become({"series_instance_uid": "1.3", "n_rods": 4, "predicted_tre_mm": 0.9}, cur)
+    True
+    """
+    import math
+
+    if current is None or provisional.get("series_instance_uid") != current.get("series_instance_uid"):
+        return True
+    kn, ko = provisional.get("n_rods") or 0, current.get("n_rods") or 0
+    if kn != ko:
+        return kn > ko
+    tn, to = provisional.get("predicted_tre_mm"), current.get("predicted_tre_mm")
+    if tn is None or to is None or not (math.isfinite(tn) and math.isfinite(to)):
+        return True
+    return tn < TRE_MARGIN * to
+
+
 def _better(new: dict, old: dict | None) -> bool:
     """Whether registration ``new`` should replace the case's current ``old`` one."""
+    if new.get("provisional"):  # never: a provisional result is re-measured first
+        return False
+    return _ranks_above(new, old)
+
+
+def _ranks_above(new: dict, old: dict | None) -> bool:
+    """The rule of :func:`_better`, on any two summaries (also two provisional ones)."""
     if old is None:
         return True
     if new.get("series_instance_uid") != old.get("series_instance_uid"):
@@ -194,13 +273,27 @@ class Intake:
     prefetch : callable(path), optional
         Called with the stored file of each new registration slice as it is queued (the
         registration process starts on it while the worker is busy with the ones before).
+    register_final : callable(path, design) -> list[dict], optional
+        The full registration of a slice whose ``register`` result had provisional frames
+        (see "Lazy re-measurement" above); None: ``register``'s results are all final.
+    prefetch_final : callable(path), optional
+        Called when a slice is to be re-measured at once (the registration process starts).
     """
 
     def __init__(self, store, design, *, register: Callable, measure: Callable, emit: Callable,
                  on_pose_change: Callable[[str, str], None], register_series: Callable | None = None,
                  series_quiet_s: float | None = None, warm_up: Callable[[], None] | None = None,
-                 series_order: Callable | None = None, prefetch: Callable | None = None):
+                 series_order: Callable | None = None, prefetch: Callable | None = None,
+                 register_final: Callable | None = None, prefetch_final: Callable | None = None):
         self.store = store
+        self._register_final = register_final
+        self._prefetch_final = prefetch_final
+        self._lazy_lock = threading.Lock()
+        self._later: dict[str, str] = {}  # sop uid -> case id: provisional, to re-measure when idle
+        self._later_cand: dict[str, dict | None] = {}  # sop uid -> its provisional summary
+        self._now: set[str] = set()  # sop uids queued for re-measurement at once
+        self._lead: dict[str, dict] = {}  # case id -> the best provisional summary re-measured at once
+        self._last_receive = 0.0  # time.monotonic() of the last slice stored
         self.workflow = Workflow(store)
         self.design = design
         self._register = register
@@ -230,6 +323,18 @@ class Intake:
             self._enqueue(inst["sop_uid"])
         if todo:
             log.info("resuming: %d stored instance(s) had no result yet, queued again", len(todo))
+        if self._register_final is not None:  # provisional results of open cases: re-measured when idle
+            n = 0
+            for c in self.store.cases():
+                if c["closed"] or c["phase"] not in REG_PHASES:
+                    continue
+                for i in self.store.instances(c["id"]):
+                    if i.get("reg_status") and i["role"] == "registration" and (
+                            self.store.registration(i["sop_uid"]) or {}).get("provisional"):
+                        self._add_later(i["sop_uid"], c["id"])
+                        n += 1
+            if n:
+                log.info("resuming: %d provisional result(s) to re-measure when idle", n)
         self._worker = threading.Thread(target=self._work, name="registration-worker", daemon=True)
         self._worker.start()
         return len(todo)
@@ -237,6 +342,12 @@ class Intake:
     def close(self) -> None:
         with self._joint_lock:
             self._joint_due.clear()
+        with self._lazy_lock:
+            dropped, self._later = len(self._later), {}
+        if dropped:
+            with self._pending_cv:
+                self._pending -= dropped
+                self._pending_cv.notify_all()
         self._queue.put(None)
         if self._worker is not None:
             self._worker.join(timeout=10.0)
@@ -314,6 +425,7 @@ class Intake:
                     self._prefetch((self.store.root / inst["path"]).resolve())  # as instance_path() gives it
                 except Exception:  # noqa: BLE001 - an optimisation: the worker registers it anyway
                     log.debug("prefetch of %s failed", inst["sop_uid"], exc_info=True)
+            self._last_receive = time.monotonic()
             self._enqueue(inst["sop_uid"])
             self._emit("image", case_id=inst["case_id"], sop_instance_uid=inst["sop_uid"], role=role,
                        seq=inst["seq"], series_instance_uid=series_uid)
@@ -376,16 +488,25 @@ class Intake:
     def _work(self) -> None:
         self._warm_up()
         while True:
-            sop = self._queue.get()
+            try:
+                sop = self._queue.get(timeout=0.1 if self._later else None)
+            except queue.Empty:
+                self._background_step()
+                continue
             if sop is None:
                 return
             try:
+                if isinstance(sop, tuple) and sop[0] == "final":
+                    self._process_final(sop[1])
+                    continue
                 if isinstance(sop, tuple):
                     self._process_joint(*sop[1:])
                     continue
                 self._process(sop)
             except Exception as e:  # noqa: BLE001 - keep the worker alive; the instance stays queued on disk
                 log.exception("processing instance %s failed", sop)
+                if isinstance(sop, tuple) and sop[0] == "final":
+                    sop = sop[1]  # its provisional result is replaced by the failure: never used
                 try:
                     inst = self.store.instance(sop)
                     self.store.put_registration(sop, {"status": "failed", "reason": f"internal error: {e}",
@@ -404,17 +525,190 @@ class Intake:
         if inst["role"] == "control":
             self._process_control(inst, path)
             return
+        frames = self._frames(self._register, path, sop_uid)
+        order = self._series_order(path)
+        if self._register_final is not None and any(fr.get("provisional") for fr in frames):
+            self._store_provisional(inst, frames, order)
+        else:
+            self._apply(inst, frames, order)
+        if inst["series_uid"]:
+            self._schedule_joint(inst["case_id"], inst["series_uid"])
+
+    def _frames(self, register: Callable, path, sop_uid: str) -> list[dict]:
         try:
-            frames = self._register(path, self.design)
+            frames = register(path, self.design)
         except CtbotError as e:
             frames = [{"status": "failed", "reason": _without_path(str(e), path, sop_uid)}]
-        order = self._series_order(path)
         for fr in frames:
             if fr.get("reason"):
                 fr["reason"] = _without_path(fr["reason"], path, sop_uid)
+        return frames
+
+    # ------------------------------------------------------------------ lazy re-measurement
+
+    def _store_provisional(self, inst: dict, frames: list[dict], order) -> None:
+        """Store a slice's provisional result (no consequence for the case) and decide whether it
+        is re-measured at once, when idle, or not at all (see "Lazy re-measurement")."""
+        sop_uid = inst["sop_uid"]
+        oks = [f for f in frames if f.get("status") == "ok"]
+        status = "ok" if oks else (frames[0].get("status", "failed") if frames else "failed")
+        result = {"status": status, "frames": frames, "provisional": True, "series_order": order}
+        ev_summary = {"sop_instance_uid": sop_uid, "status": status, "provisional": True,
+                      "frames": [{"status": f.get("status"), "reason": f.get("reason"), "n_rods": f.get("n_rods"),
+                                  "predicted_tre_mm": f.get("predicted_tre_mm"),
+                                  "provisional": bool(f.get("provisional"))} for f in frames]}
+        case = self.store.case(inst["case_id"])
+        when = None
+        cand = self._provisional_summary(inst, frames, order)
+        if cand is not None and case["phase"] in REG_PHASES and not case["closed"]:
+            cur = case["data"].get("registration")
+            if may_become(cand, cur):
+                with self._lazy_lock:
+                    lead = self._lead.get(case["id"])
+                    now = (lead is None or _ranks_above(cand, lead)
+                           or (cur is not None and inst["series_uid"] != cur.get("series_instance_uid")))
+                    if now:
+                        self._lead[case["id"]] = cand
+                when = "now" if now else "later"
+        self.store.put_registration(sop_uid, result, summary=ev_summary)
+        if when == "now":
+            self._remeasure_now(sop_uid)
+        elif when == "later":
+            self._add_later(sop_uid, inst["case_id"], cand)
+        self._emit("registration", case_id=inst["case_id"], sop_instance_uid=sop_uid, status=status,
+                   provisional=True, remeasure=when, applied=False, alert=False, seq=inst["seq"])
+
+    @staticmethod
+    def _provisional_summary(inst: dict, frames: list[dict], order) -> dict | None:
+        """The most promising provisional frame's summary (by the selection rule), None if none."""
+        best = None
+        for i, fr in enumerate(frames):
+            if fr.get("provisional"):
+                c = registration_summary(inst["sop_uid"], inst["series_uid"], i, fr)
+                c["series_order"] = order
+                if best is None or _ranks_above(c, best):
+                    best = c
+        return best
+
+    def _add_later(self, sop_uid: str, case_id: str, cand: dict | None = None) -> None:
+        with self._lazy_lock:
+            if sop_uid in self._later or sop_uid in self._now:
+                return
+            self._later[sop_uid] = case_id
+            if cand is not None:
+                self._later_cand[sop_uid] = cand
+        with self._pending_cv:
+            self._pending += 1  # wait_idle waits for these too
+
+    def _remeasure_now(self, sop_uid: str) -> None:
+        with self._lazy_lock:
+            if sop_uid in self._now:
+                return
+            self._now.add(sop_uid)
+            was_later = self._later.pop(sop_uid, None) is not None
+            self._later_cand.pop(sop_uid, None)
+        if self._prefetch_final is not None:
+            try:
+                self._prefetch_final(self.store.instance_path(sop_uid))
+            except Exception:  # noqa: BLE001 - an optimisation: the worker re-measures it anyway
+                log.debug("prefetch of the re-measurement of %s failed", sop_uid, exc_info=True)
+        with self._pending_cv:
+            self._pending += 1
+            if was_later:
+                self._pending -= 1
+        self._queue.put(("final", sop_uid))
+
+    def remeasure(self, sop_uid: str) -> bool:
+        """Re-measure a slice whose stored result is provisional, at once (the operator opened it);
+        returns whether it is provisional (and so is being re-measured now)."""
+        if self._register_final is None:
+            return False
+        reg = self.store.registration(sop_uid) or {}
+        if not reg.get("provisional"):
+            return False
+        self._remeasure_now(sop_uid)
+        return True
+
+    def remeasuring(self, sop_uid: str) -> str | None:
+        """``"now"``, ``"later"`` (when idle) or None: when a provisional slice is re-measured."""
+        with self._lazy_lock:
+            return "now" if sop_uid in self._now else "later" if sop_uid in self._later else None
+
+    def _background_step(self) -> None:
+        """When idle: drop the slices that can no longer become the registration, re-measure the
+        most promising of the others (one)."""
+        if time.monotonic() - self._last_receive < BACKGROUND_IDLE_S or not self._queue.empty():
+            return
+        with self._lazy_lock:
+            todo = list(self._later.items())
+        if not todo:
+            return
+        cases: dict[str, dict] = {}
+        keep = []
+        for sop, cid in todo:
+            if cid not in cases:
+                cases[cid] = self.store.case(cid)
+            case = cases[cid]
+            cand = self._later_cand.get(sop)
+            if cand is None:  # queued at a restart: its summary from the stored result
+                inst = self.store.instance(sop)
+                reg = self.store.registration(sop) or {}
+                cand = self._provisional_summary(inst, reg.get("frames") or [], reg.get("series_order"))
+                self._later_cand[sop] = cand
+            if (cand is None or case["closed"] or case["phase"] not in REG_PHASES
+                    or not may_become(cand, case["data"].get("registration"))):
+                self._drop_later(sop)
+            else:
+                keep.append((sop, cand))
+        if not keep:
+            return
+        best = keep[0]
+        for x in keep[1:]:
+            if _ranks_above(x[1], best[1]):
+                best = x
+        self._drop_later(best[0])
+        with self._pending_cv:
+            self._pending += 1
+        try:
+            self._process_final(best[0])
+        except Exception:  # noqa: BLE001 - keep the worker alive; the slice stays provisional
+            log.exception("re-measuring %s failed", best[0])
+        finally:
+            with self._pending_cv:
+                self._pending -= 1
+                self._pending_cv.notify_all()
+
+    def _drop_later(self, sop_uid: str) -> None:
+        with self._lazy_lock:
+            gone = self._later.pop(sop_uid, None) is not None
+            self._later_cand.pop(sop_uid, None)
+        if gone:
+            with self._pending_cv:
+                self._pending -= 1
+                self._pending_cv.notify_all()
+
+    def _process_final(self, sop_uid: str) -> None:
+        """Re-measure a provisional slice (the full registration) and apply the final result."""
+        with self._lazy_lock:
+            self._now.discard(sop_uid)
+        reg = self.store.registration(sop_uid) or {}
+        if not reg.get("provisional"):
+            return  # already final (re-measured twice: asked by the operator and by the rule)
+        inst = self.store.instance(sop_uid)
+        path = self.store.instance_path(sop_uid)
+        frames = self._frames(self._register_final, path, sop_uid)
+        for fr in frames:
+            fr.pop("provisional", None)  # the full registration: final
+        self._apply(inst, frames, reg.get("series_order"), remeasured=True)
+
+    # ------------------------------------------------------------------ the consequences
+
+    def _apply(self, inst: dict, frames: list[dict], order, *, remeasured: bool = False) -> None:
+        """Store a slice's final result and apply its consequence for the case (the rules above)."""
+        sop_uid = inst["sop_uid"]
         best_i = None
         for i, fr in enumerate(frames):
-            if fr.get("status") == "ok":
+            if fr.get("status") == "ok" and not fr.get("provisional"):  # a provisional frame never decides
                 cand = registration_summary(sop_uid, inst["series_uid"], i, fr)
                 if best_i is None or _better(cand, registration_summary(sop_uid, inst["series_uid"], best_i,
                                                                         frames[best_i])):
@@ -427,6 +721,8 @@ class Intake:
                                   "rms_residual_px": f.get("rms_residual_px"),
                                   "predicted_tre_mm": f.get("predicted_tre_mm"),
                                   "patient_T_fid": f.get("patient_T_fid")} for f in frames]}
+        if remeasured:  # the final result of a slice first stored as provisional
+            result["remeasured"] = ev_summary["remeasured"] = True
 
         def decide_and_store() -> str | None:
             case = self.store.case(inst["case_id"])
@@ -472,9 +768,7 @@ class Intake:
             self._on_pose_change(inst["case_id"], outcome)
         self._emit("registration", case_id=inst["case_id"], sop_instance_uid=sop_uid, status=status,
                    applied=bool(outcome and best_i is not None), alert=bool(outcome and best_i is None),
-                   seq=inst["seq"])
-        if inst["series_uid"]:
-            self._schedule_joint(inst["case_id"], inst["series_uid"])
+                   seq=inst["seq"], provisional=False, remeasured=remeasured)
 
     def _process_joint(self, case_id: str, series_uid: str) -> None:
         """Register a complete registration series jointly; apply it as a registration."""

@@ -132,12 +132,20 @@ class Navigator:
         (:class:`~ctbot.workflow.registrar.RegistrationProcess`), started by :meth:`start`,
         so that it does not hold up the DICOM SCP's threads; ``ctbot serve`` does. Ignored
         with a custom ``register``. Default False: in the worker thread.
+    lazy_remeasure : bool, optional
+        Register each slice first without the spot re-measurement (a *provisional* result,
+        stored and pushed at once, never the case's registration), and re-measure only the
+        slices that could become the case's registration (:mod:`ctbot.workflow.intake`,
+        "Lazy re-measurement"); the others when the server is idle, or when the operator
+        opens them. Default: as ``registration_process`` (``ctbot serve``); ignored with a
+        custom ``register``.
     """
 
     def __init__(self, store: CaseStore, design, *, geometry=None, robot_connect: Callable | None = None,
                  register: Callable | None = None, measure_control: Callable | None = None,
                  register_series: Callable | None = None, series_quiet_s: float | None = None,
-                 robot_backoff_s: tuple[float, float] = (0.25, 5.0), registration_process: bool = False):
+                 robot_backoff_s: tuple[float, float] = (0.25, 5.0), registration_process: bool = False,
+                 lazy_remeasure: bool | None = None):
         from ctbot.robot import builtin_geometry
 
         from ctbot.fiducial.fiducial_set import FiducialSet
@@ -155,22 +163,31 @@ class Navigator:
         default_series = register_series is None and register is None
         self.registrar = None
         reg, reg_series, warm, order, ahead = register or self._default_register, register_series, None, None, None
+        lazy = (registration_process if lazy_remeasure is None else bool(lazy_remeasure)) and register is None
+        final, ahead_final = (self._default_register if lazy else None), None
+        if lazy:
+            reg = self._default_register_provisional
         if default_series:
             reg_series = self._default_register_series
         if registration_process and register is None:
             from ctbot.workflow.intake import series_order, warm_up
             from ctbot.workflow.registrar import RegistrationProcess
 
-            self.registrar = RegistrationProcess(self.fiducial, register=Navigator._default_register,
-                                                 register_series=Navigator._default_register_series,
-                                                 warm_up=warm_up, read=series_order)
+            self.registrar = RegistrationProcess(
+                self.fiducial, register=(Navigator._default_register_provisional if lazy
+                                         else Navigator._default_register),
+                register_series=Navigator._default_register_series, warm_up=warm_up, read=series_order,
+                final=Navigator._default_register if lazy else None)
             reg, order = self.registrar.register, self.registrar.read  # in this thread until the child is warm
             ahead = self.registrar.prefetch
+            if lazy:
+                final, ahead_final = self.registrar.register_final, self.registrar.prefetch_final
             if default_series:
                 reg_series = self.registrar.register_series
         self.intake = Intake(store, self.fiducial, register=reg, measure=measure_control or self._default_measure,
                              emit=self._emit, on_pose_change=self.invalidate, register_series=reg_series,
-                             series_quiet_s=series_quiet_s, warm_up=warm, series_order=order, prefetch=ahead)
+                             series_quiet_s=series_quiet_s, warm_up=warm, series_order=order, prefetch=ahead,
+                             register_final=final, prefetch_final=ahead_final)
         self.robot = (RobotLink(robot_connect, self._on_robot_event, on_connected=self._on_robot_connected,
                                 backoff_s=robot_backoff_s) if robot_connect else None)
         self._lock = threading.RLock()  # epochs, latch, move
@@ -267,6 +284,12 @@ class Navigator:
                 "n_instances": len(insts), "n_registered": sum(1 for i in insts if i.get("reg_status")),
                 "patient": patient, "robot": self.robot_status(), "motion": self.motion_view(case)}
 
+    def remeasure(self, sop_uid: str) -> str | None:
+        """The operator opened a slice: if its result is provisional, re-measure it now.
+        Returns ``"now"`` when it is (its final result follows as a ``registration`` event),
+        else None (its result is final)."""
+        return "now" if self.intake.remeasure(sop_uid) else None
+
     def instance_header(self, sop_uid: str) -> dict:
         """:func:`ctbot.imaging.dicom.header_summary` of a stored instance (patient, series, position
         along the slice normal), read once and cached; ``{}`` when its file cannot be read."""
@@ -306,6 +329,24 @@ class Navigator:
             raise CtbotError(unreadable[0]["reason"])
         return [_as_union_result(register_joint([v], design, joint=False, timing_ms=timing).to_dict(), v)
                 for v in views]
+
+    @staticmethod
+    def _default_register_provisional(path, design) -> list[dict]:
+        """As :meth:`_default_register`, without the spot re-measurement: a frame whose result it
+        would change says ``"provisional": true`` (the others are exactly the full registration's).
+        A fiducial set's slices are registered in full (final)."""
+        from ctbot.fiducial.fiducial_set import FiducialSet
+        from ctbot.registration.api import register_frames
+
+        if isinstance(design, FiducialSet):
+            return Navigator._default_register(path, design)
+        out = []
+        for r in register_frames(path, design, respot=None):
+            d = r.to_dict()
+            if r.stats.get("respot_deferred"):
+                d["provisional"] = True
+            out.append(d)
+        return out
 
     @staticmethod
     def _default_register_series(paths, design) -> dict:
@@ -391,6 +432,9 @@ class Navigator:
         if case["id"] in self._drafts:
             out.append((StateError, f"the entry or target is being changed in a window ({self._drafts[case['id']]}) "
                                     "and is not planned yet: plan it, or discard the picks in that window"))
+        if (case["data"].get("registration") or {}).get("provisional"):
+            out.append((StateError, "the case's registration is provisional (its spots not re-measured yet): "
+                                    "wait for its final result and plan again"))
         alert = case["data"].get("registration_alert")
         if alert:
             out.append((StateError, f"a newer registration scan failed ({alert.get('reason')}): keep the current "
@@ -468,6 +512,9 @@ class Navigator:
         offer = case["data"].get("registration_offer")
         if not offer:
             raise StateError("no registration is offered in this case")
+        if offer.get("provisional"):
+            raise StateError("the registration offered is provisional (its spots not re-measured yet): "
+                             "it cannot be used; wait for its final result")
         if case["phase"] not in ("registration_scan", "planning"):
             raise TransitionError(f"a registration can only be changed while planning; the case is in {case['phase']!r}")
         note = {"plan_invalidated": True} if case["data"].get("plan") else {}
@@ -510,6 +557,9 @@ class Navigator:
         reg = case["data"].get("registration")
         if not reg or reg.get("status") != "ok":
             raise StateError("no successful registration in this case yet: send a registration scan first")
+        if reg.get("provisional"):  # never planned on: only a re-measured (final) registration is
+            raise StateError("the case's registration is provisional (its spots not re-measured yet): "
+                             "wait for its final result, then plan")
         if reg.get("pose_covariance") is None:
             raise StateError("the case's registration has no pose covariance: cannot predict the error; rescan")
         return reg, _psd(reg["pose_covariance"])
@@ -700,12 +750,15 @@ class Navigator:
             if blocked:  # the first reason's kind decides the answer (409 / 422 / 503); all are said
                 raise blocked[0][0]("cannot move: " + "; ".join(text for _, text in blocked))
             estop0 = self.estop_epoch
+            reg = case["data"]["registration"]
+            if reg.get("provisional"):  # _blocked says so too; this is the last door before the robot
+                raise StateError("cannot move: the case's registration is provisional")
             self.workflow.apply(case_id, "confirm_move", {"plan_id": plan["plan_id"], "digest": digest,
                                                           "confirm_epoch": epoch, "confirmed_by": actor},
                                 actor=actor, expected_version=case["version"])
             self._emit("phase", case_id=case_id, phase="positioning")
             self._move_future = self.robot.submit(self._move(case_id, plan, np.asarray(
-                case["data"]["registration"]["patient_T_fid"], float), estop0))
+                reg["patient_T_fid"], float), estop0))
             return self._move_future
 
     def _permit(self, case_id: str, digest: str, estop0: int) -> Callable[[str], None]:

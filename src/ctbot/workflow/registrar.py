@@ -110,6 +110,10 @@ class RegistrationProcess:
     read : callable(path), optional
         Something else read from each registered file, in the child with the registration
         (picklable result); :meth:`read` returns it to the caller afterwards.
+    final : callable(path, design) -> list[dict], optional
+        Picklable: the full registration of a slice whose ``register`` result was
+        provisional (the spot re-measurement deferred); :meth:`prefetch_final` and
+        :meth:`register_final` run it.
 
     Until :meth:`start` and the child's warm-up are done, and after the child died, every call
     runs in the caller's thread.
@@ -131,8 +135,10 @@ class RegistrationProcess:
     """
 
     def __init__(self, design, *, register: Callable, register_series: Callable | None = None,
-                 warm_up: Callable | None = None, read: Callable | None = None):
+                 warm_up: Callable | None = None, read: Callable | None = None, final: Callable | None = None):
         self.design = design
+        self._final = final
+        self._ahead_final: dict[str, concurrent.futures.Future] = {}  # path -> its full registration, started
         self._read = read
         self._reads: dict[str, Any] = {}  # path -> what `read` returned with its registration
         self._ahead: dict[str, concurrent.futures.Future] = {}  # path -> its registration, started early
@@ -258,6 +264,41 @@ class RegistrationProcess:
                 return self._reads.pop(str(path))
         return self._read(path)
 
+    def prefetch_final(self, path) -> None:
+        """Start the full registration (``final``) of ``path`` in the child now, behind what is
+        queued there; :meth:`register_final` then waits for it. Nothing if not started."""
+        path = str(path)
+        pool = self._ready()
+        if pool is None or self._final is None:
+            return
+        try:
+            fut = pool.submit(_child_call, self._final, path)
+        except RuntimeError:
+            return
+        with self._lock:
+            while len(self._ahead_final) >= _MAX_AHEAD:
+                self._ahead_final.pop(next(iter(self._ahead_final)))
+            self._ahead_final[path] = fut
+
+    def register_final(self, path, design) -> list[dict]:
+        """``final(path, design)`` in the child (a prefetched ``path`` waits for that computation);
+        in the caller's thread when the child is not there."""
+        if self._final is None:
+            raise RuntimeError("no final registration was given")
+        path = str(path)
+        with self._lock:
+            fut = self._ahead_final.pop(path, None)
+        pool = self._pool if fut is not None else self._ready()
+        if pool is None or design is not self.design:
+            return self._final(path, design)
+        try:
+            if fut is None:
+                fut = pool.submit(_child_call, self._final, path)
+            return fut.result()
+        except (concurrent.futures.process.BrokenProcessPool, RuntimeError) as e:
+            self._gone(pool, e)
+            return self._final(path, design)
+
     def register_series(self, paths, design) -> dict:
         """``register_series(paths, design)`` in the child."""
         if self._register_series is None:
@@ -269,5 +310,6 @@ class RegistrationProcess:
         with self._lock:
             pool, self._pool = self._pool, None
             self._ahead.clear()
+            self._ahead_final.clear()
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)

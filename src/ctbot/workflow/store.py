@@ -471,13 +471,18 @@ class CaseStore:
         return dict(row)
 
     def instances(self, case_id: str) -> list[dict]:
-        """Instances of a case in arrival order, each with its registration status (or None)."""
+        """Instances of a case in arrival order, each with its registration status (or None) and
+        ``reg_provisional`` (its result is provisional: stored before the spot re-measurement)."""
         check_case_id(case_id)
         with self._lock:
             rows = self._db.execute(
-                "SELECT i.*, r.status AS reg_status FROM instances i LEFT JOIN registrations r "
+                "SELECT i.*, r.status AS reg_status, json_extract(r.result, '$.provisional') AS reg_provisional "
+                "FROM instances i LEFT JOIN registrations r "
                 "ON r.sop_uid=i.sop_uid WHERE i.case_id=? ORDER BY i.seq", (case_id,)).fetchall()
-        return [dict(r) for r in rows]
+        out = [dict(r) for r in rows]
+        for r in out:  # a result stored before the re-measurement (``"provisional": true``)
+            r["reg_provisional"] = bool(r["reg_provisional"])
+        return out
 
     def instance_path(self, sop_uid: str) -> Path:
         """Absolute path of an instance's file, guaranteed inside the store root."""

@@ -430,6 +430,8 @@ async function showIndex(i, f = 0) {
   const m = it.meta, reg = m.registration, ctl = m.control, n = m.n_frames || 1;
   let what = "";
   if (reg) what = reg.status === "ok" ? ` · ${reg.status}${reg.n_rods ? ` (${reg.n_rods} rods)` : ""}` : ` · ${reg.status}: ${reg.reason || "no reason given"}`;
+  // detector-only, not usable: the server re-measures the slice now that it is open, the final result follows
+  if (reg && reg.provisional) what += " · provisional — being re-measured";
   else if (ctl) what = ctl.status === "ok" ? " · needle measured" : ` · needle not measured: ${ctl.reason || "no reason given"}`;
   else if (m.processing && m.processing.status !== "ok") what = ` · ${m.processing.status}: ${failureReason(m)}`;
   else if (!inst.reg_status) what = " · registering…";
@@ -484,9 +486,12 @@ function words(reg) {
     const f = S.regFailure;
     if (f) return [`No usable registration yet: image #${f.inst.instance_number ?? "?"} failed: ${sentence(f.reason)} ` +
       "Send a registration scan with the fiducial in the field of view.", "bad"];
+    if (S.series.some((i) => i.reg_provisional))
+      return ["No registration yet: provisional results only, being re-measured. The registration follows.", "warn"];
     return ["No registration scan yet. Send one from the scanner.", ""];
   }
   if (reg.status !== "ok") return [`Registration failed: ${reg.reason || "unknown reason"}`, "bad"];
+  if (reg.provisional) return ["Registration provisional — being re-measured: not usable yet.", "warn"];
   const tre = reg.predicted_tre_mm;
   const q = tre == null ? "" : tre < 0.5 ? "excellent" : tre < 1.0 ? "good" : tre < 1.5 ? "acceptable" : "poor";
   return [`Robot registered: ${reg.n_rods} of ${reg.rods_expected ?? "?"} rods matched, residual ${(reg.rms_residual_mm ?? 0).toFixed(3)} mm ` +
@@ -855,6 +860,10 @@ async function refreshCase(jump) {
   // images loaded before their registration (or control measurement) was done: fetch them again
   const processed = new Set(S.series.filter((i) => i.reg_status).map((i) => i.sop_uid));
   for (const [k, it] of [...S.cache]) if (processed.has(k.split("#")[0]) && !it.meta.registration && !it.meta.control && !it.meta.processing) S.cache.delete(k);
+  // and those loaded while their result was provisional, now final
+  const final = new Set(S.series.filter((i) => i.reg_status && !i.reg_provisional).map((i) => i.sop_uid));
+  for (const [k, it] of [...S.cache]) if (final.has(k.split("#")[0]) && it.meta.registration?.provisional) S.cache.delete(k);
+  for (const [k, m] of [...S.metas]) if (final.has(k) && m.registration?.provisional) S.metas.delete(k);
   renderCase();
   await showIndex(idx < 0 ? (S.series.length ? latestIdx() : 0) : idx, idx < 0 ? 0 : frame);
   refreshFailures(v).catch(console.error);
