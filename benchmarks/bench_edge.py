@@ -5,7 +5,12 @@ and a real WebSocket client authenticated as the GUI is (first message). A pynet
 scanner on one association sends slices of a simulated registration series (512², the
 fiducial in every slice); for each slice the time is taken just before its C-STORE
 request is sent and again when the server's ``registration`` event for that SOP Instance
-reaches the client — what a radiologist waits for.
+reaches the client — what a radiologist waits for: its first result (with the lazy
+re-measurement, a provisional one for most slices). A series' time is until every slice
+has its result and the case's registration (always a final, re-measured one) has reached
+the client; the table gives too when the case's registration was first set, last replaced
+by a slice's, and replaced by the series' joint registration (the run waits for it, at most
+6 s after the last result; the server CPU counts that time).
 
 The server is started at least 3 s before the first slice, and until it is idle (its
 registration worker and process warm up at start). 
@@ -72,6 +77,9 @@ class _Listener(threading.Thread):
         super().__init__(daemon=True)
         self.url, self.token = url, token
         self.seen: dict[str, float] = {}
+        self.applied: list[float] = []  # a slice's (final) registration became the case's
+        self.joint: list[float] = []  # the series' joint registration became the case's
+        self.provisional = 0  # results pushed as provisional (lazy re-measurement)
         self.ready = threading.Event()
         self.stop = False
 
@@ -92,8 +100,15 @@ class _Listener(threading.Thread):
                     return
                 if msg.get("type") == "hello":
                     self.ready.set()
-                elif msg.get("type") == "registration" and msg.get("sop_instance_uid") and not msg.get("joint"):
-                    self.seen.setdefault(msg["sop_instance_uid"], time.perf_counter())
+                elif msg.get("type") == "registration" and msg.get("joint"):
+                    if msg.get("applied"):
+                        self.joint.append(time.perf_counter())
+                elif msg.get("type") == "registration" and msg.get("sop_instance_uid"):
+                    t = time.perf_counter()
+                    self.seen.setdefault(msg["sop_instance_uid"], t)  # its first result (provisional or final)
+                    self.provisional += bool(msg.get("provisional"))
+                    if msg.get("applied"):
+                        self.applied.append(t)
 
 
 def _send(paths, host: str, port: int, pace_s: float):
@@ -140,6 +155,7 @@ def _send_storescu(paths, host: str, port: int):
 
 
 def _run(info, paths, pace_s: float, listener: _Listener, timeout_s: float = 300.0):
+    n_applied, n_joint, n_prov = len(listener.applied), len(listener.joint), listener.provisional
     if pace_s is None:
         sent, rtt, t_start = _send_storescu(paths, info["dicom_host"], info["dicom_port"])
     else:
@@ -149,7 +165,20 @@ def _run(info, paths, pace_s: float, listener: _Listener, timeout_s: float = 300
         time.sleep(0.05)
     lat = np.array([listener.seen[u] - t for u, t in sent.items() if u in listener.seen])  # in sending order
     done = max(listener.seen[u] for u in sent if u in listener.seen)
-    return lat, rtt, len(sent) - len(lat), done - t_start
+    end = time.perf_counter() + 6.0  # the series' joint registration (after its quiet period), or 6 s
+    while time.perf_counter() < end and len(listener.joint) == n_joint:
+        time.sleep(0.05)
+    time.sleep(0.3)
+    applied = listener.applied[n_applied:]
+    joint = listener.joint[n_joint:]
+    # the series' figure: every slice with its result and the case's registration (final) on the GUI
+    first_reg = applied[0] - t_start if applied else float("nan")
+    times = {"results": done - t_start, "first_registration": first_reg,
+             "last_slice_registration": applied[-1] - t_start if applied else float("nan"),
+             "joint": joint[0] - t_start if joint else float("nan"),
+             "provisional": listener.provisional - n_prov, "replacements": len(applied)}
+    span = max(done - t_start, first_reg if applied else 0.0)
+    return lat, rtt, len(sent) - len(lat), span, times
 
 
 def _cpu_s(pid: int) -> float:
@@ -235,8 +264,8 @@ def _serve_and_send(tmp: Path, name: str, code: str | None, series, pace_ms: flo
             if not paths:
                 continue
             c0 = _cpu_s(srv.pid)
-            lat, rtt, lost, span = _run(info, paths, pace, listener)
-            rows.append((name, mode, len(paths), lat, rtt, lost, span, _cpu_s(srv.pid) - c0))
+            lat, rtt, lost, span, times = _run(info, paths, pace, listener)
+            rows.append((name, mode, len(paths), lat, rtt, lost, span, _cpu_s(srv.pid) - c0, times))
         listener.stop = True
     finally:
         srv.stop()
@@ -278,16 +307,20 @@ def main(argv=None) -> int:
             if a.storescu and burst:
                 rows += _serve_and_send(tmp, name, code, (("burst (storescu)", burst, None),), a.pace_ms)
     print(f"\n| server | mode | slices | C-STORE round trip p50 / p99, ms (baseline: stored, not yet registered) | "
-          f"C-STORE → pose on the WebSocket p50 / p99, ms | first slice (a new case), ms | missing | "
-          f"stored + registered, slices/s | server CPU, ms/slice |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for name, mode, n, lat, rtt, lost, span, cpu in rows:
+          f"C-STORE → first result on the WebSocket p50 / p99, ms | first slice (a new case), ms | missing | "
+          f"every slice's result + the case's registration (final), slices/s | server CPU, ms/slice | "
+          f"provisional results | case registration: first / last from a slice / joint, s | slice replacements |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for name, mode, n, lat, rtt, lost, span, cpu, tm in rows:
+        tail = (f" {tm['provisional']} | {tm['first_registration']:.2f} / {tm['last_slice_registration']:.2f} / "
+                f"{tm['joint']:.2f} | {tm['replacements']} |")
         if not len(rtt):  # storescu: no per-slice times
-            print(f"| {name} | {mode} | {n} | – | – | – | {lost} | {n / span:.1f} ({span:.2f} s) | {cpu / n * 1e3:.1f} |")
+            print(f"| {name} | {mode} | {n} | – | – | – | {lost} | {n / span:.1f} ({span:.2f} s) | {cpu / n * 1e3:.1f} |"
+                  + tail)
             continue
         print(f"| {name} | {mode} | {n} | {_q(rtt, 50):.1f} / {_q(rtt, 99):.1f} | **{_q(lat, 50):.1f} / "
               f"{_q(lat, 99):.1f}** | {lat[0] * 1e3:.0f} | {lost} | {n / span:.1f} ({span:.2f} s) | "
-              f"{cpu / n * 1e3:.1f} |")
+              f"{cpu / n * 1e3:.1f} |" + tail)
     if a.repeat > 1 or a.baseline:
         print("\nbest of the runs (burst: the shortest series time; paced: the run with the lowest p99):")
         best = {}
@@ -299,11 +332,13 @@ def main(argv=None) -> int:
         for (name, mode), (_, r) in best.items():
             if not len(r[4]):
                 print(f"  {name:>14} {mode}: {r[6]:.2f} s for {r[2]} slices ({r[2] / r[6]:.1f} slices/s), "
-                      f"server CPU {r[7] / r[2] * 1e3:.1f} ms/slice")
+                      f"server CPU {r[7] / r[2] * 1e3:.1f} ms/slice, "
+                  f"case registration final at {r[8]['first_registration']:.2f} s")
                 continue
             print(f"  {name:>14} {mode}: {r[6]:.2f} s for {r[2]} slices ({r[2] / r[6]:.1f} slices/s), "
                   f"C-STORE round trip p50 {_q(r[4], 50):.1f} ms, C-STORE → pose p50 / p99 "
-                  f"{_q(r[3], 50):.1f} / {_q(r[3], 99):.1f} ms, server CPU {r[7] / r[2] * 1e3:.1f} ms/slice")
+                  f"{_q(r[3], 50):.1f} / {_q(r[3], 99):.1f} ms, server CPU {r[7] / r[2] * 1e3:.1f} ms/slice, "
+                  f"case registration final at {r[8]['first_registration']:.2f} s")
         for mode in ("burst", "burst (storescu)"):
             if a.baseline and (a.baseline, mode) in best and ("this checkout", mode) in best:
                 print(f"  {mode} series time, {a.baseline} / this checkout: "
