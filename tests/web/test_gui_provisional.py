@@ -11,7 +11,7 @@ pytestmark = [pytest.mark.slow,
               pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="Debian chromium not installed")]
 
 
-def _provisional_slices(servers, tmp_path):
+def _provisional_slices(servers, tmp_path, seed):
     """A case registered jointly from 3 slices of a series, then 2 more slices of that series:
     those cannot beat the joint registration, so they are not re-measured (provisional)."""
     from pydicom import dcmread
@@ -22,8 +22,8 @@ def _provisional_slices(servers, tmp_path):
     from ctbot.imaging.simulate import simulate_series
     from ctbot.net.dicom_scp import send_files
 
-    sc = scene(21)
-    vol = simulate_series(sc["design"], sc["patient_T_fid"], n_slices=5, spacing_mm=1.0, seed=21, supersample=2,
+    sc = scene(seed)  # (a seed of its own per test: the simulated slices' SOP UIDs come from it)
+    vol = simulate_series(sc["design"], sc["patient_T_fid"], n_slices=5, spacing_mm=1.0, seed=seed, supersample=2,
                           patient_T_slice=sc["patient_T_slice"], **SCAN)
     study = generate_uid()
     paths = write_series(vol, tmp_path / "prov", sidecar=False, study_uid=study, series_uid=generate_uid())
@@ -52,7 +52,7 @@ def _provisional_slices(servers, tmp_path):
 
 
 def test_a_provisional_slice_is_marked_and_remeasured_when_opened(servers, browser, tmp_path):
-    cid, late = _provisional_slices(servers, tmp_path)
+    cid, late = _provisional_slices(servers, tmp_path, 21)
     assert all(i["reg_provisional"] for i in late.values()), late  # not re-measured: they cannot win
     page = open_case_tab(browser, servers, cid, registered=True)
     uid = sorted(late)[0]
@@ -77,7 +77,7 @@ def test_a_provisional_slice_is_marked_and_remeasured_when_opened(servers, brows
 def test_the_instance_api_says_provisional_and_remeasures(servers, tmp_path):
     from ctbot.cli.demo import Api
 
-    cid, late = _provisional_slices(servers, tmp_path)
+    cid, late = _provisional_slices(servers, tmp_path, 22)
     api = Api(servers["web"], servers["token"])
     uid = sorted(late)[1]
     assert late[uid]["reg_provisional"]

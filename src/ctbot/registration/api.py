@@ -878,7 +878,9 @@ def register_slice(slc, design: Design | str | None = None, *, threshold: float 
     timing_ms : dict, optional
         Timings measured before (``read``), carried into the result.
     **kwargs
-        As :func:`register_spots` (``gate``, ``prior_z``, ``sigma_px``, ...).
+        As :func:`register_spots` (``gate``, ``prior_z``, ``sigma_px``, ...). ``respot=None``:
+        the spots are not re-measured (the detector's centres: the server's provisional
+        result); ``stats["respot_deferred"]`` then says whether that changed the result.
 
     Returns
     -------
@@ -901,6 +903,9 @@ def register_slice(slc, design: Design | str | None = None, *, threshold: float 
     >>> res = register_slice(ct, d)
     >>> res.status, res.n_rods, bool(np.abs(res.patient_T_fid - truth.patient_T_fid).max() < 0.1)
     ('ok', 6, True)
+    >>> quick = register_slice(ct, d, respot=None)        # without the spot re-measurement
+    >>> quick.status, quick.stats["respot_deferred"], res.stats["respot_deferred"]
+    ('ok', True, False)
     """
     from ctbot.imaging.detect import detect_spots
     from ctbot.imaging.slice import CTSlice
