@@ -429,10 +429,11 @@ async function showIndex(i, f = 0) {
   S.frame = f;
   const m = it.meta, reg = m.registration, ctl = m.control, n = m.n_frames || 1;
   let what = "";
-  if (reg) what = reg.status === "ok" ? ` · ${reg.status}${reg.n_rods ? ` (${reg.n_rods} rods)` : ""}` : ` · ${reg.status}: ${reg.reason || "no reason given"}`;
-  // detector-only, not usable: the server re-measures the slice now that it is open, the final result follows
-  if (reg && reg.provisional) what += " · provisional — being re-measured";
-  else if (ctl) what = ctl.status === "ok" ? " · needle measured" : ` · needle not measured: ${ctl.reason || "no reason given"}`;
+  if (reg) {
+    what = reg.status === "ok" ? ` · ${reg.status}${reg.n_rods ? ` (${reg.n_rods} rods)` : ""}` : ` · ${reg.status}: ${reg.reason || "no reason given"}`;
+    // detector-only, not usable: the server re-measures the slice now that it is open, the final result follows
+    if (reg.provisional) what += " · provisional — being re-measured";
+  } else if (ctl) what = ctl.status === "ok" ? " · needle measured" : ` · needle not measured: ${ctl.reason || "no reason given"}`;
   else if (m.processing && m.processing.status !== "ok") what = ` · ${m.processing.status}: ${failureReason(m)}`;
   else if (!inst.reg_status) what = " · registering…";
   const ser = S.series.filter((x) => x.series_uid === inst.series_uid), k = ser.indexOf(inst);
