@@ -23,10 +23,17 @@ def case(servers):
     api = Api(servers["web"], servers["token"])
     cid = api.wait(lambda: api("GET", "/api/status")["active_case"], "case")
     api.wait(lambda: api("GET", f"/api/cases/{cid}")["case"]["phase"] == "planning", "registration")
-    # and the series' joint registration, decided (applied or not): the registration is settled
-    api.wait(lambda: any(e["kind"] == "joint_registration" or (e.get("payload") or {}).get("joint")
-                         for e in api("GET", f"/api/cases/{cid}/events")), "the series' joint registration")
+    joint_decided(api, cid)
     return cid
+
+
+def joint_decided(api, cid, timeout: float = 30.0) -> None:
+    """Wait until the case's series has its joint registration decided (applied or not): the
+    registration is settled. Before it, a slice's re-measured result or the joint registration
+    may still replace the case's registration (rightly voiding a plan or a tick made on it)."""
+    api.wait(lambda: any(e["kind"] == "joint_registration" or (e.get("payload") or {}).get("joint")
+                         for e in api("GET", f"/api/cases/{cid}/events")), "the series' joint registration",
+             timeout=timeout)
 
 
 CHROMIUM = "/usr/bin/chromium"

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from .conftest import CHROMIUM
+from .conftest import CHROMIUM, joint_decided
 
 ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts"
 
@@ -49,9 +49,7 @@ def _settled(servers):
     from ctbot.cli.demo import Api
 
     api = Api(servers["web"], servers["token"])
-    cid = api.wait(lambda: api("GET", "/api/status")["active_case"], "case")
-    api.wait(lambda: any(e["kind"] == "joint_registration" or (e.get("payload") or {}).get("joint")
-                         for e in api("GET", f"/api/cases/{cid}/events")), "the series' joint registration")
+    joint_decided(api, api.wait(lambda: api("GET", "/api/status")["active_case"], "case"))
 
 
 def _pick(page, vol, p_patient, which):

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from .conftest import CHROMIUM, open_case_tab
+from .conftest import CHROMIUM, joint_decided, open_case_tab
 from .conftest import js_text as _js_text
 
 ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts"
@@ -82,6 +82,7 @@ def _registered_case(api, study_uid):
                    "the study's case", timeout=30)
     api.wait(lambda: (lambda v: v["case"]["phase"] == "planning" and v["n_registered"] == v["n_instances"])(
         api("GET", f"/api/cases/{cid}")), "the registration", timeout=30)
+    joint_decided(api, cid)
     return cid
 
 
