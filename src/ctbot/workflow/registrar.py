@@ -216,39 +216,52 @@ class RegistrationProcess:
             self._gone(pool, e)
             return fn(arg, design)
 
+    def _start(self, ahead: dict, path: str, child: Callable, *args) -> None:
+        """Submit ``child(*args)`` to the child now and keep its future in ``ahead[path]``."""
+        pool = self._ready()
+        if pool is None:
+            return
+        try:
+            fut = pool.submit(child, *args)
+        except RuntimeError:  # broken or shut down: the call that waits for it will say so and fall back
+            return
+        with self._lock:
+            while len(ahead) >= _MAX_AHEAD:  # never asked for (the slice became a control): forget
+                ahead.pop(next(iter(ahead)))
+            ahead[path] = fut
+
+    def _wait(self, ahead: dict, path: str, design, child: Callable, args: tuple, here: Callable):
+        """``(True, child(*args))`` computed in the child (started by :meth:`_start`, or now), or
+        ``(False, here())`` in the caller's thread when the child is not there or died."""
+        with self._lock:
+            fut = ahead.pop(path, None)
+        pool = self._pool if fut is not None else self._ready()
+        if pool is None or design is not self.design:
+            return False, here()
+        try:
+            if fut is None:
+                fut = pool.submit(child, *args)
+            return True, fut.result()
+        except (concurrent.futures.process.BrokenProcessPool, RuntimeError) as e:
+            self._gone(pool, e)
+            return False, here()
+
     def prefetch(self, path) -> None:
         """Start registering ``path`` in the child now (a slice just stored, queued for the
         worker): the child works on it while the worker stores the results before it, and
         :meth:`register` of ``path`` then only waits for what is left. Nothing if not started."""
         path = str(path)
-        pool = self._ready()
-        if pool is None:
-            return
-        try:
-            fut = pool.submit(_child_call_and_read, self._register, path, self._read or _nothing)
-        except RuntimeError:  # broken or shut down: register() will say so and fall back
-            return
-        with self._lock:
-            while len(self._ahead) >= _MAX_AHEAD:  # never asked for (the slice became a control): forget
-                self._ahead.pop(next(iter(self._ahead)))
-            self._ahead[path] = fut
+        self._start(self._ahead, path, _child_call_and_read, self._register, path, self._read or _nothing)
 
     def register(self, path, design) -> list[dict]:
         """``register(path, design)`` in the child (``path`` sent as a str); ``read(path)`` too,
         if given (see :meth:`read`). A prefetched ``path`` waits for that computation."""
         path = str(path)
-        with self._lock:
-            fut = self._ahead.pop(path, None)
-        pool = self._pool if fut is not None else self._ready()
-        if pool is None or design is not self.design:
-            return self._register(path, design)
-        try:
-            if fut is None:
-                fut = pool.submit(_child_call_and_read, self._register, path, self._read or _nothing)
-            frames, value = fut.result()
-        except (concurrent.futures.process.BrokenProcessPool, RuntimeError) as e:
-            self._gone(pool, e)
-            return self._register(path, design)
+        in_child, out = self._wait(self._ahead, path, design, _child_call_and_read,
+                                   (self._register, path, self._read or _nothing), lambda: self._register(path, design))
+        if not in_child:
+            return out
+        frames, value = out
         if self._read is not None:
             with self._lock:
                 if len(self._reads) > _MAX_AHEAD:  # read() not called for some: do not keep them forever
@@ -267,18 +280,8 @@ class RegistrationProcess:
     def prefetch_final(self, path) -> None:
         """Start the full registration (``final``) of ``path`` in the child now, behind what is
         queued there; :meth:`register_final` then waits for it. Nothing if not started."""
-        path = str(path)
-        pool = self._ready()
-        if pool is None or self._final is None:
-            return
-        try:
-            fut = pool.submit(_child_call, self._final, path)
-        except RuntimeError:
-            return
-        with self._lock:
-            while len(self._ahead_final) >= _MAX_AHEAD:
-                self._ahead_final.pop(next(iter(self._ahead_final)))
-            self._ahead_final[path] = fut
+        if self._final is not None:
+            self._start(self._ahead_final, str(path), _child_call, self._final, str(path))
 
     def register_final(self, path, design) -> list[dict]:
         """``final(path, design)`` in the child (a prefetched ``path`` waits for that computation);
@@ -286,18 +289,8 @@ class RegistrationProcess:
         if self._final is None:
             raise RuntimeError("no final registration was given")
         path = str(path)
-        with self._lock:
-            fut = self._ahead_final.pop(path, None)
-        pool = self._pool if fut is not None else self._ready()
-        if pool is None or design is not self.design:
-            return self._final(path, design)
-        try:
-            if fut is None:
-                fut = pool.submit(_child_call, self._final, path)
-            return fut.result()
-        except (concurrent.futures.process.BrokenProcessPool, RuntimeError) as e:
-            self._gone(pool, e)
-            return self._final(path, design)
+        return self._wait(self._ahead_final, path, design, _child_call, (self._final, path),
+                          lambda: self._final(path, design))[1]
 
     def register_series(self, paths, design) -> dict:
         """``register_series(paths, design)`` in the child."""
