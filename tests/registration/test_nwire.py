@@ -375,3 +375,38 @@ def test_the_mirror_tie_is_searched_for_not_left_to_chance(frames, monkeypatch):
         err = np.linalg.norm((invert(without[i].fid_T_slice) @ ph.T - invert(frames[i]["fid_T_slice"]) @ ph.T)[:3],
                              axis=0).max()
         assert err > without[i].predicted_tre99_mm  # the guess was the wrong pose
+
+
+def test_a_tuple_solved_at_a_higher_stage_is_hypothesised_again_at_the_stage_it_fits(frames):
+    """A spot tuple is solved once, at the highest stage its extension bound admits. A pose of
+    it that verifies too few rods for that stage (k - 1) but enough for a lower one must still
+    be refined there, as a tuple solved first at that stage would be: 7 wires seen, the true
+    tuple solved at stage 9 (it needs 8) is kept for stage 8 and refined there."""
+    fd = match_mod.design_tables(FCAL).fast
+    sp = np.array([bench_nwire.SPACING[1], bench_nwire.SPACING[0]])
+    f = next(f for f in frames if (f["labels"] >= 0).sum() == 7)
+    xy, sig = f["rc"][:, ::-1] * sp, f["sigma_px"] * sp
+    spot_of = {int(r): k for k, r in enumerate(f["labels"]) if r >= 0}
+    sig_gate = np.sqrt(sig**2 + 0.03**2)
+    tol = np.maximum(10 * sig_gate.max(axis=1), float(np.min(fd.diameters)) / 2)
+    margin = float(np.max(fd.diameters)) / 2
+
+    def stage(k, q, t, only, deferred):
+        hyps, out = {}, match_mod.MatchOutcome([])
+        match_mod._stage(fd, xy, sig, sig_gate, t, np.array([q]), tol, 4.0, margin, k, hyps, None, out,
+                         np.zeros(1, int), only, deferred, 4)
+        return hyps
+
+    for _, q in match_mod.design_tables(FCAL).quads:  # a true tuple whose minimal pose verifies all 7
+        if all(r in spot_of for r in q):
+            t = np.array([[spot_of[r] for r in q]])
+            deferred = {}
+            assert stage(9, q, t, np.ones((1, 4), bool), deferred) == {}  # at most 7 rods verified, 8 asked
+            if 8 in deferred:
+                break
+    assert list(deferred) == [8]
+    (bt, bq, mask), = deferred[8]
+    assert np.array_equal(bt, t) and np.array_equal(bq, [q]) and mask.sum() >= 1
+    hyps = stage(8, q, bt, mask, {})
+    truth = tuple(spot_of.get(r, -1) for r in range(9))
+    assert truth in hyps and hyps[truth][0].n_rods == 7

@@ -33,7 +33,9 @@ Computer*, 1990, cut at depth 4 and finished by prediction):
    4-subset of its rods, and for the tuple of that subset each of its other ``k − 4``
    rods has a spot compatible (pairwise bounds) with all four — and, for planar families,
    consistent with their layer plane (:func:`_layer_candidates`) — : tuples that cannot
-   extend to ``k`` rods are skipped at level ``k`` (and tried at lower levels). If the best refined hypothesis explains ``k_best`` rods, a
+   extend to ``k`` rods are skipped at level ``k`` (and tried at lower levels); a tuple is
+   solved once, and a pose of it verifying too few rods for its level (``k − 1``) but enough
+   for a lower one is kept and refined at that level, if the search gets there. If the best refined hypothesis explains ``k_best`` rods, a
    rival explaining ``≥ k_best`` must contain one of a *covering family* of 4-sets
    for ``k_best``-subsets of the rods. The search starts with the cover for
    ``k = m`` (one well-conditioned 4-set when all rods are visible), and extends the
@@ -214,15 +216,16 @@ class _FastDesign:
         P = np.vstack([self.starts, self.ends])
         self.end_points_h = np.column_stack([P, np.ones(len(P))]).T  # (4, 2M), for _pose_distance_mm
         self.mirror = None if self.family_normal is None else _mirror_axis(self.directions, self.starts, self.ends)
+        self.n_candidates = 2 if self.family_normal is None else 4  # pose candidates per tuple (solve_batch)
 
     def solve_batch(self, xy, rod_idx):
         """Pose hypotheses for spot tuples xy (K, 4, 2) on rods rod_idx (K, 4):
         (fid_T_slice (c K, 4, 4), ok (c K,), c candidates per tuple)."""
         if self.family_normal is not None:
             T, ok = solve_planar_batch(xy, self.starts[rod_idx], self.directions[rod_idx], self.family_frame)
-            return T, ok, 4
-        T, ok = solve_minimal_batch(xy, self.starts[rod_idx], self.directions[rod_idx], perp=self.perp[rod_idx])
-        return T, ok, 2
+        else:
+            T, ok = solve_minimal_batch(xy, self.starts[rod_idx], self.directions[rod_idx], perp=self.perp[rod_idx])
+        return T, ok, self.n_candidates
 
     def body_box(self):
         return self.design.body_box()
@@ -981,6 +984,11 @@ def match_spots(
     # extension bounds) are enumerated once per search, not once per stage. The tuple budget
     # is checked as _quads_for checks it, against what is left at each use.
     enumerated: dict = {}  # rod 4-set -> [raw tuple count, layer-consistent tuples, extension bound or None]
+    # A tuple is solved at the first stage its extension bound admits, and never again; a
+    # hypothesis of it that verifies fewer rods than that stage asks (k - 1) could still be
+    # refined into a rival at a lower stage, where a new tuple verifying as few is refined:
+    # stage -> [(tuples, rods, which candidates)] kept for the stage whose threshold it meets
+    deferred: dict = {}
 
     def tuples_of(q):
         left = max_tuples - out.n_tuples
@@ -1028,7 +1036,16 @@ def match_spots(
                 quads = [min(tup, key=lambda q: len(tup[q]))]
             else:
                 prefetch([q for q in quads if done.get(q, np.inf) > lo])
-            batch, rods_of, group = [], [], []  # the stage's tuples, solved together (one call per chunk)
+            batch, rods_of, group, only = [], [], [], []  # the stage's tuples, solved together (one call per chunk)
+            # hypotheses of earlier stages that verified too few rods for their stage but enough
+            # for this one: solved again (only those candidates), as if their tuple were new here
+            back = deferred.pop(k, None)
+            if back is not None:
+                bt, bq, bc = (np.concatenate(x) for x in zip(*back))
+                batch.append(bt)
+                rods_of.append(bq)
+                group.append(-1 - bq @ m ** np.arange(bq.shape[1]))  # each rod 4-set its own refinement budget
+                only.append(bc)
             for q in quads:
                 hi = done.get(q, np.inf)
                 if hi <= lo:
@@ -1045,12 +1062,13 @@ def match_spots(
                     batch.append(t)
                     rods_of.append(np.broadcast_to(np.array(q), t.shape))
                     group.append(np.full(len(t), len(group)))
+                    only.append(np.ones((len(t), design.n_candidates), bool))
             if batch:
-                t, rq, gq = np.concatenate(batch), np.concatenate(rods_of), np.concatenate(group)
+                t, rq, gq, oq = (np.concatenate(x) for x in (batch, rods_of, group, only))
                 for c0 in range(0, len(t), _CHUNK):  # bounded memory
                     sl = slice(c0, c0 + _CHUNK)
                     _stage(design, xy, sig, sig_gate, t[sl], rq[sl], tol_verify, gate_sigma, margin, k, hyps, prior,
-                           out, gq[sl])
+                           out, gq[sl], oq[sl], deferred, min_rods)
             if hyps:
                 k_best = max(h.n_rods for hs in hyps.values() for h in hs)
             if k_best >= k:
@@ -1079,14 +1097,20 @@ def match_spots(
 
 
 def _stage(design, xy, sig, sig_gate, spot_idx, rod_idx, tol_verify, gate_sigma, margin, k, hyps, prior, out,
-           group=None):
+           group=None, only=None, deferred=None, min_rods=4):
     """Solve, verify and refine a batch of spot tuples; ``group`` (per tuple) gives each
-    rod 4-set its own refinement budget (``_MAX_REFINE``)."""
+    rod 4-set its own refinement budget (``_MAX_REFINE``). ``only`` (tuples, candidates)
+    bool: the pose candidates of each tuple to consider (default all). A candidate that
+    verifies ``c`` rods, ``max(4, min_rods - 1) <= c < k - 1`` (too few for this stage, enough
+    for stage ``c + 1``), is put in ``deferred[c + 1]`` (tuple, rods, candidate mask)."""
     group = np.zeros(len(spot_idx), int) if group is None else group
     m = len(design.rods)
     fid_T_slice, ok, per = design.solve_batch(xy[spot_idx], rod_idx)
+    if only is not None:
+        ok = ok & only.reshape(-1)
     out.n_hypotheses += int(np.sum(ok))
-    src = np.repeat(np.arange(len(spot_idx)), per)[ok]
+    hid = np.flatnonzero(ok)  # candidate index in the solver's output (tuple * per + candidate)
+    src = hid // per
     fid_T_slice = fid_T_slice[ok]
     if len(fid_T_slice) == 0:
         return
@@ -1108,22 +1132,34 @@ def _stage(design, xy, sig, sig_gate, spot_idx, rod_idx, tol_verify, gate_sigma,
         return
     first = np.flatnonzero(seed_in)  # the rest only for these (same order)
     slice_T_fid, pxy, inside, src, seeds = slice_T_fid[first], pxy[first], inside[first], src[first], seeds[first]
+    hid = hid[first]
     rows = np.arange(len(slice_T_fid))[:, None]
     others = np.ones((len(slice_T_fid), m), bool)
     others[rows, seeds] = False
     dx = pxy[:, :, None, 0] - xy[None, None, :, 0]
     dy = pxy[:, :, None, 1] - xy[None, None, :, 1]
     near = (dx * dx + dy * dy <= tol_verify[None, None, :] ** 2).any(axis=2) & inside & others
-    pre = ns + near.sum(axis=1) >= max(ns, k - 1)
+    thr = max(ns, k - 1)  # a rival explaining >= k rods verifies at least k - 1 of them
+    low = max(ns, min_rods - 1) if deferred is not None else thr  # the lowest stage's threshold
+    upper = ns + near.sum(axis=1)  # >= the rods its assignment will explain
+    pre = upper >= low
     if not np.any(pre):
         return
     sel = np.flatnonzero(pre)
-    slice_T_fid, pxy, inside, src = slice_T_fid[sel], pxy[sel], inside[sel], src[sel]
+    slice_T_fid, pxy, inside, src, hid = slice_T_fid[sel], pxy[sel], inside[sel], src[sel], hid[sel]
     assign, dist = _assign_nearest(pxy, inside, xy, tol_verify)
     # the 4 seed correspondences must themselves be consistent (extents, one spot per rod)
     seed_ok = (assign[np.arange(len(assign))[:, None], rod_idx[src]] == spot_idx[src]).all(axis=1)
     count = np.sum(assign >= 0, axis=1)
-    keep = seed_ok & (count >= max(ns, k - 1))
+    if low < thr:
+        late = np.flatnonzero(seed_ok & (count >= low) & (count < thr))
+        for c in np.unique(count[late]).tolist():
+            sel = late[count[late] == c]
+            rows, inv = np.unique(src[sel], return_inverse=True)
+            mask = np.zeros((len(rows), per), bool)
+            mask[inv, hid[sel] % per] = True
+            deferred.setdefault(c + 1, []).append((spot_idx[rows], rod_idx[rows], mask))
+    keep = seed_ok & (count >= thr)
     if not np.any(keep):
         return
     idx = np.flatnonzero(keep)
