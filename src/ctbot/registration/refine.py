@@ -77,6 +77,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 _MIN_DZ = 1e-6  # |d_z| below this: the rod lies in the slice plane
+_FLIP = np.array([-1.0, 1.0])
 # Converged when a step changes the (whitened) cost by less than this fraction of it:
 # the pose then moves by ~1e-4 of its own standard deviation or less (statistically
 # nothing), and one more iteration would only confirm it.
@@ -85,7 +86,7 @@ _CONVERGED = 1e-9
 
 def _exp_so3(w):
     """Rodrigues' formula, in plain floats (it runs at every iteration of every refinement)."""
-    w0, w1, w2 = (float(x) for x in w)
+    w0, w1, w2 = w.tolist() if isinstance(w, np.ndarray) else (float(x) for x in w)
     th2 = w0 * w0 + w1 * w1 + w2 * w2
     th = math.sqrt(th2)
     if th < 1e-12:
@@ -429,7 +430,7 @@ def _newton_hessian(H, g, q, ab, alpha, W):
     if info != 0 or float(g @ x_) > _NEWTON_NEAR:
         return H
     M = np.empty((len(q), 6))
-    sa = np.einsum("ij,ij->i", alpha, ab)
+    sa = np.add.reduce(alpha * ab, axis=1)  # (np.einsum's products and sum, without its dispatch)
     M[:, 3:5] = alpha
     M[:, 5] = sa
     M[:, :2] = alpha + ab * sa[:, None]  # β × e = (u_y, -u_x, ab_y α_x - ab_x α_y)
@@ -687,9 +688,8 @@ def refine_pose(
     inv_sig = 1.0 / sig
     inv_sig2 = inv_sig * inv_sig
     lo, hi = -margin, L + margin
-    isx, isy = inv_sig[:, 0], inv_sig[:, 1]
     Jw = np.zeros((K, 2, 6))  # the whitened Jacobian, filled in place at every evaluation
-    Jw[:, 0, 3], Jw[:, 1, 4] = isx, isy
+    Jw[:, 0, 3], Jw[:, 1, 4] = inv_sig[:, 0], inv_sig[:, 1]
     Wq = np.ones((K, 3))  # (q_x, q_y, 1) for _newton_hessian
     # Newton's step only where Gauss-Newton needs it: rods all perpendicular to one direction
     # (N-wire layers) leave a pose one nearly flat direction; elsewhere (the CT cubes, the
@@ -700,9 +700,9 @@ def refine_pose(
     def cost_terms(T):
         # _crossings_and_jacobian and whitened_terms fused (the same numbers), writing the
         # whitened rows directly; the extent hinge (rare) through whitened_terms
-        R = T[:3, :3]
-        p = S @ R.T + T[:3, 3]
-        d = Y @ R.T
+        Rt = T[:3, :3].T
+        p = S @ Rt + T[:3, 3]
+        d = Y @ Rt
         dz = d[:, 2]
         if np.abs(dz).min() < _MIN_DZ:
             return None
@@ -712,12 +712,10 @@ def refine_pose(
             r, J, lam, Jlam = _crossings_and_jacobian(T, S, Y, xy)
             return whitened_terms(r, J, lam, Jlam, inv_sig, lo, hi, sig_lam)
         ab = d[:, :2] / dz[:, None]
-        qx, qy = q[:, 0], q[:, 1]
         abw = ab * inv_sig
-        Jw[:, :, 0] = abw * -qy[:, None]
-        Jw[:, :, 1] = abw * qx[:, None]
-        Jw[:, 0, 2] = -qy * isx
-        Jw[:, 1, 2] = qx * isy
+        qv = q[:, ::-1] * _FLIP  # (-q_y, q_x)
+        Jw[:, :, :2] = abw[:, :, None] * qv[:, None, :]  # (-a q_y, a q_x), (-b q_y, b q_x), whitened
+        Jw[:, :, 2] = qv * inv_sig
         Jw[:, :, 5] = -abw
         r = q - xy
         w = (r * inv_sig).reshape(-1)
