@@ -78,6 +78,8 @@ log = logging.getLogger(__name__)
 
 _MIN_DZ = 1e-6  # |d_z| below this: the rod lies in the slice plane
 _FLIP = np.array([-1.0, 1.0])
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+_EYES = {n: np.eye(n) for n in range(1, 13)}
 # Converged when a step changes the (whitened) cost by less than this fraction of it:
 # the pose then moves by ~1e-4 of its own standard deviation or less (statistically
 # nothing), and one more iteration would only confirm it.
@@ -127,9 +129,9 @@ def se3_exp_update(T, xi) -> np.ndarray:
     T = np.asarray(T, float)
     xi = np.asarray(xi, float)
     out = np.empty((4, 4))
-    out[:3, :] = _exp_so3(xi[:3]) @ T[:3, :]
+    np.matmul(_exp_so3(xi[:3]), T[:3, :], out=out[:3])
     out[:3, 3] += xi[3:]
-    out[3] = (0.0, 0.0, 0.0, 1.0)
+    out[3] = _LAST_ROW
     return out
 
 
@@ -506,7 +508,9 @@ def levenberg_marquardt(T, terms, cost_terms, max_iter: int):
     rel = np.inf
     for it in range(1, max_iter + 1):
         # scale-invariant damping (Marquardt): mu * diag(H)
-        DH = np.diag(np.maximum(H.diagonal(), 1e-12))
+        dh = np.maximum(H.diagonal(), 1e-12)
+        eye = _EYES.get(len(dh))
+        DH = np.diag(dh) if eye is None else eye * dh  # (the same matrix, without np.diag's dispatch)
         improved = False
         small_step = False
         for _ in range(10):
