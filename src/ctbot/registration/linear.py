@@ -557,7 +557,10 @@ def _circle_minima(h11, h12, h22, g1, g2):
             d1 = Pl * s2 + Ql * c2 + G1l * s - G2l * c
             d2 = 2 * Pl * c2 - 2 * Ql * s2 + G1l * c + G2l * s
             pos = d2 > 0
-            tl = tl - np.where(pos, np.minimum(np.maximum(d1 / np.where(pos, d2, 1.0), -0.2), 0.2), 0.0)
+            tn = tl - np.where(pos, np.minimum(np.maximum(d1 / np.where(pos, d2, 1.0), -0.2), 0.2), 0.0)
+            if not (tn != tl).any():  # every angle a fixed point of the step: the passes left change nothing
+                break
+            tl = tn
         th[live] = tl
     c, s = np.cos(th), np.sin(th)
     s2 = 2 * s * c

@@ -76,6 +76,7 @@ Examples
 
 from __future__ import annotations
 
+import functools
 import itertools
 import logging
 import math
@@ -384,9 +385,9 @@ class Hypothesis:
     assign: np.ndarray
     refinement: Refinement
 
-    @property
-    def n_rods(self) -> int:
-        return int(np.sum(self.assign >= 0))
+    @functools.cached_property
+    def n_rods(self) -> int:  # (cached: an assignment is not changed in place; a new one is a new Hypothesis)
+        return int(np.count_nonzero(self.assign >= 0))
 
     @property
     def rods(self) -> np.ndarray:

@@ -809,10 +809,29 @@ def deleted_residuals(design, slice_T_fid, rods, xy_obs, sigma_xy) -> np.ndarray
     rods = np.asarray(rods, int)
     K = len(rods)
     sig = np.broadcast_to(np.asarray(sigma_xy, float).reshape(-1, 1) if np.ndim(sigma_xy) == 1 else np.asarray(sigma_xy, float), (K, 2))
-    r, J, _, _ = residuals_and_jacobian(design, slice_T_fid, rods, xy_obs)
+    S, Y, _ = _rod_arrays(design)
+    S, Y = S[rods], Y[rods]
+    T, xy = np.asarray(slice_T_fid, float), np.asarray(xy_obs, float)
+    # the matcher tests each refined labelling and register_spots its winner again, on the
+    # same numbers: the last few answers are kept, keyed by every input they depend on
+    key = b"".join(np.ascontiguousarray(a).tobytes() for a in (S, Y, T, xy, sig)) + bytes(str(xy.shape), "ascii")
+    hit = _DELETED.get(key)
+    if hit is not None:
+        return hit.copy()
+    r, J, lam, _ = _crossings_and_jacobian(T, S, Y, xy)
+    if r is None:
+        bad = [design.rods[i].id for i in rods[lam]]
+        raise RegistrationError(f"rod(s) {', '.join(bad)} lie in the slice plane at this pose: no crossing")
     e = (r / sig).reshape(-1)
     A = (J / sig[:, :, None]).reshape(-1, 6)
-    return block_deleted_residuals(A, e, np.repeat(np.arange(K), 2))
+    out = block_deleted_residuals(A, e, np.repeat(np.arange(K), 2))
+    if len(_DELETED) >= 16:
+        _DELETED.pop(next(iter(_DELETED)))
+    _DELETED[key] = out.copy()
+    return out
+
+
+_DELETED: dict = {}  # deleted_residuals' inputs -> its answer, the last 16
 
 
 def block_deleted_residuals(A, e, block) -> np.ndarray:
