@@ -257,18 +257,34 @@ def _monic_cubic_roots(a) -> np.ndarray:
     p3 = p / 3
     disc = (q / 2) ** 2 + p3 * p3 * p3
     shift = -B / 3
+    one = disc > 0
+    n_one = int(np.count_nonzero(one))
+    if n_one == 0:  # (one form only where all the cubics take it: the same numbers, half the calls)
+        return _cubic_trig(p, q, shift)
+    if n_one == len(disc):
+        return _cubic_cardano(q, disc, shift)
+    return np.where(one[:, None], _cubic_cardano(q, disc, shift), _cubic_trig(p, q, shift))
+
+
+def _cubic_trig(p, q, shift):
+    """:func:`_monic_cubic_roots` where the three roots are real: the trigonometric form."""
     # three real roots (disc <= 0): trigonometric form
     m = 2 * np.sqrt(np.maximum(-p / 3, 0.0))
     with np.errstate(invalid="ignore", divide="ignore"):
         arg = np.where(m > 0, 3 * q / (np.where(m > 0, m, 1.0) * p), 0.0)
     theta = np.arccos(np.clip(arg, -1, 1)) / 3
-    trig = m[:, None] * np.cos(theta[:, None] - 2 * np.pi / 3 * np.arange(3)) + shift[:, None]
-    # one real root (disc > 0): Cardano, and the complex pair's real part
+    return m[:, None] * np.cos(theta[:, None] - _THIRDS) + shift[:, None]
+
+
+_THIRDS = 2 * np.pi / 3 * np.arange(3)
+
+
+def _cubic_cardano(q, disc, shift):
+    """:func:`_monic_cubic_roots` with one real root: Cardano, and the complex pair's real part."""
     sd = np.sqrt(np.maximum(disc, 0.0))
     u, w = np.cbrt(-q / 2 + sd), np.cbrt(-q / 2 - sd)
     re = -(u + w) / 2 + shift
-    card = np.stack([u + w + shift, re, re], axis=1)
-    return np.where((disc > 0)[:, None], card, trig)
+    return np.stack([u + w + shift, re, re], axis=1)
 
 
 def _best_gamma(x0, v):

@@ -884,11 +884,11 @@ def _regate(design, xy, sig_gate, ref, gate_sigma, margin):
 def _pose_distance_mm(design, T1, T2) -> float:
     """Largest displacement of a rod end point between two poses slice_T_fid, mm."""
     P = getattr(design, "end_points_h", None)
-    if P is None:
-        P = np.vstack([design.starts, design.ends])
-        P = np.column_stack([P, np.ones(len(P))]).T
+    if P is None:  # a Design (register_spots' rivals): its matcher tables have them (cached)
+        P = design_tables(design).fast.end_points_h
     D = (np.asarray(T1)[:3] - np.asarray(T2)[:3]) @ P
-    return math.sqrt(float(np.max(np.einsum("ij,ij->j", D, D))))
+    D *= D
+    return math.sqrt(float(np.max(np.add.reduce(D, axis=0))))  # (np.einsum's sum, without its dispatch)
 
 
 def match_spots(
