@@ -1038,15 +1038,8 @@ def match_spots(
             else:
                 prefetch([q for q in quads if done.get(q, np.inf) > lo])
             batch, rods_of, group, only = [], [], [], []  # the stage's tuples, solved together (one call per chunk)
-            # hypotheses of earlier stages that verified too few rods for their stage but enough
-            # for this one: solved again (only those candidates), as if their tuple were new here
-            back = deferred.pop(k, None)
-            if back is not None:
-                bt, bq, bc = (np.concatenate(x) for x in zip(*back))
-                batch.append(bt)
-                rods_of.append(bq)
-                group.append(-1 - bq @ m ** np.arange(bq.shape[1]))  # each rod 4-set its own refinement budget
-                only.append(bc)
+            gid: dict = {}  # rod 4-set -> its refinement budget at this stage
+            whole = set()  # rod 4-sets all of whose tuples are solved at this stage
             for q in quads:
                 hi = done.get(q, np.inf)
                 if hi <= lo:
@@ -1055,6 +1048,8 @@ def match_spots(
                 if len(t) > ext_min:  # (few tuples: cheaper to solve them than to bound them)
                     ext = extension_of(q)
                     t = t[(ext >= lo) & (ext < hi)]
+                else:
+                    whole.add(q)
                 done[q] = lo
                 if out.n_tuples + len(t) > max_tuples:
                     raise _Budget()
@@ -1062,8 +1057,21 @@ def match_spots(
                 if len(t):
                     batch.append(t)
                     rods_of.append(np.broadcast_to(np.array(q), t.shape))
-                    group.append(np.full(len(t), len(group)))
+                    group.append(np.full(len(t), gid.setdefault(q, len(gid))))
                     only.append(np.ones((len(t), design.n_candidates), bool))
+            # hypotheses of earlier stages that verified too few rods for their stage but enough
+            # for this one: solved again (only those candidates), as if their tuple were new here
+            # (unless it is: a rod 4-set whose every tuple this stage solves)
+            back = deferred.pop(k, None)
+            if back is not None:
+                bt, bq, bc = (np.concatenate(x) for x in zip(*back))
+                sets = [tuple(r) for r in bq.tolist()]
+                new = np.array([r not in whole for r in sets], bool)
+                if new.any():
+                    batch.append(bt[new])
+                    rods_of.append(bq[new])
+                    group.append(np.array([gid.setdefault(r, len(gid)) for r, x in zip(sets, new) if x]))
+                    only.append(bc[new])
             if batch:
                 t, rq, gq, oq = (np.concatenate(x) for x in (batch, rods_of, group, only))
                 for c0 in range(0, len(t), _CHUNK):  # bounded memory
