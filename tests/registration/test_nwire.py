@@ -375,3 +375,62 @@ def test_the_mirror_tie_is_searched_for_not_left_to_chance(frames, monkeypatch):
         err = np.linalg.norm((invert(without[i].fid_T_slice) @ ph.T - invert(frames[i]["fid_T_slice"]) @ ph.T)[:3],
                              axis=0).max()
         assert err > without[i].predicted_tre99_mm  # the guess was the wrong pose
+
+
+def test_a_tuple_solved_at_a_higher_stage_is_hypothesised_again_at_the_stage_it_fits(frames):
+    """A spot tuple is solved once, at the highest stage its extension bound admits. A pose of
+    it that verifies too few rods for that stage (k - 1) but enough for a lower one must still
+    be refined there, as a tuple solved first at that stage would be: 7 wires seen, the true
+    tuple solved at stage 9 (it needs 8) is kept for stage 8 and refined there."""
+    fd = match_mod.design_tables(FCAL).fast
+    sp = np.array([bench_nwire.SPACING[1], bench_nwire.SPACING[0]])
+    f = next(f for f in frames if (f["labels"] >= 0).sum() == 7)
+    xy, sig = f["rc"][:, ::-1] * sp, f["sigma_px"] * sp
+    spot_of = {int(r): k for k, r in enumerate(f["labels"]) if r >= 0}
+    sig_gate = np.sqrt(sig**2 + 0.03**2)
+    tol = np.maximum(10 * sig_gate.max(axis=1), float(np.min(fd.diameters)) / 2)
+    margin = float(np.max(fd.diameters)) / 2
+
+    def stage(k, q, t, only, deferred):
+        hyps, out = {}, match_mod.MatchOutcome([])
+        match_mod._stage(fd, xy, sig, sig_gate, t, np.array([q]), tol, 4.0, margin, k, hyps, None, out,
+                         np.zeros(1, int), only, deferred, 4)
+        return hyps
+
+    for _, q in match_mod.design_tables(FCAL).quads:  # a true tuple whose minimal pose verifies all 7
+        if all(r in spot_of for r in q):
+            t = np.array([[spot_of[r] for r in q]])
+            deferred = {}
+            assert stage(9, q, t, np.ones((1, 4), bool), deferred) == {}  # at most 7 rods verified, 8 asked
+            if 8 in deferred:
+                break
+    assert list(deferred) == [8]
+    (bt, bq, mask), = deferred[8]
+    assert np.array_equal(bt, t) and np.array_equal(bq, [q]) and mask.sum() >= 1
+    hyps = stage(8, q, bt, mask, {})
+    truth = tuple(spot_of.get(r, -1) for r in range(9))
+    assert truth in hyps and hyps[truth][0].n_rods == 7
+
+
+def test_the_planar_solver_on_plain_floats_is_the_vectorised_one():
+    """One or two samples go through plain Python floats (no numpy fixed cost); more through
+    the vectorised code. Same candidates, same flags: each sample alone against the same
+    sample inside a batch of three, on 4 to 9 wires of random slices across fCal 2.0."""
+    rng = np.random.default_rng(3)
+    worst, n_ok = 0.0, 0
+    for _ in range(150):
+        T = _plane(rng)
+        xy, inside, _ = FCAL.intersect_plane(T)
+        vis = np.flatnonzero(inside)
+        sub = rng.choice(vis, size=int(rng.integers(4, len(vis) + 1)), replace=False)
+        noisy = xy[sub] + rng.normal(0, 0.05, (len(sub), 2))
+        args = (noisy[None], FCAL.starts[sub][None], FCAL.directions[sub][None], [0, 0, 1])
+        Ts, ok = solve_planar_batch(*args)  # one sample: plain floats
+        Tb, okb = solve_planar_batch(*(np.repeat(a, 3, axis=0) for a in args[:3]), [0, 0, 1])  # three: numpy
+        assert np.array_equal(ok, okb[:4]) and np.array_equal(okb[:4], okb[4:8])
+        if ok.any():
+            worst = max(worst, float(np.abs(Ts[ok] - Tb[:4][ok]).max()))
+            n_ok += 1
+            # and the candidates are poses of this slice: the best is near the truth
+            assert min(np.abs(Ts[k] - T).max() for k in range(4) if ok[k]) < 5.0
+    assert n_ok > 100 and worst < 1e-6

@@ -77,6 +77,9 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 _MIN_DZ = 1e-6  # |d_z| below this: the rod lies in the slice plane
+_FLIP = np.array([-1.0, 1.0])
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+_EYES = {n: np.eye(n) for n in range(1, 13)}
 # Converged when a step changes the (whitened) cost by less than this fraction of it:
 # the pose then moves by ~1e-4 of its own standard deviation or less (statistically
 # nothing), and one more iteration would only confirm it.
@@ -85,7 +88,7 @@ _CONVERGED = 1e-9
 
 def _exp_so3(w):
     """Rodrigues' formula, in plain floats (it runs at every iteration of every refinement)."""
-    w0, w1, w2 = (float(x) for x in w)
+    w0, w1, w2 = w.tolist() if isinstance(w, np.ndarray) else (float(x) for x in w)
     th2 = w0 * w0 + w1 * w1 + w2 * w2
     th = math.sqrt(th2)
     if th < 1e-12:
@@ -126,9 +129,9 @@ def se3_exp_update(T, xi) -> np.ndarray:
     T = np.asarray(T, float)
     xi = np.asarray(xi, float)
     out = np.empty((4, 4))
-    out[:3, :] = _exp_so3(xi[:3]) @ T[:3, :]
+    np.matmul(_exp_so3(xi[:3]), T[:3, :], out=out[:3])
     out[:3, 3] += xi[3:]
-    out[3] = (0.0, 0.0, 0.0, 1.0)
+    out[3] = _LAST_ROW
     return out
 
 
@@ -429,7 +432,7 @@ def _newton_hessian(H, g, q, ab, alpha, W):
     if info != 0 or float(g @ x_) > _NEWTON_NEAR:
         return H
     M = np.empty((len(q), 6))
-    sa = np.einsum("ij,ij->i", alpha, ab)
+    sa = np.add.reduce(alpha * ab, axis=1)  # (np.einsum's products and sum, without its dispatch)
     M[:, 3:5] = alpha
     M[:, 5] = sa
     M[:, :2] = alpha + ab * sa[:, None]  # β × e = (u_y, -u_x, ab_y α_x - ab_x α_y)
@@ -505,7 +508,9 @@ def levenberg_marquardt(T, terms, cost_terms, max_iter: int):
     rel = np.inf
     for it in range(1, max_iter + 1):
         # scale-invariant damping (Marquardt): mu * diag(H)
-        DH = np.diag(np.maximum(H.diagonal(), 1e-12))
+        dh = np.maximum(H.diagonal(), 1e-12)
+        eye = _EYES.get(len(dh))
+        DH = np.diag(dh) if eye is None else eye * dh  # (the same matrix, without np.diag's dispatch)
         improved = False
         small_step = False
         for _ in range(10):
@@ -687,9 +692,8 @@ def refine_pose(
     inv_sig = 1.0 / sig
     inv_sig2 = inv_sig * inv_sig
     lo, hi = -margin, L + margin
-    isx, isy = inv_sig[:, 0], inv_sig[:, 1]
     Jw = np.zeros((K, 2, 6))  # the whitened Jacobian, filled in place at every evaluation
-    Jw[:, 0, 3], Jw[:, 1, 4] = isx, isy
+    Jw[:, 0, 3], Jw[:, 1, 4] = inv_sig[:, 0], inv_sig[:, 1]
     Wq = np.ones((K, 3))  # (q_x, q_y, 1) for _newton_hessian
     # Newton's step only where Gauss-Newton needs it: rods all perpendicular to one direction
     # (N-wire layers) leave a pose one nearly flat direction; elsewhere (the CT cubes, the
@@ -700,9 +704,9 @@ def refine_pose(
     def cost_terms(T):
         # _crossings_and_jacobian and whitened_terms fused (the same numbers), writing the
         # whitened rows directly; the extent hinge (rare) through whitened_terms
-        R = T[:3, :3]
-        p = S @ R.T + T[:3, 3]
-        d = Y @ R.T
+        Rt = T[:3, :3].T
+        p = S @ Rt + T[:3, 3]
+        d = Y @ Rt
         dz = d[:, 2]
         if np.abs(dz).min() < _MIN_DZ:
             return None
@@ -712,12 +716,10 @@ def refine_pose(
             r, J, lam, Jlam = _crossings_and_jacobian(T, S, Y, xy)
             return whitened_terms(r, J, lam, Jlam, inv_sig, lo, hi, sig_lam)
         ab = d[:, :2] / dz[:, None]
-        qx, qy = q[:, 0], q[:, 1]
         abw = ab * inv_sig
-        Jw[:, :, 0] = abw * -qy[:, None]
-        Jw[:, :, 1] = abw * qx[:, None]
-        Jw[:, 0, 2] = -qy * isx
-        Jw[:, 1, 2] = qx * isy
+        qv = q[:, ::-1] * _FLIP  # (-q_y, q_x)
+        Jw[:, :, :2] = abw[:, :, None] * qv[:, None, :]  # (-a q_y, a q_x), (-b q_y, b q_x), whitened
+        Jw[:, :, 2] = qv * inv_sig
         Jw[:, :, 5] = -abw
         r = q - xy
         w = (r * inv_sig).reshape(-1)
@@ -807,10 +809,29 @@ def deleted_residuals(design, slice_T_fid, rods, xy_obs, sigma_xy) -> np.ndarray
     rods = np.asarray(rods, int)
     K = len(rods)
     sig = np.broadcast_to(np.asarray(sigma_xy, float).reshape(-1, 1) if np.ndim(sigma_xy) == 1 else np.asarray(sigma_xy, float), (K, 2))
-    r, J, _, _ = residuals_and_jacobian(design, slice_T_fid, rods, xy_obs)
+    S, Y, _ = _rod_arrays(design)
+    S, Y = S[rods], Y[rods]
+    T, xy = np.asarray(slice_T_fid, float), np.asarray(xy_obs, float)
+    # the matcher tests each refined labelling and register_spots its winner again, on the
+    # same numbers: the last few answers are kept, keyed by every input they depend on
+    key = b"".join(np.ascontiguousarray(a).tobytes() for a in (S, Y, T, xy, sig)) + bytes(str(xy.shape), "ascii")
+    hit = _DELETED.get(key)
+    if hit is not None:
+        return hit.copy()
+    r, J, lam, _ = _crossings_and_jacobian(T, S, Y, xy)
+    if r is None:
+        bad = [design.rods[i].id for i in rods[lam]]
+        raise RegistrationError(f"rod(s) {', '.join(bad)} lie in the slice plane at this pose: no crossing")
     e = (r / sig).reshape(-1)
     A = (J / sig[:, :, None]).reshape(-1, 6)
-    return block_deleted_residuals(A, e, np.repeat(np.arange(K), 2))
+    out = block_deleted_residuals(A, e, np.repeat(np.arange(K), 2))
+    if len(_DELETED) >= 16:
+        _DELETED.pop(next(iter(_DELETED)))
+    _DELETED[key] = out.copy()
+    return out
+
+
+_DELETED: dict = {}  # deleted_residuals' inputs -> its answer, the last 16
 
 
 def block_deleted_residuals(A, e, block) -> np.ndarray:
