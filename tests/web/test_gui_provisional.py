@@ -51,18 +51,39 @@ def _provisional_slices(servers, tmp_path, seed):
     return cid, api.wait(stored, "the late slices' results")
 
 
+def servers_api(servers):
+    from ctbot.cli.demo import Api
+
+    return Api(servers["web"], servers["token"])
+
+
 def test_a_provisional_slice_is_marked_and_remeasured_when_opened(servers, browser, tmp_path):
     cid, late = _provisional_slices(servers, tmp_path, 21)
     assert all(i["reg_provisional"] for i in late.values()), late  # not re-measured: they cannot win
     page = open_case_tab(browser, servers, cid, registered=True)
-    uid = sorted(late)[0]
+    # not the slice the tab opened on (the latest: opening it had it re-measured already)
+    page.wait_for_function("window.ctbot.state.series.length >= 5 && window.ctbot.state.idx >= 0")
+    opened = page.evaluate("window.ctbot.state.series[window.ctbot.state.idx].sop_uid")
+    uid = next(u for u in sorted(late) if u != opened)
+    view = {i["sop_uid"]: i for i in servers_api(servers)("GET", f"/api/cases/{cid}")["instances"]}
+    assert view[uid]["reg_provisional"]  # still provisional: nothing has opened it
     # every text the slice line shows, from before the slice is opened
     page.evaluate("""window.__texts = []; new MutationObserver(() => window.__texts.push(
         document.getElementById('slice-info').textContent)).observe(document.getElementById('slice-info'),
         {childList: true, characterData: true, subtree: true});""")
     k = page.evaluate(f"window.ctbot.state.series.findIndex(i => i.sop_uid == '{uid}')")
     assert k >= 0
-    page.evaluate(f"window.ctbot.show({k})")
+    # opened as the GUI opens a slice (its pixels, then its metadata: that request has the server
+    # re-measure it), shown at once from what the server said: the provisional result is on
+    # screen before the final one can follow (a fast re-measurement could otherwise replace the
+    # slice's first drawing before it is made, and the line would never show the provisional state)
+    said = page.evaluate("""async ([uid, k]) => { const S = window.ctbot.state, h = {Authorization: 'Bearer ' + S.token};
+        const buf = await (await fetch(`/api/instances/${uid}/pixels?frame=0`, {headers: h})).arrayBuffer();
+        const meta = await (await fetch(`/api/instances/${uid}?frame=0`, {headers: h})).json();
+        S.cache.set(`${uid}#0`, {meta, px: new Float32Array(buf)});
+        window.ctbot.show(k);
+        return [meta.registration.provisional, meta.processing.remeasure]; }""", [uid, k])
+    assert said == [True, "now"]
     page.wait_for_function("window.__texts.some(t => t.includes('provisional — being re-measured'))")
     # the server re-measured it on opening: the final result replaces the provisional one on screen
     page.wait_for_function(f"window.ctbot.state.view.instances.some(i => i.sop_uid == '{uid}' && !i.reg_provisional)")

@@ -206,8 +206,11 @@ def test_position_orientation_patient_and_series_order(servers, browser):
     for k in (0, 3, 6):
         _show(page, k)
         z = pos[want[k][0]]
-        page.wait_for_function(f"window.ctbot.state.series[window.ctbot.state.idx].sop_uid == '{want[k][0]}' "
-                               f"&& {js_text('ann-br')}.startsWith('z ')")
+        # (the annotation is drawn with the slice's image: wait for that slice's, not the one before)
+        page.wait_for_function("([uid, z]) => { const s = window.ctbot.state, m = "
+                               f"{js_text('ann-br')}.split('\\n')[0].match(/^z (-?[0-9.]+) mm$/); "
+                               "return s.series[s.idx].sop_uid == uid && m && Math.abs(parseFloat(m[1]) - z) <= 0.0500001; }",
+                               arg=[want[k][0], z], timeout=10000)
         shown = page.text_content("#ann-br").split("\n")[0]
         assert shown.endswith(" mm") and abs(float(shown.split()[1]) - z) <= 0.05 + 1e-9, (shown, z)
         assert f"· {shown} ·" in page.text_content("#slice-info")
@@ -543,6 +546,8 @@ def test_a_new_study_is_announced_in_the_open_tabs(servers, browser):
     _send(servers, first)
     cid = _case_of(servers, str(_header(first[0]).StudyInstanceUID))
     pages = [open_case_tab(browser, servers, cid) for _ in range(2)]
+    for page in pages:  # each tab has looked at the cases once: what comes after is new to it
+        page.wait_for_function(f"window.ctbot.state.knownCases && window.ctbot.state.knownCases.has('{cid}')")
     second, _ = _series(servers, "v17b", seed=18, n_slices=2, patient_name="SECOND^Case")
     _send(servers, second)
     cid2 = _case_of(servers, str(_header(second[0]).StudyInstanceUID))
