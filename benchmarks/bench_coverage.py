@@ -211,6 +211,38 @@ def centroid_table(res: list[dict]) -> None:
               f"{rms:.3f} | {np.percentile(rad, 95):.3f} | {np.median(sig):.3f} | {z:.2f} | {fcol} |")
 
 
+def tails_table(res: list[dict]) -> None:
+    """What the fits' residuals, the centres' tails and the refused slices say about the bound."""
+    print("\n### What sets the bound: residuals, tails, refused slices (by chain and design)\n")
+    print("Accepted fits: their reduced chi2 (1 if the centres' sigmas were right and their errors independent), "
+          "the registration's centres against their own sigma (`sigma_px` of each match; share beyond 2.5 and "
+          "3.5 sigma on either axis: 2.5 % and 0.09 % for Gaussian errors), the true error at 80 mm over its 95 % "
+          "bound (median; 0.55 for a Gaussian error). Slices refused as too uncertain: the same ratio, and the "
+          "share inside their own 95 % bound.\n")
+    print("| chain | design | ok | reduced chi2 median / mean | centres | RMS(err/sigma) | beyond 2.5 / 3.5 sigma "
+          "| err / 95 % bound, median | refused as too uncertain | their err / bound, median | inside |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    groups = defaultdict(list)
+    for r in res:
+        groups[(r["setting"]["chain"], r["setting"]["design"])].append(r)
+    for key in sorted(groups, key=str):
+        rs = groups[key]
+        ok = [r for r in rs if r["status"] == "ok"]
+        if not ok:
+            continue
+        red = np.array([r["chi2"] / r["dof"] for r in ok if r.get("dof")])
+        z = np.array([[q["d_col"] / q["sigma_col"], q["d_row"] / q["sigma_row"]]
+                      for r in ok for q in r.get("final_spots", []) if math.isfinite(q.get("sigma_col", math.nan))])
+        zmax = np.abs(z).max(axis=1) if len(z) else np.zeros(0)
+        q_ok = np.median([r["err_mm"] / r["bound95_mm"] for r in ok])
+        unc = [r["refused"] for r in rs if r.get("refused") and "too uncertain" in (r.get("reason") or "")]
+        ucol = (f"{len(unc)} | {np.median([u['err_mm'] / u['bound95_mm'] for u in unc]):.2f} | "
+                f"{100 * np.mean([u['err_mm'] <= u['bound95_mm'] for u in unc]):.1f} %") if unc else "0 | - | -"
+        zcol = (f"{len(z)} | {math.sqrt(np.mean(z**2)):.2f} | {100 * np.mean(zmax > 2.5):.1f} / {100 * np.mean(zmax > 3.5):.2f} %"
+                if len(z) else "0 | - | -")
+        print(f"| {key[0]} | {key[1]} | {len(ok)} | {np.median(red):.2f} / {red.mean():.2f} | {zcol} | {q_ok:.2f} | {ucol} |")
+
+
 def plot(res: list[dict], path: Path) -> None:
     import matplotlib
 
@@ -282,6 +314,7 @@ def main(argv=None) -> int:
     coverage_table(res, "Coverage by setting")
     failure_table(res)
     centroid_table(res)
+    tails_table(res)
     if a.thick:
         tc = settings("fast", a.thick, 600_000) + (settings("real", a.thick, 700_000, backgrounds=bgs) if bgs else [])
         tc += settings("physics", max(a.thick // 4, 8), 200_000)  # the coverage run's physics slices (cached)

@@ -56,7 +56,9 @@ def test_result_json_contract():
     assert np.asarray(out["patient_T_fid"]).shape == (4, 4) and out["patient_T_fid"][3] == [0, 0, 0, 1]
     assert set(out["timing_ms"]) == {"read", "detect", "match", "refine", "total"}
     assert sorted(m["rod"] for m in out["matches"]) == list("abcdef")
-    assert set(out["matches"][0]) == {"rod", "col", "row", "residual_mm"}
+    # the contract's keys, and (added, as CONVENTIONS allows) the sigma the centre was fitted with
+    assert set(out["matches"][0]) == {"rod", "col", "row", "residual_mm", "sigma_px"}
+    assert all(m["sigma_px"] == [0.05, 0.05] for m in out["matches"])
     assert out["unmatched_spots"] == [{"col": pytest.approx(rc[-1, 1], abs=1e-3), "row": pytest.approx(rc[-1, 0], abs=1e-3)}]
     assert out["rms_residual_px"] == pytest.approx(out["rms_residual_mm"] / 0.5, rel=1e-2)
     json.dumps(out)  # serialisable

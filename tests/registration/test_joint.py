@@ -17,7 +17,7 @@ from ctbot.errors import DesignError, InputError
 from ctbot.fiducial import builtin_design
 from ctbot.fiducial.fiducial_set import as_fiducial_set, fiducial_set_from_dict, load_fiducial
 from ctbot.imaging.simulate import simulate_series, simulate_slice
-from ctbot.registration.api import register_slice
+from ctbot.registration.api import register_slice, register_spots
 from ctbot.registration.joint import View, register_joint, view_from_slice
 
 
@@ -251,3 +251,31 @@ def test_register_gives_one_result_per_scan_a_multiframe_one_jointly(tmp_path):
     assert register(path, d, sigma_px=0.05).sigma_px == 0.05  # an explicit sigma reaches every frame
     one = register(vol[1][0], d)  # a CTSlice: one result, not a list
     assert one.status == "ok" and not isinstance(one, list)
+
+
+# Six spots of `ctbot-cube` in one axial slice (0.5 mm pixels, 0.05 px noise), the spot of
+# rod b moved 1 px (a blob touching it): found by a search over random poses, the one case in
+# 400 where leaving out b's spot or a's fits the other five as well, the fiducial > 1 mm apart.
+WHICH_SPOT_RC = [[184.63, 189.311], [188.605, 173.539], [171.9, 164.276], [163.371, 168.807],
+                 [160.121, 179.868], [172.468, 189.585]]
+
+
+def test_joint_one_spot_off_but_which_cannot_be_told_is_ambiguous_as_for_one_slice():
+    """The joint registration's spot test is the one-slice one: of the failing spots the one
+    whose leaving out fits best goes, and when another's leaving out fits as well at a pose
+    more than 1 mm away, the result is ambiguous and names both (before: the largest deleted
+    residual went, unchallenged)."""
+    d = load_fiducial("ctbot-cube")
+    P = np.eye(4)
+    P[:2, 3] = -100.0
+    rc = np.array(WHICH_SPOT_RC)
+    one = register_spots(rc, (0.5, 0.5), d, patient_T_slice=P, sigma_px=0.05)
+    res = register_joint([View("s0", rc, (0.5, 0.5), P, sigma_px=0.05)], d)
+    for r in (one, res):
+        assert r.status == "ambiguous", (r.status, r.reason)
+        assert "which cannot be told" in r.reason and "rod b" in r.reason.replace(" or b", " or rod b"), r.reason
+        assert r.patient_T_fid is None and len(r.candidates) >= 2
+    assert "rod b in s0" in res.reason and "rod a in s0" in res.reason, res.reason
+    # the same alternatives, one slice or joint
+    for A in one.candidates[:2]:
+        assert min(_tre80(d, A, B) for B in res.candidates) < 0.05

@@ -408,7 +408,7 @@ def register_spots(
         return finish(res)
 
     # the chosen interpretation, described
-    _describe(res, design, best, rc, cand, sp, P, gate)
+    _describe(res, design, best, rc, cand, sp, P, gate, sig_xy * scale)
     if best.n_rods < need:  # too few rods is the reason, whether or not other too-few-rod fits tie with it
         res.reason = (f"Only {best.n_rods} of the fiducial's {m_rods} rods were found in the slice; at least "
                       f"{need} are required for a reliable pose. Rescan through the middle of the fiducial.")
@@ -457,15 +457,15 @@ def register_spots(
         res.stats["respot"] = True
         dropped = dropped + more
         if alts:
-            _describe(res, design, hyp, rc, cand, sp, P, gate)
+            _describe(res, design, hyp, rc, cand, sp, P, gate, sig_xy * scale)
             return finish(_which_spot(res, design, hyp, alts, P))
         if not dropped:  # (with spots left out, described below)
-            _describe(res, design, hyp, rc, cand, sp, P, gate)
+            _describe(res, design, hyp, rc, cand, sp, P, gate, sig_xy * scale)
     elif hyp.n_rods >= need:
         res.stats["respot"] = False  # the re-measurement would run here: none was given
     if dropped:
         res.stats["dropped_spots"] = dropped
-        _describe(res, design, hyp, rc, cand, sp, P, gate)
+        _describe(res, design, hyp, rc, cand, sp, P, gate, sig_xy * scale)
         left = "; ".join(f"rod {d['rod']} ({d['why']})" for d in dropped)
         if hyp.n_rods < need:
             res.reason = (f"Only {hyp.n_rods} of the fiducial's {m_rods} rods have spots consistent with one pose; "
@@ -749,7 +749,9 @@ def _uncertainty_advice(res, m_rods: int, sp, slice_thickness) -> str:
     return "Rescan with " + "; or ".join(tips) + "."
 
 
-def _describe(res, design, hyp, rc, cand, sp, P, gate) -> None:
+def _describe(res, design, hyp, rc, cand, sp, P, gate, sig_xy=None) -> None:
+    """Fill ``res`` from the hypothesis ``hyp`` (its pose, matches, residuals and bounds);
+    ``sig_xy`` (mm, per spot of ``xy``, as fitted) gives each match its ``sigma_px``."""
     ref = hyp.refinement
     S = ref.slice_T_fid
     rods, spots = hyp.rods, cand[hyp.spots]  # spot indices into rc
@@ -768,6 +770,10 @@ def _describe(res, design, hyp, rc, cand, sp, P, gate) -> None:
          "residual_mm": float(np.linalg.norm(r[i]))}
         for i in order
     ]
+    if sig_xy is not None:  # the centre's sigma the fit used, [col, row] px, as in SPOTS.json
+        sig_px = np.asarray(sig_xy, float)[hyp.spots] / np.array([sp[1], sp[0]])
+        for m, i in zip(res.matches, order):
+            m["sigma_px"] = [float(sig_px[i, 0]), float(sig_px[i, 1])]
     unmatched = np.ones(len(rc), bool)
     unmatched[spots] = False
     res.unmatched_rc = rc[unmatched]

@@ -319,12 +319,17 @@ def _fit_from_seed(U, pvs, B, cov, gate_sigma):
     return fit
 
 
-def _same_pose(U, B1, B2, tol_mm: float) -> bool:
+def _pose_distance(U, B1, B2) -> float:
+    """The farthest two poses move the centre and six points 80 mm from it, mm."""
     c = U.centre()
     pts = c + 80.0 * np.vstack([np.eye(3), -np.eye(3), np.zeros((1, 3))])
     p1 = pts @ B1[:3, :3].T + B1[:3, 3]
     p2 = pts @ B2[:3, :3].T + B2[:3, 3]
-    return float(np.max(np.linalg.norm(p1 - p2, axis=1))) <= tol_mm
+    return float(np.max(np.linalg.norm(p1 - p2, axis=1)))
+
+
+def _same_pose(U, B1, B2, tol_mm: float) -> bool:
+    return _pose_distance(U, B1, B2) <= tol_mm
 
 
 def _slice_blocks(pairs) -> np.ndarray:
@@ -349,7 +354,7 @@ def _without(pairs, k=None, spot=None):
     return out
 
 
-def _robust(U, pvs, fit, need: int, rejected: dict, dropped: list):
+def _robust(U, pvs, fit, need: int, rejected: dict, dropped: list, rivals: list):
     """Leave out slices, then spots, the rest of the data disagrees with (see module)."""
     while fit is not None:
         used = [k for k, (r, _) in enumerate(fit.pairs) if len(r)]
@@ -382,24 +387,39 @@ def _robust(U, pvs, fit, need: int, rejected: dict, dropped: list):
                 fit = new
                 continue
         if K > 4 and fit.ref.dof > 2:
-            t = t_spot
+            # as in the one-slice registration (api._drop_inconsistent): of the spots that fail,
+            # the one whose leaving out fits the rest best goes; when leaving out another instead
+            # fits as well, passes the test and puts the fiducial more than 1 mm elsewhere,
+            # which spot is off cannot be told (``rivals``: the caller says ambiguous)
             limit = 2.0 * math.log(K / SPOT_ALPHA)
-            i = int(np.argmax(np.where(np.isfinite(t), t, -1.0)))
-            if np.isfinite(t[i]) and t[i] > limit:
-                k, j = _locate(fit.pairs, i)
-                rod = U.rods[int(fit.pairs[k][0][j])].id
-                dropped.append({"input": pvs[k].view.name, "rod": rod,
-                                "why": f"{math.sqrt(t[i]):.0f} sigma from where the other rods put it"})
-                new = _refit(U, pvs, _without(fit.pairs, spot=i), fit.B)
-                if new is None or new.n < need:
+            fail = np.flatnonzero(np.isfinite(t_spot) & (t_spot > limit))
+            refits = {int(i): f for i in fail if (f := _refit(U, pvs, _without(fit.pairs, spot=int(i)), fit.B)) is not None}
+            if refits:
+                i = min(refits, key=lambda j: refits[j].chi2)
+                new = refits[i]
+                if new.n < need:
                     return fit
+                spot = _spot_name(U, pvs, fit.pairs, i)
+                dropped.append({**spot, "why": f"{math.sqrt(t_spot[i]):.0f} sigma from where the other rods put it"})
+                for j, fj in refits.items():
+                    if j == i or fj.chi2 > new.chi2 + AMBIGUITY_DELTA_CHI2 or _same_pose(U, fj.B, new.B, 1.0):
+                        continue
+                    tj = block_deleted_residuals(fj.ref.jacobian, fj.ref.whitened, np.repeat(np.arange(fj.n), 2))
+                    if np.all(~np.isfinite(tj) | (tj <= 2.0 * math.log(fj.n / SPOT_ALPHA))):
+                        rivals.append((_spot_name(U, pvs, fit.pairs, j), spot, fj))
                 fit = new
                 continue
         return fit
     return fit
 
 
-def _respot(U, pvs, fit, need: int, rejected: dict, dropped: list):
+def _spot_name(U, pvs, pairs, i: int) -> dict:
+    """The ``i``-th matched spot overall as ``{"input", "rod"}``."""
+    k, j = _locate(pairs, i)
+    return {"input": pvs[k].view.name, "rod": U.rods[int(pairs[k][0][j])].id}
+
+
+def _respot(U, pvs, fit, need: int, rejected: dict, dropped: list, rivals: list):
     """Each CT view's matched spots re-estimated with their surround modelled at the joint
     pose (as a single slice's are, :func:`ctbot.registration.api.footprint_respot`); spots
     cut by the image's edge or holding a rod's end left out; refitted and tested again.
@@ -427,7 +447,7 @@ def _respot(U, pvs, fit, need: int, rejected: dict, dropped: list):
     new = _refit(U, pvs, pairs, fit.B) if sum(len(r) for r, _ in pairs) >= 4 else None
     if new is None or new.n < need:
         return new
-    return _robust(U, pvs, new, need, rejected, dropped)
+    return _robust(U, pvs, new, need, rejected, dropped, rivals)
 
 
 def _locate(pairs, i: int) -> tuple[int, int]:
@@ -614,9 +634,10 @@ def register_joint(views, fiducial=None, *, gate: QualityGate | None = None, gat
     # 4. slices and spots that are off; slices where a whole rod is not seen
     rejected: dict[int, str] = {}
     dropped: list = []
-    fit = _robust(U, pvs, best, need, rejected, dropped)
+    rivals: list = []  # (spot left out instead, spot left out, fit): which spot is off cannot be told
+    fit = _robust(U, pvs, best, need, rejected, dropped, rivals)
     if fit is not None:
-        fit = _respot(U, pvs, fit, need, rejected, dropped)
+        fit = _respot(U, pvs, fit, need, rejected, dropped, rivals)
     while fit is not None:
         bad = {}
         for k, (r, _) in enumerate(fit.pairs):
@@ -635,9 +656,20 @@ def register_joint(views, fiducial=None, *, gate: QualityGate | None = None, gat
             pairs = _without(pairs, k=k)
         fit = _refit(U, pvs, pairs, fit.B) if sum(len(r) for r, _ in pairs) >= 4 else None
         if fit is not None:
-            fit = _robust(U, pvs, fit, need, rejected, dropped)
+            fit = _robust(U, pvs, fit, need, rejected, dropped, rivals)
     if dropped:
         res.stats["dropped_spots"] = dropped
+    if fit is not None and rivals:
+        _describe(res, U, fs, pvs, fit, gate)
+        res.status = AMBIGUOUS
+        res.candidates = [fit.B] + [f.B for _, _, f in rivals]
+        names_ = list(dict.fromkeys(f"rod {x['rod']} in {x['input']}" for a, b, _ in rivals for x in (b, a)))
+        far = max(_pose_distance(U, f.B, fit.B) for _, _, f in rivals)
+        res.reason = (f"One rod's spot disagrees with the others, but which cannot be told: leaving out the spot of "
+                      f"{', '.join(names_[:-1])} or {names_[-1]} fits the other spots equally well, with the fiducial "
+                      f"up to {far:.1f} mm apart. A spot on bone or merged with another bright object is the usual "
+                      f"cause. Add slices through the fiducial, or rescan away from bone and other metal.")
+        return finish(res)
     for k, pv in enumerate(pvs):
         if k in rejected:
             continue

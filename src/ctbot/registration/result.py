@@ -112,7 +112,8 @@ class RegistrationResult:
         The pose (None unless ok).
     fid_T_slice : ndarray (4, 4) or None
     matches : list of dict
-        ``{"rod", "row", "col", "residual_mm"}`` for each matched spot.
+        ``{"rod", "row", "col", "residual_mm"}`` for each matched spot, and ``"sigma_px"``
+        (``[col, row]``, the centre's standard deviation the fit used) when known.
     unmatched_rc : ndarray (K, 2)
         Spots (row, col) explained by no rod.
     rms_mm, rms_px : float
@@ -181,7 +182,8 @@ class RegistrationResult:
             "rms_residual_px": _r(self.rms_px),
             "matches": [
                 {"rod": m["rod"], "col": round(float(m["col"]), 3), "row": round(float(m["row"]), 3),
-                 "residual_mm": round(float(m["residual_mm"]), 4)}
+                 "residual_mm": round(float(m["residual_mm"]), 4),
+                 **({"sigma_px": [round(float(v), 4) for v in m["sigma_px"]]} if "sigma_px" in m else {})}
                 for m in self.matches
             ],
             "unmatched_spots": [{"col": round(float(c), 3), "row": round(float(r), 3)} for r, c in np.asarray(self.unmatched_rc).reshape(-1, 2)],

@@ -273,7 +273,6 @@ def score(s: Setting, cache: Path | None = None, design=None) -> dict:
 
     from ctbot.fiducial import load_design
     from ctbot.imaging.detect import detect_spots
-    from ctbot.planning.uncertainty import radial_quantile, registration_point_cov
     from ctbot.registration import register
 
     d = load_design(s.design if design is None else design)
@@ -310,25 +309,41 @@ def score(s: Setting, cache: Path | None = None, design=None) -> dict:
     # the centres the registration used (re-measured once the pose was known), same truth
     by_rod = {t["rod"]: trc[k] for k, t in enumerate(truth.spots) if not t.get("partial")}
     out["final_spots"] = [dict(rod=m["rod"], d_row=float(m["row"] - by_rod[m["rod"]][0]),
-                               d_col=float(m["col"] - by_rod[m["rod"]][1]))
+                               d_col=float(m["col"] - by_rod[m["rod"]][1]),
+                               sigma_col=m.get("sigma_px", [math.nan] * 2)[0],
+                               sigma_row=m.get("sigma_px", [math.nan] * 2)[1])
                           for m in r.matches if m["rod"] in by_rod]
-    # the pose against the truth
+    out.update(chi2=r.stats.get("chi2") if r.stats else None, dof=r.stats.get("dof") if r.stats else None,
+               predicted_tre99_mm=r.predicted_tre99_mm)
+    # the pose against the truth; for a pose the gate refused, under "refused": what a
+    # different bound would have let through
     if r.patient_T_fid is not None:
-        rng = np.random.default_rng(s.seed + 7919)
-        c = d.centre()
-        Tt, Te = truth.patient_T_fid, r.patient_T_fid
-        u = _random_unit(rng)
-        p_fid = np.append(c + TARGET_MM * u, 1.0)
-        e = (Te - Tt) @ p_fid
-        C = registration_point_cov(r.pose_cov_patient, (Te @ p_fid)[:3])
-        out.update(err_mm=float(np.linalg.norm(e[:3])), bound95_mm=radial_quantile(C, 0.95),
-                   bound99_mm=radial_quantile(C, 0.99))
-        six = np.column_stack([c + TARGET_MM * np.vstack([np.eye(3), -np.eye(3)]), np.ones(6)])
-        E6 = np.linalg.norm(((Te - Tt) @ six.T)[:3], axis=0)
-        out["err6_max_mm"] = float(E6.max())
-        # the error at the point predicted_tre_mm refers to: worst predicted of the six
-        pred6 = [math.sqrt(np.trace(registration_point_cov(r.pose_cov_patient, (Te @ q)[:3]))) for q in six]
-        out["err_at_pred_mm"] = float(E6[int(np.argmax(pred6))])
+        out.update(_pose_scores(d, s, truth, r.patient_T_fid, r.pose_cov_patient))
+    elif r.fid_T_slice is not None and r.pose_cov_patient is not None:
+        out["refused"] = _pose_scores(d, s, truth, ct.patient_T_slice @ np.linalg.inv(r.fid_T_slice),
+                                      r.pose_cov_patient)
+    return out
+
+
+def _pose_scores(d, s: Setting, truth, Te, cov) -> dict:
+    """A pose's error against the truth 80 mm away, with its 95/99 % bounds."""
+    from ctbot.planning.uncertainty import radial_quantile, registration_point_cov
+
+    rng = np.random.default_rng(s.seed + 7919)
+    c = d.centre()
+    Tt = truth.patient_T_fid
+    u = _random_unit(rng)
+    p_fid = np.append(c + TARGET_MM * u, 1.0)
+    e = (Te - Tt) @ p_fid
+    C = registration_point_cov(cov, (Te @ p_fid)[:3])
+    out = dict(err_mm=float(np.linalg.norm(e[:3])), bound95_mm=radial_quantile(C, 0.95),
+               bound99_mm=radial_quantile(C, 0.99))
+    six = np.column_stack([c + TARGET_MM * np.vstack([np.eye(3), -np.eye(3)]), np.ones(6)])
+    E6 = np.linalg.norm(((Te - Tt) @ six.T)[:3], axis=0)
+    out["err6_max_mm"] = float(E6.max())
+    # the error at the point predicted_tre_mm refers to: worst predicted of the six
+    pred6 = [math.sqrt(np.trace(registration_point_cov(cov, (Te @ q)[:3]))) for q in six]
+    out["err_at_pred_mm"] = float(E6[int(np.argmax(pred6))])
     return out
 
 
