@@ -680,6 +680,56 @@ def respot_outcome(design, S, rods, fit, slice_thickness):
     return ok, bad, whys
 
 
+def respot_sigma(design, sig_xy, misfit_rc_px, pixel_spacing, width_mm=None) -> np.ndarray:
+    """The sigma of re-measured centres (slice x, y, mm), from the detector's (``sig_xy``,
+    mm) and the footprint fit's misfit (``misfit_rc_px``, row/col px):
+    :func:`ctbot.imaging.footprint.centre_sigma` with the detector's sampling and clipping
+    floor kept whole and its large-spot floor under the misfit (both from the spots' measured
+    widths ``width_mm``, :func:`ctbot.imaging.detect.sigma_floor_px`); without widths the
+    whole of the detector's sigma is scaled. One rule for one slice and for a joint
+    registration's views.
+
+    Parameters
+    ----------
+    design : Design
+    sig_xy : array_like (K, 2)
+        The detector's sigma of each spot along slice x and y, mm.
+    misfit_rc_px : array_like (K, 2)
+        :attr:`ctbot.imaging.footprint.FootprintFit.misfit_sigma_px` (row, col px; NaN: 0).
+    pixel_spacing : (row mm, col mm)
+    width_mm : array_like (K,), optional
+        The detector's measured spot widths.
+
+    Returns
+    -------
+    ndarray (K, 2), mm
+
+    Examples
+    --------
+    >>> from ctbot.fiducial import load_design
+    >>> d = load_design("ctbot-cube")
+    >>> s = respot_sigma(d, [[0.05, 0.05]], [[0.0, 0.0]], (0.5, 0.5), width_mm=[1.0])
+    >>> bool(s[0, 0] < 0.05), bool(s[0, 0] > 0.6 * 0.05)     # the floor kept whole: above 0.6x
+    (True, True)
+    """
+    from ctbot.imaging.detect import sigma_floor_px
+    from ctbot.imaging.footprint import centre_sigma
+
+    sp = np.asarray(pixel_spacing, float).reshape(2)
+    spacing_xy = np.array([sp[1], sp[0]])
+    sig_xy = np.asarray(sig_xy, float).reshape(-1, 2)
+    misfit_xy = np.asarray(misfit_rc_px, float).reshape(-1, 2)[:, ::-1] * spacing_xy
+    if width_mm is None:
+        return centre_sigma(sig_xy, misfit_xy)
+    w = np.asarray(width_mm, float).reshape(-1)
+    # the sampling and clipping floors, which no re-measurement changes
+    floor = sigma_floor_px(w, design, sp, True, base=False, large=False)[:, None] * spacing_xy
+    # and the large-spot floor (what is asymmetric under a large spot), which the misfit measures
+    whole = sigma_floor_px(w, design, sp, True, base=False)[:, None] * spacing_xy
+    large = np.sqrt(np.maximum(whole**2 - floor**2, 0.0))
+    return centre_sigma(sig_xy, misfit_xy, floor, large)
+
+
 def _respot(design, hyp, respot, rc, cand, xy, sig_xy, sp, slice_thickness, need, sigma_px, ext=None):
     """Re-estimate the matched spots with their surround modelled (``respot``; the same
     estimator as the detector's; their sigma :func:`~ctbot.imaging.footprint.centre_sigma`),
@@ -687,8 +737,6 @@ def _respot(design, hyp, respot, rc, cand, xy, sig_xy, sp, slice_thickness, need
     leave-one-out test on the new centres.
     Returns (hypothesis, rc, xy, sig_xy, dropped, median sigma px, rivals of the
     leave-one-out test: :func:`_drop_inconsistent`)."""
-    from ctbot.imaging.detect import sigma_floor_px
-    from ctbot.imaging.footprint import centre_sigma
     from ctbot.registration.match import Hypothesis
     from ctbot.registration.refine import refine_pose
 
@@ -700,13 +748,8 @@ def _respot(design, hyp, respot, rc, cand, xy, sig_xy, sp, slice_thickness, need
     ok, bad, whys = respot_outcome(design, S, rods, fit, slice_thickness)
     rc[cand[spots[ok]]] = fit.rc[ok]
     xy[spots[ok]] = fit.rc[ok][:, ::-1] * spacing_xy
-    floor = large = None
-    if ext is not None:  # the detector's sampling and clipping floors, which no re-measurement changes
-        floor = sigma_floor_px(ext[spots[ok], 1], design, sp, True, base=False, large=False)[:, None] * spacing_xy
-        # and its large-spot floor (what is asymmetric under a large spot), which the misfit measures
-        whole = sigma_floor_px(ext[spots[ok], 1], design, sp, True, base=False)[:, None] * spacing_xy
-        large = np.sqrt(np.maximum(whole**2 - floor**2, 0.0))
-    sig_xy[spots[ok]] = centre_sigma(sig_xy[spots[ok]], fit.misfit_sigma_px[ok][:, ::-1] * spacing_xy, floor, large)
+    sig_xy[spots[ok]] = respot_sigma(design, sig_xy[spots[ok]], fit.misfit_sigma_px[ok], sp,
+                                     None if ext is None else ext[spots[ok], 1])
     dropped = [{"rod": design.rods[rods[i]].id, "why": w} for i, w in zip(np.flatnonzero(bad), whys)]
     assign = hyp.assign.copy()
     assign[rods[bad]] = -1

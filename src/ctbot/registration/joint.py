@@ -112,6 +112,9 @@ class View:
         Spots only: refuse a slice where the pose puts a rod with no spot near it.
     note : str, optional
         The detector's note (thick slab).
+    spot_width_mm : (N,) optional
+        The detector's measured spot widths: a re-measured centre's sigma keeps the sampling
+        floor they imply (as one slice's does, :func:`ctbot.registration.api.respot_sigma`).
 
     Examples
     --------
@@ -138,6 +141,7 @@ class View:
     max_sigma_px: float | None = None
     check_unseen: bool = True
     note: str | None = None
+    spot_width_mm: Any = None
 
 
 @dataclass
@@ -254,6 +258,9 @@ def _prepare(v: View) -> _Prepared:
         raise InputError(f"a joint registration takes View objects, got {type(v).__name__}")
     rc, sp, P, sig_px, cand, xy, sig = prepare_spots(v.rc_img, v.pixel_spacing, v.patient_T_slice, v.sigma_px,
                                                      v.max_sigma_px)
+    if v.spot_width_mm is not None and np.shape(v.spot_width_mm) != (len(rc),):
+        raise InputError(f"view {v.name!r}: `spot_width_mm` must have one width per spot ({len(rc)}), "
+                         f"got shape {np.shape(v.spot_width_mm)}")
     return _Prepared(v, rc, sp, P, invert(P), sig_px, cand, xy, sig)
 
 
@@ -424,8 +431,7 @@ def _respot(U, pvs, fit, need: int, rejected: dict, dropped: list, rivals: list)
     pose (as a single slice's are, :func:`ctbot.registration.api.footprint_respot`); spots
     cut by the image's edge or holding a rod's end left out; refitted and tested again.
     The views' ``xy``/``sig`` are updated in place (``pvs`` is this registration's own)."""
-    from ctbot.imaging.footprint import centre_sigma
-    from ctbot.registration.api import footprint_respot, respot_outcome
+    from ctbot.registration.api import footprint_respot, respot_outcome, respot_sigma
 
     pairs, changed = [], False
     for pv, (r, s) in zip(pvs, fit.pairs):
@@ -437,7 +443,8 @@ def _respot(U, pvs, fit, need: int, rejected: dict, dropped: list, rivals: list)
         f = footprint_respot(img, U, pv.rc, pv.view.threshold)(S, r, pv.cand[s])
         ok, bad, whys = respot_outcome(U, S, r, f, pv.view.slice_thickness)
         pv.xy[s[ok]] = f.rc[ok][:, ::-1] * np.array([pv.sp[1], pv.sp[0]])
-        pv.sig[s[ok]] = centre_sigma(pv.sig[s[ok]], f.misfit_sigma_px[ok][:, ::-1] * np.array([pv.sp[1], pv.sp[0]]))
+        w = None if pv.view.spot_width_mm is None else np.asarray(pv.view.spot_width_mm, float)[pv.cand[s[ok]]]
+        pv.sig[s[ok]] = respot_sigma(U, pv.sig[s[ok]], f.misfit_sigma_px[ok], pv.sp, w)
         dropped += [{"input": pv.view.name, "rod": U.rods[int(r[i])].id, "why": w}
                     for i, w in zip(np.flatnonzero(bad), whys)]
         pairs.append((r[~bad], s[~bad]))
@@ -779,7 +786,7 @@ def view_from_slice(slc, fiducial=None, *, threshold: float | None = None, perce
     ms = (time.perf_counter() - t0) * 1e3
     return View(name or slc.source, spots.rc_img, slc.pixel_spacing, slc.patient_T_slice, sigma_px=spots.sigma_px,
                 slice_thickness=slc.slice_thickness, image=slc, threshold=float(spots.threshold),
-                max_sigma_px=MAX_SIGMA_PX, note=spots.note), ms
+                max_sigma_px=MAX_SIGMA_PX, note=spots.note, spot_width_mm=spots.width_mm), ms
 
 
 def views_from_files(paths, fiducial=None, *, spots: list | None = None, threshold: float | None = None,
