@@ -279,3 +279,24 @@ def test_joint_one_spot_off_but_which_cannot_be_told_is_ambiguous_as_for_one_sli
     # the same alternatives, one slice or joint
     for A in one.candidates[:2]:
         assert min(_tre80(d, A, B) for B in res.candidates) < 0.05
+
+
+def test_one_ct_slice_jointly_reports_the_centres_and_sigmas_it_alone_reports():
+    """A joint registration of one CT slice re-measures its spots by the one-slice rule: the
+    matches give the re-measured centres (not the detector's) and the same sigma
+    (the sampling floor of each spot's measured width kept whole)."""
+    d = builtin_design()
+    for seed in (3, 4):
+        ct, _ = simulate_slice(d, seed=seed, pixel_spacing=(0.8, 0.8))
+        one = register_slice(ct, d)
+        view, _ = view_from_slice(ct, d)
+        res = register_joint([view], d)
+        assert one.status == res.status == "ok", (one.reason, res.reason)
+        a = {m["rod"]: m for m in one.to_dict()["matches"]}
+        b = {m["rod"]: m for m in res.to_dict()["matches"]}
+        assert a.keys() == b.keys()
+        det = {tuple(np.round(rc, 3)) for rc in view.rc_img}
+        for rod in a:
+            assert (a[rod]["row"], a[rod]["col"]) == pytest.approx((b[rod]["row"], b[rod]["col"]), abs=2e-3), rod
+            assert (b[rod]["row"], b[rod]["col"]) not in det  # re-measured, not the detector's
+            assert a[rod]["sigma_px"] == pytest.approx(b[rod]["sigma_px"], rel=1e-3), rod

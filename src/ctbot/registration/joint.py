@@ -261,7 +261,7 @@ def _prepare(v: View) -> _Prepared:
     if v.spot_width_mm is not None and np.shape(v.spot_width_mm) != (len(rc),):
         raise InputError(f"view {v.name!r}: `spot_width_mm` must have one width per spot ({len(rc)}), "
                          f"got shape {np.shape(v.spot_width_mm)}")
-    return _Prepared(v, rc, sp, P, invert(P), sig_px, cand, xy, sig)
+    return _Prepared(v, rc.copy(), sp, P, invert(P), sig_px, cand, xy, sig)  # (re-measured centres go in rc)
 
 
 def _refit(U, pvs, pairs, B0):
@@ -443,6 +443,7 @@ def _respot(U, pvs, fit, need: int, rejected: dict, dropped: list, rivals: list)
         f = footprint_respot(img, U, pv.rc, pv.view.threshold)(S, r, pv.cand[s])
         ok, bad, whys = respot_outcome(U, S, r, f, pv.view.slice_thickness)
         pv.xy[s[ok]] = f.rc[ok][:, ::-1] * np.array([pv.sp[1], pv.sp[0]])
+        pv.rc[pv.cand[s[ok]]] = f.rc[ok]  # the matches report the centres used, as one slice's do
         w = None if pv.view.spot_width_mm is None else np.asarray(pv.view.spot_width_mm, float)[pv.cand[s[ok]]]
         pv.sig[s[ok]] = respot_sigma(U, pv.sig[s[ok]], f.misfit_sigma_px[ok], pv.sp, w)
         dropped += [{"input": pv.view.name, "rod": U.rods[int(r[i])].id, "why": w}
@@ -732,7 +733,8 @@ def _describe(res: JointResult, U, fs: FiducialSet, pvs, fit: _Fit, gate: Qualit
             j, k = fs.member_of(int(rods[i])) if fs.is_set else (0, int(rods[i]))
             res.matches.append({"rod": fs.designs[j].rods[k].id, "fiducial": j + 1, "input": pv.view.name,
                                 "row": float(pv.rc[idx[i], 0]), "col": float(pv.rc[idx[i], 1]),
-                                "residual_mm": float(np.linalg.norm(r[i]))})
+                                "residual_mm": float(np.linalg.norm(r[i])),
+                                "sigma_px": (pv.sig[spots[i]] / np.array([pv.sp[1], pv.sp[0]])).tolist()})
         free = np.ones(len(pv.rc), bool)
         free[idx] = False
         res.unmatched += [(pv.view.name, tuple(rc)) for rc in pv.rc[free]]
