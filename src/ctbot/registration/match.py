@@ -100,6 +100,7 @@ _MAX_REFINE = 40
 _EXT_MIN_TUPLES = 48  # below this many tuples for a rod 4-set, the extension bound is not worth computing
 _SAME_BASIN_MM = 3.0  # a start pose this close to one already refined for its labelling is skipped
 _MAX_POSES_PER_ASSIGNMENT = 3
+_STOP_MM = 1.0  # a refinement whose iterate comes this close to an optimum known for its labelling stops
 _CHUNK = 4096  # 4-tuples solved and verified per batch (memory ~ chunk x rods x spots)
 DEFAULT_MAX_TUPLES = 300_000  # beyond this the search is abandoned (the result says so): ~5-10 s  # unique assignments refined per stage (the best by count, then fit)
 
@@ -715,16 +716,22 @@ def _claim_losers(assign, score):
 
 
 def _refine_assignment(design, xy, sig, sig_gate, assign, start_T, gate_sigma, margin, max_rounds=4,
-                       exclude=None):
+                       exclude=None, known=None):
     """Refine, re-gate every rod with the refined pose, repeat until the assignment is stable.
 
     ``sig`` (n, 2) weighs the residuals; ``sig_gate`` (n, 2) is the spot noise used in
     the gate (``sig`` plus the model tolerance). ``exclude`` (rod, spot): a pairing the
-    re-gating may not restore.
+    re-gating may not restore. ``known`` (assignment -> its refined hypotheses, the
+    matcher's): an optimum found already is not refined to again. When the re-gating turns
+    the assignment into a labelling refined already and the pose is within
+    ``_SAME_BASIN_MM`` of one of its optima (the matcher's rule for starts: the pose reached
+    is the next round's start), or a refinement comes within ``_STOP_MM`` of an optimum of
+    its labelling (:func:`_refine_until_known`), that hypothesis itself is returned.
     """
     T = start_T
     ref = None
     seen = set()
+    known = {} if known is None else known
     for _ in range(max_rounds):
         rods = np.flatnonzero(assign >= 0)
         if len(rods) < 4:
@@ -734,15 +741,20 @@ def _refine_assignment(design, xy, sig, sig_gate, assign, start_T, gate_sigma, m
             break
         seen.add(key)
         try:
-            ref = refine_pose(design, xy[assign[rods]], sig[assign[rods]], rods, T)
+            ref = _refine_until_known(design, xy[assign[rods]], sig[assign[rods]], rods, T, known.get(key, ()))
         except RegistrationError:
             return None
+        if isinstance(ref, Hypothesis):
+            return ref
         T = ref.slice_T_fid
         new = _regate(design, xy, sig_gate, ref, gate_sigma, margin)
         if exclude is not None and new[exclude[0]] == exclude[1]:
             new[exclude[0]] = -1
         if np.array_equal(new, assign):
             break
+        for x in known.get(tuple(new.tolist()), ()):
+            if _pose_distance_mm(design, T, x.slice_T_fid) < _SAME_BASIN_MM:
+                return x
         assign = new
         ref = None
     rods = np.flatnonzero(assign >= 0)
@@ -750,18 +762,45 @@ def _refine_assignment(design, xy, sig, sig_gate, assign, start_T, gate_sigma, m
         return None
     if ref is None:  # the refinement reported is on the final assignment
         try:
-            ref = refine_pose(design, xy[assign[rods]], sig[assign[rods]], rods, T)
+            ref = _refine_until_known(design, xy[assign[rods]], sig[assign[rods]], rods, T,
+                                      known.get(tuple(assign.tolist()), ()))
         except RegistrationError:
             return None
+        if isinstance(ref, Hypothesis):
+            return ref
     if not ref.extents_ok:
         return None
     return Hypothesis(assign.copy(), ref)
 
 
+def _refine_until_known(design, xy, sig, rods, T, optima):
+    """:func:`~ctbot.registration.refine.refine_pose` of one labelling from ``T``, stopped
+    once an iterate comes within ``_STOP_MM`` of one of ``optima`` (its refined hypotheses
+    found already): that hypothesis is returned instead of a Refinement.
+
+    The matcher's rule for starts (one within ``_SAME_BASIN_MM`` of an optimum of its
+    labelling is not refined) applied to the refinement's own iterates, at the distance
+    under which two optima are one (``_store``): the remaining iterations would only find
+    that optimum again (``benchmarks/bench_nwire.py``: the same status on every frame).
+    """
+    if not len(optima):
+        return refine_pose(design, xy, sig, rods, T)
+    hit = []
+
+    def stop(S):
+        for x in optima:
+            if _pose_distance_mm(design, S, x.slice_T_fid) < _STOP_MM:
+                hit.append(x)
+                return True
+        return False
+    ref = refine_pose(design, xy, sig, rods, T, stop=stop)
+    return hit[0] if ref is None else ref
+
+
 OUTLIER_ALPHA = 1e-3  # a refined labelling's worst spot beyond this (Bonferroni χ²₂) gets a rival without it
 
 
-def _without_outlier(design, xy, sig, sig_gate, hyp, gate_sigma, margin) -> list:
+def _without_outlier(design, xy, sig, sig_gate, hyp, gate_sigma, margin, known=None) -> list:
     """The labelling with its worst spot left out, refined and re-gated, when that spot's
     deleted residual fails a χ²₂ test: a rival the re-gating cannot reach by itself.
 
@@ -769,7 +808,8 @@ def _without_outlier(design, xy, sig, sig_gate, hyp, gate_sigma, margin) -> list
     so that a good spot falls out of its gate instead (the Z-frame's corners). The
     labelling without the bad spot may then explain as many rods, and fit far better, and
     it must be among the hypotheses for the matcher's guarantee (every assignment that
-    could beat or tie the winner is compared) to hold. Returns [] or [Hypothesis].
+    could beat or tie the winner is compared) to hold. Returns [] or [Hypothesis]. ``known``:
+    as for :func:`_refine_assignment`.
     """
     if hyp is None or hyp.n_rods < 5:
         return []
@@ -784,7 +824,7 @@ def _without_outlier(design, xy, sig, sig_gate, hyp, gate_sigma, margin) -> list
     assign = hyp.assign.copy()
     assign[rods[i]] = -1
     alt = _refine_assignment(design, xy, sig, sig_gate, assign, hyp.refinement.slice_T_fid, gate_sigma, margin,
-                             exclude=(int(rods[i]), int(spots[i])))
+                             exclude=(int(rods[i]), int(spots[i])), known=known)
     return [] if alt is None else [alt]
 
 
@@ -797,7 +837,8 @@ def _other_optima(design, xy, sig, hyps_in) -> list:
     along them); the minimal sample's pose may lie in the wrong one. The linear solution
     from *all* the labelled spots (:func:`~ctbot.registration.linear.solve_planar_batch`,
     both branches, both minima; one batched call for all the hypotheses) gives up to four
-    starts each; each is refined with the labelling fixed — and so is the pose of the
+    starts each; each is refined with the labelling fixed (stopped once it comes within
+    ``_STOP_MM`` of an optimum already known for the labelling: it is that one) — and so is the pose of the
     N-wire ratio method (:func:`~ctbot.registration.nwire.solve_nwire`) where the design
     has N patterns — and every optimum distinct from its hypothesis (over 1 mm apart) is
     returned, so that the caller ranks them and reports a tie as ambiguous. Where three or
@@ -838,11 +879,13 @@ def _other_optima(design, xy, sig, hyps_in) -> list:
             if any(_pose_distance_mm(design, S0, x) < _SAME_BASIN_MM for x in tried):
                 continue  # the same basin as an optimum or a start already refined
             tried.append(S0)
-            try:
-                ref = refine_pose(design, xy[spots], sig[spots], rods, S0)
+            optima = [x.slice_T_fid for x in known + mine]
+            try:  # a refinement that comes into the basin of an optimum known for it stops there
+                ref = refine_pose(design, xy[spots], sig[spots], rods, S0, stop=lambda S: any(
+                    _pose_distance_mm(design, S, x) < _STOP_MM for x in optima))
             except RegistrationError:
                 continue
-            if not ref.extents_ok:
+            if ref is None or not ref.extents_ok:
                 continue
             tried.append(ref.slice_T_fid)  # its basin is known now: a later start within it is skipped
             if all(_pose_distance_mm(design, ref.slice_T_fid, x.slice_T_fid) >= 1.0 for x in known + mine):
@@ -990,6 +1033,7 @@ def match_spots(
     # refined into a rival at a lower stage, where a new tuple verifying as few is refined:
     # stage -> [(tuples, rods, which candidates)] kept for the stage whose threshold it meets
     deferred: dict = {}
+    outlier_done: dict = {}  # id -> hypothesis whose rival without its worst spot was sought
 
     def tuples_of(q):
         left = max_tuples - out.n_tuples
@@ -1077,7 +1121,7 @@ def match_spots(
                 for c0 in range(0, len(t), _CHUNK):  # bounded memory
                     sl = slice(c0, c0 + _CHUNK)
                     _stage(design, xy, sig, sig_gate, t[sl], rq[sl], tol_verify, gate_sigma, margin, k, hyps, prior,
-                           out, gq[sl], oq[sl], deferred, min_rods)
+                           out, gq[sl], oq[sl], deferred, min_rods, outlier_done)
             if hyps:
                 k_best = max(h.n_rods for hs in hyps.values() for h in hs)
             if k_best >= k:
@@ -1106,13 +1150,14 @@ def match_spots(
 
 
 def _stage(design, xy, sig, sig_gate, spot_idx, rod_idx, tol_verify, gate_sigma, margin, k, hyps, prior, out,
-           group=None, only=None, deferred=None, min_rods=4):
+           group=None, only=None, deferred=None, min_rods=4, outlier_done=None):
     """Solve, verify and refine a batch of spot tuples; ``group`` (per tuple) gives each
     rod 4-set its own refinement budget (``_MAX_REFINE``). ``only`` (tuples, candidates)
     bool: the pose candidates of each tuple to consider (default all). A candidate that
     verifies ``c`` rods, ``max(4, min_rods - 1) <= c < k - 1`` (too few for this stage, enough
     for stage ``c + 1``), is put in ``deferred[c + 1]`` (tuple, rods, candidate mask)."""
     group = np.zeros(len(spot_idx), int) if group is None else group
+    outlier_done = {} if outlier_done is None else outlier_done  # id -> hypothesis: _without_outlier run on it
     m = len(design.rods)
     fid_T_slice, ok, per = design.solve_batch(xy[spot_idx], rod_idx)
     if only is not None:
@@ -1191,12 +1236,20 @@ def _stage(design, xy, sig, sig_gate, spot_idx, rod_idx, tol_verify, gate_sigma,
             continue
         n_ref[g] = n_ref.get(g, 0) + 1
         t0 = time.perf_counter()
-        hyp = _refine_assignment(design, xy, sig, sig_gate, assign[h].copy(), slice_T_fid[h], gate_sigma, margin)
+        hyp = _refine_assignment(design, xy, sig, sig_gate, assign[h].copy(), slice_T_fid[h], gate_sigma, margin,
+                                 known=hyps)
         out.refine_s += time.perf_counter() - t0
         out.n_refined += 1
         if hyp is None:
             continue
-        for hh in [hyp] + _without_outlier(design, xy, sig, sig_gate, hyp, gate_sigma, margin):
+        # a hypothesis already kept (the re-gating led into a known optimum's basin): stored,
+        # and its rival without the worst spot sought, already (the same numbers again)
+        stored = any(hyp is x for x in hyps.get(tuple(hyp.assign.tolist()), ()))
+        if stored and id(hyp) in outlier_done:
+            continue
+        alts = _without_outlier(design, xy, sig, sig_gate, hyp, gate_sigma, margin, known=hyps)
+        outlier_done[id(hyp)] = hyp  # (kept alive: its id is not reused)
+        for hh in ([] if stored else [hyp]) + alts:
             if prior is not None and not prior(hh.slice_T_fid):
                 out.rejected_by_prior += 1
                 continue
