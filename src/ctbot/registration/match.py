@@ -626,6 +626,12 @@ def _extension_count(comp, quad, t, m, layer=None):
 _BATCH_MAX_SPOTS = 14  # planar families with at most this many spots: rod 4-sets enumerated together
 
 
+@functools.lru_cache(maxsize=None)
+def _pairs(R: int):
+    """The pairs x < y of range(R), as two index arrays."""
+    return np.triu_indices(R, 1)
+
+
 def _enumerate_planar(design, comp, quads, xy, s_spot, m) -> dict:
     """:func:`_quads_for`, :func:`_layer_consistent` and :func:`_extension_count` (with the
     layer test) for several rod 4-sets of a planar-family design at once: ``{quad: [raw tuple
@@ -664,17 +670,16 @@ def _enumerate_planar(design, comp, quads, xy, s_spot, m) -> dict:
         if R >= 2 and len(big):
             # the clique bound of _extension_count: rods r1 != r2 linked when some candidate of
             # r1 and some of r2 are compatible (counts of 0/1 products: exact in float32)
+            # (all the rod pairs of all the tuples in one product, not one call per pair)
             Cb, Ob, hb = cand[big].astype(np.float32), O[big], has[big]
-            degree = np.zeros((len(big), R), int)
-            for x in range(R - 1):
-                for y in range(x + 1, R):
-                    both = np.flatnonzero(hb[:, x] & hb[:, y])
-                    if not len(both):
-                        continue
-                    G = comp[Ob[both, x][:, None], Ob[both, y][:, None], np.arange(comp.shape[-1])[None, :]]  # (B, n, n)
-                    linked = np.einsum("ts,tsu,tu->t", Cb[both, x], G.astype(np.float32), Cb[both, y]) > 0
-                    degree[both, x] += linked
-                    degree[both, y] += linked
+            px, py = _pairs(R)
+            bi, pi = np.nonzero(hb[:, px] & hb[:, py])  # (tuple, rod pair) with candidates for both
+            x, y = px[pi], py[pi]
+            G = comp[Ob[bi, x], Ob[bi, y]].astype(np.float32)  # (L, n, n)
+            linked = np.add.reduce((Cb[bi, x][:, None, :] @ G)[:, 0, :] * Cb[bi, y], axis=1) > 0
+            w = linked.astype(float)
+            degree = (np.bincount(bi * R + x, w, len(big) * R)
+                      + np.bincount(bi * R + y, w, len(big) * R)).reshape(len(big), R).astype(int)
             clique = 1 + np.max(np.where(hb, degree, -1), axis=1)
             ext[big] = np.minimum(ext[big], np.maximum(clique, 0))
     out = {}
