@@ -910,15 +910,21 @@ def _regate(design, xy, sig_gate, ref, gate_sigma, margin):
         return new
     # predicted-spot covariance in the plane: the pose covariance (slice frame) moved to the
     # crossing points (x, y, 0), already in the slice frame
-    if np.all(np.isfinite(ref.cov)):
-        crossings = np.column_stack([np.nan_to_num(pxy), np.zeros(m)])
-        Cp = point_covariance(ref.cov, np.eye(4), crossings)[:, :2, :2]
+    # (point_covariance's in-plane block, written out: at (x, y, 0) the rows of ∂p/∂ξ are
+    # (0, 0, -y, 1, 0, 0) and (0, 0, x, 0, 1, 0))
+    C = ref.cov
+    if np.all(np.isfinite(C)):
+        x, y = np.nan_to_num(pxy[:, 0]), np.nan_to_num(pxy[:, 1])
+        c22 = C[2, 2]
+        cxx = (c22 * y - 2 * C[2, 3]) * y + C[3, 3]
+        cyy = (c22 * x + 2 * C[2, 4]) * x + C[4, 4]
+        cxy = -c22 * x * y - C[2, 4] * y + C[2, 3] * x + C[3, 4]
     else:
-        Cp = np.zeros((m, 2, 2))
+        cxx = cyy = cxy = np.zeros(m)
     diff = xy[None, :, :] - pxy[:, None, :]  # (m, n, 2)
-    a = Cp[:, None, 0, 0] + sig_gate[None, :, 0] ** 2
-    c = Cp[:, None, 1, 1] + sig_gate[None, :, 1] ** 2
-    b = Cp[:, None, 0, 1]
+    a = cxx[:, None] + sig_gate[None, :, 0] ** 2
+    c = cyy[:, None] + sig_gate[None, :, 1] ** 2
+    b = cxy[:, None]
     det = a * c - b * b
     d2 = (c * diff[..., 0] ** 2 - 2 * b * diff[..., 0] * diff[..., 1] + a * diff[..., 1] ** 2) / det
     d2 = np.where(ok[:, None] & np.isfinite(d2), d2, np.inf)

@@ -901,6 +901,21 @@ def block_deleted_residuals(A, e, block) -> np.ndarray:
         Ab = A.reshape(B, s, -1)
         eb = e.reshape(B, s)
         M = np.eye(s) - Ab @ G @ np.swapaxes(Ab, 1, 2)
+        if s == 2:
+            # a spot's 2 x 2 blocks in closed form (np.linalg.cond's SVD and the batched solve
+            # cost ~40 µs of fixed overhead): the singular values from the trace and
+            # determinant of MᵀM, and eᵀ M⁻¹ e by the adjugate
+            a, b, c, d = M[:, 0, 0], M[:, 0, 1], M[:, 1, 0], M[:, 1, 1]
+            det = a * d - b * c
+            ss = a * a + b * b + c * c + d * d
+            disc = np.sqrt(np.maximum(ss * ss - 4 * det * det, 0.0))
+            s_min2, s_max2 = np.maximum(ss - disc, 0.0) / 2, (ss + disc) / 2
+            ok = s_max2 < 1e16 * s_min2  # cond < 1e8
+            e0, e1 = eb[:, 0], eb[:, 1]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = (e0 * (d * e0 - b * e1) + e1 * (a * e1 - c * e0)) / det
+            out[ok] = t[ok]
+            return out
         ok = np.linalg.cond(M) < 1e8
         if ok.any():
             out[ok] = np.einsum("bi,bi->b", eb[ok], np.linalg.solve(M[ok], eb[ok][..., None])[..., 0])
