@@ -100,7 +100,6 @@ _MAX_REFINE = 40
 _EXT_MIN_TUPLES = 48  # below this many tuples for a rod 4-set, the extension bound is not worth computing
 _SAME_BASIN_MM = 3.0  # a start pose this close to one already refined for its labelling is skipped
 _MAX_POSES_PER_ASSIGNMENT = 3
-_STOP_MM = 1.0  # a refinement whose iterate comes this close to an optimum known for its labelling stops
 _CHUNK = 4096  # 4-tuples solved and verified per batch (memory ~ chunk x rods x spots)
 DEFAULT_MAX_TUPLES = 300_000  # beyond this the search is abandoned (the result says so): ~5-10 s  # unique assignments refined per stage (the best by count, then fit)
 
@@ -727,11 +726,10 @@ def _refine_assignment(design, xy, sig, sig_gate, assign, start_T, gate_sigma, m
     ``sig`` (n, 2) weighs the residuals; ``sig_gate`` (n, 2) is the spot noise used in
     the gate (``sig`` plus the model tolerance). ``exclude`` (rod, spot): a pairing the
     re-gating may not restore. ``known`` (assignment -> its refined hypotheses, the
-    matcher's): an optimum found already is not refined to again. When the re-gating turns
-    the assignment into a labelling refined already and the pose is within
-    ``_SAME_BASIN_MM`` of one of its optima (the matcher's rule for starts: the pose reached
-    is the next round's start), or a refinement comes within ``_STOP_MM`` of an optimum of
-    its labelling (:func:`_refine_until_known`), that hypothesis itself is returned.
+    matcher's): when the re-gating turns the assignment into a labelling refined already
+    and the pose is within ``_SAME_BASIN_MM`` of one of its optima, that hypothesis itself
+    is returned (the matcher's rule for starts: the pose reached is the next round's start,
+    and a start that close to an optimum of its labelling is not refined again).
     """
     T = start_T
     ref = None
@@ -746,11 +744,9 @@ def _refine_assignment(design, xy, sig, sig_gate, assign, start_T, gate_sigma, m
             break
         seen.add(key)
         try:
-            ref = _refine_until_known(design, xy[assign[rods]], sig[assign[rods]], rods, T, known.get(key, ()))
+            ref = refine_pose(design, xy[assign[rods]], sig[assign[rods]], rods, T)
         except RegistrationError:
             return None
-        if isinstance(ref, Hypothesis):
-            return ref
         T = ref.slice_T_fid
         new = _regate(design, xy, sig_gate, ref, gate_sigma, margin)
         if exclude is not None and new[exclude[0]] == exclude[1]:
@@ -767,39 +763,12 @@ def _refine_assignment(design, xy, sig, sig_gate, assign, start_T, gate_sigma, m
         return None
     if ref is None:  # the refinement reported is on the final assignment
         try:
-            ref = _refine_until_known(design, xy[assign[rods]], sig[assign[rods]], rods, T,
-                                      known.get(tuple(assign.tolist()), ()))
+            ref = refine_pose(design, xy[assign[rods]], sig[assign[rods]], rods, T)
         except RegistrationError:
             return None
-        if isinstance(ref, Hypothesis):
-            return ref
     if not ref.extents_ok:
         return None
     return Hypothesis(assign.copy(), ref)
-
-
-def _refine_until_known(design, xy, sig, rods, T, optima):
-    """:func:`~ctbot.registration.refine.refine_pose` of one labelling from ``T``, stopped
-    once an iterate comes within ``_STOP_MM`` of one of ``optima`` (its refined hypotheses
-    found already): that hypothesis is returned instead of a Refinement.
-
-    The matcher's rule for starts (one within ``_SAME_BASIN_MM`` of an optimum of its
-    labelling is not refined) applied to the refinement's own iterates, at the distance
-    under which two optima are one (``_store``): the remaining iterations would only find
-    that optimum again (``benchmarks/bench_nwire.py``: the same status on every frame).
-    """
-    if not len(optima):
-        return refine_pose(design, xy, sig, rods, T)
-    hit = []
-
-    def stop(S):
-        for x in optima:
-            if _pose_distance_mm(design, S, x.slice_T_fid) < _STOP_MM:
-                hit.append(x)
-                return True
-        return False
-    ref = refine_pose(design, xy, sig, rods, T, stop=stop)
-    return hit[0] if ref is None else ref
 
 
 OUTLIER_ALPHA = 1e-3  # a refined labelling's worst spot beyond this (Bonferroni χ²₂) gets a rival without it
@@ -842,8 +811,7 @@ def _other_optima(design, xy, sig, hyps_in) -> list:
     along them); the minimal sample's pose may lie in the wrong one. The linear solution
     from *all* the labelled spots (:func:`~ctbot.registration.linear.solve_planar_batch`,
     both branches, both minima; one batched call for all the hypotheses) gives up to four
-    starts each; each is refined with the labelling fixed (stopped once it comes within
-    ``_STOP_MM`` of an optimum already known for the labelling: it is that one) — and so is the pose of the
+    starts each; each is refined with the labelling fixed — and so is the pose of the
     N-wire ratio method (:func:`~ctbot.registration.nwire.solve_nwire`) where the design
     has N patterns — and every optimum distinct from its hypothesis (over 1 mm apart) is
     returned, so that the caller ranks them and reports a tie as ambiguous. Where three or
@@ -884,13 +852,11 @@ def _other_optima(design, xy, sig, hyps_in) -> list:
             if any(_pose_distance_mm(design, S0, x) < _SAME_BASIN_MM for x in tried):
                 continue  # the same basin as an optimum or a start already refined
             tried.append(S0)
-            optima = [x.slice_T_fid for x in known + mine]
-            try:  # a refinement that comes into the basin of an optimum known for it stops there
-                ref = refine_pose(design, xy[spots], sig[spots], rods, S0, stop=lambda S: any(
-                    _pose_distance_mm(design, S, x) < _STOP_MM for x in optima))
+            try:
+                ref = refine_pose(design, xy[spots], sig[spots], rods, S0)
             except RegistrationError:
                 continue
-            if ref is None or not ref.extents_ok:
+            if not ref.extents_ok:
                 continue
             tried.append(ref.slice_T_fid)  # its basin is known now: a later start within it is skipped
             if all(_pose_distance_mm(design, ref.slice_T_fid, x.slice_T_fid) >= 1.0 for x in known + mine):

@@ -462,11 +462,7 @@ def _damped_step(H, DH, mu, g):
         return None
 
 
-class _Stopped(Exception):
-    """:func:`levenberg_marquardt`'s ``stop`` said so."""
-
-
-def levenberg_marquardt(T, terms, cost_terms, max_iter: int, stop=None):
+def levenberg_marquardt(T, terms, cost_terms, max_iter: int):
     """Levenberg-Marquardt over SE(3) with left perturbations (:func:`se3_exp_update`).
 
     Shared by the one-slice and the joint refinements.
@@ -483,9 +479,6 @@ def levenberg_marquardt(T, terms, cost_terms, max_iter: int, stop=None):
         (a rod turned into the plane).
     max_iter : int
         Iteration limit.
-    stop : callable, optional
-        ``stop(T) -> bool``, asked after each accepted step: True abandons the
-        refinement (``_Stopped`` is raised; :func:`refine_pose` returns None).
 
     Returns
     -------
@@ -541,8 +534,6 @@ def levenberg_marquardt(T, terms, cost_terms, max_iter: int, stop=None):
                 cost, H, g = terms[:3]
                 mu = max(mu / 10, 1e-12)
                 improved = True
-                if stop is not None and stop(T):
-                    raise _Stopped()
                 break
             mu *= 10
         if small_step or not improved or rel < _CONVERGED:
@@ -606,8 +597,7 @@ def refine_pose(
     max_iter: int = 30,
     extent_margin_mm: float | None = None,
     scale_cov_by_residual: bool = True,
-    stop=None,
-) -> Refinement | None:
+) -> Refinement:
     """Levenberg-Marquardt refinement of ``slice_T_fid`` on matched spots.
 
     For designs whose rods are all perpendicular to one direction (N-wire layers) the model
@@ -634,15 +624,10 @@ def refine_pose(
     scale_cov_by_residual : bool
         Multiply the covariance by ``max(1, chi2/dof)`` so that a detector that
         underestimates its noise does not make the pose look better than it is.
-    stop : callable, optional
-        ``stop(slice_T_fid) -> bool``, asked with the pose after each accepted step: True
-        abandons the refinement and None is returned (the matcher's use: the pose has come
-        into the basin of an optimum it knows already).
 
     Returns
     -------
-    Refinement or None
-        None only when ``stop`` said so.
+    Refinement
 
     Raises
     ------
@@ -748,11 +733,7 @@ def refine_pose(
     terms = cost_terms(T)
     if terms is None:
         raise RegistrationError("a matched rod lies in the slice plane at the starting pose: no crossing")
-    try:
-        T, terms, converged, it = levenberg_marquardt(
-            T, terms, cost_terms, max_iter, stop=None if stop is None else (lambda Ts: stop(shift @ Ts)))
-    except _Stopped:
-        return None
+    T, terms, converged, it = levenberg_marquardt(T, terms, cost_terms, max_iter)
     cost, H, g, w, Jw, r, lam = terms
     H = Jw.T @ Jw
     try:
