@@ -625,6 +625,12 @@ def _extension_count(comp, quad, t, m, layer=None):
 _BATCH_MAX_SPOTS = 14  # planar families with at most this many spots: rod 4-sets enumerated together
 
 
+@functools.lru_cache(maxsize=None)
+def _pairs(R: int):
+    """The pairs x < y of range(R), as two index arrays."""
+    return np.triu_indices(R, 1)
+
+
 def _enumerate_planar(design, comp, quads, xy, s_spot, m) -> dict:
     """:func:`_quads_for`, :func:`_layer_consistent` and :func:`_extension_count` (with the
     layer test) for several rod 4-sets of a planar-family design at once: ``{quad: [raw tuple
@@ -663,17 +669,16 @@ def _enumerate_planar(design, comp, quads, xy, s_spot, m) -> dict:
         if R >= 2 and len(big):
             # the clique bound of _extension_count: rods r1 != r2 linked when some candidate of
             # r1 and some of r2 are compatible (counts of 0/1 products: exact in float32)
+            # (all the rod pairs of all the tuples in one product, not one call per pair)
             Cb, Ob, hb = cand[big].astype(np.float32), O[big], has[big]
-            degree = np.zeros((len(big), R), int)
-            for x in range(R - 1):
-                for y in range(x + 1, R):
-                    both = np.flatnonzero(hb[:, x] & hb[:, y])
-                    if not len(both):
-                        continue
-                    G = comp[Ob[both, x][:, None], Ob[both, y][:, None], np.arange(comp.shape[-1])[None, :]]  # (B, n, n)
-                    linked = np.einsum("ts,tsu,tu->t", Cb[both, x], G.astype(np.float32), Cb[both, y]) > 0
-                    degree[both, x] += linked
-                    degree[both, y] += linked
+            px, py = _pairs(R)
+            bi, pi = np.nonzero(hb[:, px] & hb[:, py])  # (tuple, rod pair) with candidates for both
+            x, y = px[pi], py[pi]
+            G = comp[Ob[bi, x], Ob[bi, y]].astype(np.float32)  # (L, n, n)
+            linked = np.add.reduce((Cb[bi, x][:, None, :] @ G)[:, 0, :] * Cb[bi, y], axis=1) > 0
+            w = linked.astype(float)
+            degree = (np.bincount(bi * R + x, w, len(big) * R)
+                      + np.bincount(bi * R + y, w, len(big) * R)).reshape(len(big), R).astype(int)
             clique = 1 + np.max(np.where(hb, degree, -1), axis=1)
             ext[big] = np.minimum(ext[big], np.maximum(clique, 0))
     out = {}
@@ -715,16 +720,21 @@ def _claim_losers(assign, score):
 
 
 def _refine_assignment(design, xy, sig, sig_gate, assign, start_T, gate_sigma, margin, max_rounds=4,
-                       exclude=None):
+                       exclude=None, known=None):
     """Refine, re-gate every rod with the refined pose, repeat until the assignment is stable.
 
     ``sig`` (n, 2) weighs the residuals; ``sig_gate`` (n, 2) is the spot noise used in
     the gate (``sig`` plus the model tolerance). ``exclude`` (rod, spot): a pairing the
-    re-gating may not restore.
+    re-gating may not restore. ``known`` (assignment -> its refined hypotheses, the
+    matcher's): when the re-gating turns the assignment into a labelling refined already
+    and the pose is within ``_SAME_BASIN_MM`` of one of its optima, that hypothesis itself
+    is returned (the matcher's rule for starts: the pose reached is the next round's start,
+    and a start that close to an optimum of its labelling is not refined again).
     """
     T = start_T
     ref = None
     seen = set()
+    known = {} if known is None else known
     for _ in range(max_rounds):
         rods = np.flatnonzero(assign >= 0)
         if len(rods) < 4:
@@ -743,6 +753,9 @@ def _refine_assignment(design, xy, sig, sig_gate, assign, start_T, gate_sigma, m
             new[exclude[0]] = -1
         if np.array_equal(new, assign):
             break
+        for x in known.get(tuple(new.tolist()), ()):
+            if _pose_distance_mm(design, T, x.slice_T_fid) < _SAME_BASIN_MM:
+                return x
         assign = new
         ref = None
     rods = np.flatnonzero(assign >= 0)
@@ -761,7 +774,7 @@ def _refine_assignment(design, xy, sig, sig_gate, assign, start_T, gate_sigma, m
 OUTLIER_ALPHA = 1e-3  # a refined labelling's worst spot beyond this (Bonferroni χ²₂) gets a rival without it
 
 
-def _without_outlier(design, xy, sig, sig_gate, hyp, gate_sigma, margin) -> list:
+def _without_outlier(design, xy, sig, sig_gate, hyp, gate_sigma, margin, known=None) -> list:
     """The labelling with its worst spot left out, refined and re-gated, when that spot's
     deleted residual fails a χ²₂ test: a rival the re-gating cannot reach by itself.
 
@@ -769,7 +782,8 @@ def _without_outlier(design, xy, sig, sig_gate, hyp, gate_sigma, margin) -> list
     so that a good spot falls out of its gate instead (the Z-frame's corners). The
     labelling without the bad spot may then explain as many rods, and fit far better, and
     it must be among the hypotheses for the matcher's guarantee (every assignment that
-    could beat or tie the winner is compared) to hold. Returns [] or [Hypothesis].
+    could beat or tie the winner is compared) to hold. Returns [] or [Hypothesis]. ``known``:
+    as for :func:`_refine_assignment`.
     """
     if hyp is None or hyp.n_rods < 5:
         return []
@@ -784,7 +798,7 @@ def _without_outlier(design, xy, sig, sig_gate, hyp, gate_sigma, margin) -> list
     assign = hyp.assign.copy()
     assign[rods[i]] = -1
     alt = _refine_assignment(design, xy, sig, sig_gate, assign, hyp.refinement.slice_T_fid, gate_sigma, margin,
-                             exclude=(int(rods[i]), int(spots[i])))
+                             exclude=(int(rods[i]), int(spots[i])), known=known)
     return [] if alt is None else [alt]
 
 
@@ -862,15 +876,21 @@ def _regate(design, xy, sig_gate, ref, gate_sigma, margin):
         return new
     # predicted-spot covariance in the plane: the pose covariance (slice frame) moved to the
     # crossing points (x, y, 0), already in the slice frame
-    if np.all(np.isfinite(ref.cov)):
-        crossings = np.column_stack([np.nan_to_num(pxy), np.zeros(m)])
-        Cp = point_covariance(ref.cov, np.eye(4), crossings)[:, :2, :2]
+    # (point_covariance's in-plane block, written out: at (x, y, 0) the rows of ∂p/∂ξ are
+    # (0, 0, -y, 1, 0, 0) and (0, 0, x, 0, 1, 0))
+    C = ref.cov
+    if np.all(np.isfinite(C)):
+        x, y = np.nan_to_num(pxy[:, 0]), np.nan_to_num(pxy[:, 1])
+        c22 = C[2, 2]
+        cxx = (c22 * y - 2 * C[2, 3]) * y + C[3, 3]
+        cyy = (c22 * x + 2 * C[2, 4]) * x + C[4, 4]
+        cxy = -c22 * x * y - C[2, 4] * y + C[2, 3] * x + C[3, 4]
     else:
-        Cp = np.zeros((m, 2, 2))
+        cxx = cyy = cxy = np.zeros(m)
     diff = xy[None, :, :] - pxy[:, None, :]  # (m, n, 2)
-    a = Cp[:, None, 0, 0] + sig_gate[None, :, 0] ** 2
-    c = Cp[:, None, 1, 1] + sig_gate[None, :, 1] ** 2
-    b = Cp[:, None, 0, 1]
+    a = cxx[:, None] + sig_gate[None, :, 0] ** 2
+    c = cyy[:, None] + sig_gate[None, :, 1] ** 2
+    b = cxy[:, None]
     det = a * c - b * b
     d2 = (c * diff[..., 0] ** 2 - 2 * b * diff[..., 0] * diff[..., 1] + a * diff[..., 1] ** 2) / det
     d2 = np.where(ok[:, None] & np.isfinite(d2), d2, np.inf)
@@ -990,6 +1010,7 @@ def match_spots(
     # refined into a rival at a lower stage, where a new tuple verifying as few is refined:
     # stage -> [(tuples, rods, which candidates)] kept for the stage whose threshold it meets
     deferred: dict = {}
+    outlier_done: dict = {}  # id -> hypothesis whose rival without its worst spot was sought
 
     def tuples_of(q):
         left = max_tuples - out.n_tuples
@@ -1077,7 +1098,7 @@ def match_spots(
                 for c0 in range(0, len(t), _CHUNK):  # bounded memory
                     sl = slice(c0, c0 + _CHUNK)
                     _stage(design, xy, sig, sig_gate, t[sl], rq[sl], tol_verify, gate_sigma, margin, k, hyps, prior,
-                           out, gq[sl], oq[sl], deferred, min_rods)
+                           out, gq[sl], oq[sl], deferred, min_rods, outlier_done)
             if hyps:
                 k_best = max(h.n_rods for hs in hyps.values() for h in hs)
             if k_best >= k:
@@ -1106,13 +1127,14 @@ def match_spots(
 
 
 def _stage(design, xy, sig, sig_gate, spot_idx, rod_idx, tol_verify, gate_sigma, margin, k, hyps, prior, out,
-           group=None, only=None, deferred=None, min_rods=4):
+           group=None, only=None, deferred=None, min_rods=4, outlier_done=None):
     """Solve, verify and refine a batch of spot tuples; ``group`` (per tuple) gives each
     rod 4-set its own refinement budget (``_MAX_REFINE``). ``only`` (tuples, candidates)
     bool: the pose candidates of each tuple to consider (default all). A candidate that
     verifies ``c`` rods, ``max(4, min_rods - 1) <= c < k - 1`` (too few for this stage, enough
     for stage ``c + 1``), is put in ``deferred[c + 1]`` (tuple, rods, candidate mask)."""
     group = np.zeros(len(spot_idx), int) if group is None else group
+    outlier_done = {} if outlier_done is None else outlier_done  # id -> hypothesis: _without_outlier run on it
     m = len(design.rods)
     fid_T_slice, ok, per = design.solve_batch(xy[spot_idx], rod_idx)
     if only is not None:
@@ -1191,12 +1213,20 @@ def _stage(design, xy, sig, sig_gate, spot_idx, rod_idx, tol_verify, gate_sigma,
             continue
         n_ref[g] = n_ref.get(g, 0) + 1
         t0 = time.perf_counter()
-        hyp = _refine_assignment(design, xy, sig, sig_gate, assign[h].copy(), slice_T_fid[h], gate_sigma, margin)
+        hyp = _refine_assignment(design, xy, sig, sig_gate, assign[h].copy(), slice_T_fid[h], gate_sigma, margin,
+                                 known=hyps)
         out.refine_s += time.perf_counter() - t0
         out.n_refined += 1
         if hyp is None:
             continue
-        for hh in [hyp] + _without_outlier(design, xy, sig, sig_gate, hyp, gate_sigma, margin):
+        # a hypothesis already kept (the re-gating led into a known optimum's basin): stored,
+        # and its rival without the worst spot sought, already (the same numbers again)
+        stored = any(hyp is x for x in hyps.get(tuple(hyp.assign.tolist()), ()))
+        if stored and id(hyp) in outlier_done:
+            continue
+        alts = _without_outlier(design, xy, sig, sig_gate, hyp, gate_sigma, margin, known=hyps)
+        outlier_done[id(hyp)] = hyp  # (kept alive: its id is not reused)
+        for hh in ([] if stored else [hyp]) + alts:
             if prior is not None and not prior(hh.slice_T_fid):
                 out.rejected_by_prior += 1
                 continue
