@@ -60,6 +60,7 @@ __all__ = [
     "predict_spots",
     "residuals_and_jacobian",
     "refine_pose",
+    "refine_poses",
     "Refinement",
     "predicted_tre",
     "point_covariance",
@@ -680,8 +681,6 @@ def refine_pose(
     # turn about the fiducial, not about pixel (0, 0) 100-200 mm away, which decouples
     # rotation from translation (a well-conditioned problem and a meaningful damping).
     c2 = xy.sum(axis=0) / K  # (np.mean's own arithmetic)
-    shift = np.eye(4)
-    shift[:2, 3] = c2
     xy = xy - c2
     T[:2, 3] -= c2
     L = design.lengths[rods]
@@ -734,7 +733,14 @@ def refine_pose(
     if terms is None:
         raise RegistrationError("a matched rod lies in the slice plane at the starting pose: no crossing")
     T, terms, converged, it = levenberg_marquardt(T, terms, cost_terms, max_iter)
+    return _refinement(T, terms, converged, it, c2, sig, L, margin, K, scale_cov_by_residual)
+
+
+def _refinement(T, terms, converged, it, c2, sig, L, margin, K, scale_cov_by_residual) -> Refinement:
+    """The Refinement at the optimum ``T`` (centroid-shifted slice frame, shift ``c2``) and its terms."""
     cost, H, g, w, Jw, r, lam = terms
+    shift = np.eye(4)
+    shift[:2, 3] = c2
     H = Jw.T @ Jw
     try:
         cov = np.linalg.inv(H)
@@ -762,6 +768,229 @@ def refine_pose(
         converged=converged,
         n_iter=it,
     )
+
+
+def refine_poses(design, xy_obs, sigma_xy, rods, slice_T_fid0, *, max_iter: int = 30) -> list:
+    """:func:`refine_pose` from several starting poses at once, in one vectorised pass.
+
+    ``B`` refinements of the same size ``K`` (the same labelling from several starts, or
+    different labellings of as many spots) run side by side: every Levenberg-Marquardt try
+    evaluates the cost, Jacobian and Newton terms of all the poses still running in one set
+    of array operations; each pose keeps its own damping, acceptance and convergence (the
+    same decisions, with the same LAPACK calls, as :func:`refine_pose` makes for it alone),
+    and a finished one drops out. Each result equals :func:`refine_pose`'s up to
+    floating-point rounding (``tests/registration/test_refine.py`` compares them).
+
+    Parameters
+    ----------
+    design : Design
+        The fiducial design.
+    xy_obs : array_like, shape (B, K, 2)
+        Observed spot centres of each refinement, slice mm.
+    sigma_xy : array_like, shape (B, K, 2)
+        Their centroid standard deviations along slice x and y, mm (positive).
+    rods : array_like of int, shape (B, K)
+        The rod matched to each spot (distinct within a refinement).
+    slice_T_fid0 : array_like, shape (B, 4, 4)
+        Starting poses.
+    max_iter : int
+        Iteration limit of each refinement.
+
+    Returns
+    -------
+    list of Refinement or None
+        One per start, in order; None where :func:`refine_pose` would raise
+        RegistrationError (a matched rod in the slice plane at the starting pose).
+
+    Raises
+    ------
+    InputError
+        Shapes or values wrong, fewer than 3 spots, repeated rods.
+
+    Examples
+    --------
+    Three starts around the pose that made the spots, refined together and one at a time:
+
+    >>> from ctbot.fiducial import builtin_design
+    >>> d = builtin_design()
+    >>> T = np.eye(4); T[:3, 3] = [20.0, 20.0, -18.0]
+    >>> xy, _, _ = predict_spots(d, T)
+    >>> xy = xy + np.random.default_rng(1).normal(scale=0.05, size=xy.shape)
+    >>> starts = [se3_exp_update(T, [0.01 * i, 0, 0.02, 0.3, -0.2 * i, 0.1]) for i in range(3)]
+    >>> sig = np.full((6, 2), 0.05)
+    >>> rs = refine_poses(d, [xy] * 3, [sig] * 3, [np.arange(6)] * 3, starts)
+    >>> one = [refine_pose(d, xy, sig, np.arange(6), S) for S in starts]
+    >>> [bool(np.allclose(a.slice_T_fid, b.slice_T_fid, atol=1e-9)) for a, b in zip(rs, one)]
+    [True, True, True]
+    >>> [round(a.chi2 - b.chi2, 9) for a, b in zip(rs, one)]
+    [0.0, 0.0, 0.0]
+    """
+    xy = np.asarray(xy_obs, float)
+    if xy.ndim != 3 or xy.shape[2] != 2:
+        raise InputError(f"`xy_obs` must have shape (B, K, 2), got {xy.shape}")
+    B, K = xy.shape[:2]
+    rods = np.asarray(rods, int)
+    sig = np.asarray(sigma_xy, float)
+    T = np.array(slice_T_fid0, float)
+    if rods.shape != (B, K) or sig.shape != (B, K, 2) or T.shape != (B, 4, 4):
+        raise InputError(f"`rods`, `sigma_xy`, `slice_T_fid0` must have shapes ({B}, {K}), ({B}, {K}, 2), "
+                         f"({B}, 4, 4), got {rods.shape}, {sig.shape}, {T.shape}")
+    if B == 0:
+        return []
+    if K < 3:
+        raise InputError(f"refinement needs at least 3 matched spots, got {K}")
+    if any(len(set(r.tolist())) != K for r in rods):
+        raise InputError("`rods` must be distinct: one spot per rod")
+    if rods.min() < 0 or rods.max() >= len(design.rods):
+        raise InputError(f"`rods` must index the design's {len(design.rods)} rods, got {rods.tolist()}")
+    if not np.isfinite(xy).all() or not np.isfinite(sig).all() or (sig <= 0).any():
+        raise InputError("`xy_obs` must be finite and `sigma_xy` finite and positive")
+    if not np.isfinite(T).all():
+        raise InputError("`slice_T_fid0` must be finite (4, 4) transforms")
+    # the centroid shift of refine_pose, per refinement
+    c2 = xy.sum(axis=1) / K  # (B, 2)
+    xy = xy - c2[:, None, :]
+    T[:, :2, 3] -= c2
+    L = design.lengths[rods]
+    margin = design.diameters[rods] / 2
+    sig_lam = sig.min(axis=(1, 2)) / 100
+    S, Y = design.starts[rods], design.directions[rods]
+    inv_sig = 1.0 / sig
+    inv_sig2 = inv_sig * inv_sig
+    lo, hi = -margin, L + margin
+    fam = getattr(design, "family_normal", False)
+    newton = (fam is not None) if fam is not False else family_normal(design.directions) is not None
+    Jw = np.zeros((B, K, 2, 6))
+    Jw[:, :, 0, 3], Jw[:, :, 1, 4] = inv_sig[:, :, 0], inv_sig[:, :, 1]
+    Wq = np.ones((B, K, 3))
+
+    def cost_terms(idx, Tb):
+        """The terms of refine_pose's cost_terms for the refinements ``idx`` at poses Tb (n, 4, 4)."""
+        Rt = np.swapaxes(Tb[:, :3, :3], 1, 2)
+        Si, Yi = S[idx], Y[idx]
+        p = Si @ Rt + Tb[:, None, :3, 3]
+        d = Yi @ Rt
+        dz = d[:, :, 2]
+        flat = np.abs(dz).min(axis=1) < _MIN_DZ
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lam = -p[:, :, 2] / dz
+        q = p[:, :, :2] + lam[:, :, None] * d[:, :, :2]
+        hinge = ((lam > hi[idx]) | (lam < lo[idx])).any(axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ab = d[:, :, :2] / dz[:, :, None]
+        isg = inv_sig[idx]
+        abw = ab * isg
+        qv = q[:, :, ::-1] * _FLIP
+        J = Jw[idx]
+        J[:, :, :, :2] = abw[:, :, :, None] * qv[:, :, None, :]
+        J[:, :, :, 2] = qv * isg
+        J[:, :, :, 5] = -abw
+        r = q - xy[idx]
+        w = (r * isg).reshape(len(idx), -1)
+        J2 = J.reshape(len(idx), -1, 6)
+        J2t = np.swapaxes(J2, 1, 2)
+        H = J2t @ J2
+        g = (J2t @ w[:, :, None])[:, :, 0]
+        cost = np.add.reduce(w * w, axis=1)
+        if newton:
+            alpha = r * inv_sig2[idx]
+            M = np.empty((len(idx), K, 6))
+            sa = np.add.reduce(alpha * ab, axis=2)
+            M[:, :, 3:5] = alpha
+            M[:, :, 5] = sa
+            M[:, :, :2] = alpha + ab * sa[:, :, None]
+            M[:, :, 2] = ab[:, :, 1] * alpha[:, :, 0] - ab[:, :, 0] * alpha[:, :, 1]
+            W = Wq[idx]
+            W[:, :, :2] = q
+            MW = (np.swapaxes(M, 1, 2) @ W).reshape(len(idx), 18)
+            Hn = H + (MW @ _CURVATURE.T).reshape(len(idx), 6, 6)
+        out = []
+        for j in range(len(idx)):
+            if flat[j]:
+                out.append(None)
+            elif hinge[j]:
+                b = idx[j]
+                r_, J_, lam_, Jlam_ = _crossings_and_jacobian(Tb[j], S[b], Y[b], xy[b])
+                out.append(whitened_terms(r_, J_, lam_, Jlam_, inv_sig[b], lo[b], hi[b], float(sig_lam[b])))
+            else:
+                Hj = H[j]
+                if newton:
+                    _c, x_, info = _dposv(Hj, g[j], lower=1, overwrite_a=0, overwrite_b=0)
+                    if info == 0 and float(g[j] @ x_) <= _NEWTON_NEAR and \
+                            _dpotrf(Hn[j], lower=1, clean=0, overwrite_a=0)[1] == 0:
+                        Hj = Hn[j]
+                out.append((float(cost[j]), Hj, g[j], w[j], J2[j], r[j], lam[j]))
+        return out
+
+    results: list = [None] * B
+    terms = cost_terms(np.arange(B), T)
+    # per refinement: the state of levenberg_marquardt's loops
+    state = []  # [b, T, terms, mu, it, rel, DH, tries]
+    for b in range(B):
+        if terms[b] is not None:
+            state.append([b, T[b], terms[b], 1e-3, 0, np.inf, None, 10])
+    done = []  # (b, T, terms, converged, it)
+    while state:
+        pending = []  # (state, Tn, step)
+        for st in state:
+            b, Tc, tm, mu, it, rel, DH, tries = st
+            finished = None
+            while True:
+                if tries >= 10:  # the inner loop ran out (or: a new outer iteration starts)
+                    if DH is not None:  # ran out of tries without improving: converged
+                        finished = True
+                        break
+                    it += 1
+                    if it > max_iter:
+                        it = max_iter
+                        finished = False
+                        break
+                    cost, H, g = tm[:3]
+                    dh = np.maximum(H.diagonal(), 1e-12)
+                    eye = _EYES.get(len(dh))
+                    DH = np.diag(dh) if eye is None else eye * dh
+                    tries = 0
+                cost, H, g = tm[:3]
+                step = _damped_step(H, DH, mu, g)
+                if step is None:
+                    mu *= 10
+                    tries += 1
+                    continue
+                pred = -(g @ step) - 0.5 * (step @ (H @ step))
+                if pred <= _CONVERGED * cost + 1e-300 or \
+                        100 * math.sqrt(step[:3] @ step[:3]) + math.sqrt(step[3:] @ step[3:]) < 1e-7:
+                    finished = True
+                    break
+                pending.append((st, se3_exp_update(Tc, step)))
+                break
+            st[3:] = [mu, it, rel, DH, tries]
+            if finished is not None:
+                done.append((b, Tc, tm, finished, it))
+        state = [st for st, _ in pending]
+        if not pending:
+            break
+        idx = np.array([st[0] for st in state])
+        news = cost_terms(idx, np.stack([Tn for _, Tn in pending]))
+        for (st, Tn), new in zip(pending, news):
+            b, Tc, tm, mu, it, rel, DH, tries = st
+            cost = tm[0]
+            if new is not None and new[0] <= cost:
+                rel = (cost - new[0]) / max(cost, 1e-300)
+                Tc, tm = Tn, new
+                mu = max(mu / 10, 1e-12)
+                if rel < _CONVERGED:
+                    done.append((b, Tc, tm, True, it))
+                    st[0] = -1
+                    continue
+                DH, tries = None, 10  # a new outer iteration
+            else:
+                mu *= 10
+                tries += 1
+            st[1:] = [Tc, tm, mu, it, rel, DH, tries]
+        state = [st for st in state if st[0] >= 0]
+    for b, Tc, tm, converged, it in done:
+        results[b] = _refinement(Tc, tm, converged, it, c2[b], sig[b], L[b], margin[b], K, True)
+    return results
 
 
 def deleted_residuals(design, slice_T_fid, rods, xy_obs, sigma_xy) -> np.ndarray:
