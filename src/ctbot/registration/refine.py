@@ -822,8 +822,8 @@ def refine_poses(design, xy_obs, sigma_xy, rods, slice_T_fid0, *, max_iter: int 
     >>> one = [refine_pose(d, xy, sig, np.arange(6), S) for S in starts]
     >>> [bool(np.allclose(a.slice_T_fid, b.slice_T_fid, atol=1e-9)) for a, b in zip(rs, one)]
     [True, True, True]
-    >>> [round(a.chi2 - b.chi2, 9) for a, b in zip(rs, one)]
-    [0.0, 0.0, 0.0]
+    >>> [bool(abs(a.chi2 - b.chi2) < 1e-9) for a, b in zip(rs, one)]
+    [True, True, True]
     """
     xy = np.asarray(xy_obs, float)
     if xy.ndim != 3 or xy.shape[2] != 2:
@@ -864,132 +864,144 @@ def refine_poses(design, xy_obs, sigma_xy, rods, slice_T_fid0, *, max_iter: int 
     Jw[:, :, 0, 3], Jw[:, :, 1, 4] = inv_sig[:, :, 0], inv_sig[:, :, 1]
     Wq = np.ones((B, K, 3))
 
-    def cost_terms(idx, Tb):
-        """The terms of refine_pose's cost_terms for the refinements ``idx`` at poses Tb (n, 4, 4)."""
+    def cost_terms(Tb):
+        """refine_pose's cost_terms for every refinement at the poses Tb (B, 4, 4): the arrays
+        (cost, H, g, w, J2, r, lam) and ``valid`` (False: a rod in the plane, refine_pose's None)."""
         Rt = np.swapaxes(Tb[:, :3, :3], 1, 2)
-        Si, Yi = S[idx], Y[idx]
-        p = Si @ Rt + Tb[:, None, :3, 3]
-        d = Yi @ Rt
+        p = S @ Rt + Tb[:, None, :3, 3]
+        d = Y @ Rt
         dz = d[:, :, 2]
-        flat = np.abs(dz).min(axis=1) < _MIN_DZ
+        valid = np.abs(dz).min(axis=1) >= _MIN_DZ
         with np.errstate(divide="ignore", invalid="ignore"):
             lam = -p[:, :, 2] / dz
-        q = p[:, :, :2] + lam[:, :, None] * d[:, :, :2]
-        hinge = ((lam > hi[idx]) | (lam < lo[idx])).any(axis=1)
-        with np.errstate(divide="ignore", invalid="ignore"):
             ab = d[:, :, :2] / dz[:, :, None]
-        isg = inv_sig[idx]
-        abw = ab * isg
+        q = p[:, :, :2] + lam[:, :, None] * d[:, :, :2]
+        hinge = valid & ((lam > hi) | (lam < lo)).any(axis=1)
+        abw = ab * inv_sig
         qv = q[:, :, ::-1] * _FLIP
-        J = Jw[idx]
+        J = Jw.copy()
         J[:, :, :, :2] = abw[:, :, :, None] * qv[:, :, None, :]
-        J[:, :, :, 2] = qv * isg
+        J[:, :, :, 2] = qv * inv_sig
         J[:, :, :, 5] = -abw
-        r = q - xy[idx]
-        w = (r * isg).reshape(len(idx), -1)
-        J2 = J.reshape(len(idx), -1, 6)
+        r = q - xy
+        w = (r * inv_sig).reshape(B, -1)
+        J2 = J.reshape(B, -1, 6)
         J2t = np.swapaxes(J2, 1, 2)
         H = J2t @ J2
         g = (J2t @ w[:, :, None])[:, :, 0]
         cost = np.add.reduce(w * w, axis=1)
-        if newton:
-            alpha = r * inv_sig2[idx]
-            M = np.empty((len(idx), K, 6))
-            sa = np.add.reduce(alpha * ab, axis=2)
-            M[:, :, 3:5] = alpha
-            M[:, :, 5] = sa
-            M[:, :, :2] = alpha + ab * sa[:, :, None]
-            M[:, :, 2] = ab[:, :, 1] * alpha[:, :, 0] - ab[:, :, 0] * alpha[:, :, 1]
-            W = Wq[idx]
-            W[:, :, :2] = q
-            MW = (np.swapaxes(M, 1, 2) @ W).reshape(len(idx), 18)
-            Hn = H + (MW @ _CURVATURE.T).reshape(len(idx), 6, 6)
-        out = []
-        for j in range(len(idx)):
-            if flat[j]:
-                out.append(None)
-            elif hinge[j]:
-                b = idx[j]
-                r_, J_, lam_, Jlam_ = _crossings_and_jacobian(Tb[j], S[b], Y[b], xy[b])
-                out.append(whitened_terms(r_, J_, lam_, Jlam_, inv_sig[b], lo[b], hi[b], float(sig_lam[b])))
-            else:
-                Hj = H[j]
-                if newton:
-                    _c, x_, info = _dposv(Hj, g[j], lower=1, overwrite_a=0, overwrite_b=0)
-                    if info == 0 and float(g[j] @ x_) <= _NEWTON_NEAR and \
-                            _dpotrf(Hn[j], lower=1, clean=0, overwrite_a=0)[1] == 0:
-                        Hj = Hn[j]
-                out.append((float(cost[j]), Hj, g[j], w[j], J2[j], r[j], lam[j]))
-        return out
+        if newton and valid.any():
+            near = np.zeros(B, bool)
+            ok = valid & ~hinge
+            try:  # Gauss-Newton's predicted decrease (dposv in _newton_hessian: H positive definite)
+                np.linalg.cholesky(H[ok])
+                x_ = np.linalg.solve(H[ok], g[ok][:, :, None])[:, :, 0]
+                near[ok] = np.add.reduce(g[ok] * x_, axis=1) <= _NEWTON_NEAR
+            except np.linalg.LinAlgError:
+                for b in np.flatnonzero(ok):
+                    _c, x1, info = _dposv(H[b], g[b], lower=1, overwrite_a=0, overwrite_b=0)
+                    near[b] = info == 0 and float(g[b] @ x1) <= _NEWTON_NEAR
+            if near.any():
+                alpha = r * inv_sig2
+                M = np.empty((B, K, 6))
+                sa = np.add.reduce(alpha * ab, axis=2)
+                M[:, :, 3:5] = alpha
+                M[:, :, 5] = sa
+                M[:, :, :2] = alpha + ab * sa[:, :, None]
+                M[:, :, 2] = ab[:, :, 1] * alpha[:, :, 0] - ab[:, :, 0] * alpha[:, :, 1]
+                W = Wq.copy()
+                W[:, :, :2] = q
+                Hn = H + ((np.swapaxes(M, 1, 2) @ W).reshape(B, 18) @ _CURVATURE.T).reshape(B, 6, 6)
+                try:  # Newton's Hessian where it is positive definite (dpotrf in _newton_hessian)
+                    np.linalg.cholesky(Hn[near])
+                    H[near] = Hn[near]
+                except np.linalg.LinAlgError:
+                    for b in np.flatnonzero(near):
+                        if _dpotrf(Hn[b], lower=1, clean=0, overwrite_a=0)[1] == 0:
+                            H[b] = Hn[b]
+        for b in np.flatnonzero(hinge):  # the extent hinge (rare): refine_pose's own path
+            r_, J_, lam_, Jlam_ = _crossings_and_jacobian(Tb[b], S[b], Y[b], xy[b])
+            c_, H[b], g[b], w[b], J2[b], r[b], lam[b] = whitened_terms(r_, J_, lam_, Jlam_, inv_sig[b], lo[b], hi[b],
+                                                                      float(sig_lam[b]))
+            cost[b] = c_
+        return [cost, H, g, w, J2, r, lam], valid
 
-    results: list = [None] * B
-    terms = cost_terms(np.arange(B), T)
-    # per refinement: the state of levenberg_marquardt's loops
-    state = []  # [b, T, terms, mu, it, rel, DH, tries]
-    for b in range(B):
-        if terms[b] is not None:
-            state.append([b, T[b], terms[b], 1e-3, 0, np.inf, None, 10])
-    done = []  # (b, T, terms, converged, it)
-    while state:
-        pending = []  # (state, Tn, step)
-        for st in state:
-            b, Tc, tm, mu, it, rel, DH, tries = st
-            finished = None
-            while True:
-                if tries >= 10:  # the inner loop ran out (or: a new outer iteration starts)
-                    if DH is not None:  # ran out of tries without improving: converged
-                        finished = True
-                        break
-                    it += 1
-                    if it > max_iter:
-                        it = max_iter
-                        finished = False
-                        break
-                    cost, H, g = tm[:3]
-                    dh = np.maximum(H.diagonal(), 1e-12)
-                    eye = _EYES.get(len(dh))
-                    DH = np.diag(dh) if eye is None else eye * dh
-                    tries = 0
-                cost, H, g = tm[:3]
-                step = _damped_step(H, DH, mu, g)
-                if step is None:
-                    mu *= 10
-                    tries += 1
-                    continue
-                pred = -(g @ step) - 0.5 * (step @ (H @ step))
-                if pred <= _CONVERGED * cost + 1e-300 or \
-                        100 * math.sqrt(step[:3] @ step[:3]) + math.sqrt(step[3:] @ step[3:]) < 1e-7:
-                    finished = True
-                    break
-                pending.append((st, se3_exp_update(Tc, step)))
-                break
-            st[3:] = [mu, it, rel, DH, tries]
-            if finished is not None:
-                done.append((b, Tc, tm, finished, it))
-        state = [st for st, _ in pending]
-        if not pending:
+    cur, valid = cost_terms(T)
+    # levenberg_marquardt's loops, one state per refinement
+    running = valid.copy()
+    mu = np.full(B, 1e-3)
+    it = np.zeros(B, int)
+    tries = np.zeros(B, int)
+    fresh = np.ones(B, bool)  # an outer iteration starts
+    converged = np.zeros(B, bool)
+    dh = np.ones((B, 6))
+    eye = np.eye(6)
+    while running.any():
+        start = running & fresh
+        if start.any():
+            it[start] += 1
+            over = start & (it > max_iter)
+            it[over] = max_iter
+            running &= ~over
+            start &= ~over
+            dh[start] = np.maximum(np.diagonal(cur[1][start], axis1=1, axis2=2), 1e-12)
+            tries[start] = 0
+            fresh[start] = False
+        out = running & (tries >= 10)  # ten tries without a decrease: at the optimum
+        converged[out] = True
+        running &= ~out
+        act = np.flatnonzero(running)
+        if len(act) == 0:
             break
-        idx = np.array([st[0] for st in state])
-        news = cost_terms(idx, np.stack([Tn for _, Tn in pending]))
-        for (st, Tn), new in zip(pending, news):
-            b, Tc, tm, mu, it, rel, DH, tries = st
-            cost = tm[0]
-            if new is not None and new[0] <= cost:
-                rel = (cost - new[0]) / max(cost, 1e-300)
-                Tc, tm = Tn, new
-                mu = max(mu / 10, 1e-12)
-                if rel < _CONVERGED:
-                    done.append((b, Tc, tm, True, it))
-                    st[0] = -1
-                    continue
-                DH, tries = None, 10  # a new outer iteration
-            else:
-                mu *= 10
-                tries += 1
-            st[1:] = [Tc, tm, mu, it, rel, DH, tries]
-        state = [st for st in state if st[0] >= 0]
-    for b, Tc, tm, converged, it in done:
-        results[b] = _refinement(Tc, tm, converged, it, c2[b], sig[b], L[b], margin[b], K, True)
+        cost, H, g = cur[0][act], cur[1][act], cur[2][act]
+        A = H + (mu[act, None] * dh[act])[:, :, None] * eye
+        try:
+            np.linalg.cholesky(A)
+            step = -np.linalg.solve(A, g[:, :, None])[:, :, 0]
+            good = np.ones(len(act), bool)
+        except np.linalg.LinAlgError:
+            step = np.zeros((len(act), 6))
+            good = np.ones(len(act), bool)
+            for j, b in enumerate(act):
+                s_ = _damped_step(cur[1][b], eye * dh[b], mu[b], cur[2][b])
+                if s_ is None:
+                    good[j] = False
+                else:
+                    step[j] = s_
+        bad = act[~good]
+        mu[bad] *= 10
+        tries[bad] += 1
+        pred = -np.add.reduce(g * step, axis=1) - 0.5 * np.add.reduce(step * (H @ step[:, :, None])[:, :, 0], axis=1)
+        size = 100 * np.sqrt(np.add.reduce(step[:, :3] ** 2, axis=1)) + np.sqrt(np.add.reduce(step[:, 3:] ** 2, axis=1))
+        small = good & ((pred <= _CONVERGED * cost + 1e-300) | (size < 1e-7))
+        converged[act[small]] = True
+        running[act[small]] = False
+        go = good & ~small
+        if not go.any():
+            continue
+        Tn = T.copy()
+        for j in np.flatnonzero(go):
+            Tn[act[j]] = se3_exp_update(T[act[j]], step[j])
+        new, nvalid = cost_terms(Tn)
+        moved = act[go]
+        acc = moved[nvalid[moved] & (new[0][moved] <= cur[0][moved])]
+        rej = moved[~(nvalid[moved] & (new[0][moved] <= cur[0][moved]))]
+        mu[rej] *= 10
+        tries[rej] += 1
+        if len(acc):
+            rel = (cur[0][acc] - new[0][acc]) / np.maximum(cur[0][acc], 1e-300)
+            T[acc] = Tn[acc]
+            for a, n_ in zip(cur, new):
+                a[acc] = n_[acc]
+            mu[acc] = np.maximum(mu[acc] / 10, 1e-12)
+            fin = acc[rel < _CONVERGED]
+            converged[fin] = True
+            running[fin] = False
+            fresh[acc[rel >= _CONVERGED]] = True
+    results: list = [None] * B
+    for b in np.flatnonzero(valid):
+        tm = (float(cur[0][b]),) + tuple(a[b] for a in cur[1:])
+        results[b] = _refinement(T[b], tm, bool(converged[b]), int(it[b]), c2[b], sig[b], L[b], margin[b], K, True)
     return results
 
 
