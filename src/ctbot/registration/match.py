@@ -90,8 +90,7 @@ from ctbot.fiducial.analysis import normal_frame
 from ctbot.fiducial.design import Design
 from ctbot.transforms import invert
 from ctbot.registration.linear import family_normal, perpendicular_basis, solve_minimal_batch, solve_planar_batch
-from ctbot.registration.refine import (Refinement, deleted_residuals, point_covariance, predict_spots, refine_pose,
-                                      refine_poses)
+from ctbot.registration.refine import Refinement, deleted_residuals, point_covariance, predict_spots, refine_pose
 
 __all__ = ["Hypothesis", "MatchOutcome", "match_spots", "segment_distance_bounds", "design_tables"]
 
@@ -835,9 +834,10 @@ def _other_optima(design, xy, sig, hyps_in) -> list:
     Sp = np.array([h.spots for h in firsts])
     T, ok = solve_planar_batch(xy[Sp], design.starts[R], design.directions[R], design.family_frame)
     per = len(T) // len(firsts)
-    plans = []  # per labelling: (its first hypothesis, its known optima, its starts slice_T_fid)
+    out = []
     for k, known in enumerate(groups.values()):
         hyp = known[0]
+        rods, spots = hyp.rods, hyp.spots
         starts = [F for F, g in zip(T[k * per:(k + 1) * per], ok[k * per:(k + 1) * per]) if g]
         try:  # the N-wire ratio method's pose, a start from a different method
             starts.append(solve_nwire(design.design, xy, hyp.assign))
@@ -845,45 +845,18 @@ def _other_optima(design, xy, sig, hyps_in) -> list:
             pass
         if getattr(design, "mirror", None) is not None:  # each optimum's mirror images
             for h in known:
-                starts += _mirror_starts(design, h.slice_T_fid, xy[hyp.spots])
-        plans.append((hyp, known, [invert(F) for F in starts]))
-    # The starts are refined one after another in effect: a start within _SAME_BASIN_MM of an
-    # optimum known for its labelling, of a start refined before it or of the optimum that
-    # reached is skipped. Which earlier refinements are skipped is only known once they are
-    # done, so every start that the starts alone do not rule out is refined in one batched
-    # pass (refine_poses: the same numbers as refining them one by one), and the rule is then
-    # applied in order to the results; a start it needs that the batch left out (a skipped
-    # start's neighbour, rare) is refined alone.
-    batch = []  # (labelling, start)
-    for k, (hyp, known, S0s) in enumerate(plans):
-        tried = [h.slice_T_fid for h in known]
-        for j, S0 in enumerate(S0s):
-            if not any(_pose_distance_mm(design, S0, x) < _SAME_BASIN_MM for x in tried):
-                tried.append(S0)
-                batch.append((k, j))
-    refined = {}
-    if batch:
-        rs = refine_poses(design, np.array([xy[plans[k][0].spots] for k, _ in batch]),
-                          np.array([sig[plans[k][0].spots] for k, _ in batch]),
-                          np.array([plans[k][0].rods for k, _ in batch]),
-                          np.array([plans[k][2][j] for k, j in batch]))
-        refined = dict(zip(batch, rs))
-    out = []
-    for k, (hyp, known, S0s) in enumerate(plans):
-        rods, spots = hyp.rods, hyp.spots
+                starts += _mirror_starts(design, h.slice_T_fid, xy[spots])
         mine, tried = [], [h.slice_T_fid for h in known]
-        for j, S0 in enumerate(S0s):
+        for F in starts:
+            S0 = invert(F)
             if any(_pose_distance_mm(design, S0, x) < _SAME_BASIN_MM for x in tried):
                 continue  # the same basin as an optimum or a start already refined
             tried.append(S0)
-            if (k, j) in refined:
-                ref = refined[(k, j)]
-            else:
-                try:
-                    ref = refine_pose(design, xy[spots], sig[spots], rods, S0)
-                except RegistrationError:
-                    ref = None
-            if ref is None or not ref.extents_ok:
+            try:
+                ref = refine_pose(design, xy[spots], sig[spots], rods, S0)
+            except RegistrationError:
+                continue
+            if not ref.extents_ok:
                 continue
             tried.append(ref.slice_T_fid)  # its basin is known now: a later start within it is skipped
             if all(_pose_distance_mm(design, ref.slice_T_fid, x.slice_T_fid) >= 1.0 for x in known + mine):

@@ -60,7 +60,6 @@ __all__ = [
     "predict_spots",
     "residuals_and_jacobian",
     "refine_pose",
-    "refine_poses",
     "Refinement",
     "predicted_tre",
     "point_covariance",
@@ -681,6 +680,8 @@ def refine_pose(
     # turn about the fiducial, not about pixel (0, 0) 100-200 mm away, which decouples
     # rotation from translation (a well-conditioned problem and a meaningful damping).
     c2 = xy.sum(axis=0) / K  # (np.mean's own arithmetic)
+    shift = np.eye(4)
+    shift[:2, 3] = c2
     xy = xy - c2
     T[:2, 3] -= c2
     L = design.lengths[rods]
@@ -733,14 +734,7 @@ def refine_pose(
     if terms is None:
         raise RegistrationError("a matched rod lies in the slice plane at the starting pose: no crossing")
     T, terms, converged, it = levenberg_marquardt(T, terms, cost_terms, max_iter)
-    return _refinement(T, terms, converged, it, c2, sig, L, margin, K, scale_cov_by_residual)
-
-
-def _refinement(T, terms, converged, it, c2, sig, L, margin, K, scale_cov_by_residual) -> Refinement:
-    """The Refinement at the optimum ``T`` (centroid-shifted slice frame, shift ``c2``) and its terms."""
     cost, H, g, w, Jw, r, lam = terms
-    shift = np.eye(4)
-    shift[:2, 3] = c2
     H = Jw.T @ Jw
     try:
         cov = np.linalg.inv(H)
@@ -768,241 +762,6 @@ def _refinement(T, terms, converged, it, c2, sig, L, margin, K, scale_cov_by_res
         converged=converged,
         n_iter=it,
     )
-
-
-def refine_poses(design, xy_obs, sigma_xy, rods, slice_T_fid0, *, max_iter: int = 30) -> list:
-    """:func:`refine_pose` from several starting poses at once, in one vectorised pass.
-
-    ``B`` refinements of the same size ``K`` (the same labelling from several starts, or
-    different labellings of as many spots) run side by side: every Levenberg-Marquardt try
-    evaluates the cost, Jacobian and Newton terms of all the poses still running in one set
-    of array operations; each pose keeps its own damping, acceptance and convergence (the
-    same decisions, with the same LAPACK calls, as :func:`refine_pose` makes for it alone),
-    and a finished one drops out. Each result equals :func:`refine_pose`'s up to
-    floating-point rounding (``tests/registration/test_refine.py`` compares them).
-
-    Parameters
-    ----------
-    design : Design
-        The fiducial design.
-    xy_obs : array_like, shape (B, K, 2)
-        Observed spot centres of each refinement, slice mm.
-    sigma_xy : array_like, shape (B, K, 2)
-        Their centroid standard deviations along slice x and y, mm (positive).
-    rods : array_like of int, shape (B, K)
-        The rod matched to each spot (distinct within a refinement).
-    slice_T_fid0 : array_like, shape (B, 4, 4)
-        Starting poses.
-    max_iter : int
-        Iteration limit of each refinement.
-
-    Returns
-    -------
-    list of Refinement or None
-        One per start, in order; None where :func:`refine_pose` would raise
-        RegistrationError (a matched rod in the slice plane at the starting pose).
-
-    Raises
-    ------
-    InputError
-        Shapes or values wrong, fewer than 3 spots, repeated rods.
-
-    Examples
-    --------
-    Three starts around the pose that made the spots, refined together and one at a time:
-
-    >>> from ctbot.fiducial import builtin_design
-    >>> d = builtin_design()
-    >>> T = np.eye(4); T[:3, 3] = [20.0, 20.0, -18.0]
-    >>> xy, _, _ = predict_spots(d, T)
-    >>> xy = xy + np.random.default_rng(1).normal(scale=0.05, size=xy.shape)
-    >>> starts = [se3_exp_update(T, [0.01 * i, 0, 0.02, 0.3, -0.2 * i, 0.1]) for i in range(3)]
-    >>> sig = np.full((6, 2), 0.05)
-    >>> rs = refine_poses(d, [xy] * 3, [sig] * 3, [np.arange(6)] * 3, starts)
-    >>> one = [refine_pose(d, xy, sig, np.arange(6), S) for S in starts]
-    >>> [bool(np.allclose(a.slice_T_fid, b.slice_T_fid, atol=1e-9)) for a, b in zip(rs, one)]
-    [True, True, True]
-    >>> [bool(abs(a.chi2 - b.chi2) < 1e-9) for a, b in zip(rs, one)]
-    [True, True, True]
-    """
-    xy = np.asarray(xy_obs, float)
-    if xy.ndim != 3 or xy.shape[2] != 2:
-        raise InputError(f"`xy_obs` must have shape (B, K, 2), got {xy.shape}")
-    B, K = xy.shape[:2]
-    rods = np.asarray(rods, int)
-    sig = np.asarray(sigma_xy, float)
-    T = np.array(slice_T_fid0, float)
-    if rods.shape != (B, K) or sig.shape != (B, K, 2) or T.shape != (B, 4, 4):
-        raise InputError(f"`rods`, `sigma_xy`, `slice_T_fid0` must have shapes ({B}, {K}), ({B}, {K}, 2), "
-                         f"({B}, 4, 4), got {rods.shape}, {sig.shape}, {T.shape}")
-    if B == 0:
-        return []
-    if K < 3:
-        raise InputError(f"refinement needs at least 3 matched spots, got {K}")
-    if any(len(set(r.tolist())) != K for r in rods):
-        raise InputError("`rods` must be distinct: one spot per rod")
-    if rods.min() < 0 or rods.max() >= len(design.rods):
-        raise InputError(f"`rods` must index the design's {len(design.rods)} rods, got {rods.tolist()}")
-    if not np.isfinite(xy).all() or not np.isfinite(sig).all() or (sig <= 0).any():
-        raise InputError("`xy_obs` must be finite and `sigma_xy` finite and positive")
-    if not np.isfinite(T).all():
-        raise InputError("`slice_T_fid0` must be finite (4, 4) transforms")
-    # the centroid shift of refine_pose, per refinement
-    c2 = xy.sum(axis=1) / K  # (B, 2)
-    xy = xy - c2[:, None, :]
-    T[:, :2, 3] -= c2
-    L = design.lengths[rods]
-    margin = design.diameters[rods] / 2
-    sig_lam = sig.min(axis=(1, 2)) / 100
-    S, Y = design.starts[rods], design.directions[rods]
-    inv_sig = 1.0 / sig
-    inv_sig2 = inv_sig * inv_sig
-    lo, hi = -margin, L + margin
-    fam = getattr(design, "family_normal", False)
-    newton = (fam is not None) if fam is not False else family_normal(design.directions) is not None
-    Jw = np.zeros((B, K, 2, 6))
-    Jw[:, :, 0, 3], Jw[:, :, 1, 4] = inv_sig[:, :, 0], inv_sig[:, :, 1]
-    Wq = np.ones((B, K, 3))
-
-    def cost_terms(Tb):
-        """refine_pose's cost_terms for every refinement at the poses Tb (B, 4, 4): the arrays
-        (cost, H, g, w, J2, r, lam) and ``valid`` (False: a rod in the plane, refine_pose's None)."""
-        Rt = np.swapaxes(Tb[:, :3, :3], 1, 2)
-        p = S @ Rt + Tb[:, None, :3, 3]
-        d = Y @ Rt
-        dz = d[:, :, 2]
-        valid = np.abs(dz).min(axis=1) >= _MIN_DZ
-        with np.errstate(divide="ignore", invalid="ignore"):
-            lam = -p[:, :, 2] / dz
-            ab = d[:, :, :2] / dz[:, :, None]
-        q = p[:, :, :2] + lam[:, :, None] * d[:, :, :2]
-        hinge = valid & ((lam > hi) | (lam < lo)).any(axis=1)
-        abw = ab * inv_sig
-        qv = q[:, :, ::-1] * _FLIP
-        J = Jw.copy()
-        J[:, :, :, :2] = abw[:, :, :, None] * qv[:, :, None, :]
-        J[:, :, :, 2] = qv * inv_sig
-        J[:, :, :, 5] = -abw
-        r = q - xy
-        w = (r * inv_sig).reshape(B, -1)
-        J2 = J.reshape(B, -1, 6)
-        J2t = np.swapaxes(J2, 1, 2)
-        H = J2t @ J2
-        g = (J2t @ w[:, :, None])[:, :, 0]
-        cost = np.add.reduce(w * w, axis=1)
-        if newton and valid.any():
-            near = np.zeros(B, bool)
-            ok = valid & ~hinge
-            try:  # Gauss-Newton's predicted decrease (dposv in _newton_hessian: H positive definite)
-                np.linalg.cholesky(H[ok])
-                x_ = np.linalg.solve(H[ok], g[ok][:, :, None])[:, :, 0]
-                near[ok] = np.add.reduce(g[ok] * x_, axis=1) <= _NEWTON_NEAR
-            except np.linalg.LinAlgError:
-                for b in np.flatnonzero(ok):
-                    _c, x1, info = _dposv(H[b], g[b], lower=1, overwrite_a=0, overwrite_b=0)
-                    near[b] = info == 0 and float(g[b] @ x1) <= _NEWTON_NEAR
-            if near.any():
-                alpha = r * inv_sig2
-                M = np.empty((B, K, 6))
-                sa = np.add.reduce(alpha * ab, axis=2)
-                M[:, :, 3:5] = alpha
-                M[:, :, 5] = sa
-                M[:, :, :2] = alpha + ab * sa[:, :, None]
-                M[:, :, 2] = ab[:, :, 1] * alpha[:, :, 0] - ab[:, :, 0] * alpha[:, :, 1]
-                W = Wq.copy()
-                W[:, :, :2] = q
-                Hn = H + ((np.swapaxes(M, 1, 2) @ W).reshape(B, 18) @ _CURVATURE.T).reshape(B, 6, 6)
-                try:  # Newton's Hessian where it is positive definite (dpotrf in _newton_hessian)
-                    np.linalg.cholesky(Hn[near])
-                    H[near] = Hn[near]
-                except np.linalg.LinAlgError:
-                    for b in np.flatnonzero(near):
-                        if _dpotrf(Hn[b], lower=1, clean=0, overwrite_a=0)[1] == 0:
-                            H[b] = Hn[b]
-        for b in np.flatnonzero(hinge):  # the extent hinge (rare): refine_pose's own path
-            r_, J_, lam_, Jlam_ = _crossings_and_jacobian(Tb[b], S[b], Y[b], xy[b])
-            c_, H[b], g[b], w[b], J2[b], r[b], lam[b] = whitened_terms(r_, J_, lam_, Jlam_, inv_sig[b], lo[b], hi[b],
-                                                                      float(sig_lam[b]))
-            cost[b] = c_
-        return [cost, H, g, w, J2, r, lam], valid
-
-    cur, valid = cost_terms(T)
-    # levenberg_marquardt's loops, one state per refinement
-    running = valid.copy()
-    mu = np.full(B, 1e-3)
-    it = np.zeros(B, int)
-    tries = np.zeros(B, int)
-    fresh = np.ones(B, bool)  # an outer iteration starts
-    converged = np.zeros(B, bool)
-    dh = np.ones((B, 6))
-    eye = np.eye(6)
-    while running.any():
-        start = running & fresh
-        if start.any():
-            it[start] += 1
-            over = start & (it > max_iter)
-            it[over] = max_iter
-            running &= ~over
-            start &= ~over
-            dh[start] = np.maximum(np.diagonal(cur[1][start], axis1=1, axis2=2), 1e-12)
-            tries[start] = 0
-            fresh[start] = False
-        out = running & (tries >= 10)  # ten tries without a decrease: at the optimum
-        converged[out] = True
-        running &= ~out
-        act = np.flatnonzero(running)
-        if len(act) == 0:
-            break
-        cost, H, g = cur[0][act], cur[1][act], cur[2][act]
-        A = H + (mu[act, None] * dh[act])[:, :, None] * eye
-        try:
-            np.linalg.cholesky(A)
-            step = -np.linalg.solve(A, g[:, :, None])[:, :, 0]
-            good = np.ones(len(act), bool)
-        except np.linalg.LinAlgError:
-            step = np.zeros((len(act), 6))
-            good = np.ones(len(act), bool)
-            for j, b in enumerate(act):
-                s_ = _damped_step(cur[1][b], eye * dh[b], mu[b], cur[2][b])
-                if s_ is None:
-                    good[j] = False
-                else:
-                    step[j] = s_
-        bad = act[~good]
-        mu[bad] *= 10
-        tries[bad] += 1
-        pred = -np.add.reduce(g * step, axis=1) - 0.5 * np.add.reduce(step * (H @ step[:, :, None])[:, :, 0], axis=1)
-        size = 100 * np.sqrt(np.add.reduce(step[:, :3] ** 2, axis=1)) + np.sqrt(np.add.reduce(step[:, 3:] ** 2, axis=1))
-        small = good & ((pred <= _CONVERGED * cost + 1e-300) | (size < 1e-7))
-        converged[act[small]] = True
-        running[act[small]] = False
-        go = good & ~small
-        if not go.any():
-            continue
-        Tn = T.copy()
-        for j in np.flatnonzero(go):
-            Tn[act[j]] = se3_exp_update(T[act[j]], step[j])
-        new, nvalid = cost_terms(Tn)
-        moved = act[go]
-        acc = moved[nvalid[moved] & (new[0][moved] <= cur[0][moved])]
-        rej = moved[~(nvalid[moved] & (new[0][moved] <= cur[0][moved]))]
-        mu[rej] *= 10
-        tries[rej] += 1
-        if len(acc):
-            rel = (cur[0][acc] - new[0][acc]) / np.maximum(cur[0][acc], 1e-300)
-            T[acc] = Tn[acc]
-            for a, n_ in zip(cur, new):
-                a[acc] = n_[acc]
-            mu[acc] = np.maximum(mu[acc] / 10, 1e-12)
-            fin = acc[rel < _CONVERGED]
-            converged[fin] = True
-            running[fin] = False
-            fresh[acc[rel >= _CONVERGED]] = True
-    results: list = [None] * B
-    for b in np.flatnonzero(valid):
-        tm = (float(cur[0][b]),) + tuple(a[b] for a in cur[1:])
-        results[b] = _refinement(T[b], tm, bool(converged[b]), int(it[b]), c2[b], sig[b], L[b], margin[b], K, True)
-    return results
 
 
 def deleted_residuals(design, slice_T_fid, rods, xy_obs, sigma_xy) -> np.ndarray:
