@@ -190,3 +190,38 @@ def test_the_index_row_is_committed_only_after_the_file_and_its_directory_are_fl
     store.put_instance(case["id"], _bytes(1), sop_uid="1.2.3.4", sop_class_uid=CT)
     assert sorted(seen) == [("dir", False), ("file", False)]  # both flushed, neither after the row
     assert visible()
+
+
+def test_reads_do_not_wait_for_a_write_under_way(tmp_path):
+    """The SCP's routing and duplicate check read while the registration worker commits: a read
+    uses a connection of its own (WAL), never the writer's lock; and it sees every commit made
+    before it, from any thread (no read snapshot left open)."""
+    import threading
+
+    store = CaseStore(tmp_path / "s")
+    case = store.create_case(label="x")
+    out = {}
+
+    def read():
+        out["phase"] = store.case(case["id"])["phase"]
+        out["n"] = len(store.instances(case["id"]))
+        out["events"] = len(store.events(case["id"]))
+
+    with store._lock:  # a write transaction under way in another thread (the lock held across its commit)
+        t = threading.Thread(target=read)
+        t.start()
+        t.join(10.0)
+        finished = not t.is_alive()
+    t.join()
+    assert finished, "a read waited for the writer's lock"
+    assert out == {"phase": "setup", "n": 0, "events": 1}
+    for phase in ("registration_scan", "planning"):
+        store.update_case(case["id"], expected_version=None, phase=phase)
+        seen = []
+        threading.Thread(target=lambda: seen.append(store.case(case["id"])["phase"])).start()
+        while not seen:
+            pass
+        assert seen == [phase] and store.case(case["id"])["phase"] == phase
+    store.close()
+    with pytest.raises(Exception, match="closed"):
+        store.case(case["id"])

@@ -198,8 +198,11 @@ def _event_hash(prev_hash: str, seq: int, case_id: str | None, ts: float, kind: 
 class CaseStore:
     """Cases, their DICOM instances, registrations, workflow state and the audit log.
 
-    Thread-safe: one SQLite connection guarded by a lock (writes are serialised, which
-    is what SQLite does anyway).
+    Thread-safe: writes go through one SQLite connection guarded by a lock (they are
+    serialised, which is what SQLite does anyway); reads use connections of their own (a
+    small pool), which in WAL mode see the last committed state and never wait for a write
+    under way: the DICOM SCP's routing and duplicate check do not wait for the registration
+    worker's commits.
 
     Parameters
     ----------
@@ -213,6 +216,10 @@ class CaseStore:
         (self.root / "cases").mkdir(exist_ok=True)
         self.db_path = self.root / "ctbot.sqlite3"
         self._lock = threading.RLock()
+        self._readers: list[sqlite3.Connection] = []  # idle read connections (see _read)
+        self._all_readers: list[sqlite3.Connection] = []
+        self._readers_lock = threading.Lock()
+        self._closed = False
         self._fsync_pool: ThreadPoolExecutor | None = None
         self._db = sqlite3.connect(self.db_path, check_same_thread=False, isolation_level=None, timeout=30.0)
         self._db.row_factory = sqlite3.Row
@@ -233,7 +240,12 @@ class CaseStore:
 
     def close(self) -> None:
         with self._lock:
+            self._closed = True
             self._db.close()
+            with self._readers_lock:
+                readers, self._all_readers, self._readers = self._all_readers, [], []
+            for r in readers:
+                r.close()
             pool, self._fsync_pool = self._fsync_pool, None
         if pool is not None:
             pool.shutdown(wait=True)
@@ -250,6 +262,38 @@ class CaseStore:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+    def _read(self, sql: str, args=()) -> list[sqlite3.Row]:
+        """Run one SELECT on a read connection of the pool and return all its rows.
+
+        A read connection in WAL mode reads the last committed state without waiting for a
+        write transaction under way (the writer keeps the lock across its commit). Every
+        write commits before its method returns, so a read made after it, in any thread,
+        sees it. All rows are fetched and the cursor closed: a statement left open would keep
+        its read snapshot, and later reads on that connection would see the past.
+        """
+        with self._readers_lock:
+            if self._closed:
+                raise sqlite3.ProgrammingError("Cannot operate on a closed database.")
+            db = self._readers.pop() if self._readers else None
+        if db is None:
+            db = sqlite3.connect(self.db_path, check_same_thread=False, isolation_level=None, timeout=30.0)
+            db.row_factory = sqlite3.Row
+            db.execute("PRAGMA query_only=ON")
+            with self._readers_lock:
+                self._all_readers.append(db)
+        try:
+            cur = db.execute(sql, args)
+            try:
+                return cur.fetchall()
+            finally:
+                cur.close()
+        finally:
+            with self._readers_lock:
+                if self._closed:
+                    db.close()
+                else:
+                    self._readers.append(db)
 
     @contextmanager
     def _tx(self) -> Iterator[sqlite3.Connection]:
@@ -306,8 +350,8 @@ class CaseStore:
     def case(self, case_id: str) -> dict:
         """The case row as a dict (``data`` decoded); :class:`InputError` if unknown."""
         check_case_id(case_id)
-        with self._lock:
-            row = self._db.execute("SELECT * FROM cases WHERE id=?", (case_id,)).fetchone()
+        rows = self._read("SELECT * FROM cases WHERE id=?", (case_id,))
+        row = rows[0] if rows else None
         if row is None:
             raise NotFoundError(f"no case {case_id!r} in the store")
         d = dict(row)
@@ -317,10 +361,8 @@ class CaseStore:
 
     def cases(self) -> list[dict]:
         """All cases, newest first, with their instance counts."""
-        with self._lock:
-            rows = self._db.execute(
-                "SELECT c.*, (SELECT COUNT(*) FROM instances i WHERE i.case_id=c.id) AS n_instances "
-                "FROM cases c ORDER BY c.created_at DESC").fetchall()
+        rows = self._read("SELECT c.*, (SELECT COUNT(*) FROM instances i WHERE i.case_id=c.id) AS n_instances "
+                          "FROM cases c ORDER BY c.created_at DESC")
         out = []
         for r in rows:
             d = dict(r)
@@ -458,12 +500,18 @@ class CaseStore:
                                        "role": role}, "scp")
         except sqlite3.IntegrityError as e:
             raise ConflictError(f"SOP instance {sop_uid}: {e}") from None
-        return self.instance(sop_uid), True
+        if not (instance_number is None or type(instance_number) is int) or not (
+                calling_ae is None or isinstance(calling_ae, str)):
+            return self.instance(sop_uid), True  # as SQLite's column affinity stored it
+        # the row as written (what instance() would read back, in the table's column order)
+        return {"sop_uid": sop_uid, "case_id": case_id, "seq": seq, "sop_class_uid": sop_class_uid,
+                "study_uid": study_uid, "series_uid": series_uid, "instance_number": instance_number, "path": rel,
+                "sha256": digest, "size": len(data), "received_at": now, "calling_ae": calling_ae, "role": role}, True
 
     def instance(self, sop_uid: str, *, missing_ok: bool = False) -> dict | None:
         sop_uid = check_uid(sop_uid, "SOPInstanceUID")
-        with self._lock:
-            row = self._db.execute("SELECT * FROM instances WHERE sop_uid=?", (sop_uid,)).fetchone()
+        rows = self._read("SELECT * FROM instances WHERE sop_uid=?", (sop_uid,))
+        row = rows[0] if rows else None
         if row is None:
             if missing_ok:
                 return None
@@ -474,11 +522,10 @@ class CaseStore:
         """Instances of a case in arrival order, each with its registration status (or None) and
         ``reg_provisional`` (its result is provisional: stored before the spot re-measurement)."""
         check_case_id(case_id)
-        with self._lock:
-            rows = self._db.execute(
-                "SELECT i.*, r.status AS reg_status, json_extract(r.result, '$.provisional') AS reg_provisional "
-                "FROM instances i LEFT JOIN registrations r "
-                "ON r.sop_uid=i.sop_uid WHERE i.case_id=? ORDER BY i.seq", (case_id,)).fetchall()
+        rows = self._read(
+            "SELECT i.*, r.status AS reg_status, json_extract(r.result, '$.provisional') AS reg_provisional "
+            "FROM instances i LEFT JOIN registrations r "
+            "ON r.sop_uid=i.sop_uid WHERE i.case_id=? ORDER BY i.seq", (case_id,))
         out = [dict(r) for r in rows]
         for r in out:  # a result stored before the re-measurement (``"provisional": true``)
             r["reg_provisional"] = bool(r["reg_provisional"])
@@ -494,10 +541,8 @@ class CaseStore:
 
     def unregistered(self) -> list[dict]:
         """Instances with no registration row yet (to be registered after a restart)."""
-        with self._lock:
-            rows = self._db.execute(
-                "SELECT i.* FROM instances i LEFT JOIN registrations r ON r.sop_uid=i.sop_uid "
-                "WHERE r.sop_uid IS NULL ORDER BY i.received_at, i.seq").fetchall()
+        rows = self._read("SELECT i.* FROM instances i LEFT JOIN registrations r ON r.sop_uid=i.sop_uid "
+                          "WHERE r.sop_uid IS NULL ORDER BY i.received_at, i.seq")
         return [dict(r) for r in rows]
 
     # ------------------------------------------------------------------ registrations
@@ -525,15 +570,13 @@ class CaseStore:
 
     def registration(self, sop_uid: str) -> dict | None:
         sop_uid = check_uid(sop_uid, "SOPInstanceUID")
-        with self._lock:
-            row = self._db.execute("SELECT result FROM registrations WHERE sop_uid=?", (sop_uid,)).fetchone()
-        return json.loads(row[0]) if row else None
+        rows = self._read("SELECT result FROM registrations WHERE sop_uid=?", (sop_uid,))
+        return json.loads(rows[0][0]) if rows else None
 
     def registrations(self, case_id: str) -> dict[str, str]:
         """``{sop_uid: status}`` of a case's registered instances."""
         check_case_id(case_id)
-        with self._lock:
-            rows = self._db.execute("SELECT sop_uid, status FROM registrations WHERE case_id=?", (case_id,)).fetchall()
+        rows = self._read("SELECT sop_uid, status FROM registrations WHERE case_id=?", (case_id,))
         return {r[0]: r[1] for r in rows}
 
     # ------------------------------------------------------------------ audit log
@@ -556,8 +599,7 @@ class CaseStore:
         if limit is not None:
             q += " LIMIT ?"
             args.append(int(limit))
-        with self._lock:
-            rows = self._db.execute(q, args).fetchall()
+        rows = self._read(q, args)
         out = []
         for r in rows:
             d = dict(r)
@@ -568,8 +610,7 @@ class CaseStore:
     def verify_audit(self) -> tuple[bool, str | None]:
         """Check the hash chain of the whole audit log: ``(True, None)`` or ``(False, reason)``."""
         prev = _GENESIS
-        with self._lock:
-            rows = self._db.execute("SELECT * FROM events ORDER BY seq").fetchall()
+        rows = self._read("SELECT * FROM events ORDER BY seq")
         expected_seq = None
         for r in rows:
             if expected_seq is not None and r["seq"] != expected_seq:
