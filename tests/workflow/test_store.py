@@ -225,3 +225,24 @@ def test_reads_do_not_wait_for_a_write_under_way(tmp_path):
     store.close()
     with pytest.raises(Exception, match="closed"):
         store.case(case["id"])
+
+
+def test_a_registration_commit_leaves_the_store_flushing(tmp_path):
+    """put_registration commits without waiting for the disk (synchronous=NORMAL for that one
+    transaction): every other write, the SCP's index rows first, must flush again after it,
+    whether it committed or failed."""
+    store = CaseStore(tmp_path / "s")
+    case = store.create_case(label="x")
+    inst, _ = store.put_instance(case["id"], b"\0" * 128 + b"DICM" + b"\0" * 64, sop_uid="1.2.3.4",
+                                 sop_class_uid="1.2.840.10008.5.1.4.1.1.2")
+    sync = lambda: store._db.execute("PRAGMA synchronous").fetchone()[0]  # noqa: E731
+    assert sync() == 2
+    store.put_registration("1.2.3.4", {"status": "ok", "frames": []},
+                           case_update={"expected_version": store.case(case["id"])["version"], "data": {"a": 1}})
+    assert sync() == 2 and store.registration("1.2.3.4")["status"] == "ok"
+    with pytest.raises(ConflictError):  # a stale version: the transaction is rolled back
+        store.put_registration("1.2.3.4", {"status": "failed", "frames": []},
+                               case_update={"expected_version": -5, "data": {"a": 2}})
+    assert sync() == 2 and store.registration("1.2.3.4")["status"] == "ok"
+    assert store.case(case["id"])["data"] == {"a": 1}
+    store.close()

@@ -296,17 +296,30 @@ class CaseStore:
                     self._readers.append(db)
 
     @contextmanager
-    def _tx(self) -> Iterator[sqlite3.Connection]:
-        """One write transaction (BEGIN IMMEDIATE ... COMMIT), serialised by the lock."""
+    def _tx(self, *, flush: bool = True) -> Iterator[sqlite3.Connection]:
+        """One write transaction (BEGIN IMMEDIATE ... COMMIT), serialised by the lock.
+
+        ``flush=False``: the commit does not wait for the disk (``synchronous=NORMAL`` for it:
+        the WAL is written, not ``fsync`` ed). It survives a crash of the process at once (the
+        data is the kernel's) and a power loss once any later commit flushes the WAL, which
+        flushes everything written before it; only what can be computed again may be written
+        so (see :meth:`put_registration`).
+        """
         with self._lock:
-            self._db.execute("BEGIN IMMEDIATE")
+            if not flush:
+                self._db.execute("PRAGMA synchronous=NORMAL")
             try:
-                yield self._db
-            except BaseException:
-                self._db.execute("ROLLBACK")
-                raise
-            else:
-                self._db.execute("COMMIT")
+                self._db.execute("BEGIN IMMEDIATE")
+                try:
+                    yield self._db
+                except BaseException:
+                    self._db.execute("ROLLBACK")
+                    raise
+                else:
+                    self._db.execute("COMMIT")
+            finally:
+                if not flush:
+                    self._db.execute("PRAGMA synchronous=FULL")
 
     def _clean_temporaries(self) -> None:
         for p in (self.root / "cases").glob("*/.tmp-*"):
@@ -554,11 +567,19 @@ class CaseStore:
         ``case_update`` (keyword arguments of :meth:`update_case`, ``expected_version``
         required) is applied in the same transaction, so that a crash can never leave a
         slice registered but its consequence for the workflow unapplied.
+
+        The commit does not wait for the disk flush (the DICOM SCP's acknowledgements, which
+        wait for theirs, no longer wait behind it): it survives a crash of the process at once
+        and a power loss with the next commit that flushes (the next slice stored, any
+        operator action — so nothing the operator did on a result can outlive it). A result
+        lost in a power loss before that is computed again at the next start, with its
+        consequence: the slice is then stored without a result (:meth:`unregistered`) or with
+        its provisional one, and is registered (re-measured) again.
         """
         inst = self.instance(sop_uid)
         status = str(result.get("status"))
         body = _canonical(result)
-        with self._tx() as db:
+        with self._tx(flush=False) as db:
             db.execute("INSERT OR REPLACE INTO registrations(sop_uid, case_id, status, result, created_at) "
                        "VALUES(?,?,?,?,?)", (inst["sop_uid"], inst["case_id"], status, body, time.time()))
             ev = self._append_event_tx(db, inst["case_id"], "registration",
