@@ -153,7 +153,11 @@ def test_a_file_without_an_index_row_is_not_stored_and_the_next_copy_replaces_it
     assert inst["sha256"] == hashlib.sha256(_bytes(1)).hexdigest()
 
 
-def test_the_index_row_is_committed_only_after_the_file_and_its_directory_are_flushed(store, monkeypatch):
+def test_put_instance_returns_only_once_file_directory_and_index_are_flushed(store, monkeypatch):
+    """One durable step: the row is committed (listed as unconfirmed) before the file, its
+    directory and the index's WAL are flushed, all three at once; put_instance (and so the
+    SCP's acknowledgement) returns only after all three. Once flushed, the row leaves the
+    unconfirmed list with the next write."""
     import os
 
     import ctbot.workflow.store as store_mod
@@ -163,33 +167,95 @@ def test_the_index_row_is_committed_only_after_the_file_and_its_directory_are_fl
     final = cdir / "1.2.3.4.dcm"
     seen = []
 
-    def visible() -> bool:  # what a crash now would leave: the committed rows, read by another connection
+    def state(uid="1.2.3.4"):  # what a crash now would leave: the committed rows, read by another connection
         db = sqlite3.connect(store.db_path)
         try:
-            return db.execute("SELECT COUNT(*) FROM instances WHERE sop_uid='1.2.3.4'").fetchone()[0] > 0
+            return (db.execute("SELECT COUNT(*) FROM instances WHERE sop_uid=?", (uid,)).fetchone()[0],
+                    db.execute("SELECT COUNT(*) FROM unconfirmed WHERE sop_uid=?", (uid,)).fetchone()[0])
         finally:
             db.close()
 
     real_fsync, real_dir = os.fsync, store_mod.fsync_dir
 
     def fsync(fd):
-        if os.readlink(f"/proc/self/fd/{fd}") == str(final):
+        target = os.readlink(f"/proc/self/fd/{fd}")
+        if target == str(final):
             assert final.read_bytes() == _bytes(1)  # in place and complete before it is flushed
-            real_fsync(fd)
-            seen.append(("file", visible()))
-        else:
-            real_fsync(fd)
+            seen.append(("file", state()))
+        elif target == f"{store.db_path}-wal":
+            seen.append(("wal", state()))
+        real_fsync(fd)
 
     def fsync_dir(path):
-        real_dir(path)
         if path == cdir:
-            seen.append(("dir", visible()))
+            seen.append(("dir", state()))
+        real_dir(path)
 
     monkeypatch.setattr(store_mod.os, "fsync", fsync)
     monkeypatch.setattr(store_mod, "fsync_dir", fsync_dir)
     store.put_instance(case["id"], _bytes(1), sop_uid="1.2.3.4", sop_class_uid=CT)
-    assert sorted(seen) == [("dir", False), ("file", False)]  # both flushed, neither after the row
-    assert visible()
+    # each flush after the row (and its unconfirmed mark) was committed; none after put_instance returned
+    assert sorted(seen) == [("dir", (1, 1)), ("file", (1, 1)), ("wal", (1, 1))]
+    assert state() == (1, 1)
+    store.put_instance(case["id"], _bytes(2), sop_uid="1.2.3.5", sop_class_uid=CT)
+    assert state() == (1, 0) and state("1.2.3.5") == (1, 1)  # flushed: confirmed with the next row
+    monkeypatch.undo()
+    store.close()
+    with sqlite3.connect(store.db_path) as db:  # a clean stop confirms the last one
+        assert db.execute("SELECT COUNT(*) FROM unconfirmed").fetchone()[0] == 0
+
+
+def test_a_row_whose_file_was_not_flushed_is_dropped_at_start_and_the_next_copy_is_stored(tmp_path):
+    """A power loss before put_instance's flushes returned may leave a committed row whose file
+    is incomplete or missing (the slice was not acknowledged). The start checks the unconfirmed
+    rows: an intact file is kept, a torn or missing one's row is removed (image_dropped, audit
+    chain intact) and the scanner's next copy is stored as new."""
+    import hashlib
+
+    s = CaseStore(tmp_path / "st")
+    case = s.create_case()
+    for k, uid in enumerate(("1.2.3.1", "1.2.3.2", "1.2.3.3"), start=1):
+        s.put_instance(case["id"], _bytes(k), sop_uid=uid, sop_class_uid=CT)
+    path2, path3 = s.instance_path("1.2.3.2"), s.instance_path("1.2.3.3")
+    s.close()
+    # what the power loss left: the three rows committed and unconfirmed, file 2 torn, file 3 gone
+    with sqlite3.connect(tmp_path / "st" / "ctbot.sqlite3") as db:
+        db.executemany("INSERT INTO unconfirmed(sop_uid, since) VALUES(?, 0)", [("1.2.3.1",), ("1.2.3.2",),
+                                                                             ("1.2.3.3",), ("1.2.9.9",)])
+    path2.write_bytes(_bytes(2)[:150])
+    path3.unlink()
+    s = CaseStore(tmp_path / "st")
+    assert s.instance("1.2.3.1")["sha256"] == hashlib.sha256(_bytes(1)).hexdigest()
+    assert s.instance_path("1.2.3.1").read_bytes() == _bytes(1)
+    assert s.instance("1.2.3.2", missing_ok=True) is None and s.instance("1.2.3.3", missing_ok=True) is None
+    assert not path2.exists()
+    dropped = {e["payload"]["sop_instance_uid"]: e["payload"]["reason"] for e in s.events(case["id"])
+               if e["kind"] == "image_dropped"}
+    assert sorted(dropped) == ["1.2.3.2", "1.2.3.3"]
+    assert "incomplete" in dropped["1.2.3.2"] and "missing" in dropped["1.2.3.3"]
+    assert s.verify_audit() == (True, None)
+    assert s._db.execute("SELECT COUNT(*) FROM unconfirmed").fetchone()[0] == 0
+    inst, new = s.put_instance(case["id"], _bytes(2), sop_uid="1.2.3.2", sop_class_uid=CT)  # the scanner re-sends
+    assert new and s.instance_path("1.2.3.2").read_bytes() == _bytes(2)
+    assert [i["sop_uid"] for i in s.instances(case["id"])] == ["1.2.3.1", "1.2.3.2"]
+    s.close()
+
+
+def test_a_torn_row_with_a_registration_is_kept(tmp_path):
+    """A registration is only computed after the flushes returned: a row that has one is never
+    dropped at the start, whatever its file looks like (it is logged instead)."""
+    s = CaseStore(tmp_path / "st")
+    case = s.create_case()
+    s.put_instance(case["id"], _bytes(1), sop_uid="1.2.3.1", sop_class_uid=CT)
+    s.put_registration("1.2.3.1", {"status": "ok", "frames": []})
+    p = s.instance_path("1.2.3.1")
+    s.close()
+    with sqlite3.connect(tmp_path / "st" / "ctbot.sqlite3") as db:
+        db.execute("INSERT INTO unconfirmed(sop_uid, since) VALUES('1.2.3.1', 0)")
+    p.write_bytes(b"x")
+    s = CaseStore(tmp_path / "st")
+    assert s.instance("1.2.3.1") is not None and s.registration("1.2.3.1")["status"] == "ok"
+    s.close()
 
 
 def test_reads_do_not_wait_for_a_write_under_way(tmp_path):

@@ -7,15 +7,22 @@ Layout under the store root::
 
 Durability contract (what "acknowledged" means):
 
-- :meth:`CaseStore.put_instance` writes the file to a temporary name, renames it into
-  place, ``fsync`` s the file and the directory (at the same time: two flushes of the disk
-  cost one), then commits the index row and the ``image_received`` audit event in one SQLite
-  transaction. SQLite runs in WAL mode
-  with ``synchronous=FULL``: a commit is on disk when it returns. Only after that does
-  the DICOM SCP answer *Success*. A crash at any point before leaves either nothing, an
-  orphan temporary file (removed at the next start) or a file without an index row (not
-  stored: nothing reads it, and the scanner's next copy of the unacknowledged slice replaces
-  it), never an acknowledged slice that is missing.
+- :meth:`CaseStore.put_instance` writes the file to a temporary name and renames it into
+  place, commits the index row, its ``image_received`` audit event and its mark in table
+  ``unconfirmed`` in one SQLite transaction, then ``fsync`` s the file, its directory and
+  SQLite's write-ahead log *at the same time* (each ``fsync`` waits for a flush of the disk:
+  one after the other they cost one each), and returns when all three are done. Only after
+  that does the DICOM SCP answer *Success*. SQLite runs in WAL mode with
+  ``synchronous=FULL`` (a commit is on disk when it returns) but for this one (flushed by
+  the WAL's ``fsync``) and the registration results (:meth:`CaseStore.put_registration`).
+  A crash at any point before leaves either nothing, an orphan temporary file (removed at
+  the next start), a file without an index row (not stored: nothing reads it, and the
+  scanner's next copy of the unacknowledged slice replaces it) or — a power loss only —
+  an unconfirmed row whose file is incomplete or missing: the next start checks every
+  unconfirmed row's file against its SHA-256 and drops those rows (``image_dropped``; the
+  slice was never acknowledged, its next copy is stored). Never an acknowledged slice that
+  is missing. A row leaves ``unconfirmed`` with the next write after its flushes (or at
+  :meth:`CaseStore.close`), so the start checks only the last few.
 - The audit log (table ``events``) is append-only: SQLite triggers abort any
   ``UPDATE`` or ``DELETE``; each row carries the SHA-256 of the previous row's hash and
   its own content, so an edit made behind the store's back is found by
@@ -87,6 +94,9 @@ CREATE TABLE IF NOT EXISTS instances(
     path TEXT NOT NULL, sha256 TEXT NOT NULL, size INTEGER NOT NULL,
     received_at REAL NOT NULL, calling_ae TEXT, role TEXT NOT NULL DEFAULT 'registration');
 CREATE INDEX IF NOT EXISTS instances_case ON instances(case_id, seq);
+CREATE TABLE IF NOT EXISTS unconfirmed(
+    sop_uid TEXT PRIMARY KEY,
+    since REAL NOT NULL);
 CREATE TABLE IF NOT EXISTS registrations(
     sop_uid TEXT NOT NULL REFERENCES instances(sop_uid),
     case_id TEXT NOT NULL,
@@ -220,6 +230,8 @@ class CaseStore:
         self._all_readers: list[sqlite3.Connection] = []
         self._readers_lock = threading.Lock()
         self._closed = False
+        self._confirmed: list[str] = []  # instances flushed whose rows are still listed as unconfirmed
+        self._confirmed_lock = threading.Lock()
         self._fsync_pool: ThreadPoolExecutor | None = None
         self._db = sqlite3.connect(self.db_path, check_same_thread=False, isolation_level=None, timeout=30.0)
         self._db.row_factory = sqlite3.Row
@@ -235,11 +247,22 @@ class CaseStore:
         elif int(row[0]) != SCHEMA_VERSION:
             raise StoreError(f"{self.db_path}: schema version {row[0]}, this ctbot reads {SCHEMA_VERSION}")
         self._clean_temporaries()
+        self._reconcile_unconfirmed()
 
     # ------------------------------------------------------------------ plumbing
 
     def close(self) -> None:
         with self._lock:
+            if self._closed:
+                return
+            with self._confirmed_lock:
+                confirmed, self._confirmed = self._confirmed, []
+            if confirmed:  # a clean stop leaves nothing for the next start to check
+                try:
+                    with self._tx() as db:
+                        db.executemany("DELETE FROM unconfirmed WHERE sop_uid=?", [(u,) for u in confirmed])
+                except sqlite3.Error:  # pragma: no cover - checked (and kept) at the next start instead
+                    log.warning("cannot confirm %d stored instance(s) at close", len(confirmed), exc_info=True)
             self._closed = True
             self._db.close()
             with self._readers_lock:
@@ -251,11 +274,74 @@ class CaseStore:
             pool.shutdown(wait=True)
 
     def _dir_syncer(self) -> ThreadPoolExecutor:
-        """The thread that fsyncs a case directory while the caller fsyncs the file written in it."""
+        """The threads that fsync a case directory and the index's WAL while the caller fsyncs
+        the file written in it."""
         with self._lock:
             if self._fsync_pool is None:
-                self._fsync_pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="store-fsync")
+                self._fsync_pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix="store-fsync")
             return self._fsync_pool
+
+    def _fsync_wal(self) -> None:
+        """Flush the index's write-ahead log (what a ``synchronous=FULL`` commit flushes): every
+        transaction committed before, with or without a flush, is then on disk."""
+        fd = os.open(f"{self.db_path}-wal", os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+    def _reconcile_unconfirmed(self) -> None:
+        """At start: check the files of the instances whose flush was not known to be complete
+        (the last ones stored before the previous run ended, see :meth:`put_instance`).
+
+        A file that is there and hashes to its row's SHA-256 is stored (its row is confirmed).
+        One that is missing or incomplete can only be left by a power loss before its flush
+        returned, so the slice was never acknowledged: its row is removed (logged
+        ``image_dropped``, with the reason) and the file too; the scanner's next copy of it is
+        stored as new. A row with a registration is never removed (its flush had returned).
+        """
+        rows = self._db.execute(
+            "SELECT u.sop_uid AS sop_uid, i.case_id AS case_id, i.path AS path, i.sha256 AS sha256, "
+            "(SELECT COUNT(*) FROM registrations r WHERE r.sop_uid=u.sop_uid) AS n_reg "
+            "FROM unconfirmed u LEFT JOIN instances i ON i.sop_uid=u.sop_uid").fetchall()
+        if not rows:
+            return
+        dropped = []
+        for r in rows:
+            if r["path"] is None:
+                continue  # no row (it was never committed): nothing to check
+            p = (self.root / r["path"]).resolve()
+            try:
+                h = hashlib.sha256()
+                with open(p, "rb") as f:
+                    for chunk in iter(lambda: f.read(1 << 20), b""):
+                        h.update(chunk)
+                ok = h.hexdigest() == r["sha256"]
+                why = None if ok else "its file is incomplete (a crash before its flush returned)"
+            except FileNotFoundError:
+                ok, why = False, "its file is missing (a crash before its flush returned)"
+            if not ok and r["n_reg"]:
+                log.error("stored instance %s does not match its index row (%s) but has a registration: kept",
+                          r["sop_uid"], why)
+                continue
+            if not ok and p.is_relative_to(self.root / "cases"):
+                dropped.append((r, why, p))
+        with self._tx() as db:
+            for r, why, p in dropped:
+                db.execute("DELETE FROM instances WHERE sop_uid=?", (r["sop_uid"],))
+                self._append_event_tx(db, r["case_id"], "image_dropped",
+                                      {"sop_instance_uid": r["sop_uid"], "sha256": r["sha256"],
+                                       "reason": f"{why}: it had not been acknowledged; the scanner's next copy "
+                                                 f"is stored"}, "system")
+            db.execute("DELETE FROM unconfirmed")
+        for r, why, p in dropped:
+            log.warning("instance %s dropped from the index: %s; it was never acknowledged", r["sop_uid"], why)
+            try:
+                p.unlink()
+            except FileNotFoundError:
+                pass
+        if dropped:
+            fsync_dir(self.root / "cases")
 
     def __enter__(self) -> "CaseStore":
         return self
@@ -482,37 +568,52 @@ class CaseStore:
             while view:
                 n = os.write(fd, view)
                 view = view[n:]
-            # renamed before it is durable, then the file and its directory are flushed at the
-            # same time (each fsync waits for a flush of the disk: one after the other they cost
-            # two). Until both return the name may point to an incomplete file after a power
-            # loss, but no index row does: a file without a row is not stored, and the next
-            # copy of that instance replaces it.
+            # One durable step (see "Durability contract"): renamed into place and indexed (the
+            # row listed as unconfirmed) before anything is flushed, then the file, its directory
+            # and the index's WAL flushed at the same time: one wait for the disk, not two in a
+            # row. Until the three return, a power loss may leave a row whose file is
+            # incomplete or missing; the slice was not acknowledged then, and the check at the
+            # next start (_reconcile_unconfirmed) drops such a row, so the scanner's next copy
+            # is stored.
             os.replace(tmp, final)
-            dir_synced = self._dir_syncer().submit(fsync_dir, cdir)
+            rel = final.relative_to(self.root).as_posix()
+            now = time.time()
+            with self._confirmed_lock:
+                confirmed, self._confirmed = self._confirmed, []
+            try:
+                with self._tx(flush=False) as db:
+                    if confirmed:  # flushed since: no longer checked at a start
+                        db.executemany("DELETE FROM unconfirmed WHERE sop_uid=?", [(u,) for u in confirmed])
+                    seq = db.execute("SELECT COALESCE(MAX(seq), 0) + 1 FROM instances WHERE case_id=?",
+                                     (case_id,)).fetchone()[0]
+                    db.execute("INSERT INTO instances(sop_uid, case_id, seq, sop_class_uid, study_uid, series_uid, "
+                               "instance_number, path, sha256, size, received_at, calling_ae, role) "
+                               "VALUES(?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                               (sop_uid, case_id, seq, sop_class_uid, study_uid, series_uid, instance_number, rel,
+                                digest, len(data), now, calling_ae, role))
+                    db.execute("INSERT OR REPLACE INTO unconfirmed(sop_uid, since) VALUES(?,?)", (sop_uid, now))
+                    self._append_event_tx(db, case_id, "image_received",
+                                          {"sop_instance_uid": sop_uid, "sop_class_uid": sop_class_uid,
+                                           "series_instance_uid": series_uid, "instance_number": instance_number,
+                                           "sha256": digest, "size": len(data), "calling_ae": calling_ae,
+                                           "role": role}, "scp")
+            except BaseException as e:
+                with self._confirmed_lock:
+                    self._confirmed[:0] = confirmed  # still to delete, with the next row
+                if isinstance(e, sqlite3.IntegrityError):
+                    raise ConflictError(f"SOP instance {sop_uid}: {e}") from None
+                raise
+            syncer = self._dir_syncer()
+            flushed = [syncer.submit(fsync_dir, cdir), syncer.submit(self._fsync_wal)]
             try:
                 os.fsync(fd)
             finally:
-                dir_synced.result()
+                for f in flushed:
+                    f.result()  # raises what the flush raised: the slice is not acknowledged
         finally:
             os.close(fd)
-        rel = final.relative_to(self.root).as_posix()
-        now = time.time()
-        try:
-            with self._tx() as db:
-                seq = db.execute("SELECT COALESCE(MAX(seq), 0) + 1 FROM instances WHERE case_id=?",
-                                 (case_id,)).fetchone()[0]
-                db.execute("INSERT INTO instances(sop_uid, case_id, seq, sop_class_uid, study_uid, series_uid, "
-                           "instance_number, path, sha256, size, received_at, calling_ae, role) "
-                           "VALUES(?,?,?,?,?,?,?,?,?,?,?,?,?)",
-                           (sop_uid, case_id, seq, sop_class_uid, study_uid, series_uid, instance_number, rel,
-                            digest, len(data), now, calling_ae, role))
-                self._append_event_tx(db, case_id, "image_received",
-                                      {"sop_instance_uid": sop_uid, "sop_class_uid": sop_class_uid,
-                                       "series_instance_uid": series_uid, "instance_number": instance_number,
-                                       "sha256": digest, "size": len(data), "calling_ae": calling_ae,
-                                       "role": role}, "scp")
-        except sqlite3.IntegrityError as e:
-            raise ConflictError(f"SOP instance {sop_uid}: {e}") from None
+        with self._confirmed_lock:
+            self._confirmed.append(sop_uid)
         if not (instance_number is None or type(instance_number) is int) or not (
                 calling_ae is None or isinstance(calling_ae, str)):
             return self.instance(sop_uid), True  # as SQLite's column affinity stored it
