@@ -312,3 +312,34 @@ def test_a_registration_commit_leaves_the_store_flushing(tmp_path):
     assert sync() == 2 and store.registration("1.2.3.4")["status"] == "ok"
     assert store.case(case["id"])["data"] == {"a": 1}
     store.close()
+
+
+def test_case_head_is_what_the_store_holds(tmp_path):
+    """The in-memory head the SCP routes with (the phase decides registration or control scan)
+    follows every committed change, and only committed ones; a store opened again reads it."""
+    s = CaseStore(tmp_path / "st")
+    c = s.create_case()
+
+    def same():
+        full = s.case(c["id"])
+        assert s.case_head(c["id"]) == {k: full[k] for k in ("id", "phase", "closed", "study_uid", "version")}
+
+    same()
+    s.update_case(c["id"], expected_version=0, phase="registration_scan", study_uid="1.2.3")
+    same()
+    with pytest.raises(ConflictError):  # rolled back: the head keeps the committed phase
+        s.update_case(c["id"], expected_version=0, phase="insertion")
+    same()
+    assert s.case_head(c["id"])["phase"] == "registration_scan"
+    s.put_instance(c["id"], _bytes(1), sop_uid="1.2.3.4", sop_class_uid=CT)
+    s.put_registration("1.2.3.4", {"status": "ok", "frames": []},
+                       case_update={"expected_version": 1, "phase": "planning"})
+    same()
+    with pytest.raises(InputError):  # an unknown phase: nothing committed
+        s.update_case(c["id"], expected_version=None, phase="nonsense")
+    s.update_case(c["id"], expected_version=None, closed=True)
+    same()
+    s.close()
+    s = CaseStore(tmp_path / "st")
+    assert s.case_head(c["id"])["phase"] == "planning" and s.case_head(c["id"])["closed"] is True
+    s.close()

@@ -368,7 +368,7 @@ class Intake:
         with self._route_lock:
             cid = self._study_case.get(study_uid) if study_uid else None
             if cid is not None:
-                c = self.store.case(cid)
+                c = self.store.case_head(cid)  # the phase as the store holds it, without a query
                 if not c["closed"]:
                     return c
             cases = [c for c in self.store.cases() if not c["closed"]]

@@ -230,6 +230,8 @@ class CaseStore:
         self._all_readers: list[sqlite3.Connection] = []
         self._readers_lock = threading.Lock()
         self._closed = False
+        self._heads: dict[str, dict] = {}  # case id -> its phase, closed, study UID, version (see case_head)
+        self._after_commit: list = []  # what _tx applies once its transaction has committed
         self._confirmed: list[str] = []  # instances flushed whose rows are still listed as unconfirmed
         self._confirmed_lock = threading.Lock()
         self._fsync_pool: ThreadPoolExecutor | None = None
@@ -396,13 +398,18 @@ class CaseStore:
                 self._db.execute("PRAGMA synchronous=NORMAL")
             try:
                 self._db.execute("BEGIN IMMEDIATE")
+                self._after_commit = []
                 try:
                     yield self._db
                 except BaseException:
                     self._db.execute("ROLLBACK")
+                    self._after_commit = []
                     raise
                 else:
                     self._db.execute("COMMIT")
+                    done, self._after_commit = self._after_commit, []
+                    for fn in done:  # still under the lock: no other write in between
+                        fn()
             finally:
                 if not flush:
                     self._db.execute("PRAGMA synchronous=FULL")
@@ -442,9 +449,60 @@ class CaseStore:
             db.execute("INSERT INTO cases(id, created_at, label, phase, version, data) VALUES(?,?,?,?,0,'{}')",
                        (cid, now, label, phase))
             self._append_event_tx(db, cid, "case_created", {"label": label, "phase": phase}, actor)
+            self._head_tx(db, cid)
         (self.root / "cases" / cid).mkdir(exist_ok=True)
         fsync_dir(self.root / "cases")
         return self.case(cid)
+
+    def _head_tx(self, db: sqlite3.Connection, case_id: str) -> None:
+        """Read the case's head in the write transaction; it replaces the one in memory once the
+        transaction has committed (under the lock, before the writer returns)."""
+        row = db.execute("SELECT id, phase, closed, study_uid, version FROM cases WHERE id=?", (case_id,)).fetchone()
+        head = {"id": row["id"], "phase": row["phase"], "closed": bool(row["closed"]), "study_uid": row["study_uid"],
+                "version": row["version"]}
+        self._after_commit.append(lambda: self._heads.__setitem__(case_id, head))
+
+    def case_head(self, case_id: str) -> dict:
+        """The case's ``id``, ``phase``, ``closed``, ``study_uid`` and ``version``, from memory.
+
+        Exactly what the store holds: the copy in memory is replaced in the same critical
+        section as the commit that changes it (every change of a case goes through this
+        store), and read from the index under the writer's lock the first time. What the
+        DICOM SCP routes a slice with (a registration or a control scan: the phase decides),
+        without a query per slice.
+
+        Parameters
+        ----------
+        case_id : str
+
+        Examples
+        --------
+        >>> import tempfile
+        >>> store = CaseStore(tempfile.mkdtemp())
+        >>> c = store.create_case()
+        >>> store.case_head(c["id"])["phase"]
+        'setup'
+        >>> _ = store.update_case(c["id"], expected_version=None, phase="registration_scan")
+        >>> store.case_head(c["id"])["phase"], store.case_head(c["id"])["version"]
+        ('registration_scan', 1)
+        >>> store.close()
+        """
+        head = self._heads.get(case_id)
+        if head is None:
+            check_case_id(case_id)
+            with self._lock:
+                head = self._heads.get(case_id)
+                if head is None:
+                    if self._closed:
+                        raise sqlite3.ProgrammingError("Cannot operate on a closed database.")
+                    row = self._db.execute("SELECT id, phase, closed, study_uid, version FROM cases WHERE id=?",
+                                           (case_id,)).fetchone()
+                    if row is None:
+                        raise NotFoundError(f"no case {case_id!r} in the store")
+                    head = {"id": row["id"], "phase": row["phase"], "closed": bool(row["closed"]),
+                            "study_uid": row["study_uid"], "version": row["version"]}
+                    self._heads[case_id] = head
+        return dict(head)
 
     def case(self, case_id: str) -> dict:
         """The case row as a dict (``data`` decoded); :class:`InputError` if unknown."""
@@ -509,6 +567,7 @@ class CaseStore:
             sets.append("closed=?")
             vals.append(int(bool(closed)))
         db.execute(f"UPDATE cases SET {', '.join(sets)} WHERE id=?", (*vals, case_id))
+        self._head_tx(db, case_id)
         return self._append_event_tx(db, case_id, *event) if event else None
 
     # ------------------------------------------------------------------ instances
