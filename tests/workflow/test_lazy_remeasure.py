@@ -195,3 +195,44 @@ def test_provisional_results_left_at_a_restart_are_remeasured(tmp_path, wf):
     finally:
         nav.close()
         store.close()
+
+
+def test_a_burst_defers_the_remeasurement_of_the_registrations_own_series(tmp_path, wf):
+    """Slices waiting for the worker (a burst) get their first results before a better slice of
+    the registration's own series is re-measured; that is done once idle, and the case ends on
+    a final registration at least as good as every slice's re-measured result."""
+    import threading
+
+    sc, files = wf.series(tmp_path, 3, n=6)
+    nav = _nav(tmp_path, sc, register_series=lambda paths, design: {"status": "failed", "reason": "off"}).start()
+    ev = _events(nav)
+    try:
+        wf.receive(nav, files[0])
+        assert nav.wait_idle(60)
+        assert nav.active_case()["data"]["registration"]["sop_instance_uid"] == str(
+            nav.store.instances(nav.active_case()["id"])[0]["sop_uid"])
+        gate, real = threading.Event(), nav.intake._register
+        nav.intake._register = lambda path, design: (gate.wait(30), real(path, design))[1]
+        uids = [str(wf.receive(nav, f)["sop_uid"]) for f in files[1:]]  # the worker is held: a backlog
+        gate.set()
+        assert nav.wait_idle(60)
+        first = {}
+        for e in ev:
+            if e["type"] == "registration" and e.get("provisional"):
+                first.setdefault(e["sop_instance_uid"], e)
+        backlog = [first[u]["remeasure"] for u in uids[:-1]]  # processed with slices waiting behind
+        assert "now" not in backlog and "later" in backlog, backlog
+        case = nav.active_case()
+        reg = case["data"]["registration"]
+        assert not reg.get("provisional") and nav.store.registration(reg["sop_instance_uid"]).get("remeasured")
+        for u in uids:  # the re-measured slices: none ranks above the registration the case ended on
+            r = nav.store.registration(u)
+            if r.get("remeasured"):
+                from ctbot.workflow.intake import _ranks_above
+
+                best = max((f for f in r["frames"] if f.get("status") == "ok"), key=lambda f: f.get("n_rods") or 0,
+                           default=None)
+                if best is not None and u != reg["sop_instance_uid"]:
+                    assert not _ranks_above(registration_summary(u, reg["series_instance_uid"], 0, best), reg)
+    finally:
+        nav.close()

@@ -48,8 +48,11 @@ more rods, or as many rods and a predicted error less than ``TRE_MARGIN`` times 
 registration's — the re-measurement never adds a rod, and it moved the predicted error by
 0.63-1.02x on the edge benchmark's 360 slices); the final result then replaces the
 provisional one and the rules above decide with it. Of those, the slice whose provisional
-result is the best seen so far in its case (by the same rules) is re-measured at once;
-the others, and every provisional slice found at a restart, when no slice has arrived for
+result is the best seen so far in its case (by the same rules) is re-measured at once —
+unless it is of the registration's own series and slices are waiting for the worker (a
+burst: their first results come first; a case with no registration yet, or a slice of
+another series, is re-measured at once all the same); the others, those deferred, and every
+provisional slice found at a restart, when no slice has arrived for
 ``BACKGROUND_IDLE_S`` and nothing is queued, most promising first, each tested again
 against the registration of that moment (a joint registration, with more rods than one
 slice has, ends the search). A slice the operator opens is re-measured at once
@@ -563,10 +566,14 @@ class Intake:
         if cand is not None and case["phase"] in REG_PHASES and not case["closed"]:
             cur = case["data"].get("registration")
             if may_become(cand, cur):
+                other_series = cur is not None and inst["series_uid"] != cur.get("series_instance_uid")
+                # slices waiting for the worker (a burst): their first results come before a better
+                # re-measurement of the registration's own series (it is done once idle, most
+                # promising first); a case without a registration, or a scan of another series, at once
+                backlog = cur is not None and not other_series and self._queue.qsize() > 0
                 with self._lazy_lock:
                     lead = self._lead.get(case["id"])
-                    now = (lead is None or _ranks_above(cand, lead)
-                           or (cur is not None and inst["series_uid"] != cur.get("series_instance_uid")))
+                    now = not backlog and (lead is None or _ranks_above(cand, lead) or other_series)
                     if now:
                         self._lead[case["id"]] = cand
                 when = "now" if now else "later"
