@@ -232,3 +232,27 @@ def test_a_lossless_resend_in_another_transfer_syntax_is_the_same_image(server, 
     assert len(store.instances(case["id"])) == 1
     dup = [e["payload"] for e in store.events(case["id"]) if e["kind"] == "image_duplicate"]
     assert dup and dup[-1]["note"] == "the same image in another transfer syntax"
+
+
+def test_describe_hands_header_values_to_the_receiver_and_cannot_fail_a_store(tmp_path, series300):
+    """``describe(ds)`` adds keyword arguments for ``receive`` from the data set the SCP decoded
+    (ctbot's stack: the series order); when it raises, the slice is stored all the same."""
+    from ctbot.net.dicom_scp import StorageSCP
+
+    got = []
+
+    def receive(data, **kw):
+        got.append(kw)
+        return {}
+
+    def describe(ds):
+        if str(ds.SOPInstanceUID) == uids[1]:
+            raise ValueError("boom")
+        return {"rows": int(ds.Rows)}
+
+    from pydicom import dcmread
+    uids = [str(dcmread(p, stop_before_pixels=True).SOPInstanceUID) for p in series300[0][:2]]
+    with StorageSCP(receive, port=0, describe=describe) as scp:
+        assert send_files(series300[0][:2], "127.0.0.1", scp.port) == [0, 0]
+    assert got[0]["rows"] == 192 and "rows" not in got[1]
+    assert [g["sop_uid"] for g in got] == uids

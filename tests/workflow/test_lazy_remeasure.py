@@ -236,3 +236,36 @@ def test_a_burst_defers_the_remeasurement_of_the_registrations_own_series(tmp_pa
                     assert not _ranks_above(registration_summary(u, reg["series_instance_uid"], 0, best), reg)
     finally:
         nav.close()
+
+
+def test_the_series_order_given_on_receipt_is_used_and_equals_the_files(tmp_path, wf):
+    """The SCP hands over the series order from the header it decoded (series_order_of): the
+    worker uses it and does not read the file for it; it is what series_order reads from the
+    stored file."""
+    from pydicom import dcmread
+
+    from ctbot.workflow.intake import series_order, series_order_of
+
+    sc, files = wf.series(tmp_path, 3, n=2)
+    ds = dcmread(files[0])
+    ds.SeriesDate, ds.SeriesTime, ds.SeriesNumber = "20240131", "14:25:01", 7
+    ds.save_as(files[0])
+    assert series_order_of(dcmread(files[0])) == series_order(files[0]) == "20240131142501       |0000000007"
+    assert series_order_of(dcmread(files[1])) == series_order(files[1])
+    nav = _nav(tmp_path, sc, register_series=lambda paths, design: {"status": "failed", "reason": "off"}).start()
+    try:
+        def unread(path):
+            raise AssertionError("read again")
+
+        nav.intake._series_order = unread
+        a = wf.receive(nav, files[0], series_order=series_order_of(dcmread(files[0])))
+        b = wf.receive(nav, files[1], series_order="given")
+        assert nav.wait_idle(60)
+        given = {a["sop_uid"]: "20240131142501       |0000000007", b["sop_uid"]: "given"}
+        reg = nav.active_case()["data"]["registration"]  # the order kept with the case's registration
+        assert reg["series_order"] == given[reg["sop_instance_uid"]]
+        for uid, order in given.items():  # and with a provisional result
+            r = nav.store.registration(uid)
+            assert r.get("series_order", order) == order
+    finally:
+        nav.close()

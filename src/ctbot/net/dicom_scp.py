@@ -101,14 +101,19 @@ class StorageSCP:
         Serve DICOM over TLS (PS3.15 Annex B) with this server context
         (:func:`ctbot.net.tls.server_context`; with a CA, peers must present a certificate
         it signed). None (the default): plain TCP. A TLS port refuses plain-TCP peers.
+    describe : callable(dataset) -> dict, optional
+        More keyword arguments for ``receive``, from the data set as decoded here (what the
+        receiver would otherwise read from the stored file again); an error in it is logged
+        and the slice received without them.
     """
 
     def __init__(self, receive: Callable, *, ae_title: str = "CTBOT", allowed_calling_aets=("SCANNER",),
                  host: str = "127.0.0.1", port: int = 11112, on_event: Callable[[str, dict], None] | None = None,
-                 max_associations: int = 8, ssl_context=None):
+                 max_associations: int = 8, ssl_context=None, describe: Callable | None = None):
         from pynetdicom import AE
 
         self._receive = receive
+        self._describe = describe
         self.ae_title = _check_ae(ae_title, "`ae_title`")
         allowed = [_check_ae(a, "a calling AE title") for a in allowed_calling_aets]
         if not allowed:
@@ -257,10 +262,17 @@ class StorageSCP:
             inst_no = int(inst_no) if inst_no not in (None, "") else None
         except (TypeError, ValueError):
             inst_no = None
+        extra = {}
+        if self._describe is not None:
+            try:
+                extra = dict(self._describe(ds))
+            except Exception:  # noqa: BLE001 - only an optimisation: the receiver reads the file instead
+                log.exception("describing %s failed", sop)
         try:
             data = event.encoded_dataset(include_meta=True)
             self._receive(data, sop_uid=sop, sop_class_uid=cls, study_uid=str(study) if study else None,
-                          series_uid=str(series) if series else None, instance_number=inst_no, calling_ae=calling)
+                          series_uid=str(series) if series else None, instance_number=inst_no, calling_ae=calling,
+                          **extra)
         except InputError as e:
             return self._fail(0xC000, str(e))
         except (CtbotError, OSError, Exception) as e:  # noqa: BLE001 - disk full, database locked...

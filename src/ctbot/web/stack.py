@@ -64,7 +64,11 @@ class NavigationStack:
                 nav.start()
             server = None
             if scp is not None:
-                kw = {"allowed_calling_aets": ["SCANNER"], **scp}
+                from ctbot.workflow.intake import series_order_of
+
+                # the series order from the header the SCP decoded: the registration does not read it again
+                kw = {"allowed_calling_aets": ["SCANNER"], "describe": lambda ds: {"series_order": series_order_of(ds)},
+                      **scp}
                 server = StorageSCP(nav.receive_instance,
                                     on_event=lambda kind, payload: store.append_event(None, kind, payload, "scp"),
                                     **kw).start()

@@ -72,7 +72,7 @@ from ctbot.transforms import as_rigid
 from ctbot.workflow.machine import TransitionError, Workflow, retry_on_conflict
 from ctbot.workflow.store import ConflictError, check_uid
 
-__all__ = ["Intake", "registration_summary", "REG_PHASES", "CONTROL_PHASES", "JOINT_QUIET_S", "warm_up",
+__all__ = ["Intake", "registration_summary", "series_order", "series_order_of", "REG_PHASES", "CONTROL_PHASES", "JOINT_QUIET_S", "warm_up",
            "may_become", "TRE_MARGIN", "BACKGROUND_IDLE_S"]
 
 log = logging.getLogger(__name__)
@@ -119,18 +119,46 @@ def series_order(path) -> str | None:
         ds = pydicom.dcmread(str(path), stop_before_pixels=True, force=True, specific_tags=_ORDER_TAGS)
     except Exception:  # noqa: BLE001 - unreadable here: the registration says why
         return None
-    when = ""
-    for date_kw, time_kw in (("SeriesDate", "SeriesTime"), ("AcquisitionDateTime", None),
-                             ("AcquisitionDate", "AcquisitionTime")):
-        d = str(ds.get(date_kw, "") or "").strip()
-        t = str(ds.get(time_kw, "") or "").strip() if time_kw else ""
-        if d or t:
-            when = f"{d:<8}{t.replace(':', ''):<13}"[:21]
-            break
+    return series_order_of(ds)
+
+
+def series_order_of(ds) -> str | None:
+    """:func:`series_order` from a data set already read (the DICOM SCP's, as received).
+
+    Parameters
+    ----------
+    ds : pydicom.dataset.Dataset
+        The slice's header (any other elements are ignored).
+
+    Returns
+    -------
+    str or None
+
+    Examples
+    --------
+    >>> from pydicom.dataset import Dataset
+    >>> ds = Dataset()
+    >>> ds.SeriesDate, ds.SeriesTime, ds.SeriesNumber = "20240131", "142501.5", 3
+    >>> series_order_of(ds)
+    '20240131142501.5     |0000000003'
+    >>> series_order_of(Dataset()) is None
+    True
+    """
     try:
-        number = int(ds.get("SeriesNumber")) if ds.get("SeriesNumber") not in (None, "") else None
-    except (TypeError, ValueError):
-        number = None
+        when = ""
+        for date_kw, time_kw in (("SeriesDate", "SeriesTime"), ("AcquisitionDateTime", None),
+                                 ("AcquisitionDate", "AcquisitionTime")):
+            d = str(ds.get(date_kw, "") or "").strip()
+            t = str(ds.get(time_kw, "") or "").strip() if time_kw else ""
+            if d or t:
+                when = f"{d:<8}{t.replace(':', ''):<13}"[:21]
+                break
+        try:
+            number = int(ds.get("SeriesNumber")) if ds.get("SeriesNumber") not in (None, "") else None
+        except (TypeError, ValueError):
+            number = None
+    except Exception:  # noqa: BLE001 - an element pydicom cannot decode: as if absent
+        return None
     if not when and number is None:
         return None
     return f"{when:<21}|{-1 if number is None else number:010d}"
@@ -168,6 +196,8 @@ def warm_up(design) -> None:
     except Exception:  # noqa: BLE001 - a warm-up that fails costs time later, nothing else
         log.debug("registration warm-up failed", exc_info=True)
 
+
+_UNREAD = object()  # Intake.receive: no series order given
 
 _series_order = series_order  # Intake's default (its parameter of that name hides the function)
 
@@ -273,9 +303,10 @@ class Intake:
     series_order : callable(path) -> str or None, optional
         When a slice's series was acquired (default :func:`series_order`; the registration
         process reads it with the registration).
-    prefetch : callable(path), optional
+    prefetch : callable(path, read=True), optional
         Called with the stored file of each new registration slice as it is queued (the
-        registration process starts on it while the worker is busy with the ones before).
+        registration process starts on it while the worker is busy with the ones before);
+        ``read=False`` when its series order was given on receipt (nothing to read with it).
     register_final : callable(path, design) -> list[dict], optional
         The full registration of a slice whose ``register`` result had provisional frames
         (see "Lazy re-measurement" above); None: ``register``'s results are all final.
@@ -295,6 +326,7 @@ class Intake:
         self._later: dict[str, str] = {}  # sop uid -> case id: provisional, to re-measure when idle
         self._later_cand: dict[str, dict | None] = {}  # sop uid -> its provisional summary
         self._now: set[str] = set()  # sop uids queued for re-measurement at once
+        self._orders: dict[str, str | None] = {}  # sop uid -> series_order given on receipt, until processed
         self._lead: dict[str, dict] = {}  # case id -> the best provisional summary re-measured at once
         self._last_receive = 0.0  # time.monotonic() of the last slice stored
         self.workflow = Workflow(store)
@@ -397,11 +429,13 @@ class Intake:
 
     def receive(self, data: bytes, *, sop_uid: str, sop_class_uid: str, study_uid: str | None = None,
                 series_uid: str | None = None, instance_number: int | None = None,
-                calling_ae: str | None = None) -> dict:
+                calling_ae: str | None = None, series_order=_UNREAD) -> dict:
         """Store one received instance durably and queue it; returns the instance row.
 
         Its UIDs are checked *before* it is routed: a refused image opens no case and binds
-        no case to its Study UID (``InputError``; the SCP answers 0xC000).
+        no case to its Study UID (``InputError``; the SCP answers 0xC000). ``series_order``:
+        :func:`series_order_of` its header, if the caller has it decoded (the SCP does), so
+        that the worker does not read the file again for it; else it is read from the file.
         """
         check_uid(sop_uid, "SOPInstanceUID")
         check_uid(sop_class_uid, "SOPClassUID")
@@ -422,10 +456,15 @@ class Intake:
                     self.workflow.apply(case["id"], "begin_scan", {"reason": "first image received"}, actor="scp")
                 except (TransitionError, ConflictError) as e:  # another image began it meanwhile
                     log.debug("begin_scan not applied: %s", e)
+            known = series_order is not _UNREAD and role == "registration"
+            if known:
+                with self._lazy_lock:
+                    self._orders[inst["sop_uid"]] = series_order
             if self._prefetch is not None and role == "registration":
                 # before it is queued: a worker that takes it at once finds it started, not started twice
+                path = (self.store.root / inst["path"]).resolve()  # as instance_path() gives it
                 try:
-                    self._prefetch((self.store.root / inst["path"]).resolve())  # as instance_path() gives it
+                    self._prefetch(path, read=False) if known else self._prefetch(path)
                 except Exception:  # noqa: BLE001 - an optimisation: the worker registers it anyway
                     log.debug("prefetch of %s failed", inst["sop_uid"], exc_info=True)
             self._last_receive = time.monotonic()
@@ -529,7 +568,10 @@ class Intake:
             self._process_control(inst, path)
             return
         frames = self._frames(self._register, path, sop_uid)
-        order = self._series_order(path)
+        with self._lazy_lock:
+            order = self._orders.pop(sop_uid, _UNREAD)
+        if order is _UNREAD:  # not given on receipt (a restart, a caller without the header)
+            order = self._series_order(path)
         if self._register_final is not None and any(fr.get("provisional") for fr in frames):
             self._store_provisional(inst, frames, order)
         else:

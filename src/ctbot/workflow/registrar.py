@@ -84,6 +84,13 @@ def _nothing(path) -> None:
     return None
 
 
+_NOT_READ = "\0not read"  # what the child returns for a registration prefetched with read=False
+
+
+def _not_read(path) -> str:
+    return _NOT_READ
+
+
 _MAX_AHEAD = 1024  # prefetched registrations kept for the worker at most
 
 
@@ -246,12 +253,15 @@ class RegistrationProcess:
             self._gone(pool, e)
             return False, here()
 
-    def prefetch(self, path) -> None:
+    def prefetch(self, path, read: bool = True) -> None:
         """Start registering ``path`` in the child now (a slice just stored, queued for the
         worker): the child works on it while the worker stores the results before it, and
-        :meth:`register` of ``path`` then only waits for what is left. Nothing if not started."""
+        :meth:`register` of ``path`` then only waits for what is left. ``read=False``: the
+        caller has what ``read`` gives already (it is not computed; :meth:`read` of ``path``
+        computes it here). Nothing if not started."""
         path = str(path)
-        self._start(self._ahead, path, _child_call_and_read, self._register, path, self._read or _nothing)
+        self._start(self._ahead, path, _child_call_and_read, self._register, path,
+                    (self._read or _nothing) if read else _not_read)
 
     def register(self, path, design) -> list[dict]:
         """``register(path, design)`` in the child (``path`` sent as a str); ``read(path)`` too,
@@ -262,7 +272,7 @@ class RegistrationProcess:
         if not in_child:
             return out
         frames, value = out
-        if self._read is not None:
+        if self._read is not None and not (isinstance(value, str) and value == _NOT_READ):
             with self._lock:
                 if len(self._reads) > _MAX_AHEAD:  # read() not called for some: do not keep them forever
                     self._reads.clear()
