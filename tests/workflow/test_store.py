@@ -343,3 +343,25 @@ def test_case_head_is_what_the_store_holds(tmp_path):
     s = CaseStore(tmp_path / "st")
     assert s.case_head(c["id"])["phase"] == "planning" and s.case_head(c["id"])["closed"] is True
     s.close()
+
+
+def test_a_duplicate_is_acknowledged_only_once_the_stored_copy_is_flushed(store, monkeypatch):
+    """The row is visible before its flushes return (another association's copy of the same
+    instance, a re-send after a failed flush): acknowledging the duplicate flushes the stored file."""
+    import os
+
+    import ctbot.workflow.store as store_mod
+
+    case = store.create_case()
+    store.put_instance(case["id"], _bytes(1), sop_uid="1.2.3.4", sop_class_uid=CT)
+    final = store.instance_path("1.2.3.4")
+    flushed = []
+    real = os.fsync
+
+    def fsync(fd):
+        flushed.append(os.readlink(f"/proc/self/fd/{fd}"))
+        real(fd)
+
+    monkeypatch.setattr(store_mod.os, "fsync", fsync)
+    _, new = store.put_instance(case["id"], _bytes(1), sop_uid="1.2.3.4", sop_class_uid=CT)
+    assert not new and str(final) in flushed

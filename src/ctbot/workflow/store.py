@@ -283,6 +283,18 @@ class CaseStore:
                 self._fsync_pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix="store-fsync")
             return self._fsync_pool
 
+    def _flush_file(self, path: Path) -> None:
+        """``fsync`` a stored file and its directory (at the same time)."""
+        dir_synced = self._dir_syncer().submit(fsync_dir, path.parent)
+        try:
+            fd = os.open(path, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        finally:
+            dir_synced.result()
+
     def _fsync_wal(self) -> None:
         """Flush the index's write-ahead log (what a ``synchronous=FULL`` commit flushes): every
         transaction committed before, with or without a flush, is then on disk."""
@@ -602,6 +614,9 @@ class CaseStore:
         digest = hashlib.sha256(data).hexdigest()
         existing = self.instance(sop_uid, missing_ok=True)
         if existing is not None:
+            # the stored copy is acknowledged again: flushed first (its row is visible before its own
+            # flushes return, and they may have failed); the event's commit flushes the index
+            self._flush_file(self.instance_path(sop_uid))
             if existing["sha256"] == digest:
                 self.append_event(existing["case_id"], "image_duplicate",
                                   {"sop_instance_uid": sop_uid, "sha256": digest, "calling_ae": calling_ae}, "scp")
