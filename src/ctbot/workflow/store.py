@@ -479,7 +479,8 @@ class CaseStore:
 
         Exactly what the store holds: the copy in memory is replaced in the same critical
         section as the commit that changes it (every change of a case goes through this
-        store), and read from the index under the writer's lock the first time. What the
+        object: one :class:`CaseStore` writes a store directory, ``ctbot serve``'s), and read
+        from the index under the writer's lock the first time. What the
         DICOM SCP routes a slice with (a registration or a control scan: the phase decides),
         without a query per slice.
 
