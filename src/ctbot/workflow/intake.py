@@ -72,8 +72,8 @@ from ctbot.transforms import as_rigid
 from ctbot.workflow.machine import TransitionError, Workflow, retry_on_conflict
 from ctbot.workflow.store import ConflictError, check_uid
 
-__all__ = ["Intake", "registration_summary", "series_order", "series_order_of", "REG_PHASES", "CONTROL_PHASES", "JOINT_QUIET_S", "warm_up",
-           "may_become", "TRE_MARGIN", "BACKGROUND_IDLE_S"]
+__all__ = ["Intake", "registration_summary", "series_order", "series_order_of", "REG_PHASES", "CONTROL_PHASES",
+           "JOINT_QUIET_S", "warm_up", "may_become", "TRE_MARGIN", "BACKGROUND_IDLE_S"]
 
 log = logging.getLogger(__name__)
 
