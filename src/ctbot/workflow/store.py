@@ -278,6 +278,9 @@ class CaseStore:
     def _dir_syncer(self) -> ThreadPoolExecutor:
         """The threads that fsync a case directory and the index's WAL while the caller fsyncs
         the file written in it."""
+        pool = self._fsync_pool
+        if pool is not None:  # without the lock: a writer committing meanwhile is not waited for
+            return pool
         with self._lock:
             if self._fsync_pool is None:
                 self._fsync_pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix="store-fsync")
