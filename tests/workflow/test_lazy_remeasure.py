@@ -248,7 +248,7 @@ def test_the_series_order_given_on_receipt_is_used_and_equals_the_files(tmp_path
 
     sc, files = wf.series(tmp_path, 3, n=2)
     ds = dcmread(files[0])
-    ds.SeriesDate, ds.SeriesTime, ds.SeriesNumber = "20240131", "14:25:01", 7
+    ds.SeriesDate, ds.SeriesTime, ds.SeriesNumber = "20240131", "142501", 7
     ds.save_as(files[0])
     assert series_order_of(dcmread(files[0])) == series_order(files[0]) == "20240131142501       |0000000007"
     assert series_order_of(dcmread(files[1])) == series_order(files[1])
