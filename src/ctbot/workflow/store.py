@@ -169,6 +169,10 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def _sha256_hex(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
 def _finite(obj: Any) -> Any:
     """NaN and infinities become None (JSON has no such numbers); numpy becomes Python."""
     if isinstance(obj, dict):
@@ -615,9 +619,14 @@ class CaseStore:
         if not isinstance(data, (bytes, bytearray, memoryview)) or len(data) < 132:
             raise InputError(f"instance {sop_uid}: expected the bytes of a DICOM file, got {type(data).__name__} "
                              f"of {len(data) if hasattr(data, '__len__') else '?'} bytes")
-        digest = hashlib.sha256(data).hexdigest()
+        if not isinstance(data, bytes):
+            data = bytes(data)  # hashed in another thread while it is written: not to change meanwhile
+        # the SHA-256 in the fsync pool (hashlib lets go of the interpreter lock) while this thread
+        # checks for a stored copy and writes the file
+        hashed = self._dir_syncer().submit(_sha256_hex, data)
         existing = self.instance(sop_uid, missing_ok=True)
         if existing is not None:
+            digest = hashed.result()
             # the stored copy is acknowledged again: flushed first (its row is visible before its own
             # flushes return, and they may have failed); the event's commit flushes the index
             self._flush_file(self.instance_path(sop_uid))
@@ -654,6 +663,7 @@ class CaseStore:
             # next start (_reconcile_unconfirmed) drops such a row, so the scanner's next copy
             # is stored.
             os.replace(tmp, final)
+            digest = hashed.result()
             rel = final.relative_to(self.root).as_posix()
             now = time.time()
             with self._confirmed_lock:
