@@ -87,7 +87,14 @@ def test_unknown_calling_ae_is_refused_and_logged(server, series300):
                        capture_output=True, text=True, timeout=30)
     assert r.returncode != 0
     assert store.cases() == [] and scp.n_stored == 0
-    rej = [e for e in store.events() if e["kind"] == "association_rejected"]
+    import time
+
+    end = time.monotonic() + 10.0  # the peer may see the rejection before the server has logged it
+    while True:
+        rej = [e for e in store.events() if e["kind"] == "association_rejected"]
+        if len(rej) >= 2 or time.monotonic() > end:
+            break
+        time.sleep(0.05)
     assert len(rej) == 2 and rej[0]["payload"]["calling_ae"] == "INTRUDER"
 
 

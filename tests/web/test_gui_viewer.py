@@ -23,7 +23,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from .conftest import CHROMIUM, js_text, open_case_tab
+from ctbot.cli.demo import Api
+
+from .conftest import CHROMIUM, joint_decided, js_text, open_case_tab
 
 ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts"
 
@@ -188,6 +190,9 @@ def test_position_orientation_patient_and_series_order(servers, browser):
     order = [b[0], *[rest[i] for i in rng.permutation(len(rest))]]
     _send(servers, order)
     cid = _case_of(servers, study)
+    # the registration settled: a re-measured slice or the joint registration may still replace
+    # it, and the viewer then shows the new registration's slice, not the one asked for below
+    joint_decided(Api(servers["web"], servers["token"]), cid)
     page = open_case_tab(browser, servers, cid)
     page.wait_for_function("window.ctbot.state.series.length == 9")
     # the patient, not the Study UID, in the header
