@@ -7,15 +7,22 @@ Layout under the store root::
 
 Durability contract (what "acknowledged" means):
 
-- :meth:`CaseStore.put_instance` writes the file to a temporary name, renames it into
-  place, ``fsync`` s the file and the directory (at the same time: two flushes of the disk
-  cost one), then commits the index row and the ``image_received`` audit event in one SQLite
-  transaction. SQLite runs in WAL mode
-  with ``synchronous=FULL``: a commit is on disk when it returns. Only after that does
-  the DICOM SCP answer *Success*. A crash at any point before leaves either nothing, an
-  orphan temporary file (removed at the next start) or a file without an index row (not
-  stored: nothing reads it, and the scanner's next copy of the unacknowledged slice replaces
-  it), never an acknowledged slice that is missing.
+- :meth:`CaseStore.put_instance` writes the file to a temporary name and renames it into
+  place, commits the index row, its ``image_received`` audit event and its mark in table
+  ``unconfirmed`` in one SQLite transaction, then ``fsync`` s the file, its directory and
+  SQLite's write-ahead log *at the same time* (each ``fsync`` waits for a flush of the disk:
+  one after the other they cost one each), and returns when all three are done. Only after
+  that does the DICOM SCP answer *Success*. SQLite runs in WAL mode with
+  ``synchronous=FULL`` (a commit is on disk when it returns) but for this one (flushed by
+  the WAL's ``fsync``) and the registration results (:meth:`CaseStore.put_registration`).
+  A crash at any point before leaves either nothing, an orphan temporary file (removed at
+  the next start), a file without an index row (not stored: nothing reads it, and the
+  scanner's next copy of the unacknowledged slice replaces it) or — a power loss only —
+  an unconfirmed row whose file is incomplete or missing: the next start checks every
+  unconfirmed row's file against its SHA-256 and drops those rows (``image_dropped``; the
+  slice was never acknowledged, its next copy is stored). Never an acknowledged slice that
+  is missing. A row leaves ``unconfirmed`` with the next write after its flushes (or at
+  :meth:`CaseStore.close`), so the start checks only the last few.
 - The audit log (table ``events``) is append-only: SQLite triggers abort any
   ``UPDATE`` or ``DELETE``; each row carries the SHA-256 of the previous row's hash and
   its own content, so an edit made behind the store's back is found by
@@ -87,6 +94,9 @@ CREATE TABLE IF NOT EXISTS instances(
     path TEXT NOT NULL, sha256 TEXT NOT NULL, size INTEGER NOT NULL,
     received_at REAL NOT NULL, calling_ae TEXT, role TEXT NOT NULL DEFAULT 'registration');
 CREATE INDEX IF NOT EXISTS instances_case ON instances(case_id, seq);
+CREATE TABLE IF NOT EXISTS unconfirmed(
+    sop_uid TEXT PRIMARY KEY,
+    since REAL NOT NULL);
 CREATE TABLE IF NOT EXISTS registrations(
     sop_uid TEXT NOT NULL REFERENCES instances(sop_uid),
     case_id TEXT NOT NULL,
@@ -159,6 +169,10 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def _sha256_hex(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
 def _finite(obj: Any) -> Any:
     """NaN and infinities become None (JSON has no such numbers); numpy becomes Python."""
     if isinstance(obj, dict):
@@ -198,8 +212,11 @@ def _event_hash(prev_hash: str, seq: int, case_id: str | None, ts: float, kind: 
 class CaseStore:
     """Cases, their DICOM instances, registrations, workflow state and the audit log.
 
-    Thread-safe: one SQLite connection guarded by a lock (writes are serialised, which
-    is what SQLite does anyway).
+    Thread-safe: writes go through one SQLite connection guarded by a lock (they are
+    serialised, which is what SQLite does anyway); reads use connections of their own (a
+    small pool), which in WAL mode see the last committed state and never wait for a write
+    under way: the DICOM SCP's routing and duplicate check do not wait for the registration
+    worker's commits.
 
     Parameters
     ----------
@@ -213,6 +230,14 @@ class CaseStore:
         (self.root / "cases").mkdir(exist_ok=True)
         self.db_path = self.root / "ctbot.sqlite3"
         self._lock = threading.RLock()
+        self._readers: list[sqlite3.Connection] = []  # idle read connections (see _read)
+        self._all_readers: list[sqlite3.Connection] = []
+        self._readers_lock = threading.Lock()
+        self._closed = False
+        self._heads: dict[str, dict] = {}  # case id -> its phase, closed, study UID, version (see case_head)
+        self._after_commit: list = []  # what _tx applies once its transaction has committed
+        self._confirmed: list[str] = []  # instances flushed whose rows are still listed as unconfirmed
+        self._confirmed_lock = threading.Lock()
         self._fsync_pool: ThreadPoolExecutor | None = None
         self._db = sqlite3.connect(self.db_path, check_same_thread=False, isolation_level=None, timeout=30.0)
         self._db.row_factory = sqlite3.Row
@@ -228,22 +253,116 @@ class CaseStore:
         elif int(row[0]) != SCHEMA_VERSION:
             raise StoreError(f"{self.db_path}: schema version {row[0]}, this ctbot reads {SCHEMA_VERSION}")
         self._clean_temporaries()
+        self._reconcile_unconfirmed()
 
     # ------------------------------------------------------------------ plumbing
 
     def close(self) -> None:
         with self._lock:
+            if self._closed:
+                return
+            with self._confirmed_lock:
+                confirmed, self._confirmed = self._confirmed, []
+            if confirmed:  # a clean stop leaves nothing for the next start to check
+                try:
+                    with self._tx() as db:
+                        db.executemany("DELETE FROM unconfirmed WHERE sop_uid=?", [(u,) for u in confirmed])
+                except sqlite3.Error:  # pragma: no cover - checked (and kept) at the next start instead
+                    log.warning("cannot confirm %d stored instance(s) at close", len(confirmed), exc_info=True)
+            self._closed = True
             self._db.close()
+            with self._readers_lock:
+                readers, self._all_readers, self._readers = self._all_readers, [], []
+            for r in readers:
+                r.close()
             pool, self._fsync_pool = self._fsync_pool, None
         if pool is not None:
             pool.shutdown(wait=True)
 
     def _dir_syncer(self) -> ThreadPoolExecutor:
-        """The thread that fsyncs a case directory while the caller fsyncs the file written in it."""
+        """The threads that fsync a case directory and the index's WAL while the caller fsyncs
+        the file written in it."""
+        pool = self._fsync_pool
+        if pool is not None:  # without the lock: a writer committing meanwhile is not waited for
+            return pool
         with self._lock:
             if self._fsync_pool is None:
-                self._fsync_pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="store-fsync")
+                self._fsync_pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix="store-fsync")
             return self._fsync_pool
+
+    def _flush_file(self, path: Path) -> None:
+        """``fsync`` a stored file and its directory (at the same time)."""
+        dir_synced = self._dir_syncer().submit(fsync_dir, path.parent)
+        try:
+            fd = os.open(path, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        finally:
+            dir_synced.result()
+
+    def _fsync_wal(self) -> None:
+        """Flush the index's write-ahead log (what a ``synchronous=FULL`` commit flushes): every
+        transaction committed before, with or without a flush, is then on disk."""
+        fd = os.open(f"{self.db_path}-wal", os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+    def _reconcile_unconfirmed(self) -> None:
+        """At start: check the files of the instances whose flush was not known to be complete
+        (the last ones stored before the previous run ended, see :meth:`put_instance`).
+
+        A file that is there and hashes to its row's SHA-256 is stored (its row is confirmed).
+        One that is missing or incomplete can only be left by a power loss before its flush
+        returned, so the slice was never acknowledged: its row is removed (logged
+        ``image_dropped``, with the reason) and the file too; the scanner's next copy of it is
+        stored as new. A row with a registration is never removed (its flush had returned).
+        """
+        rows = self._db.execute(
+            "SELECT u.sop_uid AS sop_uid, i.case_id AS case_id, i.path AS path, i.sha256 AS sha256, "
+            "(SELECT COUNT(*) FROM registrations r WHERE r.sop_uid=u.sop_uid) AS n_reg "
+            "FROM unconfirmed u LEFT JOIN instances i ON i.sop_uid=u.sop_uid").fetchall()
+        if not rows:
+            return
+        dropped = []
+        for r in rows:
+            if r["path"] is None:
+                continue  # no row (it was never committed): nothing to check
+            p = (self.root / r["path"]).resolve()
+            try:
+                h = hashlib.sha256()
+                with open(p, "rb") as f:
+                    for chunk in iter(lambda: f.read(1 << 20), b""):
+                        h.update(chunk)
+                ok = h.hexdigest() == r["sha256"]
+                why = None if ok else "its file is incomplete (a crash before its flush returned)"
+            except FileNotFoundError:
+                ok, why = False, "its file is missing (a crash before its flush returned)"
+            if not ok and r["n_reg"]:
+                log.error("stored instance %s does not match its index row (%s) but has a registration: kept",
+                          r["sop_uid"], why)
+                continue
+            if not ok and p.is_relative_to(self.root / "cases"):
+                dropped.append((r, why, p))
+        with self._tx() as db:
+            for r, why, p in dropped:
+                db.execute("DELETE FROM instances WHERE sop_uid=?", (r["sop_uid"],))
+                self._append_event_tx(db, r["case_id"], "image_dropped",
+                                      {"sop_instance_uid": r["sop_uid"], "sha256": r["sha256"],
+                                       "reason": f"{why}: it had not been acknowledged; the scanner's next copy "
+                                                 f"is stored"}, "system")
+            db.execute("DELETE FROM unconfirmed")
+        for r, why, p in dropped:
+            log.warning("instance %s dropped from the index: %s; it was never acknowledged", r["sop_uid"], why)
+            try:
+                p.unlink()
+            except FileNotFoundError:
+                pass
+        if dropped:
+            fsync_dir(self.root / "cases")
 
     def __enter__(self) -> "CaseStore":
         return self
@@ -251,18 +370,68 @@ class CaseStore:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    @contextmanager
-    def _tx(self) -> Iterator[sqlite3.Connection]:
-        """One write transaction (BEGIN IMMEDIATE ... COMMIT), serialised by the lock."""
-        with self._lock:
-            self._db.execute("BEGIN IMMEDIATE")
+    def _read(self, sql: str, args=()) -> list[sqlite3.Row]:
+        """Run one SELECT on a read connection of the pool and return all its rows.
+
+        A read connection in WAL mode reads the last committed state without waiting for a
+        write transaction under way (the writer keeps the lock across its commit). Every
+        write commits before its method returns, so a read made after it, in any thread,
+        sees it. All rows are fetched and the cursor closed: a statement left open would keep
+        its read snapshot, and later reads on that connection would see the past.
+        """
+        with self._readers_lock:
+            if self._closed:
+                raise sqlite3.ProgrammingError("Cannot operate on a closed database.")
+            db = self._readers.pop() if self._readers else None
+        if db is None:
+            db = sqlite3.connect(self.db_path, check_same_thread=False, isolation_level=None, timeout=30.0)
+            db.row_factory = sqlite3.Row
+            db.execute("PRAGMA query_only=ON")
+            with self._readers_lock:
+                self._all_readers.append(db)
+        try:
+            cur = db.execute(sql, args)
             try:
-                yield self._db
-            except BaseException:
-                self._db.execute("ROLLBACK")
-                raise
-            else:
-                self._db.execute("COMMIT")
+                return cur.fetchall()
+            finally:
+                cur.close()
+        finally:
+            with self._readers_lock:
+                if self._closed:
+                    db.close()
+                else:
+                    self._readers.append(db)
+
+    @contextmanager
+    def _tx(self, *, flush: bool = True) -> Iterator[sqlite3.Connection]:
+        """One write transaction (BEGIN IMMEDIATE ... COMMIT), serialised by the lock.
+
+        ``flush=False``: the commit does not wait for the disk (``synchronous=NORMAL`` for it:
+        the WAL is written, not ``fsync`` ed). It survives a crash of the process at once (the
+        data is the kernel's) and a power loss once any later commit flushes the WAL, which
+        flushes everything written before it; only what can be computed again may be written
+        so (see :meth:`put_registration`).
+        """
+        with self._lock:
+            if not flush:
+                self._db.execute("PRAGMA synchronous=NORMAL")
+            try:
+                self._db.execute("BEGIN IMMEDIATE")
+                self._after_commit = []
+                try:
+                    yield self._db
+                except BaseException:
+                    self._db.execute("ROLLBACK")
+                    self._after_commit = []
+                    raise
+                else:
+                    self._db.execute("COMMIT")
+                    done, self._after_commit = self._after_commit, []
+                    for fn in done:  # still under the lock: no other write in between
+                        fn()
+            finally:
+                if not flush:
+                    self._db.execute("PRAGMA synchronous=FULL")
 
     def _clean_temporaries(self) -> None:
         for p in (self.root / "cases").glob("*/.tmp-*"):
@@ -299,15 +468,67 @@ class CaseStore:
             db.execute("INSERT INTO cases(id, created_at, label, phase, version, data) VALUES(?,?,?,?,0,'{}')",
                        (cid, now, label, phase))
             self._append_event_tx(db, cid, "case_created", {"label": label, "phase": phase}, actor)
+            self._head_tx(db, cid)
         (self.root / "cases" / cid).mkdir(exist_ok=True)
         fsync_dir(self.root / "cases")
         return self.case(cid)
 
+    def _head_tx(self, db: sqlite3.Connection, case_id: str) -> None:
+        """Read the case's head in the write transaction; it replaces the one in memory once the
+        transaction has committed (under the lock, before the writer returns)."""
+        row = db.execute("SELECT id, phase, closed, study_uid, version FROM cases WHERE id=?", (case_id,)).fetchone()
+        head = {"id": row["id"], "phase": row["phase"], "closed": bool(row["closed"]), "study_uid": row["study_uid"],
+                "version": row["version"]}
+        self._after_commit.append(lambda: self._heads.__setitem__(case_id, head))
+
+    def case_head(self, case_id: str) -> dict:
+        """The case's ``id``, ``phase``, ``closed``, ``study_uid`` and ``version``, from memory.
+
+        Exactly what the store holds: the copy in memory is replaced in the same critical
+        section as the commit that changes it (every change of a case goes through this
+        object: one :class:`CaseStore` writes a store directory, ``ctbot serve``'s), and read
+        from the index under the writer's lock the first time. What the
+        DICOM SCP routes a slice with (a registration or a control scan: the phase decides),
+        without a query per slice.
+
+        Parameters
+        ----------
+        case_id : str
+
+        Examples
+        --------
+        >>> import tempfile
+        >>> store = CaseStore(tempfile.mkdtemp())
+        >>> c = store.create_case()
+        >>> store.case_head(c["id"])["phase"]
+        'setup'
+        >>> _ = store.update_case(c["id"], expected_version=None, phase="registration_scan")
+        >>> store.case_head(c["id"])["phase"], store.case_head(c["id"])["version"]
+        ('registration_scan', 1)
+        >>> store.close()
+        """
+        head = self._heads.get(case_id)
+        if head is None:
+            check_case_id(case_id)
+            with self._lock:
+                head = self._heads.get(case_id)
+                if head is None:
+                    if self._closed:
+                        raise sqlite3.ProgrammingError("Cannot operate on a closed database.")
+                    row = self._db.execute("SELECT id, phase, closed, study_uid, version FROM cases WHERE id=?",
+                                           (case_id,)).fetchone()
+                    if row is None:
+                        raise NotFoundError(f"no case {case_id!r} in the store")
+                    head = {"id": row["id"], "phase": row["phase"], "closed": bool(row["closed"]),
+                            "study_uid": row["study_uid"], "version": row["version"]}
+                    self._heads[case_id] = head
+        return dict(head)
+
     def case(self, case_id: str) -> dict:
         """The case row as a dict (``data`` decoded); :class:`InputError` if unknown."""
         check_case_id(case_id)
-        with self._lock:
-            row = self._db.execute("SELECT * FROM cases WHERE id=?", (case_id,)).fetchone()
+        rows = self._read("SELECT * FROM cases WHERE id=?", (case_id,))
+        row = rows[0] if rows else None
         if row is None:
             raise NotFoundError(f"no case {case_id!r} in the store")
         d = dict(row)
@@ -317,10 +538,8 @@ class CaseStore:
 
     def cases(self) -> list[dict]:
         """All cases, newest first, with their instance counts."""
-        with self._lock:
-            rows = self._db.execute(
-                "SELECT c.*, (SELECT COUNT(*) FROM instances i WHERE i.case_id=c.id) AS n_instances "
-                "FROM cases c ORDER BY c.created_at DESC").fetchall()
+        rows = self._read("SELECT c.*, (SELECT COUNT(*) FROM instances i WHERE i.case_id=c.id) AS n_instances "
+                          "FROM cases c ORDER BY c.created_at DESC")
         out = []
         for r in rows:
             d = dict(r)
@@ -368,6 +587,7 @@ class CaseStore:
             sets.append("closed=?")
             vals.append(int(bool(closed)))
         db.execute(f"UPDATE cases SET {', '.join(sets)} WHERE id=?", (*vals, case_id))
+        self._head_tx(db, case_id)
         return self._append_event_tx(db, case_id, *event) if event else None
 
     # ------------------------------------------------------------------ instances
@@ -399,9 +619,17 @@ class CaseStore:
         if not isinstance(data, (bytes, bytearray, memoryview)) or len(data) < 132:
             raise InputError(f"instance {sop_uid}: expected the bytes of a DICOM file, got {type(data).__name__} "
                              f"of {len(data) if hasattr(data, '__len__') else '?'} bytes")
-        digest = hashlib.sha256(data).hexdigest()
+        if not isinstance(data, bytes):
+            data = bytes(data)  # hashed in another thread while it is written: not to change meanwhile
+        # the SHA-256 in the fsync pool (hashlib lets go of the interpreter lock) while this thread
+        # checks for a stored copy and writes the file
+        hashed = self._dir_syncer().submit(_sha256_hex, data)
         existing = self.instance(sop_uid, missing_ok=True)
         if existing is not None:
+            digest = hashed.result()
+            # the stored copy is acknowledged again: flushed first (its row is visible before its own
+            # flushes return, and they may have failed); the event's commit flushes the index
+            self._flush_file(self.instance_path(sop_uid))
             if existing["sha256"] == digest:
                 self.append_event(existing["case_id"], "image_duplicate",
                                   {"sop_instance_uid": sop_uid, "sha256": digest, "calling_ae": calling_ae}, "scp")
@@ -427,43 +655,65 @@ class CaseStore:
             while view:
                 n = os.write(fd, view)
                 view = view[n:]
-            # renamed before it is durable, then the file and its directory are flushed at the
-            # same time (each fsync waits for a flush of the disk: one after the other they cost
-            # two). Until both return the name may point to an incomplete file after a power
-            # loss, but no index row does: a file without a row is not stored, and the next
-            # copy of that instance replaces it.
+            # One durable step (see "Durability contract"): renamed into place and indexed (the
+            # row listed as unconfirmed) before anything is flushed, then the file, its directory
+            # and the index's WAL flushed at the same time: one wait for the disk, not two in a
+            # row. Until the three return, a power loss may leave a row whose file is
+            # incomplete or missing; the slice was not acknowledged then, and the check at the
+            # next start (_reconcile_unconfirmed) drops such a row, so the scanner's next copy
+            # is stored.
             os.replace(tmp, final)
-            dir_synced = self._dir_syncer().submit(fsync_dir, cdir)
+            digest = hashed.result()
+            rel = final.relative_to(self.root).as_posix()
+            now = time.time()
+            with self._confirmed_lock:
+                confirmed, self._confirmed = self._confirmed, []
+            try:
+                with self._tx(flush=False) as db:
+                    if confirmed:  # flushed since: no longer checked at a start
+                        db.executemany("DELETE FROM unconfirmed WHERE sop_uid=?", [(u,) for u in confirmed])
+                    seq = db.execute("SELECT COALESCE(MAX(seq), 0) + 1 FROM instances WHERE case_id=?",
+                                     (case_id,)).fetchone()[0]
+                    db.execute("INSERT INTO instances(sop_uid, case_id, seq, sop_class_uid, study_uid, series_uid, "
+                               "instance_number, path, sha256, size, received_at, calling_ae, role) "
+                               "VALUES(?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                               (sop_uid, case_id, seq, sop_class_uid, study_uid, series_uid, instance_number, rel,
+                                digest, len(data), now, calling_ae, role))
+                    db.execute("INSERT OR REPLACE INTO unconfirmed(sop_uid, since) VALUES(?,?)", (sop_uid, now))
+                    self._append_event_tx(db, case_id, "image_received",
+                                          {"sop_instance_uid": sop_uid, "sop_class_uid": sop_class_uid,
+                                           "series_instance_uid": series_uid, "instance_number": instance_number,
+                                           "sha256": digest, "size": len(data), "calling_ae": calling_ae,
+                                           "role": role}, "scp")
+            except BaseException as e:
+                with self._confirmed_lock:
+                    self._confirmed[:0] = confirmed  # still to delete, with the next row
+                if isinstance(e, sqlite3.IntegrityError):
+                    raise ConflictError(f"SOP instance {sop_uid}: {e}") from None
+                raise
+            syncer = self._dir_syncer()
+            flushed = [syncer.submit(fsync_dir, cdir), syncer.submit(self._fsync_wal)]
             try:
                 os.fsync(fd)
             finally:
-                dir_synced.result()
+                for f in flushed:
+                    f.result()  # raises what the flush raised: the slice is not acknowledged
         finally:
             os.close(fd)
-        rel = final.relative_to(self.root).as_posix()
-        now = time.time()
-        try:
-            with self._tx() as db:
-                seq = db.execute("SELECT COALESCE(MAX(seq), 0) + 1 FROM instances WHERE case_id=?",
-                                 (case_id,)).fetchone()[0]
-                db.execute("INSERT INTO instances(sop_uid, case_id, seq, sop_class_uid, study_uid, series_uid, "
-                           "instance_number, path, sha256, size, received_at, calling_ae, role) "
-                           "VALUES(?,?,?,?,?,?,?,?,?,?,?,?,?)",
-                           (sop_uid, case_id, seq, sop_class_uid, study_uid, series_uid, instance_number, rel,
-                            digest, len(data), now, calling_ae, role))
-                self._append_event_tx(db, case_id, "image_received",
-                                      {"sop_instance_uid": sop_uid, "sop_class_uid": sop_class_uid,
-                                       "series_instance_uid": series_uid, "instance_number": instance_number,
-                                       "sha256": digest, "size": len(data), "calling_ae": calling_ae,
-                                       "role": role}, "scp")
-        except sqlite3.IntegrityError as e:
-            raise ConflictError(f"SOP instance {sop_uid}: {e}") from None
-        return self.instance(sop_uid), True
+        with self._confirmed_lock:
+            self._confirmed.append(sop_uid)
+        if not (instance_number is None or type(instance_number) is int) or not (
+                calling_ae is None or isinstance(calling_ae, str)):
+            return self.instance(sop_uid), True  # as SQLite's column affinity stored it
+        # the row as written (what instance() would read back, in the table's column order)
+        return {"sop_uid": sop_uid, "case_id": case_id, "seq": seq, "sop_class_uid": sop_class_uid,
+                "study_uid": study_uid, "series_uid": series_uid, "instance_number": instance_number, "path": rel,
+                "sha256": digest, "size": len(data), "received_at": now, "calling_ae": calling_ae, "role": role}, True
 
     def instance(self, sop_uid: str, *, missing_ok: bool = False) -> dict | None:
         sop_uid = check_uid(sop_uid, "SOPInstanceUID")
-        with self._lock:
-            row = self._db.execute("SELECT * FROM instances WHERE sop_uid=?", (sop_uid,)).fetchone()
+        rows = self._read("SELECT * FROM instances WHERE sop_uid=?", (sop_uid,))
+        row = rows[0] if rows else None
         if row is None:
             if missing_ok:
                 return None
@@ -474,11 +724,10 @@ class CaseStore:
         """Instances of a case in arrival order, each with its registration status (or None) and
         ``reg_provisional`` (its result is provisional: stored before the spot re-measurement)."""
         check_case_id(case_id)
-        with self._lock:
-            rows = self._db.execute(
-                "SELECT i.*, r.status AS reg_status, json_extract(r.result, '$.provisional') AS reg_provisional "
-                "FROM instances i LEFT JOIN registrations r "
-                "ON r.sop_uid=i.sop_uid WHERE i.case_id=? ORDER BY i.seq", (case_id,)).fetchall()
+        rows = self._read(
+            "SELECT i.*, r.status AS reg_status, json_extract(r.result, '$.provisional') AS reg_provisional "
+            "FROM instances i LEFT JOIN registrations r "
+            "ON r.sop_uid=i.sop_uid WHERE i.case_id=? ORDER BY i.seq", (case_id,))
         out = [dict(r) for r in rows]
         for r in out:  # a result stored before the re-measurement (``"provisional": true``)
             r["reg_provisional"] = bool(r["reg_provisional"])
@@ -494,10 +743,8 @@ class CaseStore:
 
     def unregistered(self) -> list[dict]:
         """Instances with no registration row yet (to be registered after a restart)."""
-        with self._lock:
-            rows = self._db.execute(
-                "SELECT i.* FROM instances i LEFT JOIN registrations r ON r.sop_uid=i.sop_uid "
-                "WHERE r.sop_uid IS NULL ORDER BY i.received_at, i.seq").fetchall()
+        rows = self._read("SELECT i.* FROM instances i LEFT JOIN registrations r ON r.sop_uid=i.sop_uid "
+                          "WHERE r.sop_uid IS NULL ORDER BY i.received_at, i.seq")
         return [dict(r) for r in rows]
 
     # ------------------------------------------------------------------ registrations
@@ -509,11 +756,19 @@ class CaseStore:
         ``case_update`` (keyword arguments of :meth:`update_case`, ``expected_version``
         required) is applied in the same transaction, so that a crash can never leave a
         slice registered but its consequence for the workflow unapplied.
+
+        The commit does not wait for the disk flush (the DICOM SCP's acknowledgements, which
+        wait for theirs, no longer wait behind it): it survives a crash of the process at once
+        and a power loss with the next commit that flushes (the next slice stored, any
+        operator action — so nothing the operator did on a result can outlive it). A result
+        lost in a power loss before that is computed again at the next start, with its
+        consequence: the slice is then stored without a result (:meth:`unregistered`) or with
+        its provisional one, and is registered (re-measured) again.
         """
         inst = self.instance(sop_uid)
         status = str(result.get("status"))
         body = _canonical(result)
-        with self._tx() as db:
+        with self._tx(flush=False) as db:
             db.execute("INSERT OR REPLACE INTO registrations(sop_uid, case_id, status, result, created_at) "
                        "VALUES(?,?,?,?,?)", (inst["sop_uid"], inst["case_id"], status, body, time.time()))
             ev = self._append_event_tx(db, inst["case_id"], "registration",
@@ -525,15 +780,13 @@ class CaseStore:
 
     def registration(self, sop_uid: str) -> dict | None:
         sop_uid = check_uid(sop_uid, "SOPInstanceUID")
-        with self._lock:
-            row = self._db.execute("SELECT result FROM registrations WHERE sop_uid=?", (sop_uid,)).fetchone()
-        return json.loads(row[0]) if row else None
+        rows = self._read("SELECT result FROM registrations WHERE sop_uid=?", (sop_uid,))
+        return json.loads(rows[0][0]) if rows else None
 
     def registrations(self, case_id: str) -> dict[str, str]:
         """``{sop_uid: status}`` of a case's registered instances."""
         check_case_id(case_id)
-        with self._lock:
-            rows = self._db.execute("SELECT sop_uid, status FROM registrations WHERE case_id=?", (case_id,)).fetchall()
+        rows = self._read("SELECT sop_uid, status FROM registrations WHERE case_id=?", (case_id,))
         return {r[0]: r[1] for r in rows}
 
     # ------------------------------------------------------------------ audit log
@@ -556,8 +809,7 @@ class CaseStore:
         if limit is not None:
             q += " LIMIT ?"
             args.append(int(limit))
-        with self._lock:
-            rows = self._db.execute(q, args).fetchall()
+        rows = self._read(q, args)
         out = []
         for r in rows:
             d = dict(r)
@@ -568,8 +820,7 @@ class CaseStore:
     def verify_audit(self) -> tuple[bool, str | None]:
         """Check the hash chain of the whole audit log: ``(True, None)`` or ``(False, reason)``."""
         prev = _GENESIS
-        with self._lock:
-            rows = self._db.execute("SELECT * FROM events ORDER BY seq").fetchall()
+        rows = self._read("SELECT * FROM events ORDER BY seq")
         expected_seq = None
         for r in rows:
             if expected_seq is not None and r["seq"] != expected_seq:
