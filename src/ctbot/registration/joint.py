@@ -444,8 +444,8 @@ def _respot(U, pvs, fit, need: int, rejected: dict, dropped: list, rivals: list)
         ok, bad, whys = respot_outcome(U, S, r, f, pv.view.slice_thickness)
         pv.xy[s[ok]] = f.rc[ok][:, ::-1] * np.array([pv.sp[1], pv.sp[0]])
         pv.rc[pv.cand[s[ok]]] = f.rc[ok]  # the matches report the centres used, as one slice's do
-        w = None if pv.view.spot_width_mm is None else np.asarray(pv.view.spot_width_mm, float)[pv.cand[s[ok]]]
-        pv.sig[s[ok]] = respot_sigma(U, pv.sig[s[ok]], f.misfit_sigma_px[ok], pv.sp, w)
+        width = None if pv.view.spot_width_mm is None else np.asarray(pv.view.spot_width_mm, float)[pv.cand[s[ok]]]
+        pv.sig[s[ok]] = respot_sigma(U, pv.sig[s[ok]], f.misfit_sigma_px[ok], pv.sp, width)
         dropped += [{"input": pv.view.name, "rod": U.rods[int(r[i])].id, "why": w}
                     for i, w in zip(np.flatnonzero(bad), whys)]
         pairs.append((r[~bad], s[~bad]))
