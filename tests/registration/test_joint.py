@@ -161,6 +161,8 @@ def test_joint_bad_input_is_named():
         register_joint([np.zeros((4, 2))], d)
     with pytest.raises(InputError, match="pixel_spacing"):
         register_joint([View("x", np.zeros((4, 2)), (0.5, -1), np.eye(4))], d)
+    with pytest.raises(InputError, match=r"view 'w': `spot_width_mm` must have one width per spot \(4\), got shape \(3,\)"):
+        register_joint([View("w", np.zeros((4, 2)), (0.5, 0.5), np.eye(4), spot_width_mm=[1.0, 1.0, 1.0])], d)
     with pytest.raises(DesignError, match=r"fiducial set: fiducials\[1\]\.design: 'nope' is neither a file"):
         fiducial_set_from_dict({"fiducials": [{"design": "ctbot-cube"}, {"design": "nope"}]})
     with pytest.raises(DesignError, match=r"fiducial set: fiducials: must be a non-empty list"):
