@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import time
 
@@ -220,6 +221,18 @@ def _iter_set_inputs(args, fset, kw):
 
 
 def run(args) -> int:
+    # one-shot: refinements on the numpy loop unless CTBOT_JIT asks otherwise (loading the
+    # compiled code costs about 0.8 s, more than it saves on a few slices)
+    from ctbot.registration import _compiled
+
+    prev = _compiled.use_compiled(None if os.environ.get("CTBOT_JIT") else False)
+    try:
+        return _run(args)
+    finally:
+        _compiled.use_compiled(prev)
+
+
+def _run(args) -> int:
     from ctbot.fiducial.fiducial_set import FiducialSet, load_fiducial
     from ctbot.registration.result import QualityGate
 

@@ -54,6 +54,7 @@ from scipy.linalg.lapack import dposv as _dposv, dpotrf as _dpotrf
 
 from ctbot.errors import InputError, RegistrationError
 from ctbot.transforms import invert, skew
+from ctbot.registration import _compiled
 from ctbot.registration.linear import family_normal
 
 __all__ = [
@@ -730,10 +731,17 @@ def refine_pose(
             H = _newton_hessian(H, g, q, ab, r * inv_sig2, Wq)
         return float(w @ w), H, g, w, J2, r, lam
 
-    terms = cost_terms(T)
+    if _compiled.active():  # the same loop compiled (registration/_compiled.py); the numpy one is its reference
+        T, status, it, r, lam, w, Jw = _compiled.lm_refine(T, S, Y, xy, inv_sig, lo, hi, sig_lam, newton,
+                                                            _NEWTON_NEAR, _CURVATURE, max_iter, _CONVERGED)
+        terms = (None, None, None, w, Jw, r, lam) if status >= 0 else None
+        converged = status == 1
+    else:
+        terms = cost_terms(T)
+        if terms is not None:
+            T, terms, converged, it = levenberg_marquardt(T, terms, cost_terms, max_iter)
     if terms is None:
         raise RegistrationError("a matched rod lies in the slice plane at the starting pose: no crossing")
-    T, terms, converged, it = levenberg_marquardt(T, terms, cost_terms, max_iter)
     cost, H, g, w, Jw, r, lam = terms
     H = Jw.T @ Jw
     try:

@@ -185,8 +185,11 @@ def warm_up(design) -> None:
         import ctbot.imaging.detect  # noqa: F401
         import ctbot.imaging.dicom  # noqa: F401  (pydicom and its pixel decoders)
         from ctbot.fiducial.fiducial_set import as_fiducial_set
+        from ctbot.registration import _compiled
         from ctbot.registration.api import register_spots
         from ctbot.registration.refine import predict_spots
+
+        _compiled.warm_up()  # the compiled refinement and planar solver, loaded (or compiled once)
 
         for d in as_fiducial_set(design).designs:
             S = np.eye(4)
