@@ -27,7 +27,7 @@ The server's CPU time (``ctbot serve`` and its registration process, from /proc)
 is printed too: on a machine shared with other work it varies less than the times do.
 
     .venv/bin/python benchmarks/bench_edge.py [--paced 60] [--burst 300] [--pace-ms 250]
-        [--baseline REV] [--repeat N] [--storescu] [--slices DIR]
+        [--baseline REV] [--repeat N] [--storescu | --only-storescu] [--slices DIR]
 
 ``--baseline REV`` runs a server from another git revision too (its ``src/`` on the
 server's PYTHONPATH), alternating with this checkout's, ``--repeat`` times each: both
@@ -286,6 +286,8 @@ def main(argv=None) -> int:
     ap.add_argument("--storescu", action="store_true",
                     help="also send the burst from dcmtk's storescu, to a server of its own (the series' time "
                          "only: storescu gives no per-slice times)")
+    ap.add_argument("--only-storescu", action="store_true",
+                    help="the storescu burst only (implies --storescu): the series' time, quickly")
     ap.add_argument("--slices", type=Path, default=None, metavar="DIR",
                     help="keep the rendered slices in DIR and reuse them on the next run (same counts and size)")
     a = ap.parse_args(argv)
@@ -303,8 +305,9 @@ def main(argv=None) -> int:
     for k in range(a.repeat):
         for name, code in codes:
             print(f"run {k + 1}/{a.repeat}: {name}", file=sys.stderr, flush=True)
-            rows += _serve_and_send(tmp, name, code, series, a.pace_ms)
-            if a.storescu and burst:
+            if not a.only_storescu:
+                rows += _serve_and_send(tmp, name, code, series, a.pace_ms)
+            if (a.storescu or a.only_storescu) and burst:
                 rows += _serve_and_send(tmp, name, code, (("burst (storescu)", burst, None),), a.pace_ms)
     print(f"\n| server | mode | slices | C-STORE round trip p50 / p99, ms (baseline: stored, not yet registered) | "
           f"C-STORE → first result on the WebSocket p50 / p99, ms | first slice (a new case), ms | missing | "

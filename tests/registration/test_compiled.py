@@ -1,4 +1,4 @@
-"""The compiled refinement and planar solver (registration/_compiled.py) against their numpy
+"""The compiled refinement and planar solver (ctbot/_compiled.py) against their numpy
 references: the same optima, the same candidates and flags, and the switch that selects them."""
 
 import os
@@ -10,7 +10,7 @@ import pytest
 
 from ctbot.errors import RegistrationError
 from ctbot.fiducial import builtin_design
-from ctbot.registration import _compiled
+from ctbot import _compiled
 from ctbot.registration.design_check import tilted_plane
 from ctbot.registration.linear import solve_planar_batch
 from ctbot.registration.refine import predict_spots, refine_pose, se3_exp_update
@@ -158,7 +158,8 @@ def test_ctbot_jit_0_runs_the_numpy_loop_and_registers_the_same():
     code = (
         "import sys, json, numpy as np\n"
         "from ctbot.fiducial import builtin_design\n"
-        "from ctbot.registration import register_spots, _compiled\n"
+        "from ctbot import _compiled\n"
+        "from ctbot.registration import register_spots\n"
         "from ctbot.registration.design_check import tilted_plane\n"
         "d = builtin_design('fcal-2.0')\n"
         "T = tilted_plane([45.0, 20.0, 10.0], 8.0, 30.0, normal=[0, 1, 0])\n"

@@ -223,7 +223,7 @@ def _iter_set_inputs(args, fset, kw):
 def run(args) -> int:
     # one-shot: refinements on the numpy loop unless CTBOT_JIT asks otherwise (loading the
     # compiled code costs about 0.8 s, more than it saves on a few slices)
-    from ctbot.registration import _compiled
+    from ctbot import _compiled
 
     prev = _compiled.use_compiled(None if os.environ.get("CTBOT_JIT") else False)
     try:

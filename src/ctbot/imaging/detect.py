@@ -53,6 +53,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
+from ctbot import _compiled
 from ctbot.errors import InputError
 from ctbot.imaging.slice import CTSlice
 
@@ -639,6 +640,10 @@ _TEXTURE_ANGLES = np.radians(np.arange(0, 360, 30))
 _TRIM_FACTOR = {4: 0.2646, 5: 0.3246, 6: 0.3712, 7: 0.413, 8: 0.4474, 9: 0.4775, 10: 0.5032, 11: 0.5272, 12: 0.5479}
 
 
+_TRIM_TABLE = np.array([_TRIM_FACTOR.get(c, 1.0) for c in range(13)])  # by count, for the compiled code
+_TEXTURE_UNIT = np.stack([np.sin(_TEXTURE_ANGLES), np.cos(_TEXTURE_ANGLES)], 1)  # the windows' directions
+
+
 def _trim_factor(cnt: np.ndarray) -> np.ndarray:
     return np.array([_TRIM_FACTOR.get(int(c), 1.0) for c in cnt])
 
@@ -669,6 +674,9 @@ def _texture_sigma(pix, rc, half, thr, params) -> np.ndarray:
     second realisation shifts it as much as the first one did. NaN where fewer than 4
     clean windows exist (the caller falls back to the propagated noise).
     """
+    if _compiled.active():  # the same steps compiled, spot by spot (ctbot/_compiled.py)
+        return _compiled.texture_sigma(pix, rc, half, thr, _TEXTURE_UNIT, _TRIM_TABLE, params.clip_sigma,
+                                       params.clip_frac)
     H, W = pix.shape
     k = len(rc)
     out = np.full(k, np.nan)

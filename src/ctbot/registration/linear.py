@@ -60,7 +60,7 @@ import math
 import numpy as np
 
 from ctbot.errors import DegenerateError, InputError
-from ctbot.registration import _compiled
+from ctbot import _compiled
 
 __all__ = [
     "solve_minimal",
@@ -667,7 +667,7 @@ def solve_planar_batch(xy, rod_points, rod_dirs, normal, *, cond_tol: float = 1e
 
         Rn = normal_frame(normal)  # columns: in-plane e1, e2, n (fid)
     tol2 = cond_tol**2
-    if _compiled.active():  # the plain-float path below, compiled (registration/_compiled.py), any K
+    if _compiled.active():  # the plain-float path below, compiled (ctbot/_compiled.py), any K
         return _compiled.planar_solve(xy, P @ Rn, Y @ Rn, Rn, tol2)
     if K <= _SCALAR_MAX:  # a sample or two (the tie search's labellings): plain floats, no fixed cost
         xs, Pp, Yp = xy.tolist(), (P @ Rn).tolist(), (Y @ Rn).tolist()

@@ -54,7 +54,7 @@ from scipy.linalg.lapack import dposv as _dposv, dpotrf as _dpotrf
 
 from ctbot.errors import InputError, RegistrationError
 from ctbot.transforms import invert, skew
-from ctbot.registration import _compiled
+from ctbot import _compiled
 from ctbot.registration.linear import family_normal
 
 __all__ = [
@@ -731,7 +731,7 @@ def refine_pose(
             H = _newton_hessian(H, g, q, ab, r * inv_sig2, Wq)
         return float(w @ w), H, g, w, J2, r, lam
 
-    if _compiled.active():  # the same loop compiled (registration/_compiled.py); the numpy one is its reference
+    if _compiled.active():  # the same loop compiled (ctbot/_compiled.py); the numpy one is its reference
         T, status, it, r, lam, w, Jw = _compiled.lm_refine(T, S, Y, xy, inv_sig, lo, hi, sig_lam, newton,
                                                             _NEWTON_NEAR, _CURVATURE, max_iter, _CONVERGED)
         terms = (None, None, None, w, Jw, r, lam) if status >= 0 else None

@@ -185,7 +185,7 @@ def warm_up(design) -> None:
         import ctbot.imaging.detect  # noqa: F401
         import ctbot.imaging.dicom  # noqa: F401  (pydicom and its pixel decoders)
         from ctbot.fiducial.fiducial_set import as_fiducial_set
-        from ctbot.registration import _compiled
+        from ctbot import _compiled
         from ctbot.registration.api import register_spots
         from ctbot.registration.refine import predict_spots
 

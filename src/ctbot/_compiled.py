@@ -1,23 +1,29 @@
-"""The one-slice Levenberg-Marquardt refinement compiled (numba): the same algorithm as
-:func:`ctbot.registration.refine.refine_pose`'s numpy loop, step for step.
+"""ctbot's compiled inner loops (numba), each the same algorithm as the numpy code it stands
+in for, step for step: the one-slice Levenberg-Marquardt refinement
+(:func:`ctbot.registration.refine.refine_pose`), the planar-family linear solver
+(:func:`ctbot.registration.linear.solve_planar_batch`) and each detected spot's texture
+sigma (:func:`ctbot.imaging.detect._texture_sigma`).
 
-Why compiled: a refinement fits 4-9 spots, so each numpy call of the loop (a few µs of
-dispatch on a 6 x 6 or 9 x 2 array) costs more than its arithmetic; the matcher refines
-5-10 labellings per N-wire frame, a third of the frame's time. Compiled, one refinement
-takes about 20 µs instead of 0.5-1 ms (``benchmarks/bench_nwire.py``).
+Why compiled: each works on a handful of numbers at a time (a refinement fits 4-9 spots;
+a texture sigma takes medians of 12 windows of 9 x 9 pixels around each spot), so numpy's
+fixed cost per call, not arithmetic, was their time: a third of an N-wire frame
+(``benchmarks/bench_nwire.py``: 1.7x per frame compiled), and about 1 ms of the 7.5 ms a
+CT slice's provisional registration takes in the server (texture sigma 1.2-1.5 ms numpy,
+0.4 ms compiled).
 
-The numpy loop stays the reference (``CTBOT_JIT=0`` or ``use_compiled(False)`` selects it; it runs wherever
-numba cannot be imported): ``tests/registration/test_lm_kernel.py`` checks that both
-reach the same optimum (1e-9 mm) from the same starts, with the extent hinge, Newton's
-step and the rejected steps all exercised. Compiled code is cached beside this file
-(numba ``cache=True``; where that folder is read-only, in the user's cache folder), so
-only a fresh installation pays the compilation (about 2 s, once): ``warm_up`` does it
-at server start.
+The numpy code stays the reference (``CTBOT_JIT=0`` or ``use_compiled(False)`` selects it;
+it also runs wherever numba cannot be imported): ``tests/registration/test_compiled.py``
+and ``tests/imaging/test_compiled_detect.py`` check that both give the same results
+(optima to 1e-7 mm, planar candidates to 2e-6 mm, texture sigmas to 1e-12 relative).
+Compiled code is cached beside this file (numba ``cache=True``; where that folder is
+read-only, in the user's cache folder): a fresh installation compiles once (about 20 s),
+a new process loads it (about 0.8 s with numba's import) — :func:`warm_up` does that at
+server start; the one-shot ``ctbot register`` stays on numpy.
 
-Every function here works on the centred problem :func:`refine_pose` sets up: rods
-``S`` (starts), ``Y`` (unit directions) in the fid frame, spots ``xy`` in the slice
-frame shifted to their centroid, ``inv_sig`` 1/σ per axis, admissible crossing range
-``lo``, ``hi`` per rod and the hinge's stiffness ``sig_lam``.
+The refinement works on the centred problem :func:`refine_pose` sets up: rods ``S``
+(starts), ``Y`` (unit directions) in the fid frame, spots ``xy`` in the slice frame
+shifted to their centroid, ``inv_sig`` 1/σ per axis, admissible crossing range ``lo``,
+``hi`` per rod and the hinge's stiffness ``sig_lam``.
 """
 
 from __future__ import annotations
@@ -27,11 +33,11 @@ import threading
 
 import numpy as np
 
-__all__ = ["active", "lm_refine", "planar_solve", "use_compiled", "warm_up"]
+__all__ = ["active", "lm_refine", "planar_solve", "texture_sigma", "use_compiled", "warm_up"]
 
 _KERNELS = ("_cholesky", "_chol_solve", "_lu_solve", "_terms", "_exp_update", "_spot_rows", "_lm", "_lm_rows",  # callees first
             "_cubic_max_root", "_quartic_roots", "_newton_fp", "_circle_minima", "_orthonormal_pair", "_proj_out",
-            "_planar_one", "_planar_batch")
+            "_planar_one", "_planar_batch", "_median_sorted", "_clip_centroid_one", "_texture_one", "_texture_all")
 _lock = threading.Lock()
 _wanted: bool | None = None  # use_compiled's choice; None: CTBOT_JIT's (default on)
 _ready: bool | None = None  # compiled and loaded (True), impossible (False), not tried (None)
@@ -702,6 +708,187 @@ def planar_solve(xy, Pp, Yp, Rn, tol2):
     c = np.ascontiguousarray
     return _planar_batch(c(xy, float), c(Pp, float), c(Yp, float), c(Rn, float), float(tol2))
 
+
+# ------------------------------------------------- detection: each spot's texture sigma
+# imaging.detect._texture_sigma and _clip_centroid (the same steps), one spot at a time
+
+
+def _median_sorted(v):
+    """Median of a 1-D array, as np.median gives it (the mean of the two middle values for an
+    even count), by selection on a copy (Hoare's quickselect): O(n), where a sort of each
+    of a spot's ~100 small windows was most of the time."""
+    a = v.copy()
+    n = a.shape[0]
+    k = (n - 1) // 2
+    lo, hi = 0, n - 1
+    while lo < hi:
+        pivot = a[(lo + hi) // 2]
+        i, j = lo, hi
+        while i <= j:
+            while a[i] < pivot:
+                i += 1
+            while a[j] > pivot:
+                j -= 1
+            if i <= j:
+                a[i], a[j] = a[j], a[i]
+                i += 1
+                j -= 1
+        if k <= j:
+            hi = j
+        elif k >= i:
+            lo = i
+        else:
+            break
+    lower = a[k]
+    if n % 2 == 1:
+        return lower
+    upper = a[k + 1]  # the smallest of what lies above position k
+    for i in range(k + 2, n):
+        if a[i] < upper:
+            upper = a[i]
+    return 0.5 * (lower + upper)
+
+
+def _clip_centroid_one(patch, clip_sigma, clip_frac, out):
+    """detect._clip_centroid of one n x n patch: (row, col) relative to its centre into ``out``."""
+    n = patch.shape[0]
+    ring = np.empty(4 * n - 4)
+    k = 0
+    for j in range(n):
+        ring[k] = patch[0, j]
+        k += 1
+    for j in range(n):
+        ring[k] = patch[n - 1, j]
+        k += 1
+    for i in range(1, n - 1):
+        ring[k] = patch[i, 0]
+        k += 1
+    for i in range(1, n - 1):
+        ring[k] = patch[i, n - 1]
+        k += 1
+    bg = _median_sorted(ring)
+    dd = np.empty(4 * (n - 1))
+    k = 0
+    for j in range(n - 1):
+        dd[k] = abs(patch[0, j + 1] - patch[0, j])
+        dd[k + (n - 1)] = abs(patch[n - 1, j + 1] - patch[n - 1, j])
+        dd[k + 2 * (n - 1)] = abs(patch[j + 1, 0] - patch[j, 0])
+        dd[k + 3 * (n - 1)] = abs(patch[j + 1, n - 1] - patch[j, n - 1])
+        k += 1
+    noise = max(1.4826 * _median_sorted(dd) / np.sqrt(2.0), 1e-6)
+    peak = -np.inf
+    for i in range(n):
+        for j in range(n):
+            if patch[i, j] > peak:
+                peak = patch[i, j]
+    t = bg + max(clip_sigma * noise, clip_frac * (peak - bg))
+    tot = 0.0
+    sr = np.zeros(n)
+    sc = np.zeros(n)
+    for i in range(n):
+        for j in range(n):
+            w = patch[i, j] - t
+            if w > 0:
+                sr[i] += w
+                sc[j] += w
+                tot += w
+    tot = max(tot, 1e-12)
+    cr = 0.0
+    cc = 0.0
+    for i in range(n):
+        d = i - (n - 1) / 2
+        cr += sr[i] * d
+        cc += sc[i] * d
+    out[0] = cr / tot
+    out[1] = cc / tot
+
+
+def _texture_one(pix, r0, c0, h, thr, unit, trim, clip_sigma, clip_frac):
+    H, W = pix.shape
+    n = 2 * h + 1
+    nw = unit.shape[0]
+    dist = n + 1
+    own = np.empty((n, n))
+    for a in range(n):
+        rr = min(max(r0 - h + a, 0), H - 1)
+        for b in range(n):
+            own[a, b] = pix[rr, min(max(c0 - h + b, 0), W - 1)]
+    base = np.empty(2)
+    _clip_centroid_one(own, clip_sigma, clip_frac, base)
+    bgw = np.empty((n, n))
+    trial = np.empty((n, n))
+    diffs = np.empty(n * (n - 1))
+    cen = np.empty(2)
+    sq = np.full((2, nw), np.inf)
+    cnt = 0
+    for j in range(nw):
+        orr = int(np.rint(unit[j, 0] * dist))
+        occ = int(np.rint(unit[j, 1] * dist))
+        cr, ccn = r0 + orr, c0 + occ
+        okpos = cr - h >= 0 and cr + h < H and ccn - h >= 0 and ccn + h < W
+        if not okpos:
+            continue  # (not clean: its shift is not used)
+        top = -np.inf
+        for a in range(n):
+            for b in range(n):
+                v = pix[cr - h + a, ccn - h + b]
+                bgw[a, b] = v
+                if v > top:
+                    top = v
+        if not (top < thr):
+            continue
+        med = _median_sorted(bgw.ravel())
+        dev = 0.0
+        for a in range(n):
+            for b in range(n):
+                dev = max(dev, abs(bgw[a, b] - med))
+        k = 0
+        for a in range(n):
+            for b in range(n - 1):
+                diffs[k] = abs(bgw[a, b + 1] - bgw[a, b])
+                k += 1
+        dnoise = 1.4826 * _median_sorted(diffs) / np.sqrt(2.0)
+        if not (dev <= 8.0 * dnoise + 30.0):
+            continue
+        for a in range(n):
+            for b in range(n):
+                trial[a, b] = own[a, b] + bgw[a, b] - med
+        _clip_centroid_one(trial, clip_sigma, clip_frac, cen)
+        for ax in range(2):
+            sh = cen[ax] - base[ax]
+            sq[ax, cnt] = sh * sh if np.isfinite(sh) else np.inf
+        cnt += 1
+    if cnt < 4:
+        return np.nan
+    keep = max(cnt - 2, 1)
+    f = trim[cnt] if cnt < trim.shape[0] else 1.0
+    best = -np.inf
+    for ax in range(2):
+        v = np.sort(sq[ax, :cnt])
+        tot = 0.0
+        for i in range(keep):
+            tot += v[i]
+        best = max(best, tot / keep / f)
+    return np.sqrt(best)
+
+
+def _texture_all(pix, rr, cc, half, thr, unit, trim, clip_sigma, clip_frac):
+    out = np.empty(rr.shape[0])
+    for i in range(rr.shape[0]):
+        out[i] = _texture_one(pix, rr[i], cc[i], half[i], thr, unit, trim, clip_sigma, clip_frac)
+    return out
+
+
+def texture_sigma(pix, rc, half, thr, unit, trim, clip_sigma, clip_frac):
+    """imaging.detect._texture_sigma compiled: ``pix`` (H, W) (any real dtype), ``rc`` (k, 2) spot
+    centres, ``half`` (k,) window half-sizes, ``unit`` (12, 2) the window directions
+    (sin, cos), ``trim`` the trimmed-mean factor by count (1.0 where none)."""
+    c = np.ascontiguousarray
+    r0 = np.rint(np.asarray(rc, float)[:, 0]).astype(np.int64)
+    c0 = np.rint(np.asarray(rc, float)[:, 1]).astype(np.int64)
+    return _texture_all(c(pix), r0, c0, c(half, np.int64), float(thr), c(unit, float), c(trim, float),
+                        float(clip_sigma), float(clip_frac))
+
 def lm_refine(T0, S, Y, xy, inv_sig, lo, hi, sig_lam, newton, newton_near, curv, max_iter, converged_rel):
     """The compiled refinement: ``(T, status, n_iter, r, lam, w, Jw)``, status 1 converged,
     0 not, -1 the start is not admissible; at ``T`` the spots' residuals ``r`` (K, 2),
@@ -715,7 +902,7 @@ def lm_refine(T0, S, Y, xy, inv_sig, lo, hi, sig_lam, newton, newton_near, curv,
 
 def warm_up() -> bool:
     """Compile (or load from the cache) before the first registration needs it: one
-    refinement and one planar solve. True when they run compiled."""
+    refinement, one planar solve, one texture sigma. True when they run compiled."""
     if not active():
         return False
     from ctbot.fiducial import builtin_design
@@ -731,4 +918,9 @@ def warm_up() -> bool:
     xy, _, _ = n.intersect_plane(T)
     sub = [0, 1, 3, 6]
     solve_planar_batch(xy[sub][None], n.starts[sub][None], n.directions[sub][None], [0, 0, 1])
+    from ctbot.imaging.detect import _TEXTURE_UNIT, _TRIM_TABLE
+
+    for dtype in (np.float32, np.float64):  # the detector's pixels (HU as float32; float64 from arrays)
+        pix = np.zeros((64, 64), dtype)
+        texture_sigma(pix, np.array([[32.0, 32.0]]), np.array([4]), 2000.0, _TEXTURE_UNIT, _TRIM_TABLE, 4.0, 0.1)
     return True
