@@ -4,7 +4,9 @@ dcmtk's ``storescu`` (a real DICOM peer, one association) sends the same simulat
 series to three receivers in turn:
 
 1. **baseline**: a minimal pynetdicom Storage SCP that writes each data set to a file
-   and answers at once (no fsync, no index, no registration) — the ceiling;
+   and answers at once (no fsync, no index, no registration) — the ceiling; and the same
+   SCP flushing each file and its directory to disk before it answers (``fsync``, what
+   "stored durably" costs at the least: the floor of any durable receiver on pynetdicom);
 2. **ctbot, store only**: ctbot's SCP with the durable store (file + directory fsync,
    SQLite WAL synchronous=FULL index row and audit event) and no registration;
 3. **ctbot, store + register**: the full server path; the registration worker runs
@@ -35,7 +37,7 @@ def _storescu(port: int, paths, tls_args=()) -> float:
     return dt
 
 
-def baseline(paths, out: Path) -> float:
+def baseline(paths, out: Path, flush: bool = False) -> float:
     from pynetdicom import AE, evt
 
     from ctbot.net.dicom_scp import STORAGE_SOP_CLASSES, TRANSFER_SYNTAXES
@@ -44,7 +46,23 @@ def baseline(paths, out: Path) -> float:
     n = [0]
 
     def on_store(event):
-        (out / f"{n[0]}.dcm").write_bytes(event.encoded_dataset())
+        import os
+
+        path = out / f"{n[0]}.dcm"
+        if flush:
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+            try:
+                os.write(fd, event.encoded_dataset())
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            dfd = os.open(out, os.O_RDONLY)
+            try:
+                os.fsync(dfd)
+            finally:
+                os.close(dfd)
+        else:
+            path.write_bytes(event.encoded_dataset())
         n[0] += 1
         return 0x0000
 
@@ -123,13 +141,16 @@ def main(argv=None) -> int:
     print(f"series: {a.slices} CT slices of {a.size} x {a.size} (uncompressed, {mb:.1f} MB), "
           f"simulated in {time.perf_counter() - t0:.1f} s; sender: dcmtk storescu, one association")
     b = baseline(paths, tmp / "baseline")
+    bf = baseline(paths, tmp / "baseline-fsync", flush=True)
     s_only, _, _ = ctbot(paths, tmp / "store-only", register=False)
     s_reg, t_reg, n_ok = ctbot(paths, tmp / "store-register", register=True)
     n = a.slices
     print(f"{'receiver':42s} {'received':>14s} {'registered':>14s}")
-    print(f"{'baseline: pynetdicom SCP, plain file write':42s} {n / b:10.1f} sl/s {'-':>14s}")
-    print(f"{'ctbot SCP, durable store only':42s} {n / s_only:10.1f} sl/s {'-':>14s}")
-    print(f"{'ctbot SCP, durable store + registration':42s} {n / s_reg:10.1f} sl/s {n / t_reg:10.1f} sl/s")
+    print(f"{'baseline: pynetdicom SCP, plain file write':42s} {n / b:10.1f} sl/s {'-':>14s}   ({b:.2f} s)")
+    print(f"{'baseline: the same, file + directory fsync':42s} {n / bf:10.1f} sl/s {'-':>14s}   ({bf:.2f} s)")
+    print(f"{'ctbot SCP, durable store only':42s} {n / s_only:10.1f} sl/s {'-':>14s}   ({s_only:.2f} s)")
+    print(f"{'ctbot SCP, durable store + registration':42s} {n / s_reg:10.1f} sl/s {n / t_reg:10.1f} sl/s"
+          f"   ({s_reg:.2f} / {t_reg:.2f} s)")
     print(f"registration: {n_ok} of {n} slices registered ok (the others do not cut the fiducial); "
           f"last result {t_reg:.2f} s after the first byte; durability costs {1e3 * (s_only - b) / n:.2f} ms/slice")
     shutil.rmtree(tmp, ignore_errors=True)

@@ -11,7 +11,8 @@ import ctbot
 
 # lowest first; a package may import its own layer and any below it
 LAYERS = [
-    {"errors", "transforms", "stats", "schemas"},  # schemas: the JSON files users give ctbot (pydantic)
+    {"errors", "transforms", "stats", "schemas",  # schemas: the JSON files users give ctbot (pydantic)
+     "_compiled"},  # the compiled inner loops of imaging and registration (numba)
     {"fiducial"},
     {"imaging"},
     {"registration", "robot"},

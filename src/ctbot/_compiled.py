@@ -901,26 +901,25 @@ def lm_refine(T0, S, Y, xy, inv_sig, lo, hi, sig_lam, newton, newton_near, curv,
 
 
 def warm_up() -> bool:
-    """Compile (or load from the cache) before the first registration needs it: one
-    refinement, one planar solve, one texture sigma. True when they run compiled."""
+    """Compile (or load from the cache) every kernel before the first registration needs it,
+    by running each once on a small made-up problem (this module imports nothing of ctbot's:
+    it sits below every layer). True when the compiled code is in use."""
     if not active():
         return False
-    from ctbot.fiducial import builtin_design
-    from ctbot.registration.linear import solve_planar_batch
-    from ctbot.registration.refine import predict_spots, refine_pose
-
-    d = builtin_design()
-    T = np.eye(4)
-    T[:3, 3] = [20.0, 20.0, -18.0]
-    xy, _, _ = predict_spots(d, T)
-    refine_pose(d, xy + 0.01, 0.05, np.arange(6), T)
-    n = builtin_design("fcal-2.0")
-    xy, _, _ = n.intersect_plane(T)
-    sub = [0, 1, 3, 6]
-    solve_planar_batch(xy[sub][None], n.starts[sub][None], n.directions[sub][None], [0, 0, 1])
-    from ctbot.imaging.detect import _TEXTURE_UNIT, _TRIM_TABLE
-
+    # a refinement: four rods along z crossing the plane at the corners of a square
+    S = np.array([[0.0, 0, -5], [10.0, 0, -5], [0.0, 10, -5], [10.0, 10, -5]])
+    Y = np.tile([0.0, 0.0, 1.0], (4, 1))
+    xy = S[:, :2] - 5.0 + 0.01
+    sig = np.full((4, 2), 20.0)
+    lm_refine(np.eye(4), S, Y, xy, sig, np.full(4, -1.0), np.full(4, 11.0), 1e-3, True, 1.0,
+              np.zeros((36, 18)), 5, 1e-9)
+    # a planar solve: four rods perpendicular to z, in two layers
+    Pp = np.array([[[0.0, 0, 0], [10.0, 0, 0], [0.0, 0, 10], [10.0, 5, 10]]])
+    Yp = np.array([[[0.0, 1, 0], [0.0, 1, 0], [0.0, 1, 0], [0.6, 0.8, 0]]])
+    planar_solve(np.array([[[0.0, 0], [10.0, 0], [0.0, 10], [10.0, 10]]]), Pp, Yp, np.eye(3), 1e-8)
+    angles = np.radians(np.arange(0, 360, 30))
+    unit = np.stack([np.sin(angles), np.cos(angles)], 1)
     for dtype in (np.float32, np.float64):  # the detector's pixels (HU as float32; float64 from arrays)
-        pix = np.zeros((64, 64), dtype)
-        texture_sigma(pix, np.array([[32.0, 32.0]]), np.array([4]), 2000.0, _TEXTURE_UNIT, _TRIM_TABLE, 4.0, 0.1)
+        texture_sigma(np.zeros((64, 64), dtype), np.array([[32.0, 32.0]]), np.array([4]), 2000.0, unit,
+                      np.ones(13), 4.0, 0.1)
     return True

@@ -7,6 +7,7 @@ A 300-slice simulated series goes through storescu: every slice acknowledged is 
 import hashlib
 import shutil
 import subprocess
+import time
 
 import pytest
 
@@ -197,7 +198,10 @@ def test_a_lossy_image_refused_at_association_leaves_a_trace(server, series300, 
     r = subprocess.run(["storescu", "-xy", "-aet", "SCANNER", "-aec", "CTBOT", "127.0.0.1", str(scp.port),
                         str(lossy)], capture_output=True, text=True, timeout=60)
     assert r.returncode != 0
-    ev = [e["payload"] for e in store.events() if e["kind"] == "contexts_refused"]
+    deadline = time.monotonic() + 10  # the audit is written by the SCP's thread, maybe after storescu exits
+    while not (ev := [e["payload"] for e in store.events() if e["kind"] == "contexts_refused"]) \
+            and time.monotonic() < deadline:
+        time.sleep(0.05)
     assert ev and ev[0]["calling_ae"] == "SCANNER"
     cx = ev[0]["contexts"][0]
     assert cx["transfer_syntaxes"] == ["1.2.840.10008.1.2.4.50"] and "lossless" in cx["reason"]
