@@ -25,6 +25,8 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[test]'
+	@echo "compiling ctbot's inner loops (numba, once: they are cached beside the source)"
+	$(BIN)/python -c "from ctbot import _compiled; _compiled.warm_up()"
 	touch $(STAMP)
 
 demo: setup

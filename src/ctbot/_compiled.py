@@ -16,7 +16,7 @@ it also runs wherever numba cannot be imported): ``tests/registration/test_compi
 and ``tests/imaging/test_compiled_detect.py`` check that both give the same results
 (optima to 1e-7 mm, planar candidates to 2e-6 mm, texture sigmas to 1e-12 relative).
 Compiled code is cached beside this file (numba ``cache=True``; where that folder is
-read-only, in the user's cache folder): a fresh installation compiles once (about 20 s),
+read-only, in the user's cache folder): a fresh installation compiles once (20-40 s; `make` does it at setup),
 a new process loads it (about 0.8 s with numba's import) — :func:`warm_up` does that at
 server start; the one-shot ``ctbot register`` stays on numpy.
 
@@ -390,7 +390,7 @@ def _lm_rows(T0, S, Y, xy, inv_sig, lo, hi, sig_lam, newton, newton_near, curv, 
 
 
 # ------------------------------------------------- the planar-family linear solver, per sample
-# linear._solve_planar_one and its helpers (the same formulas in the same order), on arrays
+# linear.solve_planar_batch's per-sample algebra (the same formulas), one sample at a time
 
 
 def _cubic_max_root(B, C, D):

@@ -412,25 +412,3 @@ def test_a_tuple_solved_at_a_higher_stage_is_hypothesised_again_at_the_stage_it_
     assert truth in hyps and hyps[truth][0].n_rods == 7
 
 
-def test_the_planar_solver_on_plain_floats_is_the_vectorised_one():
-    """One or two samples go through plain Python floats (no numpy fixed cost); more through
-    the vectorised code. Same candidates, same flags: each sample alone against the same
-    sample inside a batch of three, on 4 to 9 wires of random slices across fCal 2.0."""
-    rng = np.random.default_rng(3)
-    worst, n_ok = 0.0, 0
-    for _ in range(150):
-        T = _plane(rng)
-        xy, inside, _ = FCAL.intersect_plane(T)
-        vis = np.flatnonzero(inside)
-        sub = rng.choice(vis, size=int(rng.integers(4, len(vis) + 1)), replace=False)
-        noisy = xy[sub] + rng.normal(0, 0.05, (len(sub), 2))
-        args = (noisy[None], FCAL.starts[sub][None], FCAL.directions[sub][None], [0, 0, 1])
-        Ts, ok = solve_planar_batch(*args)  # one sample: plain floats
-        Tb, okb = solve_planar_batch(*(np.repeat(a, 3, axis=0) for a in args[:3]), [0, 0, 1])  # three: numpy
-        assert np.array_equal(ok, okb[:4]) and np.array_equal(okb[:4], okb[4:8])
-        if ok.any():
-            worst = max(worst, float(np.abs(Ts[ok] - Tb[:4][ok]).max()))
-            n_ok += 1
-            # and the candidates are poses of this slice: the best is near the truth
-            assert min(np.abs(Ts[k] - T).max() for k in range(4) if ok[k]) < 5.0
-    assert n_ok > 100 and worst < 1e-6

@@ -55,7 +55,6 @@ True
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 
@@ -623,9 +622,11 @@ def solve_planar_batch(xy, rod_points, rod_dirs, normal, *, cond_tol: float = 1e
 
     Four spots (one of them on a rod not parallel to the others, from two layers) give a
     pose, and so does any larger set, with no search. Batched like
-    :func:`solve_minimal_batch`; one or two samples (the matcher's tie search) are solved on
-    plain Python floats, the same formulas without numpy's fixed cost of ~250 calls (3.7×
-    per call; candidates within 2e-6 mm of the vectorised ones, flags the same: a test).
+    :func:`solve_minimal_batch`. Compiled (``ctbot/_compiled.py``, sample by sample: no numpy
+    fixed cost of ~250 calls per batch, which the matcher's tie search paid for one or two
+    samples at a time); the vectorised code below is its reference and fallback
+    (``CTBOT_JIT=0``): candidates within 2e-6 mm, flags the same
+    (``tests/registration/test_compiled.py``).
 
     Parameters
     ----------
@@ -667,12 +668,8 @@ def solve_planar_batch(xy, rod_points, rod_dirs, normal, *, cond_tol: float = 1e
 
         Rn = normal_frame(normal)  # columns: in-plane e1, e2, n (fid)
     tol2 = cond_tol**2
-    if _compiled.active():  # the plain-float path below, compiled (ctbot/_compiled.py), any K
+    if _compiled.active():  # the per-sample algebra below, compiled (ctbot/_compiled.py)
         return _compiled.planar_solve(xy, P @ Rn, Y @ Rn, Rn, tol2)
-    if K <= _SCALAR_MAX:  # a sample or two (the tie search's labellings): plain floats, no fixed cost
-        xs, Pp, Yp = xy.tolist(), (P @ Rn).tolist(), (Y @ Rn).tolist()
-        Ts, oks = zip(*(_solve_planar_one(xs[k], Pp[k], Yp[k], Rn, tol2) for k in range(K)))
-        return np.concatenate(Ts), np.concatenate(oks)
     # Everything below is per-sample 2 x 2 algebra written out on (K, s) arrays (no batched
     # LAPACK calls, einsums or 4-D intermediates): 1.5-2x faster than the matrix form.
     eps = 1e-12
@@ -774,234 +771,6 @@ def solve_planar_batch(xy, rod_points, rod_dirs, normal, *, cond_tol: float = 1e
     T[..., 3, 3] = 1.0
     T = T.reshape(4 * K, 4, 4)
     oks = (ok[:, None, None] & valid).reshape(4 * K) & np.isfinite(T.reshape(4 * K, -1)).all(axis=1)
-    return T, oks
-
-
-_SCALAR_MAX = 2  # samples up to which solve_planar_batch works on plain floats
-
-# ---------------------------------------------------------------- one sample in plain floats
-# solve_planar_batch's fixed cost is some 250 numpy calls whatever the batch size; the
-# matcher's tie search calls it for one or two labellings a frame. The same arithmetic on
-# Python floats for a few samples (the same formulas in the same order; sums of up to 7
-# terms bitwise the same, longer ones and the transcendental functions to an ulp):
-
-
-def _cubic_max_root_f(B, C, D):
-    """The largest of :func:`_monic_cubic_roots`' three values for one cubic."""
-    p = C - B * B / 3
-    q = 2 * (B * B * B) / 27 - B * C / 3 + D
-    p3 = p / 3
-    disc = (q / 2) ** 2 + p3 * p3 * p3
-    shift = -B / 3
-    if disc > 0:
-        sd = math.sqrt(max(disc, 0.0))
-        u, w = math.cbrt(-q / 2 + sd), math.cbrt(-q / 2 - sd)
-        return max(u + w + shift, -(u + w) / 2 + shift)
-    m = 2 * math.sqrt(max(-p / 3, 0.0))
-    arg = 3 * q / (m * p) if m > 0 else 0.0
-    theta = math.acos(min(max(arg, -1.0), 1.0)) / 3
-    return max(m * math.cos(theta - k) + shift for k in _THIRDS.tolist())
-
-
-def _quartic_roots_f(c0, c1, c2, c3, c4):
-    """:func:`_quartic_roots_real_parts` for one quartic: a list of 4 floats."""
-    lead = c0 if abs(c0) > 1e-12 else 1e-12
-    a, b, c, d = c1 / lead, c2 / lead, c3 / lead, c4 / lead
-    p = b - 3 * a * a / 8
-    a2 = a * a
-    q = c - a * b / 2 + a2 * a / 8
-    r = d - a * c / 4 + a2 * b / 16 - 3 * (a2 * a2) / 256
-    m = max(_cubic_max_root_f(p, (p * p / 4 - r), -q * q / 8), 0.0)
-    sm = math.sqrt(2 * m)
-    if sm <= 1e-12:  # biquadratic
-        dd = math.sqrt(max(p * p - 4 * r, 0.0))
-        y0, y1 = math.sqrt(max((-p + dd) / 2, 0.0)), math.sqrt(max((-p - dd) / 2, 0.0))
-        roots = [y0, -y0, y1, -y1]
-    else:
-        qq = q / (2 * sm)
-        roots = []
-        for sign in (1.0, -1.0):
-            B = -sign * sm
-            C = p / 2 + m + sign * qq
-            sq = math.sqrt(max(B * B - 4 * C, 0.0))
-            roots += [(-B + sq) / 2, (-B - sq) / 2]
-    return [x - a / 4 for x in roots]
-
-
-def _newton_fp(th, P, Q2, G1, G2):
-    """One of :func:`_circle_minima`'s Newton steps on f′ (0 where f″ <= 0)."""
-    c, s = math.cos(th), math.sin(th)
-    s2 = 2 * s * c
-    c2 = c * c - s * s
-    d1 = P * s2 + Q2 * c2 + G1 * s - G2 * c
-    d2 = 2 * P * c2 - 2 * Q2 * s2 + G1 * c + G2 * s
-    return min(max(d1 / d2, -0.2), 0.2) if d2 > 0 else 0.0
-
-
-def _circle_minima_f(h11, h12, h22, g1, g2):
-    """:func:`_circle_minima` for one row: ((θ₁, θ₂), (valid₁, valid₂))."""
-    co = [h12 + g2, 2 * (g1 - h22 + h11), -6 * h12, 2 * (g1 + h22 - h11), h12 - g2]
-    top = max(max(abs(x) for x in co), 1e-300)
-    co = [x / top for x in co]
-    th = [2 * math.atan(t) for t in _quartic_roots_f(*co)] + [math.pi, 0.0, math.pi / 2, -math.pi / 2]
-    P, Q2, G1, G2 = h22 - h11, 2 * h12, 2 * g1, 2 * g2
-    for i, t in enumerate(th):
-        step = _newton_fp(t, P, Q2, G1, G2)
-        t = t - step
-        if abs(step) > 1e-13:  # still moving: up to five more steps, until a fixed point
-            for _ in range(5):
-                tn = t - _newton_fp(t, P, Q2, G1, G2)
-                if tn == t:
-                    break
-                t = tn
-        th[i] = t
-    scale = abs(P) + abs(Q2) / 2 + abs(G1) / 2 + abs(G2) / 2 + 1e-300
-    fs = []
-    for t in th:
-        c, s = math.cos(t), math.sin(t)
-        s2 = 2 * s * c
-        c2 = c * c - s * s
-        f = h11 * c * c + Q2 * c * s + (P + h11) * s * s - G1 * c - G2 * s
-        d1 = P * s2 + Q2 * c2 + G1 * s - G2 * c
-        d2 = 2 * P * c2 - 2 * Q2 * s2 + G1 * c + G2 * s
-        fs.append(f if (d2 > 0 and abs(d1) <= 1e-6 * scale) else math.inf)
-    order = sorted(range(len(th)), key=lambda i: fs[i])  # (stable, as numpy's sort of 8)
-    th, fs = [th[i] for i in order], [fs[i] for i in order]
-    j2 = 0
-    for j in range(len(th)):
-        dth = th[j] - th[0]
-        if abs(dth - (2 * math.pi) * round(dth * (0.5 / math.pi))) > 1e-4 and math.isfinite(fs[j]):
-            j2 = j
-            break
-    far = j2 > 0
-    return (th[0], th[j2]), (math.isfinite(fs[0]), far)
-
-
-def _orthonormal_pair_f(r1, r2):
-    """:func:`_orthonormal_pairs` for one pair of 3-vectors: the rotation's three columns."""
-    a = r1[0] * r1[0] + r1[1] * r1[1] + r1[2] * r1[2]
-    b = r1[0] * r2[0] + r1[1] * r2[1] + r1[2] * r2[2]
-    c = r2[0] * r2[0] + r2[1] * r2[1] + r2[2] * r2[2]
-    sd = math.sqrt(max(a * c - b * b, 1e-300))
-    st = math.sqrt(a + c + 2 * sd)
-    m11, m12, m22 = (a + sd) / st, b / st, (c + sd) / st
-    idet = 1.0 / (m11 * m22 - m12 * m12)
-    i11, i12, i22 = m22 * idet, -m12 * idet, m11 * idet
-    q1 = [x * i11 + y * i12 for x, y in zip(r1, r2)]
-    q2 = [x * i12 + y * i22 for x, y in zip(r1, r2)]
-    q3 = [q1[1] * q2[2] - q1[2] * q2[1], q1[2] * q2[0] - q1[0] * q2[2], q1[0] * q2[1] - q1[1] * q2[0]]
-    return q1, q2, q3
-
-
-def _solve_planar_one(xy, Pp, Yp, Rn, tol2):
-    """:func:`solve_planar_batch` for one sample: xy (s, 2), Pp, Yp (s, 3) already in the
-    normal's frame (``@ Rn``), as lists; returns T (4, 4, 4) and ok (4,)."""
-    eps = 1e-12
-    ns = len(xy)
-    cx = sum(v[0] for v in xy) / ns
-    cy = sum(v[1] for v in xy) / ns
-    dxs = [v[0] - cx for v in xy]
-    dys = [v[1] - cy for v in xy]
-    sc = max(math.sqrt(sum(x * x + y * y for x, y in zip(dxs, dys)) / ns), 1e-9)
-    isc = 1.0 / sc
-    ux = [x * isc for x in dxs]
-    uy = [y * isc for y in dys]
-    o = [sum(v[j] for v in Pp) / ns for j in range(3)]
-    px = [(v[0] - o[0]) * isc for v in Pp]
-    py = [(v[1] - o[1]) * isc for v in Pp]
-    ph = [(v[2] - o[2]) * isc for v in Pp]
-    suu = sum(x * x for x in ux)
-    suv = sum(x * y for x, y in zip(ux, uy))
-    svv = sum(y * y for y in uy)
-    suh = sum(x * h for x, h in zip(ux, ph))
-    svh = sum(y * h for y, h in zip(uy, ph))
-    sh = sum(ph)
-    half = 0.5 * (suu + svv)
-    rad = math.sqrt(0.25 * (suu - svv) ** 2 + suv * suv)
-    lp = half + rad
-    lm = (suu * svv - suv * suv) / max(lp, 1e-300)
-    ok = min(lm, ns) > tol2 * max(lp, ns)
-    a11, a22 = suu + eps, svv + eps
-    det = a11 * a22 - suv * suv
-    if det == 0:
-        return np.zeros((4, 4, 4)), np.zeros(4, bool)
-    a = (a22 * suh - suv * svh) / det
-    b = (a11 * svh - suv * suh) / det
-    cc = sh / (ns + eps)
-    nrm = math.hypot(a, b)
-    if nrm > 1 - 1e-9:
-        shrink = (1 - 1e-9) / max(nrm, 1e-300)
-        a, b = a * shrink, b * shrink
-    g11, g12, g22 = 1 - a * a, -a * b, 1 - b * b
-    sd = math.sqrt(max(g11 * g22 - g12 * g12, 0.0))
-    st = math.sqrt(max(g11 + g22 + 2 * sd, 1e-300))
-    S00, S01, S11 = (g11 + sd) / st, g12 / st, (g22 + sd) / st
-    wx = [S00 * x + S01 * y for x, y in zip(ux, uy)]
-    wy = [S01 * x + S11 * y for x, y in zip(ux, uy)]
-    mx, my = [], []
-    for v in Yp:
-        x, y = -v[1], v[0]
-        n_ = max(math.sqrt(x * x + y * y), 1e-300)
-        mx.append(x / n_)
-        my.append(y / n_)
-    r = [x * p_ + y * q_ for x, y, p_, q_ in zip(mx, my, px, py)]
-    bxx = sum(x * x for x in mx)
-    bxy = sum(x * y for x, y in zip(mx, my))
-    byy = sum(y * y for y in my)
-    hb = 0.5 * (bxx + byy)
-    rb = math.sqrt(0.25 * (bxx - byy) ** 2 + bxy * bxy)
-    lbp = hb + rb
-    lbm = (bxx * byy - bxy * bxy) / max(lbp, 1e-300)
-    ok = ok and lbm > tol2 * max(lbp, 1e-300)
-    b11, b22 = bxx + eps, byy + eps
-    dd = b11 * b22 - bxy * bxy
-    if dd == 0:
-        return np.zeros((4, 4, 4)), np.zeros(4, bool)
-    idet = 1.0 / dd
-    i00, i01, i11 = b22 * idet, -bxy * idet, b11 * idet
-    Bpx = [i00 * x + i01 * y for x, y in zip(mx, my)]
-    Bpy = [i01 * x + i11 * y for x, y in zip(mx, my)]
-
-    def proj_out(v):
-        ex = sum(p_ * x for p_, x in zip(Bpx, v))
-        ey = sum(p_ * x for p_, x in zip(Bpy, v))
-        return [x - m1 * ex - m2 * ey for x, m1, m2 in zip(v, mx, my)]
-
-    rt = proj_out(r)
-    T = np.zeros((4, 4, 4))
-    oks = np.zeros(4, bool)
-    Rl = np.empty((3, 3))
-    tl = np.empty(3)
-    for br, sg in enumerate((1.0, -1.0)):
-        wyb = [y * sg for y in wy]
-        A0 = [m1 * x + m2 * y for m1, m2, x, y in zip(mx, my, wx, wyb)]
-        A1 = [m2 * x - m1 * y for m1, m2, x, y in zip(mx, my, wx, wyb)]
-        At0, At1 = proj_out(A0), proj_out(A1)
-        H00 = sum(x * x for x in At0)
-        H01 = sum(x * y for x, y in zip(At0, At1))
-        H11 = sum(y * y for y in At1)
-        G0 = sum(x * z for x, z in zip(At0, rt))
-        G1 = sum(y * z for y, z in zip(At1, rt))
-        ths, valid = _circle_minima_f(H00, H01, H11, G0, G1)
-        for j, th in enumerate(ths):
-            c_, s_ = math.cos(th), math.sin(th)
-            res = [z - x * c_ - y * s_ for z, x, y in zip(r, A0, A1)]
-            tpx = sum(p_ * x for p_, x in zip(Bpx, res))
-            tpy = sum(p_ * x for p_, x in zip(Bpy, res))
-            u00, u01, u10, u11 = c_, -s_ * sg, s_, c_ * sg
-            q00 = u00 * S00 + u01 * S01
-            q01 = u00 * S01 + u01 * S11
-            q10 = u10 * S00 + u11 * S01
-            q11 = u10 * S01 + u11 * S11
-            q1, q2, q3 = _orthonormal_pair_f((q00, q10, a), (q01, q11, b))
-            Rl[:, 0], Rl[:, 1], Rl[:, 2] = q1, q2, q3
-            tl[:] = [o[i] + sc * v - cx * q1[i] - cy * q2[i] for i, v in enumerate((tpx, tpy, cc))]
-            k = 2 * br + j
-            T[k, :3, :3] = Rn @ Rl
-            T[k, :3, 3] = tl @ Rn.T
-            T[k, 3, 3] = 1.0
-            oks[k] = ok and valid[j]
-    oks &= np.isfinite(T.reshape(4, -1)).all(axis=1)
     return T, oks
 
 
