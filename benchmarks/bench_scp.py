@@ -45,6 +45,8 @@ def baseline(paths, out: Path, flush: bool = False) -> float:
     out.mkdir()
     n = [0]
 
+    from ctbot.workflow.store import fsync_dir
+
     def on_store(event):
         import os
 
@@ -56,11 +58,7 @@ def baseline(paths, out: Path, flush: bool = False) -> float:
                 os.fsync(fd)
             finally:
                 os.close(fd)
-            dfd = os.open(out, os.O_RDONLY)
-            try:
-                os.fsync(dfd)
-            finally:
-                os.close(dfd)
+            fsync_dir(out)
         else:
             path.write_bytes(event.encoded_dataset())
         n[0] += 1

@@ -35,9 +35,11 @@ import numpy as np
 
 __all__ = ["active", "lm_refine", "planar_solve", "texture_sigma", "use_compiled", "warm_up"]
 
-_KERNELS = ("_cholesky", "_chol_solve", "_lu_solve", "_terms", "_exp_update", "_spot_rows", "_lm", "_lm_rows",  # callees first
-            "_cubic_max_root", "_quartic_roots", "_newton_fp", "_circle_minima", "_orthonormal_pair", "_proj_out",
-            "_planar_one", "_planar_batch", "_median_sorted", "_clip_centroid_one", "_texture_one", "_texture_all")
+_KERNELS = (  # callees first
+    "_cholesky", "_chol_solve", "_lu_solve", "_rod_in_slice", "_terms", "_exp_update", "_spot_rows", "_lm",
+    "_lm_rows", "_cubic_max_root", "_quartic_roots", "_newton_fp", "_circle_minima", "_orthonormal_pair",
+    "_proj_out", "_planar_one", "_planar_batch", "_median_sorted", "_clip_centroid_one", "_texture_one",
+    "_texture_all")
 _lock = threading.Lock()
 _wanted: bool | None = None  # use_compiled's choice; None: CTBOT_JIT's (default on)
 _ready: bool | None = None  # compiled and loaded (True), impossible (False), not tried (None)
@@ -146,6 +148,16 @@ def _lu_solve(A, b, x):
     return True
 
 
+def _rod_in_slice(T, S, Y, k):
+    """Rod ``k``'s start ``p`` and direction ``d`` in the slice frame under ``T``: (p0, p1, p2, d0, d1, d2)."""
+    return (T[0, 0] * S[k, 0] + T[0, 1] * S[k, 1] + T[0, 2] * S[k, 2] + T[0, 3],
+            T[1, 0] * S[k, 0] + T[1, 1] * S[k, 1] + T[1, 2] * S[k, 2] + T[1, 3],
+            T[2, 0] * S[k, 0] + T[2, 1] * S[k, 1] + T[2, 2] * S[k, 2] + T[2, 3],
+            T[0, 0] * Y[k, 0] + T[0, 1] * Y[k, 1] + T[0, 2] * Y[k, 2],
+            T[1, 0] * Y[k, 0] + T[1, 1] * Y[k, 1] + T[1, 2] * Y[k, 2],
+            T[2, 0] * Y[k, 0] + T[2, 1] * Y[k, 1] + T[2, 2] * Y[k, 2])
+
+
 def _terms(T, S, Y, xy, inv_sig, lo, hi, sig_lam, newton, newton_near, curv, H, g):
     """Cost, Gauss-Newton (or Newton) Hessian ``H`` and gradient ``g`` of half the cost at
     ``T``, written into ``H`` and ``g``; returns the cost, or -1.0 when ``T`` is not
@@ -162,12 +174,7 @@ def _terms(T, S, Y, xy, inv_sig, lo, hi, sig_lam, newton, newton_near, curv, H, 
     out = False
     row = np.zeros(6)
     for k in range(K):
-        p0 = T[0, 0] * S[k, 0] + T[0, 1] * S[k, 1] + T[0, 2] * S[k, 2] + T[0, 3]
-        p1 = T[1, 0] * S[k, 0] + T[1, 1] * S[k, 1] + T[1, 2] * S[k, 2] + T[1, 3]
-        p2 = T[2, 0] * S[k, 0] + T[2, 1] * S[k, 1] + T[2, 2] * S[k, 2] + T[2, 3]
-        d0 = T[0, 0] * Y[k, 0] + T[0, 1] * Y[k, 1] + T[0, 2] * Y[k, 2]
-        d1 = T[1, 0] * Y[k, 0] + T[1, 1] * Y[k, 1] + T[1, 2] * Y[k, 2]
-        d2 = T[2, 0] * Y[k, 0] + T[2, 1] * Y[k, 1] + T[2, 2] * Y[k, 2]
+        p0, p1, p2, d0, d1, d2 = _rod_in_slice(T, S, Y, k)
         if abs(d2) < 1e-6:
             return -1.0
         lam = -p2 / d2
@@ -279,12 +286,7 @@ def _spot_rows(T, S, Y, xy, inv_sig, r, lam, w, Jw):
     residuals ``w`` (2K,) and Jacobian ``Jw`` (2K, 6) of the spots (no hinge) — what
     refine_pose reports and its covariance is made of."""
     for k in range(S.shape[0]):
-        p0 = T[0, 0] * S[k, 0] + T[0, 1] * S[k, 1] + T[0, 2] * S[k, 2] + T[0, 3]
-        p1 = T[1, 0] * S[k, 0] + T[1, 1] * S[k, 1] + T[1, 2] * S[k, 2] + T[1, 3]
-        p2 = T[2, 0] * S[k, 0] + T[2, 1] * S[k, 1] + T[2, 2] * S[k, 2] + T[2, 3]
-        d0 = T[0, 0] * Y[k, 0] + T[0, 1] * Y[k, 1] + T[0, 2] * Y[k, 2]
-        d1 = T[1, 0] * Y[k, 0] + T[1, 1] * Y[k, 1] + T[1, 2] * Y[k, 2]
-        d2 = T[2, 0] * Y[k, 0] + T[2, 1] * Y[k, 1] + T[2, 2] * Y[k, 2]
+        p0, p1, p2, d0, d1, d2 = _rod_in_slice(T, S, Y, k)
         lk = -p2 / d2
         lam[k] = lk
         qx = p0 + lk * d0
