@@ -176,6 +176,37 @@ def test_zoom_about_the_cursor_on_a_sharp_canvas(servers, browser):
 # ---------------------------------------------------------------------- 14
 
 
+def test_zoom_while_the_slice_loads_still_goes_about_the_cursor(servers, browser):
+    """A zoom that comes while the slice shown is still loading (a new slice of the series or
+    the registration's slice became current) keeps the point under the cursor: it was zoomed
+    about the view's centre then (a CI run of the test above caught it)."""
+    paths, _ = _series(servers, "v13b", seed=31, n_slices=2)
+    _send(servers, paths)
+    cid = _case_of(servers, str(_header(paths[0]).StudyInstanceUID))
+    page = open_case_tab(browser, servers, cid)
+    page.wait_for_function("window.ctbot.state.series.length == 2 && window.ctbot.state.cache.size > 0"
+                           " && window.ctbot.rcToClient(0, 0) !== null")
+    # the view is drawn at the canvas's CSS size, whatever filled in beside it since (ResizeObserver)
+    page.wait_for_function("(() => { const r = document.getElementById('view').getBoundingClientRect();"
+                           " return Math.abs(r.width - window.ctbot.view.w) < 0.5; })()")
+    box = page.locator("#view").bounding_box()
+    from ctbot.cli.demo import SCAN
+
+    r, c = 0.19 * SCAN["shape"][0], 0.84 * SCAN["shape"][1]  # far from the view's centre
+    x, y = page.evaluate(f"window.ctbot.rcToClient({r}, {c})")
+    assert box["x"] < x < box["x"] + box["width"] and box["y"] < y < box["y"] + box["height"]
+    # the slice shown is "loading": out of the cache (kept aside), its view black
+    page.evaluate("window.__kept = new Map(window.ctbot.state.cache); window.ctbot.state.cache.clear();"
+                  " window.ctbot.draw()")
+    _ctrl_wheel(page, round(x), round(y), -120, 4)
+    page.evaluate("window.__kept.forEach((v, k) => window.ctbot.state.cache.set(k, v)); window.ctbot.draw()")
+    assert page.evaluate("window.ctbot.state.zoom") > 1.5
+    x1, y1 = page.evaluate(f"window.ctbot.rcToClient({r}, {c})")
+    assert abs(x1 - round(x)) < 1.0 and abs(y1 - round(y)) < 1.0, ((x, y), (x1, y1))
+    assert page.errors == []
+    page.close()
+
+
 def test_position_orientation_patient_and_series_order(servers, browser):
     from pydicom.uid import generate_uid
 

@@ -177,6 +177,12 @@ new ResizeObserver(() => draw()).observe(canvas);
   matchMedia(`(resolution: ${window.devicePixelRatio || 1}dppx)`).addEventListener("change", () => { draw(); watchPixelRatio(); }, { once: true });
 })();
 setInterval(() => { if (Math.abs((window.devicePixelRatio || 1) - V.dpr) > 0.01) draw(); }, 1000); // where no media event comes
+// the canvas's CSS size changed (the panels beside it filled in, the window resized): redraw at once,
+// or the old backing store is shown stretched and view coordinates (picks, zoom) use the old size
+new ResizeObserver(() => {
+  const r = canvas.getBoundingClientRect();
+  if (Math.abs(r.width - V.w) > 0.5 || Math.abs(r.height - V.h) > 0.5) draw();
+}).observe(canvas);
 // client (page) px of a mouse event -> view px
 function eventXY(e) { const rect = canvas.getBoundingClientRect(); return [e.clientX - rect.left, e.clientY - rect.top]; }
 
@@ -191,12 +197,14 @@ function fromCanvas(x, y, meta) {
   return [(y - oy) / s - 0.5, (x - ox) / s - 0.5];
 }
 // Zoom by `factor` about view point (x, y): the image point under it stays under it
+// (while the slice shown is still loading, the geometry of the last one drawn: a series' slices
+// share it, and the zoom must not jump to the centre because a new slice arrived meanwhile)
 function zoomAt(x, y, factor) {
-  const z = Math.max(0.25, Math.min(20, S.zoom * factor)), it = current();
-  if (!it) { S.zoom = z; draw(); return; }
-  const [r, c] = fromCanvas(x, y, it.meta);
+  const z = Math.max(0.25, Math.min(20, S.zoom * factor)), it = current(), meta = it ? it.meta : S.lastMeta;
+  if (!meta) { S.zoom = z; draw(); return; }
+  const [r, c] = fromCanvas(x, y, meta);
   S.zoom = z;
-  const [x1, y1] = toCanvas(r, c, it.meta);
+  const [x1, y1] = toCanvas(r, c, meta);
   S.panX += x - x1; S.panY += y - y1;
   draw();
 }
@@ -212,6 +220,7 @@ function draw() {
   annotate(it);
   if (!it) return;
   const { meta, px } = it;
+  S.lastMeta = meta;
   if (off.width !== meta.cols || off.height !== meta.rows) { off.width = meta.cols; off.height = meta.rows; }
   const img = offCtx.createImageData(meta.cols, meta.rows), d = img.data;
   const lo = S.wl - S.ww / 2, k = 255 / Math.max(S.ww, 1e-6);
