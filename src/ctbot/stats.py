@@ -169,9 +169,63 @@ def _upper_tail(k: int, prob: float):
 
 
 def _normal_sample(k: int) -> np.ndarray:
-    if k not in _SAMPLES:
-        from scipy.stats import norm, qmc
+    """The fixed sample: 2^16 scrambled Sobol' points in k dimensions mapped to standard normal.
 
-        u = qmc.Sobol(d=k, scramble=True, seed=20240601).random_base2(16)
-        _SAMPLES[k] = norm.ppf(np.clip(u, 1e-12, 1 - 1e-12))
+    Computing it needs ``scipy.stats``, whose import alone takes about 1 s (most of a one-shot
+    ``ctbot register``): the sample is kept in the user's cache folder (:func:`_cache_dir`) and
+    read from there next time, checked against the SHA-256 stored with it (a file that does
+    not match is ignored and written anew). The same numbers either way (a test)."""
+    if k not in _SAMPLES:
+        z = _cached_sample(k)
+        if z is None:
+            from scipy.stats import norm, qmc
+
+            u = qmc.Sobol(d=k, scramble=True, seed=20240601).random_base2(16)
+            z = norm.ppf(np.clip(u, 1e-12, 1 - 1e-12))
+            _store_sample(k, z)
+        _SAMPLES[k] = z
     return _SAMPLES[k]
+
+
+def _cache_dir():
+    """``$CTBOT_CACHE_DIR``, else ``$XDG_CACHE_HOME/ctbot``, else ``~/.cache/ctbot``."""
+    import os
+    from pathlib import Path
+
+    if os.environ.get("CTBOT_CACHE_DIR"):
+        return Path(os.environ["CTBOT_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "ctbot"
+
+
+def _sample_path(k: int):
+    import scipy
+
+    return _cache_dir() / f"normal-sobol-2e16-k{k}-seed20240601-scipy{scipy.__version__}.npz"
+
+
+def _cached_sample(k: int):
+    import hashlib
+
+    try:
+        with np.load(_sample_path(k), allow_pickle=False) as f:
+            z, digest = f["z"], str(f["sha256"])
+    except (OSError, KeyError, ValueError):
+        return None
+    if z.shape != (2**16, k) or z.dtype != np.float64 or hashlib.sha256(z.tobytes()).hexdigest() != digest:
+        return None
+    return z
+
+
+def _store_sample(k: int, z: np.ndarray) -> None:
+    import hashlib
+    import os
+
+    path = _sample_path(k)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp.npz")
+        np.savez(tmp, z=z, sha256=np.array(hashlib.sha256(z.tobytes()).hexdigest()))
+        os.replace(tmp, path)
+    except OSError:  # a read-only home: computed again next time, nothing else
+        pass
