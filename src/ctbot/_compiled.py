@@ -36,7 +36,7 @@ import numpy as np
 __all__ = ["active", "lm_refine", "planar_solve", "texture_sigma", "use_compiled", "warm_up"]
 
 _KERNELS = (  # callees first
-    "_cholesky", "_chol_solve", "_lu_solve", "_rod_in_slice", "_terms", "_exp_update", "_spot_rows", "_lm",
+    "_cholesky", "_chol_solve", "_lu_solve", "_rod_in_slice", "_spot_row", "_terms", "_exp_update", "_spot_rows", "_lm",
     "_lm_rows", "_cubic_max_root", "_quartic_roots", "_newton_fp", "_circle_minima", "_orthonormal_pair",
     "_proj_out", "_planar_one", "_planar_batch", "_median_sorted", "_clip_centroid_one", "_texture_one",
     "_texture_all")
@@ -158,6 +158,18 @@ def _rod_in_slice(T, S, Y, k):
             T[2, 0] * Y[k, 0] + T[2, 1] * Y[k, 1] + T[2, 2] * Y[k, 2])
 
 
+def _spot_row(aa, s, qx, qy, ax, row):
+    """One whitened Jacobian row of a spot's residual along axis ``ax`` (0: x, 1: y) into
+    ``row``: ``(-a q_y, a q_x, (-q_y, q_x)[ax], e_ax, -a) * s``, ``a`` the rod's ``d_ax / d_z``,
+    ``s`` 1/σ (refine._crossings_and_jacobian's rows, whitened)."""
+    row[0] = -aa * s * qy
+    row[1] = aa * s * qx
+    row[2] = (-qy if ax == 0 else qx) * s
+    row[3] = s if ax == 0 else 0.0
+    row[4] = s if ax == 1 else 0.0
+    row[5] = -aa * s
+
+
 def _terms(T, S, Y, xy, inv_sig, lo, hi, sig_lam, newton, newton_near, curv, H, g):
     """Cost, Gauss-Newton (or Newton) Hessian ``H`` and gradient ``g`` of half the cost at
     ``T``, written into ``H`` and ``g``; returns the cost, or -1.0 when ``T`` is not
@@ -189,13 +201,7 @@ def _terms(T, S, Y, xy, inv_sig, lo, hi, sig_lam, newton, newton_near, curv, H, 
             r = (qx if ax == 0 else qy) - xy[k, ax]
             alpha[k, ax] = r * s * s
             w = r * s
-            # whitened Jacobian row: (-a q_y, a q_x, (-q_y, q_x)[ax], e_ax, -a) * s
-            row[0] = -aa * s * qy
-            row[1] = aa * s * qx
-            row[2] = (-qy if ax == 0 else qx) * s
-            row[3] = s if ax == 0 else 0.0
-            row[4] = s if ax == 1 else 0.0
-            row[5] = -aa * s
+            _spot_row(aa, s, qx, qy, ax, row)
             cost += w * w
             for i in range(6):
                 g[i] += row[i] * w
@@ -298,12 +304,7 @@ def _spot_rows(T, S, Y, xy, inv_sig, r, lam, w, Jw):
             r[k, ax] = rr
             i = 2 * k + ax
             w[i] = rr * s
-            Jw[i, 0] = -aa * s * qy
-            Jw[i, 1] = aa * s * qx
-            Jw[i, 2] = (-qy if ax == 0 else qx) * s
-            Jw[i, 3] = s if ax == 0 else 0.0
-            Jw[i, 4] = s if ax == 1 else 0.0
-            Jw[i, 5] = -aa * s
+            _spot_row(aa, s, qx, qy, ax, Jw[i])
 
 
 def _lm(T0, S, Y, xy, inv_sig, lo, hi, sig_lam, newton, newton_near, curv, max_iter, converged_rel):
@@ -325,8 +326,8 @@ def _lm(T0, S, Y, xy, inv_sig, lo, hi, sig_lam, newton, newton_near, curv, max_i
     converged = False
     it = 0
     rel = np.inf
+    dh = np.empty(6)
     for it in range(1, max_iter + 1):
-        dh = np.empty(6)
         for i in range(6):
             dh[i] = max(H[i, i], 1e-12)
         improved = False
@@ -388,7 +389,6 @@ def _lm_rows(T0, S, Y, xy, inv_sig, lo, hi, sig_lam, newton, newton_near, curv, 
     if status >= 0:
         _spot_rows(T, S, Y, xy, inv_sig, r, lam, w, Jw)
     return T, status, it, r, lam, w, Jw
-
 
 
 # ------------------------------------------------- the planar-family linear solver, per sample
@@ -886,10 +886,10 @@ def texture_sigma(pix, rc, half, thr, unit, trim, clip_sigma, clip_frac):
     centres, ``half`` (k,) window half-sizes, ``unit`` (12, 2) the window directions
     (sin, cos), ``trim`` the trimmed-mean factor by count (1.0 where none)."""
     c = np.ascontiguousarray
-    r0 = np.rint(np.asarray(rc, float)[:, 0]).astype(np.int64)
-    c0 = np.rint(np.asarray(rc, float)[:, 1]).astype(np.int64)
-    return _texture_all(c(pix), r0, c0, c(half, np.int64), float(thr), c(unit, float), c(trim, float),
+    centre = np.rint(np.asarray(rc, float)).astype(np.int64)
+    return _texture_all(c(pix), c(centre[:, 0]), c(centre[:, 1]), c(half, np.int64), float(thr), c(unit, float), c(trim, float),
                         float(clip_sigma), float(clip_frac))
+
 
 def lm_refine(T0, S, Y, xy, inv_sig, lo, hi, sig_lam, newton, newton_near, curv, max_iter, converged_rel):
     """The compiled refinement: ``(T, status, n_iter, r, lam, w, Jw)``, status 1 converged,

@@ -20,11 +20,7 @@ from ctbot.registration.refine import predict_spots, refine_pose, se3_exp_update
 def loop():
     """``loop(flag)`` selects the compiled (True) or numpy (False) code for the test; restored after."""
     prev = _compiled.use_compiled(None)
-
-    def choose(flag):
-        _compiled.use_compiled(flag)
-
-    yield choose
+    yield _compiled.use_compiled
     _compiled.use_compiled(prev)
 
 

@@ -640,12 +640,8 @@ _TEXTURE_ANGLES = np.radians(np.arange(0, 360, 30))
 _TRIM_FACTOR = {4: 0.2646, 5: 0.3246, 6: 0.3712, 7: 0.413, 8: 0.4474, 9: 0.4775, 10: 0.5032, 11: 0.5272, 12: 0.5479}
 
 
-_TRIM_TABLE = np.array([_TRIM_FACTOR.get(c, 1.0) for c in range(13)])  # by count, for the compiled code
+_TRIM_TABLE = np.array([_TRIM_FACTOR.get(c, 1.0) for c in range(13)])  # by count of clean windows (0..12)
 _TEXTURE_UNIT = np.stack([np.sin(_TEXTURE_ANGLES), np.cos(_TEXTURE_ANGLES)], 1)  # the windows' directions
-
-
-def _trim_factor(cnt: np.ndarray) -> np.ndarray:
-    return np.array([_TRIM_FACTOR.get(int(c), 1.0) for c in cnt])
 
 
 def _clip_centroid(patch: np.ndarray, params) -> np.ndarray:
@@ -686,7 +682,7 @@ def _texture_sigma(pix, rc, half, thr, params) -> np.ndarray:
         d = np.arange(-int(h), int(h) + 1)
         c0 = np.rint(rc[sel]).astype(int)
         dist = n + 1
-        offs = np.rint(np.stack([np.sin(_TEXTURE_ANGLES), np.cos(_TEXTURE_ANGLES)], 1) * dist).astype(int)
+        offs = np.rint(_TEXTURE_UNIT * dist).astype(int)
         cen = c0[:, None, :] + offs[None]  # (S, 12, 2)
         okpos = ((cen[..., 0] - h >= 0) & (cen[..., 0] + h < H) & (cen[..., 1] - h >= 0) & (cen[..., 1] + h < W))
         cen = np.where(okpos[..., None], cen, c0[:, None, :])
@@ -717,7 +713,7 @@ def _texture_sigma(pix, rc, half, thr, params) -> np.ndarray:
             sq = np.sort(np.where(np.isfinite(shift), shift**2, np.inf), axis=1)
             keep = np.maximum(cnt - 2, 1)[:, None]
             rank = np.arange(12)[None, :, None]
-            var = np.where(rank < keep[..., None], sq, 0.0).sum(axis=1) / keep / _trim_factor(cnt)[:, None]
+            var = np.where(rank < keep[..., None], sq, 0.0).sum(axis=1) / keep / _TRIM_TABLE[cnt][:, None]
         est = np.sqrt(np.max(var, axis=1))
         out[sel] = np.where(cnt >= 4, est, np.nan)
     return out
