@@ -149,3 +149,20 @@ def test_sigma_accounts_for_undersampled_spots():
     # may be up to 2.5x conservative (the sampling floor from physics-chain measurements, and
     # spots near the block's faces whose background cannot be sampled get 0.1 px) -- never optimistic
     assert 0.6 < ratios[0.5] < 1.5 and 0.4 < ratios[0.8] < 1.5, ratios
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_an_image_with_nan_or_infinite_pixels_is_refused_by_name(bad):
+    """A NaN beside a spot gave that spot a NaN sigma (and the numpy and compiled texture
+    sigmas disagreed on it): refused instead, naming how many pixels and the first."""
+    from ctbot.imaging.simulate import simulate_slice
+
+    design = builtin_design()
+    ct, truth = simulate_slice(design, seed=3)
+    r, c = np.rint(truth.spots_rc[0]).astype(int)
+    px = ct.pixels.copy()
+    px[r - 12:r + 12, c + 3:c + 14] = bad
+    bad_ct = CTSlice(px, pixel_spacing=ct.pixel_spacing, patient_T_slice=ct.patient_T_slice)
+    with pytest.raises(InputError, match=r"264 pixels that are NaN or infinite \(the first at row \d+, col \d+\)"):
+        detect_spots(bad_ct, design)
+    assert len(detect_spots(ct, design).rc_img) == 6  # the same image without them is measured

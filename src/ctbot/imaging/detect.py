@@ -890,8 +890,8 @@ def detect_spots(
     Raises
     ------
     InputError
-        No threshold for a non-HU image, an unknown method, or a threshold that selects
-        an implausible share of the image.
+        No threshold for a non-HU image, an unknown method, pixels that are NaN or infinite,
+        or a threshold that selects an implausible share of the image.
 
     Examples
     --------
@@ -915,6 +915,11 @@ def detect_spots(
         raise InputError(f"`slc` must be a CTSlice, got {type(slc).__name__}")
     if method not in ("weighted", "binary", "fit"):
         raise InputError(f"`method` must be 'weighted', 'binary' or 'fit', got {method!r}")
+    bad = ~np.isfinite(slc.pixels)
+    if bad.any():  # a centroid, a median or a noise estimate over such a pixel means nothing
+        r, c = np.argwhere(bad)[0]
+        raise InputError(f"the image has {int(bad.sum())} pixels that are NaN or infinite (the first at row {r}, "
+                         f"col {c}): spots cannot be measured on it")
     params = params or _DEFAULT_PARAMS
     if design is not None:
         from ctbot.fiducial.design import load_design
