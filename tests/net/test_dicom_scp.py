@@ -71,6 +71,17 @@ def test_storescu_300_slices_all_stored_and_registered(server, series300):
     assert store.verify_audit() == (True, None)
 
 
+def _audited(store, kind: str, n: int = 1, timeout_s: float = 10.0) -> list:
+    """The payloads of the audit events of ``kind``, once there are ``n`` (or the timeout): the
+    SCP's thread writes an association's audit, and the peer may see the answer (and exit) first."""
+    end = time.monotonic() + timeout_s
+    while True:
+        found = [e["payload"] for e in store.events() if e["kind"] == kind]
+        if len(found) >= n or time.monotonic() > end:
+            return found
+        time.sleep(0.05)
+
+
 def test_echoscu_answers(server):
     store, _, scp = server
     r = subprocess.run(["echoscu", "-aet", "SCANNER", "-aec", "CTBOT", "127.0.0.1", str(scp.port)],
@@ -88,15 +99,8 @@ def test_unknown_calling_ae_is_refused_and_logged(server, series300):
                        capture_output=True, text=True, timeout=30)
     assert r.returncode != 0
     assert store.cases() == [] and scp.n_stored == 0
-    import time
-
-    end = time.monotonic() + 10.0  # the peer may see the rejection before the server has logged it
-    while True:
-        rej = [e for e in store.events() if e["kind"] == "association_rejected"]
-        if len(rej) >= 2 or time.monotonic() > end:
-            break
-        time.sleep(0.05)
-    assert len(rej) == 2 and rej[0]["payload"]["calling_ae"] == "INTRUDER"
+    rej = _audited(store, "association_rejected", 2)
+    assert len(rej) == 2 and rej[0]["calling_ae"] == "INTRUDER"
 
 
 def test_wrong_called_ae_is_refused(server, series300):
@@ -105,7 +109,7 @@ def test_wrong_called_ae_is_refused(server, series300):
                        capture_output=True, text=True, timeout=30)
     assert r.returncode != 0 and "Called AE Title Not Recognized" in r.stderr
     # issue 14.3: logged for what it was (it used to say "calling AE title not allowed", called_ae CTBOT)
-    rej = [e["payload"] for e in store.events() if e["kind"] == "association_rejected"]
+    rej = _audited(store, "association_rejected")
     assert len(rej) == 1 and rej[0]["called_ae"] == "NOTCTBOT" and rej[0]["calling_ae"] == "SCANNER"
     assert "called AE title 'NOTCTBOT' is not this SCP's" in rej[0]["reason"]
 
@@ -198,10 +202,7 @@ def test_a_lossy_image_refused_at_association_leaves_a_trace(server, series300, 
     r = subprocess.run(["storescu", "-xy", "-aet", "SCANNER", "-aec", "CTBOT", "127.0.0.1", str(scp.port),
                         str(lossy)], capture_output=True, text=True, timeout=60)
     assert r.returncode != 0
-    deadline = time.monotonic() + 10  # the audit is written by the SCP's thread, maybe after storescu exits
-    while not (ev := [e["payload"] for e in store.events() if e["kind"] == "contexts_refused"]) \
-            and time.monotonic() < deadline:
-        time.sleep(0.05)
+    ev = _audited(store, "contexts_refused")
     assert ev and ev[0]["calling_ae"] == "SCANNER"
     cx = ev[0]["contexts"][0]
     assert cx["transfer_syntaxes"] == ["1.2.840.10008.1.2.4.50"] and "lossless" in cx["reason"]
